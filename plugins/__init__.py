@@ -1,0 +1,1 @@
+"""Sensor ingest plugins (entry-point group ``hivbdm.sensors``) and device emulators."""

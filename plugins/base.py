@@ -1,0 +1,121 @@
+"""The sensor plugin contract: a small base class with class-level metadata.
+
+A plugin is one module under ``plugins/`` (or any installed package) exposing a subclass
+of :class:`CameraPlugin` or :class:`SeriesPlugin`, registered under the entry-point group
+``hivbdm.sensors``. Its ``Config`` is a pydantic model (``extra="forbid"``) of the keys of
+its campaign section that the core does not own. See docs/plugins.md.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from typing import Callable, ClassVar
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict
+
+
+class PluginConfig(BaseModel):
+    """Base for a plugin's own config keys; unknown keys are errors."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+
+class SensorFault(Exception):
+    """A recoverable sensor problem: the engine logs it, counts it and retries."""
+
+    def __init__(self, kind: str, message: str):
+        super().__init__(f"{kind}: {message}")
+        self.kind = kind
+        self.message = message
+
+
+def host_time_us() -> int:
+    """The acquisition clock: host wall time, int64 microseconds since the Unix epoch."""
+    return time.time_ns() // 1000
+
+
+@dataclass
+class SensorContext:
+    """What the engine gives a plugin: its section name, the campaign, a clock and a fault sink."""
+
+    section: str
+    campaign: object = None                      # pipeline.config.Campaign (or None in tests)
+    clock_us: Callable[[], int] = host_time_us
+    fault: Callable[[str, str], None] = lambda kind, message: None
+    counters: dict[str, int] = field(default_factory=dict)
+
+    def report(self, kind: str, message: str) -> None:
+        """Count a fault of this sensor and pass it to the engine's log."""
+        self.counters[kind] = self.counters.get(kind, 0) + 1
+        self.fault(kind, message)
+
+
+@dataclass
+class Samples:
+    """A batch of time-series samples: ``time_us`` (n,) int64 and one (n,) array per variable."""
+
+    time_us: np.ndarray
+    values: dict[str, np.ndarray]
+
+    def __len__(self) -> int:
+        return int(len(self.time_us))
+
+
+@dataclass
+class Frame:
+    """One camera frame: pixels, host time, camera timestamp, status (pipeline.quality.FrameStatus)."""
+
+    image: np.ndarray | None
+    time_us: int
+    camera_time_us: int = -1
+    status: int = 0
+
+
+class SensorPlugin:
+    """Common metadata of every sensor plugin."""
+
+    name: ClassVar[str] = ""
+    kind: ClassVar[str] = ""            # "camera" or "series"
+    description: ClassVar[str] = ""
+    Config: ClassVar[type[PluginConfig]] = PluginConfig
+
+    def __init__(self, config: PluginConfig, context: SensorContext):
+        self.config = config
+        self.context = context
+
+    def open(self) -> None:
+        """Connect to the device (may raise SensorFault)."""
+
+    def close(self) -> None:
+        """Release the device; must be safe to call twice."""
+
+    def __enter__(self):
+        self.open()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
+class SeriesPlugin(SensorPlugin):
+    """A sensor sampled as a time series (tilt, LVDT, a thermometer...)."""
+
+    kind: ClassVar[str] = "series"
+    # variable name -> (units, long_name); these become raw/<section>/<variable>
+    variables: ClassVar[dict[str, tuple[str, str]]] = {}
+
+    def read(self, timeout_s: float = 1.0) -> Samples:
+        """Return the samples that arrived (possibly none) within about ``timeout_s``."""
+        raise NotImplementedError
+
+
+class CameraPlugin(SensorPlugin):
+    """A camera delivering bursts of frames."""
+
+    kind: ClassVar[str] = "camera"
+
+    def grab_burst(self, frames: int, fps: float) -> list[Frame]:
+        """Acquire ``frames`` frames at ``fps``; failed frames come back with a status and no image."""
+        raise NotImplementedError

@@ -1,0 +1,1 @@
+"""Device emulators: real protocols on loopback and pseudo-terminals."""
