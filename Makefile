@@ -24,7 +24,6 @@ $(STAMP): pyproject.toml
 	@test -x $(PY) || python3 -m venv $(VENV)
 	$(PIP) install -q --upgrade pip
 	$(PIP) install -q -e '.[all]'
-	$(PIP) install -q -e tests/example_plugin
 	@touch $(STAMP)
 
 demo: setup

@@ -1,0 +1,264 @@
+"""The `hivbdm` command: argument parsing and error handling only; the work is elsewhere.
+
+Exit codes: 0 success, 2 bad input or configuration (one line naming the file, line or field),
+1 anything else. No traceback for user errors (``--debug`` shows one for the rest).
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import os
+import sys
+from pathlib import Path
+
+METHOD_CHOICES = ("stationary", "target", "tilt", "graph", "all")
+
+
+class UserError(Exception):
+    """A problem with what the user gave us: printed as one line, exit code 2."""
+
+
+def _user_error_types() -> tuple[type[BaseException], ...]:
+    from pipeline.config import ConfigError
+    from plugins.registry import PluginError
+
+    types: list[type[BaseException]] = [UserError, ConfigError, PluginError, FileNotFoundError]
+    try:
+        from pipeline.archive import ArchiveError
+
+        types.append(ArchiveError)
+    except ImportError:
+        pass
+    try:
+        from stores.campaign import StoreError
+
+        types.append(StoreError)
+    except ImportError:
+        pass
+    return tuple(types)
+
+
+# --- commands --------------------------------------------------------------------------------
+
+def cmd_validate(args) -> int:
+    from pipeline.config import load_campaign
+
+    campaign = load_campaign(args.config)
+    sections = ", ".join(f"{k} ({v.plugin})" for k, v in campaign.sensor_sections().items())
+    print(f"{args.config}: ok — campaign {campaign.name!r}, targets {', '.join(campaign.targets)}, "
+          f"sensors {sections}")
+    return 0
+
+
+def cmd_plugins(args) -> int:
+    import warnings
+
+    from plugins.registry import describe_plugins
+
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        rows = describe_plugins()
+    for w in caught:
+        print(f"warning: {w.message}", file=sys.stderr)
+    widths = [max(len(r[k]) for r in rows + [{k: k for k in ("name", "kind", "package")}])
+              for k in ("name", "kind", "package")]
+    print(f"{'name':<{widths[0]}}  {'kind':<{widths[1]}}  {'package':<{widths[2]}}  description")
+    for r in rows:
+        print(f"{r['name']:<{widths[0]}}  {r['kind']:<{widths[1]}}  {r['package']:<{widths[2]}}  "
+              f"{r['description']}")
+    return 0
+
+
+def cmd_simulate(args) -> int:
+    from pipeline.scenarios import SCENARIOS, make_scenario
+    from pipeline.simulate import write_archive
+
+    if args.scenario not in SCENARIOS:
+        raise UserError(f"unknown scenario {args.scenario!r}; choose one of {', '.join(SCENARIOS)}")
+    try:
+        scenario = make_scenario(args.scenario, captures=args.captures,
+                                 frames_per_capture=args.frames, seed=args.seed, noise=args.noise)
+    except (KeyError, ValueError) as exc:
+        raise UserError(f"simulate {args.scenario}: {exc}") from None
+    out = write_archive(scenario, args.out, progress=_progress("rendering"))
+    print(f"wrote {out} ({scenario.frame_time_us.size} frames, {len(scenario.capture_time_us)} captures)")
+    return 0
+
+
+def cmd_import(args) -> int:
+    from pipeline.archive import import_archive
+    from stores.campaign import CampaignStore
+
+    archive = Path(args.archive)
+    if not (archive / "frames.csv").is_file():
+        raise UserError(f"{archive}: not an archive folder (no frames.csv)")
+    from pipeline.archive import check_archive
+
+    yaml_text = check_archive(archive)
+    store = CampaignStore.create(args.store, campaign_yaml=yaml_text)
+    report = import_archive(archive, store, progress=_progress("importing"))
+    print(report.summary() if hasattr(report, "summary") else report)
+    return 0
+
+
+def cmd_process(args) -> int:
+    from pipeline.flows import run_process
+
+    summary = run_process(args.store, method=args.method, reference=args.reference,
+                          force=args.force, config=args.config)
+    print(summary)
+    return 0
+
+
+def cmd_export(args) -> int:
+    from pipeline.compose import export_csv, export_netcdf
+    from stores.campaign import CampaignStore
+
+    if not (args.csv or args.netcdf):
+        raise UserError("export: give --csv FILE or --netcdf FILE")
+    store = CampaignStore.open(args.store, mode="r")
+    ds = store.read_results(args.method)
+    if ds is None:
+        have = ", ".join(store.methods()) or "none"
+        raise UserError(f"{args.store}: no results for method {args.method!r} (have: {have}); "
+                        f"run `hivbdm process --store {args.store} --method {args.method}`")
+    if args.csv:
+        export_csv(ds, args.csv)
+        print(f"wrote {args.csv}")
+    if args.netcdf:
+        export_netcdf(ds, args.netcdf)
+        print(f"wrote {args.netcdf}")
+    return 0
+
+
+def cmd_report(args) -> int:
+    from pipeline.report import write_report
+
+    index = write_report(args.store, args.out, truth=args.truth)
+    print(f"wrote {index}")
+    return 0
+
+
+def cmd_acquire(args) -> int:
+    from pipeline.acquire import acquire_command
+
+    return acquire_command(args.config, captures=args.captures, store=args.store)
+
+
+def cmd_campaign(args) -> int:
+    from pipeline import campaign
+
+    if args.action == "serve":
+        return campaign.serve(args.config, captures=args.captures)
+    return campaign.status(args.config, store=args.store)
+
+
+def cmd_demo(args) -> int:
+    from pipeline.demo import run_demo
+
+    return run_demo(args.out, quick=args.quick, emulators=not args.no_emulators)
+
+
+# --- parser ----------------------------------------------------------------------------------
+
+def _progress(label: str):
+    if not sys.stderr.isatty():
+        return None
+
+    def show(done: int, total: int) -> None:
+        print(f"\r{label} {done}/{total}", end="" if done < total else "\n", file=sys.stderr)
+
+    return show
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="hivbdm", description=__doc__.splitlines()[0])
+    p.add_argument("--debug", action="store_true", help="show tracebacks for internal errors")
+    sub = p.add_subparsers(dest="command", required=True)
+
+    s = sub.add_parser("demo", help="simulated lab campaign through emulated devices, end to end")
+    s.add_argument("--out", default="out/demo")
+    s.add_argument("--quick", action="store_true", help="fewer frames per capture")
+    s.add_argument("--no-emulators", action="store_true", help="synthetic plugins instead of emulated devices")
+    s.set_defaults(func=cmd_demo)
+
+    s = sub.add_parser("validate", help="check a campaign YAML")
+    s.add_argument("config")
+    s.set_defaults(func=cmd_validate)
+
+    s = sub.add_parser("plugins", help="list installed sensor plugins")
+    s.set_defaults(func=cmd_plugins)
+
+    s = sub.add_parser("simulate", help="write a synthetic archive with truth.csv")
+    s.add_argument("scenario")
+    s.add_argument("--out", required=True)
+    s.add_argument("--captures", type=int)
+    s.add_argument("--frames", type=int, help="frames per capture")
+    s.add_argument("--seed", type=int, default=0)
+    s.add_argument("--noise", default="default", help="noise profile: clean, default, paper")
+    s.set_defaults(func=cmd_simulate)
+
+    s = sub.add_parser("acquire", help="run the campaign's ingest plugins into its store")
+    s.add_argument("config")
+    s.add_argument("--captures", type=int)
+    s.add_argument("--store")
+    s.set_defaults(func=cmd_acquire)
+
+    s = sub.add_parser("import", help="load an archive folder into a store (idempotent)")
+    s.add_argument("archive")
+    s.add_argument("--store", required=True)
+    s.set_defaults(func=cmd_import)
+
+    s = sub.add_parser("process", help="detection, solve and composition")
+    s.add_argument("--store", required=True)
+    s.add_argument("--method", default="graph", choices=METHOD_CHOICES)
+    s.add_argument("--reference", type=int, help="reference capture (default: campaign's)")
+    s.add_argument("--force", action="store_true", help="redo detection and solving")
+    s.add_argument("--config", help="campaign YAML overriding the one stored with the data")
+    s.set_defaults(func=cmd_process)
+
+    s = sub.add_parser("export", help="write results as CSV or NetCDF")
+    s.add_argument("--store", required=True)
+    s.add_argument("--method", default="graph", choices=METHOD_CHOICES[:-1])
+    s.add_argument("--csv")
+    s.add_argument("--netcdf")
+    s.set_defaults(func=cmd_export)
+
+    s = sub.add_parser("report", help="plots (PNG) and an HTML summary")
+    s.add_argument("--store", required=True)
+    s.add_argument("--out", required=True)
+    s.add_argument("--truth", help="truth.csv of a synthetic archive, to plot errors")
+    s.set_defaults(func=cmd_report)
+
+    s = sub.add_parser("campaign", help="scheduled multi-day campaigns")
+    s.add_argument("action", choices=("serve", "status"))
+    s.add_argument("config")
+    s.add_argument("--captures", type=int, help="serve: stop after N captures")
+    s.add_argument("--store")
+    s.set_defaults(func=cmd_campaign)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    os.environ.setdefault("PREFECT_SERVER_ANALYTICS_ENABLED", "false")
+    args = build_parser().parse_args(argv)
+    logging.basicConfig(level=logging.DEBUG if args.debug else logging.WARNING,
+                        format="%(levelname)s %(name)s: %(message)s")
+    try:
+        return int(args.func(args) or 0)
+    except KeyboardInterrupt:
+        print("interrupted", file=sys.stderr)
+        return 130
+    except Exception as exc:
+        if isinstance(exc, _user_error_types()):
+            print(f"error: {exc}", file=sys.stderr)
+            return 2
+        if args.debug:
+            raise
+        print(f"error: {type(exc).__name__}: {exc} (run with --debug for details)", file=sys.stderr)
+        return 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,319 @@
+"""The campaign YAML as pydantic models; errors name the file, the line and the field.
+
+Core sections (camera, tilt, lvdt) own a few keys; every other key of a sensor section belongs
+to its plugin and is validated by that plugin's own ``Config`` model. A top-level key that is a
+mapping with a ``plugin`` key is a third-party sensor section; any other unknown key is an error.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import re
+from pathlib import Path
+from typing import Any, Literal
+
+import numpy as np
+import yaml
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+
+from pipeline.geometry import Board, Intrinsics
+
+
+class ConfigError(ValueError):
+    """A user error in a campaign file: ``file:line: field: what was expected``."""
+
+    def __init__(self, file: str, field: str, message: str, line: int | None = None):
+        self.file, self.field, self.line = file, field, line
+        where = f"{file}:{line}" if line else file
+        super().__init__(f"{where}: {field}: {message}" if field else f"{where}: {message}")
+
+
+class _Strict(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+
+class IntrinsicsModel(_Strict):
+    fx: float = Field(gt=0)
+    fy: float = Field(gt=0)
+    cx: float
+    cy: float
+    dist: list[float] = Field(default_factory=lambda: [0.0] * 5)
+
+    @field_validator("dist")
+    @classmethod
+    def _five_terms(cls, v: list[float]) -> list[float]:
+        if len(v) not in (4, 5):
+            raise ValueError("expected [k1, k2, p1, p2] or [k1, k2, p1, p2, k3] (OpenCV order)")
+        return list(v) + [0.0] * (5 - len(v))
+
+    def to_intrinsics(self) -> Intrinsics:
+        return Intrinsics(self.fx, self.fy, self.cx, self.cy, tuple(self.dist))
+
+
+class BurstModel(_Strict):
+    frames: int = Field(10, ge=1)
+    fps: float = Field(10.0, gt=0)
+
+
+class _Section(BaseModel):
+    """A sensor section: core keys here, the rest validated by the plugin's Config."""
+
+    model_config = ConfigDict(extra="allow", frozen=False)
+    plugin: str
+    plugin_config: Any = Field(default=None, exclude=True)
+
+    def plugin_keys(self) -> dict:
+        return dict(self.model_extra or {})
+
+
+class CameraSection(_Section):
+    plugin: str = "replay"
+    width: int = Field(gt=0)
+    height: int = Field(gt=0)
+    intrinsics: IntrinsicsModel | None = None
+    intrinsics_sigma: dict[str, float] | None = None
+    calibration: str | None = None        # folder of calibration images (archive: calibration/)
+    burst: BurstModel = BurstModel()
+
+
+class TiltSection(_Section):
+    mounting: list[list[float]] = Field(
+        default_factory=lambda: [[1.0, 0.0, 0.0], [0.0, 0.0, -1.0], [0.0, 1.0, 0.0]]
+    )
+    sigma_deg: float = Field(0.005, gt=0)
+
+    @field_validator("mounting")
+    @classmethod
+    def _rotation(cls, v: list[list[float]]) -> list[list[float]]:
+        R = np.asarray(v, dtype=float)
+        if R.shape != (3, 3):
+            raise ValueError("expected a 3×3 rotation matrix R_cs (v_camera = R_cs @ v_sensor)")
+        if not np.allclose(R @ R.T, np.eye(3), atol=1e-3) or np.linalg.det(R) < 0:
+            raise ValueError("expected a proper rotation matrix (orthonormal, determinant +1)")
+        return v
+
+    @property
+    def R_cs(self) -> np.ndarray:
+        return np.asarray(self.mounting, dtype=float)
+
+
+class SeriesSection(_Section):
+    pass
+
+
+class TargetModel(_Strict):
+    cols: int = Field(ge=2)
+    rows: int = Field(ge=2)
+    square_mm: float = Field(gt=0)
+    roi: tuple[int, int, int, int] | None = None
+    role: Literal["stationary", "moving"] | None = None
+
+    @field_validator("roi")
+    @classmethod
+    def _box(cls, v):
+        if v is not None and (v[2] <= v[0] or v[3] <= v[1] or min(v) < 0):
+            raise ValueError("expected [x0, y0, x1, y1] pixels with x1 > x0 ≥ 0 and y1 > y0 ≥ 0")
+        return v
+
+    def board(self) -> Board:
+        return Board(self.cols, self.rows, self.square_mm)
+
+
+_DURATION = re.compile(r"^\s*(\d+(?:\.\d+)?)\s*(ms|s|sec|min|m|h|d)?\s*$")
+_UNIT_S = {"ms": 1e-3, "s": 1.0, "sec": 1.0, None: 1.0, "min": 60.0, "m": 60.0, "h": 3600.0, "d": 86400.0}
+
+
+def parse_duration_s(value: str | float) -> float:
+    """'10min', '30 s', '1h', 600 → seconds."""
+    if isinstance(value, (int, float)):
+        return float(value)
+    m = _DURATION.match(str(value))
+    if not m:
+        raise ValueError(f"expected a duration like '10min', '30s', '1h', got {value!r}")
+    return float(m.group(1)) * _UNIT_S[m.group(2)]
+
+
+class ScheduleModel(_Strict):
+    every: str | float = "10min"
+    process_every: str | float | None = None   # processing flow cadence (default: every)
+    duration: str | float | None = None        # campaign length, for `campaign status` days left
+
+    @field_validator("every", "process_every", "duration")
+    @classmethod
+    def _duration(cls, v):
+        if v is not None:
+            parse_duration_s(v)
+        return v
+
+    @property
+    def every_s(self) -> float:
+        return parse_duration_s(self.every)
+
+    @property
+    def process_every_s(self) -> float:
+        return parse_duration_s(self.process_every or self.every)
+
+
+class ProcessingModel(_Strict):
+    """Optional processing settings (documented extension of the contract)."""
+
+    methods: list[Literal["stationary", "target", "tilt", "graph"]] = ["graph"]
+    corner_sigma_px: float | None = Field(None, gt=0)
+    pier_rotation: bool = False
+
+
+class Campaign(_Strict):
+    name: str = Field(min_length=1)
+    store: str | None = None
+    camera: CameraSection
+    tilt: TiltSection | None = None
+    lvdt: SeriesSection | None = None
+    targets: dict[str, TargetModel]
+    reference_capture: int = Field(0, ge=0)
+    schedule: ScheduleModel = ScheduleModel()
+    processing: ProcessingModel = ProcessingModel()
+    sensors: dict[str, SeriesSection] = Field(default_factory=dict)  # third-party sections
+
+    @model_validator(mode="after")
+    def _targets(self):
+        if len(self.targets) < 2:
+            raise ValueError("targets: expected at least a stationary and a moving target")
+        roles = self.roles()
+        if "stationary" not in roles.values():
+            raise ValueError("targets: no stationary target (name one 'stationary' or set role: stationary)")
+        if "moving" not in roles.values():
+            raise ValueError("targets: no monitored target (role: moving)")
+        patterns = [(t.cols, t.rows) for t in self.targets.values()]
+        for name, t in self.targets.items():
+            if patterns.count((t.cols, t.rows)) > 1 and t.roi is None:
+                raise ValueError(f"targets.{name}.roi: required when two targets have the same pattern")
+        return self
+
+    def roles(self) -> dict[str, str]:
+        return {
+            n: t.role or ("stationary" if n == "stationary" else "moving") for n, t in self.targets.items()
+        }
+
+    def sensor_sections(self) -> dict[str, _Section]:
+        """Every section that names a plugin: camera, tilt, lvdt and third-party ones."""
+        out: dict[str, _Section] = {"camera": self.camera}
+        if self.tilt is not None:
+            out["tilt"] = self.tilt
+        if self.lvdt is not None:
+            out["lvdt"] = self.lvdt
+        out.update(self.sensors)
+        return out
+
+
+_CORE_KEYS = set(Campaign.model_fields) - {"sensors"}
+
+
+# --- loading -------------------------------------------------------------------------------
+
+def _line_of(root: yaml.Node | None, path: tuple) -> int | None:
+    """1-based line of the YAML node at ``path`` (deepest existing ancestor)."""
+    node, line = root, (root.start_mark.line + 1 if root is not None else None)
+    for key in path:
+        if isinstance(node, yaml.MappingNode):
+            nxt = next((v for k, v in node.value if k.value == str(key)), None)
+            if nxt is None:
+                nxt = next((k for k, _ in node.value if k.value == str(key)), None)
+        elif isinstance(node, yaml.SequenceNode) and isinstance(key, int) and key < len(node.value):
+            nxt = node.value[key]
+        else:
+            nxt = None
+        if nxt is None:
+            break
+        node, line = nxt, nxt.start_mark.line + 1
+    return line
+
+
+def _explain(err: dict) -> str:
+    msg = err["msg"]
+    if err["type"] == "extra_forbidden":
+        return "unknown key"
+    if err["type"] == "missing":
+        return "required key is missing"
+    got = err.get("input")
+    if err["type"] not in ("value_error",) and not isinstance(got, (dict, list)):
+        msg += f" (got {got!r})"
+    return msg.removeprefix("Value error, ")
+
+
+def parse_campaign(text: str, file: str = "<campaign>", base_dir: Path | None = None,
+                   validate_plugins: bool = True) -> Campaign:
+    """Validate campaign YAML text; raise ConfigError naming file, line and field."""
+    try:
+        root = yaml.compose(text)
+        raw = yaml.safe_load(text)
+    except yaml.YAMLError as exc:
+        mark = getattr(exc, "problem_mark", None)
+        raise ConfigError(file, "", f"not valid YAML: {getattr(exc, 'problem', exc)}",
+                          mark.line + 1 if mark else None) from None
+    if not isinstance(raw, dict):
+        raise ConfigError(file, "", "expected a mapping of campaign keys")
+    raw = dict(raw)
+    sensors = {}
+    for key in [k for k in raw if k not in _CORE_KEYS]:
+        value = raw.pop(key)
+        if isinstance(value, dict) and "plugin" in value:
+            sensors[key] = value
+        else:
+            raise ConfigError(file, str(key), "unknown key (a sensor section needs a 'plugin' key)",
+                              _line_of(root, (key,)))
+    raw["sensors"] = sensors
+    try:
+        campaign = Campaign.model_validate(raw)
+    except ValidationError as exc:
+        err = exc.errors()[0]
+        loc = tuple(err["loc"])
+        if loc and loc[0] == "sensors":
+            loc = loc[1:]
+        field = ".".join(str(p) for p in loc)
+        msg = _explain(err)
+        if not field and ":" in msg:
+            field, msg = (s.strip() for s in msg.split(":", 1))
+        raise ConfigError(file, field, msg, _line_of(root, loc)) from None
+    if campaign.camera.intrinsics is None:
+        calib = Path(campaign.camera.calibration or "calibration")
+        if base_dir is not None and not calib.is_absolute():
+            calib = base_dir / calib
+        if not calib.is_dir():
+            raise ConfigError(file, "camera.intrinsics",
+                              "required unless calibration images are given (camera.calibration or "
+                              "a calibration/ folder beside the file)", _line_of(root, ("camera",)))
+    if validate_plugins:
+        _validate_plugin_sections(campaign, file, root)
+    return campaign
+
+
+def _validate_plugin_sections(campaign: Campaign, file: str, root) -> None:
+    from plugins.registry import PluginError, get_plugin
+
+    for name, section in campaign.sensor_sections().items():
+        try:
+            cls = get_plugin(section.plugin)
+        except PluginError as exc:
+            raise ConfigError(file, f"{name}.plugin", str(exc), _line_of(root, (name, "plugin"))) from None
+        try:
+            section.plugin_config = cls.Config.model_validate(section.plugin_keys())
+        except ValidationError as exc:
+            err = exc.errors()[0]
+            loc = (name, *err["loc"])
+            raise ConfigError(file, ".".join(map(str, loc)),
+                              f"{_explain(err)} (plugin {section.plugin})", _line_of(root, loc)) from None
+
+
+def load_campaign(path: str | Path, validate_plugins: bool = True) -> Campaign:
+    """Read and validate a campaign YAML file."""
+    path = Path(path)
+    try:
+        text = path.read_text()
+    except OSError as exc:
+        raise ConfigError(str(path), "", f"cannot read: {exc.strerror or exc}") from None
+    return parse_campaign(text, str(path), path.parent, validate_plugins)
+
+
+def config_hash(text: str) -> str:
+    """Stable short hash of a campaign's YAML text, for provenance."""
+    return hashlib.sha256(text.encode()).hexdigest()[:16]
