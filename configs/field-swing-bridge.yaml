@@ -1,0 +1,47 @@
+# Field template: swing bridge of the paper's Figure 1. The camera and CX-1 sit on moving
+# pier #2; the stationary target is on reference pier #1 (bedrock), the monitored target on
+# the pivot pier. Both targets must be in the same field of view. Edit every value marked EDIT.
+name: swing-bridge-pivot-pier            # EDIT
+store: /srv/hivbdm/swing-bridge.zarr     # EDIT: local path or fsspec URL (s3://... needs s3fs)
+camera:
+  plugin: gige
+  device: 192.168.10.20                  # EDIT: camera IP or Aravis device id
+  pixel_format: Mono12
+  packet_size: 8192                      # needs jumbo frames (MTU 9000) on the NIC; else 1400
+  exposure_us: 2000
+  gain_db: 0
+  width: 2592
+  height: 2048
+  intrinsics:                            # EDIT: from `calibration/` images (docs/estimation.md)
+    fx: 20833.3                          # 100 mm lens, 4.8 um pixels
+    fy: 20833.3
+    cx: 1296.0
+    cy: 1024.0
+    dist: [0.0, 0.0, 0.0, 0.0, 0.0]
+  intrinsics_sigma: {fx: 20.0, fy: 20.0, cx: 5.0, cy: 5.0}
+  burst: {frames: 10, fps: 10}
+tilt:
+  plugin: cx1
+  port: /dev/ttyUSB0                     # EDIT
+  baudrate: 115200
+  rate_hz: 10
+  units: deg
+  mounting: [[1, 0, 0], [0, 0, -1], [0, 1, 0]]
+  sigma_deg: 0.005
+lvdt:                                    # optional reference (string pot via a Modbus AI module)
+  plugin: lvdt-modbus
+  transport: rtu
+  port: /dev/ttyUSB1                     # EDIT
+  device_id: 1
+  function: input
+  register: 0
+  datatype: uint16
+  scale: 0.000762951
+  offset: 0.0
+  rate_hz: 1
+targets:
+  moving:     {cols: 5, rows: 4, square_mm: 100.0, roi: [600, 800, 1100, 1250]}      # EDIT rois
+  stationary: {cols: 5, rows: 4, square_mm: 100.0, roi: [1500, 800, 2000, 1250]}
+reference_capture: 0
+schedule: {every: 10min, duration: 90d}
+processing: {methods: [graph, tilt, target]}
