@@ -1,0 +1,320 @@
+"""A GigE Vision camera on loopback: Aravis' fake camera serving the simulator's renders.
+
+Run in its own process (one fake camera per address, UDP 3956)::
+
+    python -m plugins.emulators.gige_camera --scenario table4-x --width 2592 --height 2048 \
+        [--lost-ratio R] [--fps F] [--truth truth.jsonl]
+
+The client side is real: GVCP register access and GVSP streaming through Aravis' fake camera.
+Frames are pre-rendered at start-up into a small ring (rendering takes ~0.3–1 s a frame) and
+copied into each outgoing buffer by a fill callback registered through ctypes (PyGObject frees
+a Python callback passed to ``set_fill_pattern`` and crashes on the first frame).
+
+Like a real camera, timestamps count from the camera's power-up on its own oscillator
+(``--drift-ppm``), not the host's clock. Every served frame is written to the ``--truth`` log
+(JSON lines): camera and host timestamps, which scenario capture and frame it was, the ROI,
+pixel format, exposure and gain the camera was set to. A capture advances at every
+AcquisitionStart, so each burst of the acquisition engine gets the next scenario capture.
+"""
+
+from __future__ import annotations
+
+import argparse
+import ctypes
+import json
+import signal
+import socket
+import sys
+import tempfile
+import threading
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+GVCP_PORT = 3956
+REG_WIDTH = 0x100
+REG_HEIGHT = 0x104
+REG_SENSOR_HEIGHT = 0x118
+REG_SENSOR_WIDTH = 0x11C
+REG_ACQUISITION = 0x124
+REG_OFFSET_X = 0x130
+REG_OFFSET_Y = 0x134
+REG_FRAME_PERIOD_US = 0x138
+
+PFNC = {"Mono8": 0x01080001, "Mono12": 0x01100005, "Mono16": 0x01100007}
+PIXEL_FORMAT_NAMES = {v: k for k, v in PFNC.items()}
+ACQUISITION_SEEN = 2   # written over AcquisitionStart's 1: streaming goes on (it tests != 0)
+
+FillPattern = ctypes.CFUNCTYPE(
+    None, ctypes.c_void_p, ctypes.c_void_p, ctypes.c_uint32, ctypes.c_uint32, ctypes.c_uint32
+)
+
+
+def load_libaravis() -> ctypes.CDLL:
+    """libaravis through ctypes, with the signatures of the few buffer calls the callback needs."""
+    lib = ctypes.CDLL("libaravis-0.8.so.0")
+    lib.arv_buffer_get_data.restype = ctypes.c_void_p
+    lib.arv_buffer_get_data.argtypes = [ctypes.c_void_p, ctypes.POINTER(ctypes.c_size_t)]
+    for name in ("arv_buffer_get_timestamp", "arv_buffer_get_frame_id"):
+        getattr(lib, name).restype = ctypes.c_uint64
+        getattr(lib, name).argtypes = [ctypes.c_void_p]
+    for name in ("arv_buffer_get_image_width", "arv_buffer_get_image_height"):
+        getattr(lib, name).restype = ctypes.c_int
+        getattr(lib, name).argtypes = [ctypes.c_void_p]
+    lib.arv_buffer_set_timestamp.restype = None
+    lib.arv_buffer_set_timestamp.argtypes = [ctypes.c_void_p, ctypes.c_uint64]
+    lib.arv_fake_camera_set_fill_pattern.restype = None
+    lib.arv_fake_camera_set_fill_pattern.argtypes = [ctypes.c_void_p, FillPattern, ctypes.c_void_p]
+    return lib
+
+
+def test_pattern(index: int, height: int, width: int) -> np.ndarray:
+    """A moving diagonal ramp with the frame index in it: every frame and pixel is checkable."""
+    y, x = np.mgrid[0:height, 0:width]
+    return ((x + 2 * y + 7 * index) % 251).astype(np.uint8)
+
+
+def to_pixel_format(image_u8: np.ndarray, pixel_format: str) -> np.ndarray:
+    """An 8-bit render as the camera sends it: Mono8 as is, Mono12/Mono16 scaled into uint16."""
+    if pixel_format == "Mono8":
+        return image_u8
+    if pixel_format == "Mono12":
+        return (image_u8.astype("<u2") << 4) | (image_u8.astype("<u2") >> 4)
+    if pixel_format == "Mono16":
+        return image_u8.astype("<u2") * np.uint16(257)
+    raise ValueError(f"unsupported pixel format {pixel_format!r}")
+
+
+def crop_roi(image: np.ndarray, x: int, y: int, width: int, height: int) -> np.ndarray:
+    """The sensor region the camera is set to, zero-filled where it runs past the sensor."""
+    out = np.zeros((height, width), dtype=image.dtype)
+    part = image[y:y + height, x:x + width]
+    out[:part.shape[0], :part.shape[1]] = part
+    return out
+
+
+@dataclass(frozen=True)
+class CameraClock:
+    """The camera's timestamp counter: ns since power-up on an oscillator off by ``drift_ppm``."""
+
+    boot_ns: int
+    drift_ppm: float = 0.0
+
+    def camera_ns(self, host_ns: int) -> int:
+        return int(round((host_ns - self.boot_ns) * (1.0 + self.drift_ppm * 1e-6)))
+
+
+def render_ring(scenario: str, width: int, height: int, captures: int, frames: int,
+                seed: int, noise: str | None, cache: Path | None) -> dict[tuple[int, int], np.ndarray]:
+    """Full-sensor uint8 frames keyed by (capture, frame): the scenario's renders or the pattern."""
+    if scenario == "pattern":
+        return {(c, f): test_pattern(c * frames + f, height, width)
+                for c in range(captures) for f in range(frames)}
+    from pipeline.scenarios import make_scenario
+
+    kwargs = {"captures": captures, "frames_per_capture": frames, "seed": seed}
+    if noise is not None:
+        kwargs["noise"] = noise
+    scene = make_scenario(scenario, **kwargs)
+    ring = {}
+    for c in range(captures):
+        for f in range(frames):
+            path = cache / f"{scenario}-{noise}-s{seed}-c{c}-f{f}.npy" if cache else None
+            if path is not None and path.exists():
+                image = np.load(path)
+            else:
+                image = np.asarray(scene.render(c, f), dtype=np.uint8)
+                if path is not None:
+                    path.parent.mkdir(parents=True, exist_ok=True)
+                    np.save(path, image)
+            ring[(c, f)] = fit_to_sensor(image, width, height)
+    return ring
+
+
+def fit_to_sensor(image: np.ndarray, width: int, height: int) -> np.ndarray:
+    """A render of another size resized to the sensor (the scenario's intrinsics no longer hold)."""
+    if image.shape == (height, width):
+        return image
+    import cv2
+
+    print(f"gige emulator: render {image.shape[1]}x{image.shape[0]} resized to {width}x{height}; "
+          "the scenario's intrinsics do not apply", file=sys.stderr)
+    return cv2.resize(image, (width, height), interpolation=cv2.INTER_AREA)
+
+
+def genicam_with_mono12(xml: str) -> str:
+    """The fake camera's GenICam XML with a Mono12 entry (the stock one has Mono8 and Mono16)."""
+    entry = (f'\t\t<EnumEntry Name="Mono12" NameSpace="Standard">\n'
+             f'\t\t\t<Value>{PFNC["Mono12"]}</Value>\n\t\t</EnumEntry>\n')
+    anchor = '<EnumEntry Name="Mono16"'
+    if anchor not in xml:
+        raise RuntimeError("unexpected fake camera GenICam XML: no Mono16 entry")
+    return xml.replace(anchor, entry.lstrip("\t") + "\t\t" + anchor, 1)
+
+
+def check_port_free(address: str) -> None:
+    """Fail early when another camera holds GVCP on ``address`` (Aravis would report running)."""
+    probe = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    try:
+        probe.bind((address, GVCP_PORT))
+    except OSError as exc:
+        raise SystemExit(f"gige emulator: {address}:{GVCP_PORT} is in use ({exc.strerror}); "
+                         "another GigE camera or emulator is running there") from None
+    finally:
+        probe.close()
+
+
+class EmulatedCamera:
+    """An Aravis GvFakeCamera whose fill callback copies the ring's frames into each buffer."""
+
+    def __init__(self, ring: dict[tuple[int, int], np.ndarray], *, interface: str = "lo",
+                 serial: str = "HIVBDM-EMU", fps: float = 22.0, lost_ratio: float = 0.0,
+                 drift_ppm: float = 20.0, truth: Path | None = None, meta: dict | None = None):
+        import gi
+
+        gi.require_version("Aravis", "0.8")
+        from gi.repository import Aravis
+
+        self.ring = ring
+        self.captures = 1 + max(c for c, _ in ring)
+        self.frames = 1 + max(f for _, f in ring)
+        height, width = next(iter(ring.values())).shape
+        self.clock = CameraClock(time.time_ns(), drift_ppm)
+        self.lib = load_libaravis()
+        self._xml_dir = tempfile.TemporaryDirectory(prefix="hivbdm-gige-")
+        xml_path = Path(self._xml_dir.name) / "hivbdm-fake-camera.xml"
+        stock_xml = Aravis.FakeCamera.new(serial).get_genicam_xml()[0]
+        xml_path.write_text(genicam_with_mono12(stock_xml))
+        self.gv = Aravis.GvFakeCamera.new_full(interface, serial, str(xml_path))
+        self.gv.set_property("gvsp-lost-ratio", float(lost_ratio))
+        self.fake = self.gv.get_fake_camera()
+        for reg, value in ((REG_SENSOR_WIDTH, width), (REG_SENSOR_HEIGHT, height),
+                           (REG_WIDTH, width), (REG_HEIGHT, height),
+                           (REG_FRAME_PERIOD_US, int(round(1e6 / fps)))):
+            self.fake.write_register(reg, value)
+        self.served = 0
+        self.callback_errors = 0
+        self._burst = -1
+        self._frame_in_burst = 0
+        self._converted: dict[tuple[int, int, str], np.ndarray] = {}
+        self._truth = open(truth, "a", buffering=1) if truth else None
+        self._callback = FillPattern(self._fill)       # kept alive as long as the camera
+        self.lib.arv_fake_camera_set_fill_pattern(hash(self.fake), self._callback, None)
+        self.log({"event": "start", "width": width, "height": height, "fps": fps,
+                  "lost_ratio": lost_ratio, "drift_ppm": drift_ppm, "captures": self.captures,
+                  "frames_per_capture": self.frames, "boot_ns": self.clock.boot_ns,
+                  "running": bool(self.gv.is_running()), **(meta or {})})
+
+    def log(self, record: dict) -> None:
+        """One JSON line on the truth log."""
+        if self._truth is not None:
+            self._truth.write(json.dumps(record) + "\n")
+
+    def _register(self, address: int) -> int:
+        return int(self.fake.read_register(address)[1])
+
+    def _image(self, capture: int, frame: int, pixel_format: str) -> np.ndarray:
+        key = (capture, frame, pixel_format)
+        if key not in self._converted:
+            self._converted[key] = np.ascontiguousarray(
+                to_pixel_format(self.ring[(capture, frame)], pixel_format))
+        return self._converted[key]
+
+    def _fill(self, buffer, _user_data, exposure_us, gain, pixel_format) -> None:
+        """Fake camera thread: copy the next scenario frame into ``buffer`` and log its truth."""
+        try:
+            self._fill_buffer(buffer, int(exposure_us), int(gain), int(pixel_format))
+        except Exception as exc:  # an exception must not unwind into C
+            self.callback_errors += 1
+            print(f"gige emulator: fill callback failed: {exc!r}", file=sys.stderr)
+
+    def _fill_buffer(self, buffer, exposure_us: int, gain: int, pixel_format: int) -> None:
+        if self._register(REG_ACQUISITION) != ACQUISITION_SEEN:   # a new AcquisitionStart
+            self.fake.write_register(REG_ACQUISITION, ACQUISITION_SEEN)
+            self._burst += 1
+            self._frame_in_burst = 0
+        capture = self._burst % self.captures
+        frame = self._frame_in_burst % self.frames
+        self._frame_in_burst += 1
+        lib = self.lib
+        width = lib.arv_buffer_get_image_width(buffer)
+        height = lib.arv_buffer_get_image_height(buffer)
+        x, y = self._register(REG_OFFSET_X), self._register(REG_OFFSET_Y)
+        name = PIXEL_FORMAT_NAMES.get(pixel_format)
+        host_ns = lib.arv_buffer_get_timestamp(buffer)   # the fake camera stamps host time
+        camera_ns = self.clock.camera_ns(host_ns)
+        lib.arv_buffer_set_timestamp(buffer, camera_ns)
+        if name is not None:
+            roi = crop_roi(self._image(capture, frame, name), x, y, width, height)
+            ctypes.memmove(lib.arv_buffer_get_data(buffer, None), roi.ctypes.data, roi.nbytes)
+        self.served += 1
+        self.log({"frame_id": lib.arv_buffer_get_frame_id(buffer), "camera_time_ns": camera_ns,
+                  "host_time_ns": host_ns, "burst": self._burst, "capture": capture,
+                  "frame": frame, "x": x, "y": y, "width": width, "height": height,
+                  "pixel_format": name or hex(pixel_format), "exposure_us": exposure_us,
+                  "gain": gain})
+
+    def close(self) -> None:
+        """Stop serving; the GVCP/GVSP sockets close with the fake camera object."""
+        self.log({"event": "stop", "served": self.served, "callback_errors": self.callback_errors})
+        self.lib.arv_fake_camera_set_fill_pattern(hash(self.fake), FillPattern(), None)
+        self.fake = None
+        self.gv = None
+        if self._truth is not None:
+            self._truth.close()
+            self._truth = None
+        self._xml_dir.cleanup()
+
+
+def parse_args(argv: list[str] | None) -> argparse.Namespace:
+    parser = argparse.ArgumentParser(prog="python -m plugins.emulators.gige_camera",
+                                     description=__doc__.splitlines()[0])
+    parser.add_argument("--scenario", default="pattern",
+                        help="simulator scenario (e.g. table4-x), or 'pattern' for a test ramp")
+    parser.add_argument("--width", type=int, default=2592)
+    parser.add_argument("--height", type=int, default=2048)
+    parser.add_argument("--fps", type=float, default=22.0, help="frame rate until the client sets one")
+    parser.add_argument("--lost-ratio", type=float, default=0.0, help="fraction of GVSP packets dropped")
+    parser.add_argument("--drift-ppm", type=float, default=20.0,
+                        help="camera oscillator error: camera time runs fast by this many ppm")
+    parser.add_argument("--captures", type=int, default=1, help="scenario captures in the ring")
+    parser.add_argument("--frames-per-capture", type=int, default=10)
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--noise", default=None, help="simulator noise profile")
+    parser.add_argument("--cache", type=Path, default=None, help="folder caching renders as .npy")
+    parser.add_argument("--interface", default="lo")
+    parser.add_argument("--address", default="127.0.0.1",
+                        help="the interface's IPv4 address (checked free before starting)")
+    parser.add_argument("--serial", default="HIVBDM-EMU")
+    parser.add_argument("--truth", type=Path, default=None, help="JSON-lines log of served frames")
+    return parser.parse_args(argv)
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = parse_args(argv)
+    check_port_free(args.address)
+    started = time.monotonic()
+    ring = render_ring(args.scenario, args.width, args.height, args.captures,
+                       args.frames_per_capture, args.seed, args.noise, args.cache)
+    render_s = time.monotonic() - started
+    camera = EmulatedCamera(ring, interface=args.interface, serial=args.serial, fps=args.fps,
+                            lost_ratio=args.lost_ratio, drift_ppm=args.drift_ppm, truth=args.truth,
+                            meta={"scenario": args.scenario, "render_s": round(render_s, 3)})
+    stop = threading.Event()
+    for sig in (signal.SIGTERM, signal.SIGINT):
+        signal.signal(sig, lambda *_: stop.set())
+    print(json.dumps({"event": "ready", "address": args.address, "serial": args.serial,
+                      "width": args.width, "height": args.height, "render_s": round(render_s, 3)}),
+          flush=True)
+    try:
+        while not stop.wait(0.2):
+            pass
+    finally:
+        camera.close()
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
