@@ -1,0 +1,544 @@
+"""`CampaignStore`: the Zarr v3 campaign store and its commit protocol (docs/architecture.md).
+
+Every appendable group (``raw/<section>``, ``detections``, ``events``) carries an attribute
+``committed``: the number of whole rows. Writers write the data, then advance ``committed``
+(one metadata write, atomic per key on LocalStore); readers read only ``[:committed]``;
+opening with mode ``"a"`` truncates arrays to ``committed``, dropping the tail a crash
+left. Readers reopen groups on every call because an open zarr array handle does not see
+appends. One writer per section; threads of one process may write different sections.
+"""
+
+from __future__ import annotations
+
+import os
+import threading
+from collections import defaultdict
+
+import numpy as np
+import zarr
+import zarr.errors
+from zarr.storage import FsspecStore, LocalStore
+
+from pipeline.quality import FrameStatus, flag_attrs
+from stores import _layout as L
+
+APPENDABLE_ROW_DIMS = {"camera": "frame", "series": "time", "detections": "frame", "events": "event"}
+
+
+def _make_store(path: str, read_only: bool):
+    """A LocalStore for a plain path or ``file://`` URL, an FsspecStore for other URLs."""
+    if path.startswith("file://"):
+        path = path[len("file://"):]
+    if "://" in path:
+        return FsspecStore.from_url(path, read_only=read_only)
+    return LocalStore(path, read_only=read_only)
+
+
+def _open_group(store, path: str = "", mode: str = "r"):
+    """The group at ``path``, or None when it does not exist."""
+    try:
+        return zarr.open_group(store=store, path=path, mode=mode, zarr_format=3)
+    except (FileNotFoundError, zarr.errors.NodeNotFoundError, KeyError):
+        return None
+
+
+def _strings(values) -> np.ndarray:
+    """A fixed-width str array from zarr's variable-length strings (numpy StringDType)."""
+    return np.array(list(values), dtype=str) if len(values) else np.zeros(0, str)
+
+
+def _committed(group) -> int:
+    return int(group.attrs.get("committed", 0))
+
+
+def _row_arrays(group):
+    """The arrays of an appendable group that grow along its row dimension."""
+    row_dim = group.attrs.get("row_dim")
+    for name, arr in group.arrays():
+        if arr.metadata.dimension_names and arr.metadata.dimension_names[0] == row_dim:
+            yield name, arr
+
+
+def _truncate(group) -> int:
+    """Cut every row array of ``group`` back to its committed length; return rows dropped."""
+    committed = _committed(group)
+    arrays = list(_row_arrays(group))
+    shortest = min((a.shape[0] for _, a in arrays), default=committed)
+    if shortest < committed:            # cannot happen under the protocol; never read past data
+        committed = shortest
+        group.attrs["committed"] = committed
+    dropped = 0
+    for _, arr in arrays:
+        if arr.shape[0] != committed:
+            dropped = max(dropped, arr.shape[0] - committed)
+            arr.resize((committed,) + arr.shape[1:])
+    return dropped
+
+
+def _append_rows(group, rows: dict[str, np.ndarray], attrs: dict | None = None) -> int:
+    """Write ``rows`` after the committed rows of ``group``, then commit; return the first row."""
+    start = _committed(group)
+    n = len(next(iter(rows.values())))
+    for name, data in rows.items():
+        arr = group[name]
+        arr.resize((start + n,) + arr.shape[1:])
+        arr[start:start + n] = data
+    group.update_attributes({"committed": start + n, **(attrs or {})})
+    return start
+
+
+def _create(group, name, shape, dtype, attrs, dims, chunks=None, fill_value=0, compressors="auto"):
+    """One array of the layout: ``dimension_names``, CF attributes, explicit chunks and fill."""
+    if np.dtype(dtype).kind == "U" or dtype is str:
+        return group.create_array(name, shape=shape, dtype=str, chunks=chunks or (L.ROW_CHUNK,),
+                                  attributes=attrs, dimension_names=dims)
+    return group.create_array(name, shape=shape, dtype=dtype, attributes=attrs, dimension_names=dims,
+                              chunks=chunks or (L.ROW_CHUNK,) + tuple(shape[1:]),
+                              fill_value=fill_value, compressors=compressors)
+
+
+class CampaignStore:
+    """One campaign's raw data, detections, results and events in a Zarr v3 group."""
+
+    def __init__(self, path: str, store, mode: str):
+        self.path = str(path)
+        self.mode = mode
+        self._store = store
+        self._locks: defaultdict[str, threading.Lock] = defaultdict(threading.Lock)
+
+    # ---- opening -------------------------------------------------------------------------
+
+    @classmethod
+    def create(cls, path, *, campaign_yaml: str | None = None, exist_ok: bool = True,
+               codec: str = L.DEFAULT_CODEC) -> "CampaignStore":
+        """Create an empty store (or open an existing one for append when ``exist_ok``)."""
+        path = os.fspath(path)
+        if codec not in L.CODECS:
+            raise ValueError(f"unknown codec {codec!r}; known: {', '.join(L.CODECS)}")
+        store = _make_store(path, read_only=False)
+        if _open_group(store) is not None:
+            if not exist_ok:
+                raise FileExistsError(f"campaign store already exists: {path}")
+            self = cls.open(path, mode="a")
+            if campaign_yaml is not None and campaign_yaml != self.campaign_yaml():
+                self.set_campaign_yaml(campaign_yaml)
+            return self
+        meta = {"format": L.FORMAT, "format_version": L.FORMAT_VERSION, "codec": codec,
+                "campaign_yaml": campaign_yaml, **L.provenance(campaign_yaml)}
+        root = zarr.open_group(store=store, mode="w", zarr_format=3, attributes={"hivbdm": meta})
+        root.create_group("raw", attributes=L.provenance(campaign_yaml))
+        return cls(path, store, "a")
+
+    @classmethod
+    def open(cls, path, mode: str = "r") -> "CampaignStore":
+        """Open an existing store; ``"a"`` (append) first truncates uncommitted tails."""
+        path = os.fspath(path)
+        if mode not in ("r", "a"):
+            raise ValueError(f"mode must be 'r' or 'a', got {mode!r}")
+        store = _make_store(path, read_only=(mode == "r"))
+        root = _open_group(store)
+        if root is None:
+            raise FileNotFoundError(f"no campaign store at {path}")
+        if root.attrs.get("hivbdm", {}).get("format") != L.FORMAT:
+            raise ValueError(f"{path} is a Zarr group but not a hivbdm campaign store")
+        self = cls(path, store, mode)
+        if mode == "a":
+            self.recover()
+        return self
+
+    def recover(self) -> dict[str, int]:
+        """Truncate every appendable group to its committed rows; return rows dropped per group."""
+        self._writable()
+        dropped = {}
+        for gpath in self._appendable_paths():
+            group = _open_group(self._store, gpath, "r+")
+            n = _truncate(group)
+            if n:
+                dropped[gpath] = n
+        for gpath, n in dropped.items():
+            self.log_event(gpath.removeprefix("raw/"), "truncated",
+                           f"{n} uncommitted row(s) of {gpath} dropped on reopen")
+        return dropped
+
+    def _appendable_paths(self) -> list[str]:
+        paths = [f"raw/{s}" for s in self.sections()]
+        return paths + [p for p in ("detections", "events") if _open_group(self._store, p) is not None]
+
+    def _writable(self) -> None:
+        if self.mode != "a":
+            raise PermissionError(f"campaign store {self.path} is open read-only")
+
+    def _group(self, gpath: str, write: bool = False):
+        return _open_group(self._store, gpath, "r+" if write else "r")
+
+    def _root_meta(self) -> dict:
+        return dict(_open_group(self._store).attrs["hivbdm"])
+
+    def _new_group(self, gpath: str, kind: str, attrs: dict | None = None):
+        meta = {"committed": 0, "row_dim": APPENDABLE_ROW_DIMS[kind], "kind": kind,
+                **L.provenance(self.campaign_yaml()), **(attrs or {})}
+        return zarr.open_group(store=self._store, path=gpath, mode="w", zarr_format=3,
+                               attributes=meta)
+
+    # ---- campaign ------------------------------------------------------------------------
+
+    def campaign_yaml(self) -> str | None:
+        """The campaign configuration text stored with the data (None if never given)."""
+        return self._root_meta().get("campaign_yaml")
+
+    def config_hash(self) -> str:
+        return self._root_meta().get("config_hash", "")
+
+    def set_campaign_yaml(self, text: str) -> None:
+        """Replace the stored campaign YAML (and its hash); logged as an event when it changes."""
+        self._writable()
+        root = _open_group(self._store, "", "r+")
+        meta = dict(root.attrs["hivbdm"])
+        changed = meta.get("campaign_yaml") not in (None, text)
+        meta.update(campaign_yaml=text, config_hash=L.config_hash(text))
+        root.update_attributes({"hivbdm": meta})
+        if changed:
+            self.log_event("store", "config_changed", f"campaign YAML replaced ({meta['config_hash']})")
+
+    def sections(self) -> list[str]:
+        """Names of the ``raw/<section>`` groups present."""
+        raw = self._group("raw")
+        return sorted(raw.group_keys()) if raw is not None else []
+
+    def codec(self) -> str:
+        return self._root_meta().get("codec", L.DEFAULT_CODEC)
+
+    # ---- camera frames -------------------------------------------------------------------
+
+    def append_frames(self, section: str, frames: np.ndarray, time_us, capture, status,
+                      camera_time_us=None, source=None) -> range:
+        """Append a batch of (n, H, W) uint8|uint16 frames, one chunk each; commit; return indices.
+
+        ``time_us``, ``capture``, ``status`` (FrameStatus), ``camera_time_us`` (-1 unknown) and
+        ``source`` (file it came from, '' when live) are scalars or (n,) sequences.
+        """
+        self._writable()
+        frames = np.asarray(frames)
+        if frames.ndim == 2:
+            frames = frames[None]
+        if frames.ndim != 3 or frames.dtype not in (np.uint8, np.uint16):
+            raise ValueError(f"frames must be (n, H, W) uint8 or uint16, got {frames.shape} {frames.dtype}")
+        n = frames.shape[0]
+        rows = {
+            "frames": frames,
+            "time": L.as_time_us(time_us, n),
+            "capture": L.per_row(capture, n).astype(np.int64),
+            "status": L.per_row(status, n).astype(np.int8),
+            "camera_time": L.as_time_us(-1 if camera_time_us is None else camera_time_us, n),
+            "source": L.per_row("" if source is None else source, n).astype(str),
+        }
+        gpath = f"raw/{section}"
+        with self._locks[gpath]:
+            group = self._group(gpath, write=True) or self._create_camera(gpath, frames)
+            shape = group["frames"].shape[1:]
+            dtype = group["frames"].dtype
+            if frames.shape[1:] != shape or frames.dtype != dtype:
+                raise ValueError(f"{gpath}: frames are {shape} {dtype}, got {frames.shape[1:]} {frames.dtype}")
+            start = _append_rows(group, rows)
+        return range(start, start + n)
+
+    def _create_camera(self, gpath: str, frames: np.ndarray):
+        """The ``raw/<camera>`` group: frames one chunk per frame, per-frame index arrays."""
+        height, width = frames.shape[1:]
+        codec = self.codec()
+        group = self._new_group(gpath, "camera", {"codec": codec})
+        _create(group, "frames", (0, height, width), frames.dtype,
+                {"units": "1", "long_name": "pixel intensity (digital number)"},
+                ["frame", "y", "x"], chunks=(1, height, width), compressors=L.CODECS[codec]())
+        _create(group, "time", (0,), np.int64, L.time_attrs("host time of the frame"), ["frame"])
+        _create(group, "capture", (0,), np.int64, {"units": "1", "long_name": "capture (burst) index"},
+                ["frame"])
+        _create(group, "status", (0,), np.int8, flag_attrs(FrameStatus, "frame status"), ["frame"])
+        _create(group, "camera_time", (0,), np.int64,
+                {**L.time_attrs("camera timestamp of the frame"), "_FillValue": -1}, ["frame"],
+                fill_value=-1)
+        _create(group, "source", (0,), str,
+                {"units": "1", "long_name": "file the frame was imported from ('' when acquired)"},
+                ["frame"])
+        return group
+
+    def frame_index(self, section: str = "camera") -> dict[str, np.ndarray]:
+        """Committed per-frame ``time_us, capture, status, camera_time_us, source`` arrays."""
+        group = self._group(f"raw/{section}")
+        if group is None:
+            empty = np.zeros(0, np.int64)
+            return {"time_us": empty, "capture": empty, "status": np.zeros(0, np.int8),
+                    "camera_time_us": empty, "source": np.zeros(0, str)}
+        n = _committed(group)
+        return {"time_us": group["time"][:n], "capture": group["capture"][:n],
+                "status": group["status"][:n], "camera_time_us": group["camera_time"][:n],
+                "source": _strings(group["source"][:n])}
+
+    def read_frame(self, section: str, index: int) -> np.ndarray:
+        """One committed frame (H, W); IndexError past the committed rows."""
+        return self.read_frames(section, [index])[0]
+
+    def read_frames(self, section: str, indices) -> np.ndarray:
+        """Committed frames (n, H, W) at ``indices``."""
+        group = self._group(f"raw/{section}")
+        if group is None:
+            raise KeyError(f"no camera section raw/{section}")
+        n = _committed(group)
+        idx = np.atleast_1d(np.asarray(indices, dtype=np.int64))
+        if idx.size and (idx.min() < 0 or idx.max() >= n):
+            raise IndexError(f"frame index out of range 0..{n - 1}: {idx.tolist()}")
+        return group["frames"].get_orthogonal_selection((idx, slice(None), slice(None)))
+
+    # ---- time series ---------------------------------------------------------------------
+
+    def append_series(self, section: str, time_us, values: dict[str, np.ndarray],
+                      variables: dict[str, tuple[str, str]] | None = None) -> int:
+        """Append samples to ``raw/<section>``; commit; return the number of samples added.
+
+        ``variables`` gives (units, long_name) for names not built in or implied by a suffix
+        (``_mm``, ``_deg``, ...). A float variable missing from a batch is stored as NaN; a new
+        variable is added with NaN for earlier samples.
+        """
+        self._writable()
+        t = L.as_time_us(time_us)
+        n = len(t)
+        if n == 0:
+            return 0
+        gpath = f"raw/{section}"
+        with self._locks[gpath]:
+            group = self._group(gpath, write=True)
+            if group is None:
+                group = self._new_group(gpath, "series", {"monotonic": True})
+                _create(group, "time", (0,), np.int64, L.time_attrs("sample time"), ["time"],
+                        chunks=(L.SERIES_CHUNK,))
+            rows = {"time": t}
+            committed = _committed(group)
+            existing = {k for k in group.array_keys() if k != "time"}
+            for name in sorted(existing | set(values)):
+                if name not in existing:
+                    self._add_series_variable(group, name, np.asarray(values[name]), variables, committed)
+                arr = group[name]
+                if name in values:
+                    rows[name] = L.per_row(values[name], n).astype(arr.dtype, casting="same_kind")
+                elif arr.dtype.kind == "f":
+                    rows[name] = np.full(n, np.nan, arr.dtype)
+                else:
+                    raise ValueError(f"{gpath}: batch lacks integer variable {name!r}")
+            monotonic = bool(group.attrs.get("monotonic", True)) and bool(np.all(np.diff(t) >= 0))
+            if committed and monotonic:
+                monotonic = int(group["time"][committed - 1]) <= int(t[0])
+            _append_rows(group, rows, {"monotonic": monotonic})
+        return n
+
+    @staticmethod
+    def _add_series_variable(group, name, sample, declared, committed):
+        """A new (time,) variable; rows before it existed are NaN."""
+        dtype = sample.dtype if sample.dtype.kind in "fiub" else np.dtype(np.float64)
+        if sample.dtype.kind in "iub" and committed:
+            dtype = np.dtype(np.float64)       # earlier rows need NaN
+        fill = np.nan if dtype.kind == "f" else 0
+        arr = _create(group, name, (0,), dtype, L.variable_attrs(name, declared), ["time"],
+                      chunks=(L.SERIES_CHUNK,), fill_value=fill)
+        if committed:
+            arr.resize((committed,))
+
+    def read_series(self, section: str, t0_us: int | None = None,
+                    t1_us: int | None = None) -> dict[str, np.ndarray]:
+        """Committed samples with ``t0_us <= time_us < t1_us``: ``time_us`` and each variable."""
+        group = self._group(f"raw/{section}")
+        if group is None:
+            raise KeyError(f"no series section raw/{section}")
+        n = _committed(group)
+        t = group["time"][:n]
+        if group.attrs.get("monotonic", False):
+            lo = 0 if t0_us is None else int(np.searchsorted(t, t0_us, "left"))
+            hi = n if t1_us is None else int(np.searchsorted(t, t1_us, "left"))
+            sel = slice(lo, hi)
+        else:
+            sel = np.ones(n, bool)
+            if t0_us is not None:
+                sel &= t >= t0_us
+            if t1_us is not None:
+                sel &= t < t1_us
+        out = {"time_us": t[sel]}
+        for name in group.array_keys():
+            if name != "time":
+                out[name] = group[name][:n][sel]
+        return out
+
+    def series_variables(self, section: str) -> dict[str, tuple[str, str]]:
+        """(units, long_name) of each variable of ``raw/<section>``."""
+        group = self._group(f"raw/{section}")
+        if group is None:
+            return {}
+        return {k: (a.attrs.get("units", ""), a.attrs.get("long_name", ""))
+                for k, a in group.arrays() if k != "time"}
+
+    # ---- detections ----------------------------------------------------------------------
+
+    def append_detections(self, frame: np.ndarray, time_us, capture, targets: list[str],
+                          corners_px: np.ndarray, status: np.ndarray, residual_px: np.ndarray,
+                          camera_section: str = "camera") -> None:
+        """Append one row per frame: corners (n, T, K, 2) px NaN where missing, status (n, T)."""
+        self._writable()
+        frame = np.atleast_1d(np.asarray(frame, dtype=np.int64))
+        n = len(frame)
+        corners = np.asarray(corners_px, dtype=np.float32).reshape(n, len(targets), -1, 2)
+        rows = {
+            "frame": frame,
+            "time": L.as_time_us(time_us, n),
+            "capture": L.per_row(capture, n).astype(np.int64),
+            "corners_px": corners,
+            "status": np.asarray(status, dtype=np.int8).reshape(n, len(targets)),
+            "residual_px": np.asarray(residual_px, dtype=np.float32).reshape(n, len(targets)),
+        }
+        with self._locks["detections"]:
+            group = self._group("detections", write=True)
+            if group is None:
+                group = self._create_detections(list(targets), corners.shape[2], camera_section)
+            stored = list(group.attrs["targets"])
+            if stored != list(targets) or group["corners_px"].shape[2] != corners.shape[2]:
+                raise ValueError(f"detections hold targets {stored} with {group['corners_px'].shape[2]}"
+                                 f" corners; got {list(targets)} with {corners.shape[2]}")
+            _append_rows(group, rows)
+
+    def _create_detections(self, targets: list[str], n_corners: int, camera_section: str):
+        group = self._new_group("detections", "detections",
+                                {"targets": targets, "camera_section": camera_section})
+        n_t = len(targets)
+        _create(group, "frame", (0,), np.int64,
+                {"units": "1", "long_name": f"frame index into raw/{camera_section}"}, ["frame"])
+        _create(group, "time", (0,), np.int64, L.time_attrs("host time of the frame"), ["frame"])
+        _create(group, "capture", (0,), np.int64, {"units": "1", "long_name": "capture (burst) index"},
+                ["frame"])
+        _create(group, "corners_px", (0, n_t, n_corners, 2), np.float32,
+                {"units": "pixel", "long_name": "checkerboard corners in canonical order (x, y)"},
+                ["frame", "target", "corner", "xy"], chunks=(L.DETECTION_CHUNK, n_t, n_corners, 2),
+                fill_value=np.nan)
+        _create(group, "status", (0, n_t), np.int8, flag_attrs(FrameStatus, "detection status"),
+                ["frame", "target"], chunks=(L.ROW_CHUNK, n_t))
+        _create(group, "residual_px", (0, n_t), np.float32,
+                {"units": "pixel", "long_name": "RMS reprojection residual of the board fit"},
+                ["frame", "target"], chunks=(L.ROW_CHUNK, n_t), fill_value=np.nan)
+        names = group.create_array("target", shape=(n_t,), dtype=str, dimension_names=["target"],
+                                   attributes={"units": "1", "long_name": "target name"})
+        names[:] = np.asarray(targets, dtype=str)
+        return group
+
+    def read_detections(self) -> dict[str, np.ndarray] | None:
+        """Committed detections, or None when there are none."""
+        group = self._group("detections")
+        if group is None:
+            return None
+        n = _committed(group)
+        out = {k: group[k][:n] for k in ("frame", "capture", "corners_px", "status", "residual_px")}
+        out["time_us"] = group["time"][:n]
+        out["targets"] = list(group.attrs["targets"])
+        return out
+
+    def clear_detections(self) -> None:
+        """Delete all detections (before reprocessing with ``--force``)."""
+        self._writable()
+        with self._locks["detections"]:
+            root = _open_group(self._store, "", "r+")
+            if "detections" in root:
+                del root["detections"]
+
+    # ---- results -------------------------------------------------------------------------
+
+    def write_results(self, method: str, ds) -> None:
+        """Replace ``results/<method>`` with ``ds`` (dimension ``capture``), adding provenance.
+
+        Every numeric variable must carry ``units`` and ``long_name``; datetime64 variables
+        are written as int64 µs so they decode exactly. Readers see the group only once
+        its ``committed`` attribute is set, after the data.
+        """
+        self._writable()
+        ds = ds.copy()
+        for name, var in ds.variables.items():
+            if var.dtype.kind == "M":
+                var.encoding.update(units=L.TIME_UNITS, calendar=L.CALENDAR, dtype="int64")
+                var.encoding.pop("chunks", None)
+            elif var.dtype.kind in "fiub" and not {"units", "long_name"} <= set(var.attrs):
+                raise ValueError(f"results/{method}: variable {name!r} needs 'units' and 'long_name'")
+        ds.attrs.update(L.provenance(self.campaign_yaml()), method=method)
+        gpath = f"results/{method}"
+        with self._locks[gpath]:
+            root = _open_group(self._store, "", "r+")
+            if gpath in root:
+                del root[gpath]
+            ds.to_zarr(self._store, group=gpath, mode="w", zarr_format=3, consolidated=False)
+            rows = int(ds.sizes.get("capture", 0))
+            _open_group(self._store, gpath, "r+").update_attributes({"committed": rows})
+
+    def read_results(self, method: str):
+        """``results/<method>`` loaded into memory, or None if absent or not fully written."""
+        import xarray as xr
+
+        group = self._group(f"results/{method}")
+        if group is None or "committed" not in group.attrs:
+            return None
+        return xr.open_zarr(self._store, group=f"results/{method}", consolidated=False).load()
+
+    def methods(self) -> list[str]:
+        """Methods with complete results."""
+        results = self._group("results")
+        if results is None:
+            return []
+        return sorted(k for k, g in results.groups() if "committed" in g.attrs)
+
+    # ---- events --------------------------------------------------------------------------
+
+    def log_event(self, section: str, kind: str, message: str, time_us: int | None = None) -> None:
+        """Record a fault, a drop or a repair; counted per section and kind."""
+        self._writable()
+        from plugins.base import host_time_us
+
+        with self._locks["events"]:
+            group = self._group("events", write=True) or self._create_events()
+            counts = {s: dict(k) for s, k in group.attrs.get("counts", {}).items()}
+            counts.setdefault(section, {})
+            counts[section][kind] = counts[section].get(kind, 0) + 1
+            rows = {"time": L.as_time_us(host_time_us() if time_us is None else time_us, 1),
+                    "section": np.array([section]), "kind": np.array([kind]),
+                    "message": np.array([message])}
+            _append_rows(group, rows, {"counts": counts})
+
+    def _create_events(self):
+        group = self._new_group("events", "events", {"counts": {}})
+        _create(group, "time", (0,), np.int64, L.time_attrs("time of the event"), ["event"])
+        for name, long_name in (("section", "section the event concerns"),
+                                ("kind", "kind of event"), ("message", "what happened")):
+            _create(group, name, (0,), str, {"units": "1", "long_name": long_name}, ["event"])
+        return group
+
+    def events(self) -> list[dict]:
+        """Committed events, oldest first: ``time_us, section, kind, message``."""
+        group = self._group("events")
+        if group is None:
+            return []
+        n = _committed(group)
+        cols = {k: group[k][:n] for k in ("time", "section", "kind", "message")}
+        cols.update({k: _strings(cols[k]) for k in ("section", "kind", "message")})
+        return [{"time_us": int(cols["time"][i]), "section": str(cols["section"][i]),
+                 "kind": str(cols["kind"][i]), "message": str(cols["message"][i])} for i in range(n)]
+
+    def event_counts(self) -> dict[str, dict[str, int]]:
+        """Number of events per section and kind."""
+        group = self._group("events")
+        return {} if group is None else {s: dict(k) for s, k in group.attrs.get("counts", {}).items()}
+
+    # ---- disk ----------------------------------------------------------------------------
+
+    def disk_bytes(self) -> int:
+        """Bytes the store occupies (all keys)."""
+        if isinstance(self._store, LocalStore):
+            root = str(self._store.root)
+            return sum(os.path.getsize(os.path.join(d, f)) for d, _, fs in os.walk(root) for f in fs)
+        from fsspec.core import url_to_fs
+
+        fs, root = url_to_fs(self.path)
+        return int(fs.du(root))
+
+    def __repr__(self) -> str:
+        return f"CampaignStore({self.path!r}, mode={self.mode!r})"
