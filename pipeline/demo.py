@@ -1,0 +1,98 @@
+"""`hivbdm demo`: a simulated lab campaign (the paper's moving-camera experiment) end to end.
+
+With emulators (default): the GigE camera, CX-1 and Modbus LVDT emulators serve the simulator's
+scenario on loopback, `acquire` records it through the real plugins into a Zarr store. Without:
+the scenario is written as an archive and imported. Either way the Prefect flow processes it with
+every method and the table against truth and the paper is printed, and a report written.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+
+SCENARIO = "table4-x"
+
+
+def paper_rows(case: str = "x_moves") -> dict[str, np.ndarray]:
+    from pipeline.report import PAPER_RESULTS
+
+    data = json.loads(PAPER_RESULTS.read_text())
+    t4o = data["table4_moving_camera_stationary_target_only"][case]
+    t4t = data["table4_moving_camera_stationary_target_plus_tilt"][case]
+    return {"target": np.array([t4o[f"rmse_{a}"] for a in "xyz"]),
+            "tilt": np.array([t4t[f"rmse_{a}"] for a in "xyz"])}
+
+
+def format_table(table: dict[str, dict], paper: dict[str, np.ndarray], title: str) -> str:
+    """Plain-text RMSE table: our methods beside the paper's figures for the same case."""
+    lines = [title, f"{'method':<12}{'solved':>8}{'RMSE x':>9}{'RMSE y':>9}{'RMSE z':>9}"
+             f"{'mean σx':>9}{'mean σy':>9}{'mean σz':>9}   paper RMSE x/y/z"]
+    for m, r in table.items():
+        p = paper.get(m)
+        ptxt = f"   {p[0]:.3f}/{p[1]:.3f}/{p[2]:.3f}" if p is not None else ""
+        vals = "".join(f"{v:9.3f}" for v in r["rmse"]) + "".join(f"{v:9.3f}" for v in r["mean_sigma"])
+        lines.append(f"{m:<12}{r['n']:>4}/{r['total']:<3}{vals}{ptxt}")
+    return "\n".join(lines).replace(" nan", "   —")
+
+
+def run_demo(out: str, quick: bool = False, emulators: bool = True) -> int:
+    from pipeline.flows import run_process
+    from pipeline.report import read_truth, rmse_table, write_report
+    from stores.campaign import CampaignStore
+
+    out_dir = Path(out)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    store_path = out_dir / "demo.zarr"
+    frames = 3 if quick else 10
+    t0 = time.monotonic()
+    if emulators:
+        from pipeline.demo_live import acquire_with_emulators
+
+        truth_path = acquire_with_emulators(SCENARIO, out_dir, store_path, frames_per_capture=frames)
+        how = "acquired from emulated GigE camera, CX-1 and Modbus LVDT"
+    else:
+        truth_path = _simulate_and_import(out_dir, store_path, frames)
+        how = "simulated archive imported"
+    print(f"[{time.monotonic() - t0:5.1f} s] {how}: {store_path}")
+    print(run_process(str(store_path), method="all", force=True))
+    print(f"[{time.monotonic() - t0:5.1f} s] processed with every method")
+
+    store = CampaignStore.open(str(store_path), mode="r")
+    from pipeline.compose import export_csv
+
+    results = {m: store.read_results(m) for m in ("stationary", "target", "tilt", "graph")
+               if m in store.methods()}
+    for m, ds in results.items():
+        export_csv(ds, out_dir / f"results-{m}.csv")
+    table = rmse_table(results, read_truth(truth_path))
+    print()
+    print(format_table(table, paper_rows(), f"{SCENARIO}: paper lab geometry, 9.75 m, moving camera "
+                                            f"({frames} frames/capture); RMSE in mm against truth"))
+    index = write_report(str(store_path), str(out_dir / "report"), truth=str(truth_path), paper_case="x_moves")
+    print()
+    print(f"store:   {store_path}")
+    print(f"csv:     {out_dir}/results-<method>.csv")
+    print(f"report:  {index}")
+    print(f"[{time.monotonic() - t0:5.1f} s] done")
+    return 0
+
+
+def _simulate_and_import(out_dir: Path, store_path: Path, frames: int) -> Path:
+    import shutil
+
+    from pipeline.archive import import_archive
+    from pipeline.scenarios import make_scenario
+    from pipeline.simulate import write_archive
+    from stores.campaign import CampaignStore
+
+    archive = out_dir / "archive"
+    shutil.rmtree(archive, ignore_errors=True)
+    shutil.rmtree(store_path, ignore_errors=True)
+    write_archive(make_scenario(SCENARIO, frames_per_capture=frames, seed=1), archive)
+    store = CampaignStore.create(str(store_path), campaign_yaml=(archive / "campaign.yaml").read_text())
+    import_archive(archive, store)
+    return archive / "truth.csv"
