@@ -63,17 +63,33 @@ def process_flow(store_path: str, methods: list[str], reference: int | None = No
                  force: bool = False, config_path: str | None = None) -> list[str]:
     """Detect every frame not yet detected, then solve and store each method."""
     logger = get_run_logger()
-    loaded = load_task(store_path, config_path, force)
-    pending = loaded["pending"]
-    logger.info("%d frames to detect", len(pending))
-    for start in range(0, len(pending), DETECT_BATCH_FRAMES):
-        counts = detect_task(store_path, loaded, pending[start: start + DETECT_BATCH_FRAMES])
-        logger.info("detected frames %d–%d: %s", start, start + len(counts), counts)
-    lines = []
-    for method in methods:
-        assembled, result = solve_task(store_path, loaded, method, reference)
-        lines.append(store_task(store_path, loaded, method, assembled, result))
+    try:
+        loaded = load_task(store_path, config_path, force)
+        pending = loaded["pending"]
+        logger.info("%d frames to detect", len(pending))
+        for start in range(0, len(pending), DETECT_BATCH_FRAMES):
+            batch = pending[start: start + DETECT_BATCH_FRAMES]
+            counts = detect_task(store_path, loaded, batch)
+            logger.info("detected frames %d–%d: %s", batch[0], batch[-1], counts)
+        lines = []
+        for method in methods:
+            assembled, result = solve_task(store_path, loaded, method, reference)
+            lines.append(store_task(store_path, loaded, method, assembled, result))
+    except Exception as exc:
+        _log_run(store_path, "failed", f"{type(exc).__name__}: {exc}")
+        raise
+    _log_run(store_path, "completed", "; ".join(lines))
     return lines
+
+
+def _log_run(store_path: str, kind: str, message: str) -> None:
+    """Record the run in the store's event log (read by `hivbdm campaign status`)."""
+    from stores.campaign import CampaignStore
+
+    try:
+        CampaignStore.open(store_path, mode="a").log_event("process", kind, message)
+    except Exception:  # the store itself may be what failed; the flow's own state still says so
+        get_run_logger().warning("could not record the run in %s", store_path)
 
 
 def run_process(store_path: str, *, method: str = "graph", reference: int | None = None,
