@@ -1,0 +1,80 @@
+"""Burst averaging of corners (paper section 4.2) with robust rejection of outlier frames."""
+
+from __future__ import annotations
+
+import warnings
+from dataclasses import dataclass
+
+import numpy as np
+
+from pipeline.quality import FrameStatus
+
+MAD_TO_SIGMA = 1.4826
+FLOOR_PX = 0.02   # frames within this RMS of the burst median are never rejected
+
+
+@dataclass
+class BurstAverage:
+    """A burst's mean corners ``mean`` (K, 2), NaN where no kept frame found them.
+
+    ``sigma_px`` is the one-sigma of one averaged corner coordinate, from the scatter of the
+    kept frames (NaN with fewer than two); ``rejected`` (F,) marks the outlier frames dropped;
+    ``status`` (F,) is the input status with those frames set to REJECTED.
+    """
+
+    mean: np.ndarray
+    sigma_px: float
+    n_used: int
+    rejected: np.ndarray
+    status: np.ndarray
+
+
+def frame_deviation_px(corners_px: np.ndarray, reference_px: np.ndarray) -> np.ndarray:
+    """RMS distance (F,) of each frame's found corners from a reference (K, 2); NaN if none found."""
+    d2 = np.sum((corners_px - reference_px[None]) ** 2, axis=2)
+    n = np.isfinite(d2).sum(axis=1)
+    with np.errstate(invalid="ignore"):
+        return np.where(n > 0, np.sqrt(np.nansum(d2, axis=1) / np.maximum(n, 1)), np.nan)
+
+
+def average_burst(
+    corners_px: np.ndarray, status: np.ndarray, *, k_mad: float = 5.0, floor_px: float = FLOOR_PX,
+) -> BurstAverage:
+    """Average a burst's corners (F, K, 2) over its usable frames, dropping outlier frames.
+
+    A frame is an outlier when its RMS distance from the burst's per-corner median exceeds
+    median + ``k_mad`` × 1.4826 × MAD of those distances (and ``floor_px``).
+    """
+    corners_px = np.asarray(corners_px, dtype=float)
+    status = np.asarray(status).astype(np.int8)
+    n_frames, n_corners = corners_px.shape[:2]
+    usable = np.isin(status, (FrameStatus.OK, FrameStatus.PARTIAL))
+    usable &= np.isfinite(corners_px[:, :, 0]).any(axis=1)
+    rejected = np.zeros(n_frames, dtype=bool)
+    if usable.sum() == 0:
+        return BurstAverage(np.full((n_corners, 2), np.nan), float("nan"), 0, rejected, status.copy())
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)        # all-NaN corners stay NaN
+        median = np.nanmedian(corners_px[usable], axis=0)
+    dev = frame_deviation_px(corners_px, median)
+    if usable.sum() >= 3:
+        d = dev[usable]
+        centre = np.median(d)
+        threshold = max(centre + k_mad * MAD_TO_SIGMA * np.median(np.abs(d - centre)), floor_px)
+        rejected = usable & (dev > threshold)
+    kept = usable & ~rejected
+    sel = corners_px[kept]
+    n_obs = np.isfinite(sel[:, :, 0]).sum(axis=0)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        mean = np.nanmean(sel, axis=0)
+    resid = sel - mean[None]
+    dof = 2 * int(np.sum(np.maximum(n_obs - 1, 0)))
+    if dof > 0:
+        sigma_one = float(np.sqrt(np.nansum(resid**2) / dof))
+        sigma = sigma_one / np.sqrt(kept.sum())
+    else:
+        sigma = float("nan")
+    out_status = status.copy()
+    out_status[rejected] = FrameStatus.REJECTED
+    return BurstAverage(mean, float(sigma), int(kept.sum()), rejected, out_status)
