@@ -53,10 +53,10 @@ def package_version() -> str:
 
 
 def config_hash(campaign_yaml: str | None) -> str:
-    """``sha256:<hex>`` of the campaign YAML text, or empty when there is none."""
+    """First 16 hex digits of the SHA-256 of the YAML text (as pipeline.config.config_hash)."""
     if campaign_yaml is None:
         return ""
-    return "sha256:" + hashlib.sha256(campaign_yaml.encode("utf-8")).hexdigest()
+    return hashlib.sha256(campaign_yaml.encode("utf-8")).hexdigest()[:16]
 
 
 def utc_now_iso() -> str:

@@ -22,6 +22,10 @@ from zarr.storage import FsspecStore, LocalStore
 from pipeline.quality import FrameStatus, flag_attrs
 from stores import _layout as L
 
+class StoreError(ValueError):
+    """A path that is not a usable campaign store (a user error: one line, exit 2)."""
+
+
 APPENDABLE_ROW_DIMS = {"camera": "frame", "series": "time", "detections": "frame", "events": "event"}
 
 
@@ -138,9 +142,9 @@ class CampaignStore:
         store = _make_store(path, read_only=(mode == "r"))
         root = _open_group(store)
         if root is None:
-            raise FileNotFoundError(f"no campaign store at {path}")
+            raise FileNotFoundError(f"{path}: no campaign store there")
         if root.attrs.get("hivbdm", {}).get("format") != L.FORMAT:
-            raise ValueError(f"{path} is a Zarr group but not a hivbdm campaign store")
+            raise StoreError(f"{path}: a Zarr group but not a hivbdm campaign store")
         self = cls(path, store, mode)
         if mode == "a":
             self.recover()
@@ -461,7 +465,9 @@ class CampaignStore:
                 var.encoding.pop("chunks", None)
             elif var.dtype.kind in "fiub" and not {"units", "long_name"} <= set(var.attrs):
                 raise ValueError(f"results/{method}: variable {name!r} needs 'units' and 'long_name'")
-        ds.attrs.update(L.provenance(self.campaign_yaml()), method=method)
+        for key, value in L.provenance(self.campaign_yaml()).items():
+            ds.attrs.setdefault(key, value)
+        ds.attrs["method"] = method
         gpath = f"results/{method}"
         with self._locks[gpath]:
             root = _open_group(self._store, "", "r+")

@@ -15,7 +15,7 @@ import xarray as xr
 import zarr
 
 from pipeline.quality import FrameStatus
-from stores.campaign import CampaignStore
+from stores.campaign import CampaignStore, StoreError
 
 T0_US = 1_780_300_800_000_000          # 2026-06-01T08:00:00Z
 YAML = "name: test\ncamera: {width: 64, height: 48}\n"
@@ -93,7 +93,7 @@ def test_xarray_reads_every_group_with_units_names_and_dims(store):
         for name, v in ds.variables.items():
             units = v.attrs.get("units") or v.encoding.get("units")
             assert units and v.attrs.get("long_name"), f"{group}/{name}"
-        assert ds.attrs["package"] == "hivbdm" and ds.attrs["config_hash"].startswith("sha256:")
+        assert ds.attrs["package"] == "hivbdm" and len(ds.attrs["config_hash"]) == 16
         assert ds.attrs["created"].endswith("Z") and ds.attrs["package_version"]
     assert list(open_group(store, "detections").target.values) == ["moving", "stationary"]
     assert store.sections() == ["camera", "lvdt", "tilt"]
@@ -170,7 +170,7 @@ def test_reader_ignores_uncommitted_rows_and_append_open_truncates(store):
 
 WRITER = textwrap.dedent("""
     import sys, numpy as np
-    from stores.campaign import CampaignStore
+    from stores.campaign import CampaignStore, StoreError
     store = CampaignStore.create(sys.argv[1])
     i = 0
     while True:
@@ -281,7 +281,7 @@ def test_campaign_yaml_provenance_and_reopen(tmp_path):
     with pytest.raises(FileNotFoundError):
         CampaignStore.open(tmp_path / "absent.zarr")
     zarr.open_group(str(tmp_path / "plain.zarr"), mode="w")
-    with pytest.raises(ValueError, match="not a hivbdm"):
+    with pytest.raises(StoreError, match="not a hivbdm"):
         CampaignStore.open(tmp_path / "plain.zarr")
 
 
