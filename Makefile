@@ -33,7 +33,7 @@ test: setup
 	$(VENV)/bin/pytest -q
 
 bench: setup
-	$(PY) benchmarks/run_all.py
+	$(PY) benchmarks/run_all.py $(BENCH_ARGS)
 
 lint: setup
 	$(VENV)/bin/ruff check pipeline plugins stores tests benchmarks
