@@ -10,16 +10,16 @@ an interrupted import leaves only whole rows; importing again adds only what is 
 from __future__ import annotations
 
 import csv
+from collections.abc import Callable
 from dataclasses import dataclass, field
-from datetime import datetime, timezone
+from datetime import UTC, datetime
 from pathlib import Path
-from typing import Callable
 
 import numpy as np
 
 from pipeline.quality import FrameStatus
 
-EPOCH = datetime(1970, 1, 1, tzinfo=timezone.utc)
+EPOCH = datetime(1970, 1, 1, tzinfo=UTC)
 FRAME_BATCH = 4                  # frames per committed append: a few chunks, bounded memory
 SERIES_BATCH = 100_000
 FRAME_COLUMNS = {"capture": int, "file": str}
@@ -44,7 +44,7 @@ class ArchiveTable:
     was_unsorted: bool
 
     def __len__(self) -> int:
-        return int(len(self.time_us))
+        return len(self.time_us)
 
 
 @dataclass
@@ -99,7 +99,7 @@ def parse_time_us(text: str) -> int:
 def format_time_us(time_us: int) -> str:
     """int64 µs → ISO 8601 UTC with microseconds and a Z (the archive's format)."""
     seconds, micros = divmod(int(time_us), 1_000_000)
-    dt = datetime.fromtimestamp(seconds, timezone.utc)
+    dt = datetime.fromtimestamp(seconds, UTC)
     return dt.strftime("%Y-%m-%dT%H:%M:%S") + f".{micros:06d}Z"
 
 
@@ -124,35 +124,42 @@ def read_archive_table(path, columns: dict[str, type], *, key: tuple[str, ...] =
     Raises ArchiveError ``file:line: what`` on the first bad cell.
     """
     path = Path(path)
+    if not path.is_file():
+        raise ArchiveError(f"{path}: missing")
     try:
-        fh = open(path, newline="", encoding="utf-8")
-    except OSError as exc:
-        raise ArchiveError(f"{path}: cannot read ({exc.strerror or exc})") from None
-    with fh:
-        reader = csv.reader(fh)
-        header = _header(reader, path, columns, optional)
-        times, lines = [], []
-        values: dict[str, list] = {name: [] for name in columns}
-        for row in reader:
-            if not row or all(not c.strip() for c in row):
-                continue
-            line = reader.line_num
-            if len(row) != len(header):
-                raise ArchiveError(f"{path}:{line}: expected {len(header)} fields, got {len(row)}")
-            cells = dict(zip(header, row))
-            try:
-                times.append(parse_time_us(cells["time"]))
-            except ValueError as exc:
-                raise ArchiveError(f"{path}:{line}: bad time {cells['time']!r} ({exc})") from None
-            for name, kind in columns.items():
-                cell = cells.get(name, "")
-                try:
-                    values[name].append(_convert(kind, cell, name in optional))
-                except ValueError:
-                    raise ArchiveError(f"{path}:{line}: bad {name} {cell!r} "
-                                       f"(expected {kind.__name__})") from None
-            lines.append(line)
+        with open(path, newline="", encoding="utf-8") as fh:
+            reader = csv.reader(fh)
+            header = _header(reader, path, columns, optional)
+            times, values, lines = _parse_rows(reader, header, path, columns, optional)
+    except (OSError, UnicodeDecodeError, csv.Error) as exc:
+        raise ArchiveError(f"{path}: cannot read ({exc})") from None
     return _sorted_unique(path, np.array(times, np.int64), values, columns, np.array(lines, np.int64), key)
+
+
+def _parse_rows(reader, header, path, columns, optional):
+    """Time, converted columns and source line of every non-blank row."""
+    times, lines = [], []
+    values: dict[str, list] = {name: [] for name in columns}
+    for row in reader:
+        if not row or all(not c.strip() for c in row):
+            continue
+        line = reader.line_num
+        if len(row) != len(header):
+            raise ArchiveError(f"{path}:{line}: expected {len(header)} fields, got {len(row)}")
+        cells = dict(zip(header, row))
+        try:
+            times.append(parse_time_us(cells["time"]))
+        except ValueError as exc:
+            raise ArchiveError(f"{path}:{line}: bad time {cells['time']!r} ({exc})") from None
+        for name, kind in columns.items():
+            cell = cells.get(name, "")
+            try:
+                values[name].append(_convert(kind, cell, name in optional))
+            except ValueError:
+                raise ArchiveError(f"{path}:{line}: bad {name} {cell!r} "
+                                   f"(expected {kind.__name__})") from None
+        lines.append(line)
+    return times, values, lines
 
 
 def _header(reader, path: Path, columns: dict[str, type], optional: tuple[str, ...]) -> list[str]:
@@ -331,7 +338,7 @@ def _import_series(store, section: str, table: ArchiveTable, report: ImportRepor
         sel = rows[start:start + SERIES_BATCH]
         store.append_series(section, table.time_us[sel],
                             {n: a[sel] for n, a in table.columns.items()}, variables=declared)
-    return int(len(rows))
+    return len(rows)
 
 
 def _declared_units(name: str) -> tuple[str, str]:

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import hashlib
 import importlib.metadata
-from datetime import datetime, timezone
+from datetime import UTC, datetime
 
 import numpy as np
 from zarr.codecs import BloscCodec, ZstdCodec
@@ -61,7 +61,7 @@ def config_hash(campaign_yaml: str | None) -> str:
 
 def utc_now_iso() -> str:
     """Creation times in provenance: ISO 8601 UTC with a Z."""
-    return datetime.now(timezone.utc).strftime("%Y-%m-%dT%H:%M:%S.%fZ")
+    return datetime.now(UTC).strftime("%Y-%m-%dT%H:%M:%S.%fZ")
 
 
 def provenance(campaign_yaml: str | None) -> dict:

@@ -22,6 +22,7 @@ from zarr.storage import FsspecStore, LocalStore
 from pipeline.quality import FrameStatus, flag_attrs
 from stores import _layout as L
 
+
 class StoreError(ValueError):
     """A path that is not a usable campaign store (a user error: one line, exit 2)."""
 
@@ -31,8 +32,7 @@ APPENDABLE_ROW_DIMS = {"camera": "frame", "series": "time", "detections": "frame
 
 def _make_store(path: str, read_only: bool):
     """A LocalStore for a plain path or ``file://`` URL, an FsspecStore for other URLs."""
-    if path.startswith("file://"):
-        path = path[len("file://"):]
+    path = path.removeprefix("file://")
     if "://" in path:
         return FsspecStore.from_url(path, read_only=read_only)
     return LocalStore(path, read_only=read_only)
@@ -114,7 +114,7 @@ class CampaignStore:
 
     @classmethod
     def create(cls, path, *, campaign_yaml: str | None = None, exist_ok: bool = True,
-               codec: str = L.DEFAULT_CODEC) -> "CampaignStore":
+               codec: str = L.DEFAULT_CODEC) -> CampaignStore:
         """Create an empty store (or open an existing one for append when ``exist_ok``)."""
         path = os.fspath(path)
         if codec not in L.CODECS:
@@ -134,7 +134,7 @@ class CampaignStore:
         return cls(path, store, "a")
 
     @classmethod
-    def open(cls, path, mode: str = "r") -> "CampaignStore":
+    def open(cls, path, mode: str = "r") -> CampaignStore:
         """Open an existing store; ``"a"`` (append) first truncates uncommitted tails."""
         path = os.fspath(path)
         if mode not in ("r", "a"):

@@ -8,8 +8,14 @@ import cv2
 import numpy as np
 import pytest
 
-from pipeline.archive import (ArchiveError, check_archive, format_time_us, import_archive,
-                              parse_time_us, read_archive_table)
+from pipeline.archive import (
+    ArchiveError,
+    check_archive,
+    format_time_us,
+    import_archive,
+    parse_time_us,
+    read_archive_table,
+)
 from pipeline.quality import FrameStatus
 from stores.campaign import CampaignStore
 
