@@ -85,6 +85,27 @@ def camera_pose(R_wc_rest: np.ndarray, pitch: float, yaw: float, roll: float
     return R_wc, np.array([0.0, -2.0 / 3.0 * pitch * CANTILEVER_MM, 0.0])
 
 
+def _rotations(axis: int, angle_rad: np.ndarray) -> np.ndarray:
+    """Stack (n, 3, 3) of rotations about one axis (0 x, 1 y, 2 z), as geometry.rot_x/y/z."""
+    c, s = np.cos(angle_rad), np.sin(angle_rad)
+    i, j = [(1, 2), (2, 0), (0, 1)][axis]
+    R = np.zeros((len(angle_rad), 3, 3))
+    R[:, axis, axis] = 1.0
+    R[:, i, i], R[:, j, j], R[:, i, j], R[:, j, i] = c, c, -s, s
+    return R
+
+
+def camera_poses(R_wc_rest: np.ndarray, pitch: np.ndarray, yaw: np.ndarray, roll: np.ndarray
+                 ) -> tuple[np.ndarray, np.ndarray]:
+    """Vectorized :func:`camera_pose`: (R_wc (n,3,3), t_wc_mm (n,3))."""
+    pitch, yaw, roll = (np.atleast_1d(np.asarray(a, dtype=float)) for a in (pitch, yaw, roll))
+    R = np.einsum("ij,njk,nkl,nlm->nim", R_wc_rest, _rotations(0, pitch), _rotations(1, yaw),
+                  _rotations(2, roll))
+    t = np.zeros((len(pitch), 3))
+    t[:, 1] = -2.0 / 3.0 * pitch * CANTILEVER_MM
+    return R, t
+
+
 def tilt_deg_many(R_wc: np.ndarray, R_cs: np.ndarray) -> np.ndarray:
     """Noise-free CX-1 readings (n, 2) for camera orientations (n, 3, 3); as geometry.tilt_from_R_wc."""
     up_cam = np.einsum("nji,j->ni", R_wc, UP_WORLD)
@@ -195,8 +216,8 @@ class Scenario:
     def poses_at(self, time_us: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Camera (R_wc (n,3,3), t_wc_mm (n,3), temperature_c (n,)) at arbitrary times."""
         pitch, yaw, roll, temp = self.motion.at(time_us)
-        poses = [camera_pose(self.R_wc_rest, p, y, r) for p, y, r in zip(pitch, yaw, roll)]
-        return np.array([p[0] for p in poses]), np.array([p[1] for p in poses]), np.asarray(temp)
+        R_wc, t_wc = camera_poses(self.R_wc_rest, pitch, yaw, roll)
+        return R_wc, t_wc, np.asarray(temp, dtype=float)
 
     def tilt_series(self) -> dict[str, np.ndarray]:
         """CX-1 stream: 20 Hz around each burst, every minute between; noise, offset and drift included."""
@@ -356,7 +377,7 @@ def make_scenario(name: str, *, captures: int | None = None, frames_per_capture:
 
     R_wc_rest = rot_x(np.radians(CAMERA_REST_PITCH_DEG)) @ rot_z(np.radians(CAMERA_REST_ROLL_DEG))
     pitch, yaw, roll, temp = motion.at(capture_time)
-    poses = [camera_pose(R_wc_rest, p, y, r) for p, y, r in zip(pitch, yaw, roll)]
+    R_wc, t_wc = camera_poses(R_wc_rest, pitch, yaw, roll)
     board = Board(5, 4, SQUARE_MM)
     R_wb, t_wb = _board_world_poses(R_wc_rest, board)
     true = Intrinsics(fx=FOCAL_PX, fy=FOCAL_PX, cx=1299.4, cy=1021.7, dist=(-0.05, 0.08, 2e-4, -1e-4, 0.0))
@@ -371,8 +392,8 @@ def make_scenario(name: str, *, captures: int | None = None, frames_per_capture:
         boards={"moving": board, "stationary": board},
         roles={"moving": "moving", "stationary": "stationary"}, rois={},
         R_cs=misalign @ DEFAULT_MOUNTING, frame_time_us=frame_time, capture_time_us=capture_time,
-        truth_displacement_mm=displacement, R_wc=np.array([p[0] for p in poses]),
-        t_wc_mm=np.array([p[1] for p in poses]), temperature_c=np.asarray(temp, dtype=float),
+        truth_displacement_mm=displacement, R_wc=R_wc,
+        t_wc_mm=t_wc, temperature_c=np.asarray(temp, dtype=float),
         seed=seed, R_wb=R_wb, t_wb0_mm=t_wb, R_wc_rest=R_wc_rest, motion=motion, light=light,
         schedule_every="10min" if longterm else None,
     )

@@ -1,0 +1,204 @@
+"""Scenario presets: truth in the contract's frames, cantilever motion, tilt signs, sensors, archive."""
+
+from __future__ import annotations
+
+import csv
+import re
+
+import cv2
+import numpy as np
+import pytest
+import yaml
+
+from pipeline.geometry import displacement_eq18, rotation_vector, tilt_from_R_wc
+from pipeline.scenarios import (
+    CANTILEVER_MM, SCENARIOS, TABLE_DISPLACEMENTS_MM, make_scenario, tilt_deg_many,
+)
+from pipeline.simulate import write_archive
+
+ISO_Z = re.compile(r"^\d{4}-\d\d-\d\dT\d\d:\d\d:\d\d\.\d{6}Z$")
+
+
+def pitch_since_rest(scn, capture: int) -> np.ndarray:
+    """Rotation vector (rad) of the camera at ``capture`` relative to capture 0, in camera axes."""
+    return rotation_vector(scn.R_wc[0].T @ scn.R_wc[capture])
+
+
+def test_preset_names_and_unknown_name():
+    assert set(SCENARIOS) == {f"table{t}-{a}" for t in (2, 4) for a in "xyz"} | {"longterm-6d"}
+    with pytest.raises(ValueError, match="table4-x"):
+        make_scenario("table9-x")
+    with pytest.raises(ValueError, match="noise profile"):
+        make_scenario("table2-x", noise="loud")
+
+
+@pytest.mark.parametrize("axis", "xyz")
+def test_table2_truth_and_fixed_camera(axis):
+    scn = make_scenario(f"table2-{axis}")
+    assert scn.n_captures == 8 and scn.frames_per_capture == 10
+    k = "xyz".index(axis)
+    assert np.allclose(scn.truth_displacement_mm[:, k], (0.0,) + TABLE_DISPLACEMENTS_MM)
+    assert np.allclose(np.delete(scn.truth_displacement_mm, k, axis=1), 0.0)
+    assert np.allclose(scn.R_wc, scn.R_wc[0]) and np.allclose(scn.t_wc_mm, scn.t_wc_mm[0])
+
+
+@pytest.mark.parametrize("name", ["table2-y", "table4-x", "table4-z"])
+def test_truth_is_eq18_of_the_true_poses(name):
+    """truth.csv is the moving origin's motion in the moving board frame at capture 0 (Eq. 18)."""
+    scn = make_scenario(name)
+    R_m1, t_m1 = scn.board_pose(0, "moving")
+    R_s1, t_s1 = scn.board_pose(0, "stationary")
+    for c in range(scn.n_captures):
+        d = displacement_eq18(R_m1, t_m1, R_s1, t_s1, *scn.board_pose(c, "moving"),
+                              *scn.board_pose(c, "stationary"))
+        assert np.allclose(d, scn.truth_displacement_mm[c], atol=1e-9)
+
+
+def test_table4_cantilever_pitch_and_drop():
+    scn = make_scenario("table4-y", seed=2)
+    assert np.allclose(pitch_since_rest(scn, 0), 0.0)
+    for c in range(1, scn.n_captures):
+        rvec = pitch_since_rest(scn, c)
+        theta = rvec[0]
+        assert -0.0045 < theta < -0.0035                       # Table 3: theta ~ -0.004 rad
+        assert np.abs(rvec[1:]).max() < 1e-9                   # only about the camera x axis
+        drop_mm = scn.t_wc_mm[c, 1] - scn.t_wc_mm[0, 1]        # world y is down
+        assert drop_mm == pytest.approx(-2.0 / 3.0 * theta * CANTILEVER_MM, rel=1e-9)
+        assert 0.47 < drop_mm < 0.53                           # Table 3: |delta_C| 0.491..0.509
+    thetas = [pitch_since_rest(scn, c)[0] for c in range(1, scn.n_captures)]
+    assert np.std(thetas) > 0                                  # small per-capture variation
+
+
+def test_camera_pitch_down_lowers_tilt_y_per_contract():
+    """Pitching down (theta < 0) points the sensor's y axis (camera forward) below horizontal."""
+    scn = make_scenario("table4-x", noise="clean")
+    tx0, ty0 = scn.true_tilt_deg(0)
+    tx1, ty1 = scn.true_tilt_deg(1)
+    theta_deg = np.degrees(pitch_since_rest(scn, 1)[0])
+    assert ty1 - ty0 == pytest.approx(theta_deg, rel=0.01)
+    assert ty1 < ty0
+    assert abs(tx1 - tx0) < 1e-3
+    assert np.allclose(tilt_deg_many(scn.R_wc, scn.R_cs),
+                       [tilt_from_R_wc(R, scn.R_cs) for R in scn.R_wc], atol=1e-12)
+
+
+def test_clean_tilt_and_lvdt_series_are_the_truth():
+    scn = make_scenario("table4-z", noise="clean", captures=3, frames_per_capture=4)
+    tilt, lvdt = scn.tilt_series(), scn.lvdt_series()
+    for c in range(scn.n_captures):
+        in_burst = (tilt["time_us"] >= scn.frame_time_us[c, 0]) & (tilt["time_us"] <= scn.frame_time_us[c, -1])
+        assert in_burst.sum() >= 6                            # 20 Hz around each burst
+        assert np.allclose(tilt["tilt_x_deg"][in_burst], scn.true_tilt_deg(c)[0], atol=1e-9)
+        assert np.allclose(tilt["tilt_y_deg"][in_burst], scn.true_tilt_deg(c)[1], atol=1e-9)
+        near = np.abs(lvdt["time_us"] - scn.capture_time_us[c]) < 300_000
+        assert np.allclose(lvdt["displacement_mm"][near], scn.t_wc_mm[c, 1] - scn.t_wc_mm[0, 1])
+    assert np.all(np.diff(tilt["time_us"]) > 0) and np.all(np.diff(lvdt["time_us"]) > 0)
+
+
+def test_default_tilt_has_noise_offset_and_drift():
+    scn = make_scenario("table2-x", noise="default", seed=4)
+    prof = scn.noise
+    tilt = scn.tilt_series()
+    truth = np.array(scn.true_tilt_deg(0))                    # table2: camera fixed
+    temp = tilt["temperature_c"]
+    expected_x = truth[0] + prof.tilt_offset_deg[0] + prof.tilt_drift_deg_per_c[0] * (temp - 20.0)
+    resid = tilt["tilt_x_deg"] - expected_x
+    assert abs(resid.mean()) < 3 * prof.tilt_noise_deg / np.sqrt(len(resid)) + 1e-4
+    assert resid.std() == pytest.approx(prof.tilt_noise_deg, rel=0.1)
+    assert abs(np.mean(tilt["tilt_y_deg"]) - truth[1] - prof.tilt_offset_deg[1]) < 0.005
+
+
+def test_longterm_has_864_captures_every_10_minutes_without_rendering():
+    scn = make_scenario("longterm-6d", frames_per_capture=2)
+    assert scn.n_captures == 864
+    assert np.all(np.abs(np.diff(scn.capture_time_us) - 600e6) < 5e3)
+    days = (scn.capture_time_us[-1] - scn.capture_time_us[0]) / 86_400e6
+    assert 5.9 < days < 6.0
+    assert np.allclose(scn.truth_displacement_mm, 0.0)
+    assert np.ptp(scn.temperature_c) > 2.0                   # daily cycle
+    pitch = np.array([pitch_since_rest(scn, c)[0] for c in range(scn.n_captures)])
+    assert np.ptp(pitch) > 5e-4                               # the camera drifts ...
+    assert np.corrcoef(pitch, scn.temperature_c)[0, 1] < -0.5  # ... with temperature
+    assert scn.campaign_dict()["schedule"] == {"every": "10min"}
+
+
+def test_rois_hold_every_corner_and_are_disjoint():
+    for name in ("table4-x", "table2-z"):
+        scn = make_scenario(name)
+        for target, (x0, y0, x1, y1) in scn.rois.items():
+            assert 0 <= x0 < x1 <= scn.width and 0 <= y0 < y1 <= scn.height
+            for c in range(scn.n_captures):
+                uv = scn.true_corners_px(c, target)
+                assert np.all((uv[:, 0] > x0 + 20) & (uv[:, 0] < x1 - 20))
+                assert np.all((uv[:, 1] > y0 + 20) & (uv[:, 1] < y1 - 20))
+        (a, b) = scn.rois.values()
+        assert a[2] < b[0] or b[2] < a[0]
+
+
+def test_paper_geometry():
+    scn = make_scenario("table2-x")
+    assert (scn.width, scn.height) == (2592, 2048)
+    assert scn.intrinsics_true.fx == pytest.approx(10416.7, abs=0.1)
+    _, t_m = scn.board_pose(0, "moving")
+    _, t_s = scn.board_pose(0, "stationary")
+    assert 9.6e3 < t_m[2] < 9.9e3 and 9.7e3 < t_s[2] < 1.0e4
+    square_px = np.linalg.norm(np.diff(scn.true_corners_px(0, "moving")[:2], axis=0))
+    assert square_px == pytest.approx(33.9, abs=1.0)          # paper: 33.932 px
+    for target in scn.boards:
+        R_cb, _ = scn.board_pose(0, target)
+        facing_deg = np.degrees(np.arccos(R_cb[2, 2]))
+        assert 1.0 < facing_deg < 10.0                        # roughly facing, not exactly
+
+
+def test_config_intrinsics_differ_from_truth_except_clean():
+    assert make_scenario("table2-x", noise="clean").intrinsics_config == make_scenario(
+        "table2-x", noise="clean").intrinsics_true
+    scn = make_scenario("table2-x", noise="paper")
+    assert scn.intrinsics_config != scn.intrinsics_true
+    assert abs(scn.intrinsics_config.fx / scn.intrinsics_true.fx - 1) < 0.01
+
+
+def test_campaign_dict_passes_the_campaign_schema():
+    from pipeline.config import parse_campaign
+
+    scn = make_scenario("table4-y", frames_per_capture=3)
+    text = yaml.safe_dump(scn.campaign_dict(), sort_keys=False)
+    campaign = parse_campaign(text, "campaign.yaml", validate_plugins=False)
+    assert campaign.camera.width == 2592
+    raw = yaml.safe_load(text)
+    assert raw["camera"]["plugin"] == "replay" and raw["reference_capture"] == 0
+    assert raw["camera"]["burst"] == {"frames": 3, "fps": 10.0}
+    assert raw["tilt"]["mounting"] == [[1, 0, 0], [0, 0, -1], [0, 1, 0]]
+    assert raw["targets"]["moving"]["roi"] == list(scn.rois["moving"])
+
+
+def _rows(path):
+    with open(path, newline="") as f:
+        return list(csv.reader(f))
+
+
+def test_write_archive_files_and_headers(tmp_path):
+    scn = make_scenario("table4-x", captures=2, frames_per_capture=2, seed=1)
+    calls = []
+    out = write_archive(scn, tmp_path / "arch", progress=lambda d, t: calls.append((d, t)))
+    assert calls[-1] == (4, 4)
+    frames = _rows(out / "frames.csv")
+    assert frames[0] == ["time", "capture", "file"] and len(frames) == 5
+    assert [r[1] for r in frames[1:]] == ["0", "0", "1", "1"]
+    for time_s, _, file in frames[1:]:
+        assert ISO_Z.match(time_s)
+        image = cv2.imread(str(out / file), cv2.IMREAD_UNCHANGED)
+        assert image.dtype == np.uint8 and image.shape == (2048, 2592)
+    assert np.array_equal(cv2.imread(str(out / frames[3][2]), cv2.IMREAD_UNCHANGED), scn.render(1, 0))
+    tilt = _rows(out / "tilt.csv")
+    assert tilt[0] == ["time", "tilt_x_deg", "tilt_y_deg", "temperature_c"]
+    assert all(ISO_Z.match(r[0]) for r in tilt[1:]) and len(tilt) > 40
+    lvdt = _rows(out / "lvdt.csv")
+    assert lvdt[0] == ["time", "displacement_mm"] and len(lvdt) > 20
+    truth = _rows(out / "truth.csv")
+    assert truth[0] == ["capture", "dx_mm", "dy_mm", "dz_mm"]
+    assert np.allclose(np.array(truth[1:], dtype=float)[:, 1:], scn.truth_displacement_mm)
+    campaign = yaml.safe_load((out / "campaign.yaml").read_text())
+    assert campaign["camera"]["intrinsics"]["fx"] == pytest.approx(scn.intrinsics_config.fx)
+    frame_us = np.array([np.datetime64(r[0][:-1], "us").astype(np.int64) for r in frames[1:]])
+    assert np.array_equal(frame_us, scn.frame_time_us.ravel())
