@@ -1,0 +1,344 @@
+"""GigE Vision camera on Aravis 0.8 (PyGObject): bursts of frames with camera and host timestamps.
+
+Opens a camera by Aravis device id or IP address, sets pixel format, ROI, exposure, gain, frame
+rate and GVSP packet size, and streams into a ring of pre-allocated buffers. A frame that
+arrives incomplete (missing packets, size mismatch) or not at all (timeout) comes back flagged
+``UNREADABLE`` with no image, and is counted; when the camera stops answering, the plugin
+reconnects with backoff and counts that too. ``gi`` is imported in :meth:`GigECamera.open`, so
+importing this module never needs Aravis.
+"""
+
+from __future__ import annotations
+
+import time
+from typing import ClassVar, Iterator, Literal
+
+import numpy as np
+from pydantic import Field, field_validator
+
+from pipeline.quality import FrameStatus
+from plugins.base import CameraPlugin, Frame, PluginConfig, SensorFault
+
+INSTALL_HINT = (
+    "the gige plugin needs Aravis 0.8 and PyGObject: `apt install gir1.2-aravis-0.8` "
+    "(Debian/Ubuntu), then `pip install \"pygobject<3.51\"` (it builds against "
+    "libgirepository1.0-dev, libcairo2-dev and pkg-config: `apt install libgirepository1.0-dev "
+    "libcairo2-dev pkg-config`)"
+)
+DTYPES = {"Mono8": np.dtype(np.uint8), "Mono12": np.dtype("<u2"), "Mono16": np.dtype("<u2")}
+GVCP_CCP = 0x0A00                   # bootstrap Control Channel Privilege register
+CCP_HELD = 0x3                      # exclusive or control access: some controller holds it
+BLOCK_ID_MAX = 0xFFFF               # GVSP 1.x block ids are 16 bits and skip 0 when they wrap
+RECONNECT_BACKOFF_S = (0.2, 0.5, 1.0, 2.0)
+
+
+class AravisMissing(ImportError):
+    """Aravis or PyGObject is not installed; the message says what to install."""
+
+
+class GigEConfigError(ValueError):
+    """The camera cannot be set as configured (unknown pixel format, ROI off the sensor...)."""
+
+
+class GigEConfig(PluginConfig):
+    """Keys of the campaign's ``camera`` section for the ``gige`` plugin."""
+
+    device: str | None = None             # Aravis device id or IP address; None: the first found
+    pixel_format: Literal["Mono8", "Mono12", "Mono16"] = "Mono8"
+    packet_size: int | None = Field(None, ge=576, le=65000)   # bytes; None: negotiate
+    exposure_us: float | None = Field(None, gt=0)
+    gain_db: float | None = Field(None, ge=0)
+    roi: tuple[int, int, int, int] | None = None   # [x0, y0, x1, y1] sensor pixels
+    buffers: int = Field(16, ge=2, le=1024)        # stream buffers of one frame each
+    frame_timeout_ms: int = Field(2000, gt=0)      # longest wait for a frame beyond its period
+    packet_timeout_ms: int | None = Field(None, gt=0)     # Aravis default 20 ms
+    frame_retention_ms: int | None = Field(None, gt=0)    # Aravis default 100 ms
+    packet_resend: bool = True
+    reconnect_timeout_s: float = Field(30.0, ge=0)
+
+    @field_validator("roi")
+    @classmethod
+    def _box(cls, v):
+        if v is not None and (v[2] <= v[0] or v[3] <= v[1] or min(v) < 0):
+            raise ValueError("expected [x0, y0, x1, y1] pixels with x1 > x0 ≥ 0 and y1 > y0 ≥ 0")
+        return v
+
+
+def import_aravis():
+    """The Aravis 0.8 module through PyGObject, or AravisMissing naming what to install."""
+    try:
+        import gi
+
+        gi.require_version("Aravis", "0.8")
+        from gi.repository import Aravis
+    except (ImportError, ValueError) as exc:
+        raise AravisMissing(f"{INSTALL_HINT} ({type(exc).__name__}: {exc})") from exc
+    return Aravis
+
+
+def resolve_device(Aravis, device: str | None) -> str | None:
+    """An Aravis device id, serial or MAC found by discovery → its IP address (IPs pass through).
+
+    Opening by address lets the stream go out on the interface that routes to the camera;
+    discovery may attribute a camera to another interface that also heard its reply.
+    """
+    if device is None or all(part.isdigit() for part in device.split(".")):
+        return device
+    Aravis.update_device_list()
+    seen = []
+    for i in range(Aravis.get_n_devices()):
+        names = (Aravis.get_device_id(i), Aravis.get_device_physical_id(i),
+                 Aravis.get_device_serial_nbr(i))
+        if device in names:
+            is_gige = Aravis.get_device_protocol(i) == "GigEVision"
+            return Aravis.get_device_address(i) if is_gige else device
+        seen.append(names[0])
+    raise SensorFault("connect", f"no camera {device!r} found by discovery "
+                                 f"(found: {', '.join(seen) or 'none'})")
+
+
+def frames_skipped(previous_id: int | None, frame_id: int) -> int:
+    """Frames the camera sent between two received block ids (16-bit ids wrap past 0)."""
+    if previous_id is None or frame_id == previous_id:
+        return 0
+    if frame_id > previous_id:
+        return frame_id - previous_id - 1
+    if previous_id <= BLOCK_ID_MAX and frame_id < previous_id:
+        return (BLOCK_ID_MAX - previous_id) + (frame_id - 1)
+    return 0
+
+
+def region_from(roi: tuple[int, int, int, int] | None, campaign_size: tuple[int, int] | None,
+                sensor_size: tuple[int, int]) -> tuple[int, int, int, int]:
+    """The (x, y, width, height) to set: the roi, else the campaign's size, else the sensor."""
+    sensor_w, sensor_h = sensor_size
+    if roi is not None:
+        x0, y0, x1, y1 = roi
+        region = (x0, y0, x1 - x0, y1 - y0)
+    elif campaign_size is not None:
+        region = (0, 0, *campaign_size)
+    else:
+        region = (0, 0, sensor_w, sensor_h)
+    x, y, w, h = region
+    if x + w > sensor_w or y + h > sensor_h:
+        raise GigEConfigError(f"region x={x} y={y} {w}x{h} runs off the {sensor_w}x{sensor_h} "
+                              "sensor (check camera width/height or roi)")
+    return region
+
+
+class GigECamera(CameraPlugin):
+    """A GigE Vision camera (e.g. Teledyne DALSA Genie Nano) through Aravis."""
+
+    name: ClassVar[str] = "gige"
+    description: ClassVar[str] = "GigE Vision camera through Aravis 0.8 (device id or IP)"
+    Config: ClassVar[type[PluginConfig]] = GigEConfig
+
+    def __init__(self, config: GigEConfig, context):
+        super().__init__(config, context)
+        self._aravis = None
+        self._camera = None
+        self._stream = None
+        self._last_block_id: int | None = None
+        self._streaming = False
+        self.reconnects = 0
+        self.region: tuple[int, int, int, int] | None = None
+
+    def open(self) -> None:
+        """Connect and configure the camera; raises AravisMissing, GigEConfigError or SensorFault."""
+        self._aravis = import_aravis()
+        self._connect()
+
+    def close(self) -> None:
+        """Stop acquisition and release camera and stream; safe to call twice."""
+        self._stop_acquisition()
+        self._stream = None
+        self._camera = None
+
+    def grab_burst(self, frames: int, fps: float) -> list[Frame]:
+        """``frames`` frames at ``fps``; failed ones come back UNREADABLE with no image."""
+        return list(self.stream(fps, frames))
+
+    def stream(self, fps: float, frames: int | None = None) -> Iterator[Frame]:
+        """Frames at ``fps`` until ``frames`` were yielded (None: until the caller stops)."""
+        if self._aravis is None:
+            self.open()
+        elif self._camera is None:
+            self._reconnect("the last reconnection failed")
+        self._start_acquisition(fps)
+        timeout_us = int(1e6 / fps + self.config.frame_timeout_ms * 1e3)
+        yielded = 0
+        try:
+            while frames is None or yielded < frames:
+                frame = self._next_frame(timeout_us)
+                yielded += 1
+                yield frame
+                if frame.status == FrameStatus.UNREADABLE and frame.camera_time_us < 0:
+                    self._check_link(fps)
+        finally:
+            self._stop_acquisition()
+
+    def _next_frame(self, timeout_us: int) -> Frame:
+        """Pop one buffer as a Frame; a timeout or an incomplete buffer gives an UNREADABLE one."""
+        Aravis = self._aravis
+        buffer = self._stream.timeout_pop_buffer(timeout_us)
+        now_us = self.context.clock_us()
+        if buffer is None:
+            self.context.report("timeout", f"no frame within {timeout_us / 1e3:.0f} ms")
+            return Frame(image=None, time_us=now_us, status=int(FrameStatus.UNREADABLE))
+        try:
+            arrival_delay_us = max(0, (time.time_ns() - buffer.get_system_timestamp()) // 1000)
+            time_us = now_us - arrival_delay_us
+            camera_time_us = buffer.get_timestamp() // 1000
+            block_id = buffer.get_frame_id()
+            skipped = frames_skipped(self._last_block_id, block_id)
+            if skipped:
+                self.context.report("dropped", f"{skipped} frames never arrived before "
+                                               f"block {block_id} (buffers or network)")
+            self._last_block_id = block_id
+            status = buffer.get_status()
+            if status != Aravis.BufferStatus.SUCCESS:
+                self.context.report("incomplete", f"block {block_id}: {status.value_nick}")
+                return Frame(None, time_us, camera_time_us, int(FrameStatus.UNREADABLE))
+            image = self._image(buffer)
+            if image is None:
+                self.context.report("incomplete", f"block {block_id}: unexpected size or format")
+                return Frame(None, time_us, camera_time_us, int(FrameStatus.UNREADABLE))
+            return Frame(image, time_us, camera_time_us, int(FrameStatus.OK))
+        finally:
+            self._stream.push_buffer(buffer)
+
+    def _image(self, buffer) -> np.ndarray | None:
+        """A copy of the buffer's pixels as (height, width), or None if it does not fit."""
+        dtype = DTYPES[self.config.pixel_format]
+        width, height = buffer.get_image_width(), buffer.get_image_height()
+        data = buffer.get_data()                  # bytes: already a copy out of the ring
+        if len(data) < width * height * dtype.itemsize:
+            return None
+        image = np.frombuffer(data, dtype=dtype, count=width * height).reshape(height, width)
+        return image
+
+    def _connect(self) -> None:
+        """Open the device and set it up; GLib errors become SensorFault('connect')."""
+        from gi.repository import GLib
+
+        Aravis = self._aravis
+        try:
+            camera = Aravis.Camera.new(resolve_device(Aravis, self.config.device))
+        except GLib.Error as exc:
+            raise SensorFault("connect", f"{self.config.device or 'first camera'}: "
+                                         f"{exc.message}") from exc
+        if camera is None:
+            raise SensorFault("connect", f"no camera found at {self.config.device or 'any address'}")
+        try:
+            self._configure(camera)
+            self._stream = self._make_stream(camera)
+        except GLib.Error as exc:
+            raise SensorFault("connect", f"configuring {self.config.device}: {exc.message}") from exc
+        self._camera = camera
+        self._last_block_id = None
+
+    def _configure(self, camera) -> None:
+        """Pixel format, region, exposure, gain and packet size, each read back and checked."""
+        cfg = self.config
+        available = camera.dup_available_pixel_formats_as_strings()
+        if cfg.pixel_format not in available:
+            raise GigEConfigError(f"pixel_format {cfg.pixel_format!r} not offered by the camera "
+                                  f"(it offers {', '.join(available)})")
+        camera.set_acquisition_mode(self._aravis.AcquisitionMode.CONTINUOUS)
+        camera.set_pixel_format_from_string(cfg.pixel_format)
+        sensor = camera.get_sensor_size()
+        campaign = getattr(getattr(self.context.campaign, "camera", None), "width", None)
+        size = None
+        if campaign is not None:
+            size = (self.context.campaign.camera.width, self.context.campaign.camera.height)
+        region = region_from(cfg.roi, size, (sensor.width, sensor.height))
+        camera.set_region(*region)
+        got = camera.get_region()
+        if (got.x, got.y, got.width, got.height) != region:
+            raise GigEConfigError(f"camera set region {got.x},{got.y} {got.width}x{got.height} "
+                                  f"instead of {region}: check its offset/size increments")
+        self.region = region
+        if cfg.exposure_us is not None:
+            if camera.is_exposure_auto_available():
+                camera.set_exposure_time_auto(self._aravis.Auto.OFF)
+            camera.set_exposure_time(cfg.exposure_us)
+        if cfg.gain_db is not None:
+            if camera.is_gain_auto_available():
+                camera.set_gain_auto(self._aravis.Auto.OFF)
+            camera.set_gain(cfg.gain_db)
+        if camera.is_gv_device():
+            if cfg.packet_size is not None:
+                camera.gv_set_packet_size(cfg.packet_size)
+            else:
+                camera.gv_auto_packet_size()
+
+    def _make_stream(self, camera):
+        """A GVSP stream with ``buffers`` frame buffers and the configured resend policy."""
+        Aravis = self._aravis
+        stream = camera.create_stream(None, None)
+        if isinstance(stream, Aravis.GvStream):
+            stream.set_property("packet-resend", Aravis.GvStreamPacketResend.ALWAYS
+                                if self.config.packet_resend else Aravis.GvStreamPacketResend.NEVER)
+            stream.set_property("socket-buffer", Aravis.GvStreamSocketBuffer.AUTO)
+            if self.config.packet_timeout_ms is not None:
+                stream.set_property("packet-timeout", self.config.packet_timeout_ms * 1000)
+            if self.config.frame_retention_ms is not None:
+                stream.set_property("frame-retention", self.config.frame_retention_ms * 1000)
+        payload = camera.get_payload()
+        for _ in range(self.config.buffers):
+            stream.push_buffer(Aravis.Buffer.new_allocate(payload))
+        return stream
+
+    def _start_acquisition(self, fps: float) -> None:
+        camera = self._camera
+        if camera.is_frame_rate_available():
+            camera.set_frame_rate(fps)
+        camera.start_acquisition()
+        self._streaming = True
+
+    def _stop_acquisition(self) -> None:
+        if self._camera is None or not self._streaming:
+            return
+        self._streaming = False
+        try:
+            self._camera.stop_acquisition()
+        except Exception as exc:  # a camera gone from the network cannot be stopped
+            self.context.report("stop", f"stop_acquisition failed: {exc}")
+
+    def link_alive(self) -> bool:
+        """Whether the camera answers GVCP and still has a controller (a rebooted one has none)."""
+        try:
+            ok, privilege = self._camera.get_device().read_register(GVCP_CCP)
+        except Exception:
+            return False
+        return bool(ok) and bool(privilege & CCP_HELD)
+
+    def _check_link(self, fps: float) -> None:
+        """After a timeout: if the camera is gone, reconnect and resume streaming."""
+        if self.link_alive():
+            return
+        self.context.report("disconnect", f"{self.config.device}: camera stopped answering")
+        self._streaming = False
+        self._reconnect("camera stopped answering")
+        self._start_acquisition(fps)
+
+    def _reconnect(self, why: str) -> None:
+        """Reopen the camera with backoff for up to ``reconnect_timeout_s``; else SensorFault."""
+        self._stream = None
+        self._camera = None
+        deadline = time.monotonic() + self.config.reconnect_timeout_s
+        attempt = 0
+        while True:
+            try:
+                self._connect()
+            except SensorFault as exc:
+                if time.monotonic() >= deadline:
+                    raise SensorFault("disconnected", f"{why}; reconnecting failed for "
+                                      f"{self.config.reconnect_timeout_s:.0f} s: {exc.message}") from exc
+                time.sleep(RECONNECT_BACKOFF_S[min(attempt, len(RECONNECT_BACKOFF_S) - 1)])
+                attempt += 1
+                continue
+            self.reconnects += 1
+            self.context.report("reconnect", f"{self.config.device}: reconnected after {why} "
+                                             f"({attempt + 1} attempts)")
+            return

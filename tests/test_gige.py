@@ -1,0 +1,231 @@
+"""The gige plugin against the emulated GigE Vision camera over real GVCP/GVSP on loopback."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from pipeline.quality import FrameStatus
+from plugins.base import SensorContext, SensorFault
+from plugins.emulators.gige_camera import crop_roi, to_pixel_format
+from plugins.emulators.gige_camera import test_pattern as ramp
+from plugins.gige import (
+    AravisMissing,
+    GigECamera,
+    GigEConfig,
+    GigEConfigError,
+    frames_skipped,
+    region_from,
+)
+
+REPO = Path(__file__).resolve().parents[1]
+WIDTH, HEIGHT = 640, 512
+READY_TIMEOUT_S = 30.0
+
+
+class Emulator:
+    """The camera emulator as a subprocess; ``stop`` kills it and waits for its port to free."""
+
+    def __init__(self, truth: Path, *extra: str):
+        self.truth = truth
+        self.args = [sys.executable, "-m", "plugins.emulators.gige_camera", "--width", str(WIDTH),
+                     "--height", str(HEIGHT), "--truth", str(truth), *extra]
+        self.proc: subprocess.Popen | None = None
+
+    def start(self) -> "Emulator":
+        deadline = time.monotonic() + READY_TIMEOUT_S
+        while True:
+            self.proc = subprocess.Popen(self.args, cwd=REPO, stdout=subprocess.PIPE,
+                                         stderr=subprocess.PIPE, text=True)
+            line = self.proc.stdout.readline()
+            if line.startswith("{") and json.loads(line).get("event") == "ready":
+                return self
+            err = self.proc.communicate(timeout=5)[1]
+            if "in use" not in err or time.monotonic() > deadline:   # a previous one still exiting
+                raise RuntimeError(f"emulator did not start: {err}")
+            time.sleep(0.2)
+
+    def stop(self) -> None:
+        if self.proc is not None and self.proc.poll() is None:
+            self.proc.kill()
+            self.proc.wait(timeout=10)
+        self.proc = None
+
+    def served(self) -> dict[int, dict]:
+        """Truth records of the frames served, by camera timestamp in µs."""
+        records = [json.loads(line) for line in self.truth.read_text().splitlines()]
+        return {r["camera_time_ns"] // 1000: r for r in records if "frame_id" in r}
+
+
+@pytest.fixture
+def emulator(tmp_path):
+    """Start an emulator with extra arguments; every one started is killed at teardown."""
+    started: list[Emulator] = []
+
+    def start(*extra: str) -> Emulator:
+        emu = Emulator(tmp_path / "truth.jsonl", *extra).start()
+        started.append(emu)
+        return emu
+
+    yield start
+    for emu in started:
+        emu.stop()
+
+
+def make_camera(**keys) -> tuple[GigECamera, SensorContext]:
+    context = SensorContext("camera")
+    keys.setdefault("device", "127.0.0.1")
+    keys.setdefault("packet_size", 8192)
+    return GigECamera(GigEConfig(**keys), context), context
+
+
+def expected_image(record: dict, pixel_format: str) -> np.ndarray:
+    """What the emulator put in this frame: its pattern cropped to the ROI it was set to."""
+    index = record["capture"] * 10 + record["frame"]
+    full = to_pixel_format(ramp(index, HEIGHT, WIDTH), pixel_format)
+    return crop_roi(full, record["x"], record["y"], record["width"], record["height"])
+
+
+def test_import_does_not_import_gi():
+    code = "import sys, plugins.gige; assert 'gi' not in sys.modules, 'gi imported'"
+    subprocess.run([sys.executable, "-c", code], cwd=REPO, check=True)
+
+
+def test_missing_aravis_names_what_to_install(monkeypatch):
+    monkeypatch.setitem(sys.modules, "gi", None)
+    camera, _ = make_camera()
+    with pytest.raises(AravisMissing) as err:
+        camera.open()
+    assert "gir1.2-aravis-0.8" in str(err.value) and "pygobject<3.51" in str(err.value)
+
+
+def test_frames_skipped_counts_gaps_across_the_16_bit_wrap():
+    assert frames_skipped(None, 7) == 0
+    assert frames_skipped(7, 8) == 0
+    assert frames_skipped(7, 10) == 2
+    assert frames_skipped(65534, 1) == 1        # 65535 was lost; block id 0 is never used
+    assert frames_skipped(65535, 1) == 0
+
+
+def test_region_from_roi_campaign_or_sensor():
+    assert region_from((8, 4, 328, 244), None, (640, 512)) == (8, 4, 320, 240)
+    assert region_from(None, (600, 500), (640, 512)) == (0, 0, 600, 500)
+    assert region_from(None, None, (640, 512)) == (0, 0, 640, 512)
+    with pytest.raises(GigEConfigError, match="runs off"):
+        region_from((100, 0, 700, 100), None, (640, 512))
+
+
+def test_config_rejects_unknown_keys_and_formats():
+    with pytest.raises(ValueError):
+        GigEConfig(device="127.0.0.1", pixel_format="Mono10")
+    with pytest.raises(ValueError):
+        GigEConfig(device="127.0.0.1", exposure=100)
+    with pytest.raises(ValueError):
+        GigEConfig(roi=(10, 10, 5, 20))
+
+
+@pytest.mark.camera
+def test_burst_matches_what_the_camera_served(emulator):
+    emu = emulator()
+    camera, context = make_camera(roi=(8, 4, 328, 244), exposure_us=5000, gain_db=3)
+    with camera:
+        frames = camera.grab_burst(6, 20.0)
+    served = emu.served()
+    assert [f.status for f in frames] == [FrameStatus.OK] * 6
+    assert context.counters == {}
+    for frame in frames:
+        record = served[frame.camera_time_us]
+        assert (record["x"], record["y"], record["width"], record["height"]) == (8, 4, 320, 240)
+        assert (record["exposure_us"], record["gain"]) == (5000, 3)
+        assert frame.image.shape == (240, 320) and frame.image.dtype == np.uint8
+        np.testing.assert_array_equal(frame.image, expected_image(record, "Mono8"))
+        arrival_us = frame.time_us - record["host_time_ns"] // 1000
+        assert 0 <= arrival_us < 50_000              # host arrival after exposure, same frame
+    period_us = np.diff([f.camera_time_us for f in frames])[1:]   # the first comes at start
+    assert np.all(np.abs(period_us - 50_000) < 5_000)    # camera clock: 20 fps, ±20 ppm drift
+
+
+@pytest.mark.camera
+@pytest.mark.parametrize("pixel_format, top", [("Mono12", 4095), ("Mono16", 65535)])
+def test_16_bit_formats(emulator, pixel_format, top):
+    emu = emulator()
+    camera, _ = make_camera(pixel_format=pixel_format)
+    with camera:
+        frames = camera.grab_burst(2, 20.0)
+    served = emu.served()
+    for frame in frames:
+        assert frame.status == FrameStatus.OK and frame.image.dtype == np.dtype("<u2")
+        assert frame.image.shape == (HEIGHT, WIDTH) and int(frame.image.max()) <= top
+        np.testing.assert_array_equal(frame.image,
+                                      expected_image(served[frame.camera_time_us], pixel_format))
+
+
+@pytest.mark.camera
+def test_bursts_get_successive_captures_and_open_by_device_id(emulator):
+    emu = emulator("--captures", "3")
+    camera, _ = make_camera(device="Aravis-Fake-HIVBDM-EMU")
+    with camera:
+        bursts = [camera.grab_burst(2, 20.0) for _ in range(3)]
+    served = emu.served()
+    captures = [[served[f.camera_time_us]["capture"] for f in burst] for burst in bursts]
+    assert captures == [[0, 0], [1, 1], [2, 2]]
+
+
+@pytest.mark.camera
+def test_region_off_the_sensor_is_a_config_error(emulator):
+    emulator()
+    camera, _ = make_camera(roi=(0, 0, WIDTH + 64, HEIGHT))
+    with pytest.raises(GigEConfigError, match="runs off"):
+        camera.open()
+
+
+@pytest.mark.camera
+def test_packet_loss_flags_frames_and_never_passes_a_partial_one(emulator):
+    emu = emulator("--lost-ratio", "0.01")
+    camera, context = make_camera(frame_timeout_ms=500)
+    with camera:
+        frames = camera.grab_burst(16, 20.0)
+    served = emu.served()
+    bad = [f for f in frames if f.status == FrameStatus.UNREADABLE]
+    good = [f for f in frames if f.status == FrameStatus.OK]
+    assert bad and good and len(bad) + len(good) == 16
+    assert all(f.image is None for f in bad)
+    assert context.counters.get("incomplete", 0) == len(bad)
+    for frame in good:                                   # the frames passed are whole
+        np.testing.assert_array_equal(frame.image,
+                                      expected_image(served[frame.camera_time_us], "Mono8"))
+
+
+@pytest.mark.camera
+def test_reconnects_after_the_camera_drops_off(emulator):
+    emu = emulator()
+    camera, context = make_camera(frame_timeout_ms=300, reconnect_timeout_s=30)
+    with camera:
+        assert all(f.status == FrameStatus.OK for f in camera.grab_burst(2, 20.0))
+        emu.stop()
+        restart = threading.Timer(2.0, emu.start)
+        restart.start()
+        try:
+            frames = camera.grab_burst(4, 20.0)
+        finally:
+            restart.join()
+        after = camera.grab_burst(3, 20.0)
+    assert frames[0].status == FrameStatus.UNREADABLE and frames[0].image is None
+    assert frames[-1].status == FrameStatus.OK
+    assert all(f.status == FrameStatus.OK for f in after)
+    assert context.counters["disconnect"] == 1 and context.counters["reconnect"] == 1
+    assert camera.reconnects == 1
+
+
+def test_no_camera_is_a_sensor_fault():
+    camera, _ = make_camera(device="127.0.0.2")
+    with pytest.raises(SensorFault) as err:
+        camera.open()
+    assert err.value.kind == "connect"
