@@ -5,15 +5,14 @@ Every appendable group (``raw/<section>``, ``detections``, ``events``) carries a
 (one metadata write, atomic per key on LocalStore); readers read only ``[:committed]``;
 opening with mode ``"a"`` truncates arrays to ``committed``, dropping the tail a crash
 left. Readers reopen groups on every call because an open zarr array handle does not see
-appends. One writer per section; threads of one process may write different sections.
+appends. Each write holds its group's writer lock (stores/_locks.py), so threads and local
+processes may share a store: the acquisition engine appending frames while a processing
+flow writes detections and both log events; recovery never cuts a live writer's tail.
 """
 
 from __future__ import annotations
 
 import os
-import threading
-from collections import defaultdict
-
 import numpy as np
 import zarr
 import zarr.errors
@@ -21,6 +20,7 @@ from zarr.storage import FsspecStore, LocalStore
 
 from pipeline.quality import FrameStatus, flag_attrs
 from stores import _layout as L
+from stores._locks import GroupLocks
 
 
 class StoreError(ValueError):
@@ -80,7 +80,10 @@ def _truncate(group) -> int:
 
 
 def _append_rows(group, rows: dict[str, np.ndarray], attrs: dict | None = None) -> int:
-    """Write ``rows`` after the committed rows of ``group``, then commit; return the first row."""
+    """Write ``rows`` after the committed rows of ``group``, then commit; return the first row.
+
+    Resizing to ``committed + n`` first also cuts or overwrites any uncommitted tail.
+    """
     start = _committed(group)
     n = len(next(iter(rows.values())))
     for name, data in rows.items():
@@ -108,7 +111,8 @@ class CampaignStore:
         self.path = str(path)
         self.mode = mode
         self._store = store
-        self._locks: defaultdict[str, threading.Lock] = defaultdict(threading.Lock)
+        local = str(store.root) if isinstance(store, LocalStore) else None
+        self._locks = GroupLocks(os.path.realpath(local) if local else self.path, local)
 
     # ---- opening -------------------------------------------------------------------------
 
@@ -151,14 +155,14 @@ class CampaignStore:
         return self
 
     def recover(self) -> dict[str, int]:
-        """Truncate every appendable group to its committed rows; return rows dropped per group."""
+        """Truncate idle appendable groups to their committed rows; return rows dropped per group."""
         self._writable()
         dropped = {}
         for gpath in self._appendable_paths():
-            group = _open_group(self._store, gpath, "r+")
-            n = _truncate(group)
-            if n:
-                dropped[gpath] = n
+            with self._locks.hold(gpath, blocking=False) as idle:
+                if idle:                     # a busy lock is a live writer: its tail is in flight
+                    dropped[gpath] = _truncate(_open_group(self._store, gpath, "r+"))
+        dropped = {g: n for g, n in dropped.items() if n}
         for gpath, n in dropped.items():
             self.log_event(gpath.removeprefix("raw/"), "truncated",
                            f"{n} uncommitted row(s) of {gpath} dropped on reopen")
@@ -196,11 +200,12 @@ class CampaignStore:
     def set_campaign_yaml(self, text: str) -> None:
         """Replace the stored campaign YAML (and its hash); logged as an event when it changes."""
         self._writable()
-        root = _open_group(self._store, "", "r+")
-        meta = dict(root.attrs["hivbdm"])
-        changed = meta.get("campaign_yaml") not in (None, text)
-        meta.update(campaign_yaml=text, config_hash=L.config_hash(text))
-        root.update_attributes({"hivbdm": meta})
+        with self._locks.hold(""):
+            root = _open_group(self._store, "", "r+")
+            meta = dict(root.attrs["hivbdm"])
+            changed = meta.get("campaign_yaml") not in (None, text)
+            meta.update(campaign_yaml=text, config_hash=L.config_hash(text))
+            root.update_attributes({"hivbdm": meta})
         if changed:
             self.log_event("store", "config_changed", f"campaign YAML replaced ({meta['config_hash']})")
 
@@ -237,7 +242,7 @@ class CampaignStore:
             "source": L.per_row("" if source is None else source, n).astype(str),
         }
         gpath = f"raw/{section}"
-        with self._locks[gpath]:
+        with self._locks.hold(gpath):
             group = self._group(gpath, write=True) or self._create_camera(gpath, frames)
             shape = group["frames"].shape[1:]
             dtype = group["frames"].dtype
@@ -309,7 +314,7 @@ class CampaignStore:
         if n == 0:
             return 0
         gpath = f"raw/{section}"
-        with self._locks[gpath]:
+        with self._locks.hold(gpath):
             group = self._group(gpath, write=True)
             if group is None:
                 group = self._new_group(gpath, "series", {"monotonic": True})
@@ -396,7 +401,7 @@ class CampaignStore:
             "status": np.asarray(status, dtype=np.int8).reshape(n, len(targets)),
             "residual_px": np.asarray(residual_px, dtype=np.float32).reshape(n, len(targets)),
         }
-        with self._locks["detections"]:
+        with self._locks.hold("detections"):
             group = self._group("detections", write=True)
             if group is None:
                 group = self._create_detections(list(targets), corners.shape[2], camera_section)
@@ -443,7 +448,7 @@ class CampaignStore:
     def clear_detections(self) -> None:
         """Delete all detections (before reprocessing with ``--force``)."""
         self._writable()
-        with self._locks["detections"]:
+        with self._locks.hold("detections"):
             root = _open_group(self._store, "", "r+")
             if "detections" in root:
                 del root["detections"]
@@ -469,7 +474,7 @@ class CampaignStore:
             ds.attrs.setdefault(key, value)
         ds.attrs["method"] = method
         gpath = f"results/{method}"
-        with self._locks[gpath]:
+        with self._locks.hold(gpath):
             root = _open_group(self._store, "", "r+")
             if gpath in root:
                 del root[gpath]
@@ -500,7 +505,7 @@ class CampaignStore:
         self._writable()
         from plugins.base import host_time_us
 
-        with self._locks["events"]:
+        with self._locks.hold("events"):
             group = self._group("events", write=True) or self._create_events()
             counts = {s: dict(k) for s, k in group.attrs.get("counts", {}).items()}
             counts.setdefault(section, {})

@@ -301,3 +301,50 @@ def test_disk_bytes_grows_with_frames(store):
     before = store.disk_bytes()
     store.append_frames("camera", noisy_frames(4), T0_US + np.arange(4), 0, 0)
     assert store.disk_bytes() - before > 4 * 48 * 64 * 0.5     # noisy frames barely compress
+
+
+HOLDER = textwrap.dedent("""
+    import sys, time
+    from stores._locks import GroupLocks
+    with GroupLocks("holder", sys.argv[1]).hold("raw/camera"):
+        print("locked", flush=True)
+        time.sleep(float(sys.argv[2]))
+""")
+
+
+def test_recovery_spares_a_group_whose_writer_is_alive(store):
+    store.append_frames("camera", noisy_frames(2), T0_US + np.arange(2), 0, 0)
+    group = zarr.open_group(store.path, path="raw/camera", mode="r+")
+    group["time"].resize((3,))                       # a tail being written right now
+    holder = subprocess.Popen([sys.executable, "-c", HOLDER, store.path, "30"],
+                              stdout=subprocess.PIPE, text=True)
+    try:
+        assert holder.stdout.readline().strip() == "locked"
+        CampaignStore.open(store.path, "a")
+        assert zarr.open_group(store.path, mode="r")["raw/camera/time"].shape == (3,)
+    finally:
+        holder.kill()
+        holder.wait()
+    CampaignStore.open(store.path, "a")              # the writer died: now its tail goes
+    assert zarr.open_group(store.path, mode="r")["raw/camera/time"].shape == (2,)
+
+
+LOGGER = textwrap.dedent("""
+    import sys
+    from stores.campaign import CampaignStore
+    store = CampaignStore.open(sys.argv[1], "a")
+    for i in range(25):
+        store.log_event(sys.argv[2], "tick", f"{sys.argv[2]} {i}")
+        store.append_series(sys.argv[2], [i], {"value_mm": [float(i)]})
+""")
+
+
+def test_processes_logging_events_concurrently_lose_nothing(store):
+    procs = [subprocess.Popen([sys.executable, "-c", LOGGER, store.path, name]) for name in ("a", "b")]
+    assert [p.wait(timeout=60) for p in procs] == [0, 0]
+    events = store.events()
+    assert len(events) == 50
+    assert store.event_counts() == {"a": {"tick": 25}, "b": {"tick": 25}}
+    for name in ("a", "b"):
+        assert [e["message"] for e in events if e["section"] == name] == [f"{name} {i}" for i in range(25)]
+        np.testing.assert_array_equal(store.read_series(name)["value_mm"], np.arange(25.0))
