@@ -59,7 +59,7 @@ PROFILES: dict[str, NoiseProfile] = {
         tilt_resolution_deg=0.0, temperature_noise_c=0.0, lvdt_noise_mm=0.0,
         frame_time_jitter_us=0.0,
     ),
-    "default": NoiseProfile(name="default"),
+    "default": NoiseProfile(name="default", light_day_amplitude=0.1),
     "paper": NoiseProfile(
         name="paper", blur_sigma_px=1.0, signal_e=4000.0, white_dn=170.0, read_noise_e=25.0,
         vignetting=0.25, light_day_amplitude=0.2, light_capture_jitter=0.05,

@@ -10,8 +10,8 @@ Pixel convention (OpenCV): integer coordinates are pixel centres. Reflectances a
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Sequence
 
 import cv2
 import numpy as np
@@ -121,8 +121,8 @@ def _square_wave(t: np.ndarray, square_mm: float, half_width_mm: float, lines: i
     Beyond the outer lines the edge squares extend (the sheet's edge is handled by the caller).
     """
     k = np.clip(np.rint(t), 0, lines - 1)
-    sign = 1.0 - 2.0 * np.mod(k, 2.0)
-    return sign * np.clip((t - k) * square_mm / half_width_mm, -1.0, 1.0)
+    sign = 1 - 2 * (k.astype(np.int32) & 1)
+    return sign * np.clip((t - k) * (square_mm / half_width_mm), -1.0, 1.0)
 
 
 def _sheet_reflectance(bx: np.ndarray, by: np.ndarray, board: Board, margin_mm: float,
@@ -157,7 +157,7 @@ def render_board_patch(view: BoardInView, intr: Intrinsics, box: tuple[int, int,
         U, V = U + shimmer_px[0], V + shimmer_px[1]
     uv = np.stack([U.ravel(), V.ravel()], axis=1)
     n = undistort_normalized(uv, intr)
-    J_inv = np.linalg.inv(distortion_jacobian_px(n, intr))       # d(normalized)/d(pixel)
+    J_inv = _inv2x2(distortion_jacobian_px(n, intr))            # d(normalized)/d(pixel)
     H_inv = np.linalg.inv(np.column_stack([view.R_cb[:, 0], view.R_cb[:, 1], view.t_cb_mm]))
     q0 = n @ H_inv[:, :2].T + H_inv[:, 2]                          # (N,3) homogeneous board
     q_du = J_inv[:, :, 0] @ H_inv[:, :2].T                         # d q / d u
@@ -175,6 +175,15 @@ def render_board_patch(view: BoardInView, intr: Intrinsics, box: tuple[int, int,
             acc += _sheet_reflectance(q[:, 0] / q[:, 2], q[:, 1] / q[:, 2], view.board,
                                       view.margin_mm, hw_x, hw_y, bg)
     return (acc / supersample**2).reshape(len(ys), len(xs)).astype(np.float32)
+
+
+def _inv2x2(J: np.ndarray) -> np.ndarray:
+    """Inverse of a stack of 2x2 matrices (N,2,2), closed form."""
+    det = J[:, 0, 0] * J[:, 1, 1] - J[:, 0, 1] * J[:, 1, 0]
+    out = np.empty_like(J)
+    out[:, 0, 0], out[:, 1, 1] = J[:, 1, 1] / det, J[:, 0, 0] / det
+    out[:, 0, 1], out[:, 1, 0] = -J[:, 0, 1] / det, -J[:, 1, 0] / det
+    return out
 
 
 def _board_derivatives(q: np.ndarray, q_du: np.ndarray, q_dv: np.ndarray):
@@ -206,18 +215,25 @@ def expose(reflectance: np.ndarray, light: np.ndarray, profile: NoiseProfile,
 
     ``light`` is the relative illumination map (1 = nominal at a white square); a white square
     at nominal light gives ``profile.white_dn`` on an 8-bit scale. 16 bits scales by 257.
+    Fused OpenCV array operations keep a full frame at a few tens of milliseconds.
     """
-    electrons = reflectance * light
-    electrons *= profile.signal_e / WHITE
+    reflectance = np.asarray(reflectance, dtype=np.float32)
+    light = np.asarray(light, dtype=np.float32)
+    electrons = cv2.multiply(reflectance, light, scale=profile.signal_e / WHITE)
     if profile.shot_noise or profile.read_noise_e > 0:
         var = np.maximum(electrons, 0.0) if profile.shot_noise else np.zeros_like(electrons)
-        var += profile.read_noise_e**2
-        electrons += np.sqrt(var, out=var) * rng.standard_normal(electrons.shape, dtype=np.float32)
-    scale = profile.white_dn / profile.signal_e * (257.0 if bit_depth == 16 else 1.0)
-    dn = electrons * np.float32(scale) + np.float32(profile.black_dn * (257.0 if bit_depth == 16 else 1.0))
-    top = 65535 if bit_depth == 16 else 255
-    np.clip(dn, 0, top, out=dn)
-    return np.rint(dn).astype(np.uint16 if bit_depth == 16 else np.uint8)
+        var += np.float32(profile.read_noise_e**2)
+        sigma = cv2.sqrt(var)
+        cv2.accumulateProduct(sigma, rng.standard_normal(electrons.shape, dtype=np.float32), electrons)
+    depth = 257.0 if bit_depth == 16 else 1.0
+    scale = profile.white_dn / profile.signal_e * depth
+    offset = profile.black_dn * depth
+    np.maximum(electrons, np.float32(-offset / scale), out=electrons)   # no negative DN
+    if bit_depth == 8:
+        return cv2.convertScaleAbs(electrons, alpha=scale, beta=offset)    # rounds and saturates
+    dn = electrons * np.float32(scale) + np.float32(offset)
+    np.clip(dn, 0, 65535, out=dn)
+    return np.rint(dn).astype(np.uint16)
 
 
 def render_frame(views: Sequence[BoardInView], intr: Intrinsics, background: np.ndarray,

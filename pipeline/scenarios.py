@@ -15,12 +15,25 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from pipeline.geometry import (
-    UP_WORLD, Board, Intrinsics, project_points, rot_x, rot_y, rot_z, rotation_matrix,
+    UP_WORLD,
+    Board,
+    Intrinsics,
+    project_points,
+    rot_x,
+    rot_y,
+    rot_z,
+    rotation_matrix,
     tilt_from_R_wc,
 )
 from pipeline.measurements import DEFAULT_MOUNTING
 from pipeline.noise_profiles import NoiseProfile, get_profile
-from pipeline.render import BoardInView, background_texture, board_box_px, render_frame, vignette_map
+from pipeline.render import (
+    BoardInView,
+    background_texture,
+    board_box_px,
+    render_frame,
+    vignette_map,
+)
 
 CANTILEVER_MM = 203.2                       # paper: plate length to the hung weight
 TABLE_DISPLACEMENTS_MM = (0.0, 1.588, 3.175, 6.35, 12.7, 25.4, 50.8)
@@ -295,6 +308,11 @@ def _frame_times(capture_start_us: np.ndarray, frames: int, jitter_us: float,
     return (capture_start_us[:, None] + offsets[None, :] + jitter).round().astype(np.int64)
 
 
+def _rng(seed: int, stream: int) -> np.random.Generator:
+    """An independent random stream per quantity, so that --captures N keeps the rest equal."""
+    return np.random.default_rng([seed, stream])
+
+
 def _smooth_noise(n: int, rng: np.random.Generator, sigma: float, corr: int) -> np.ndarray:
     """A smooth random series of n samples, RMS ``sigma``, correlation length ~``corr`` samples."""
     white = rng.normal(size=n + 4 * corr)
@@ -314,21 +332,21 @@ def _table_motion(kind: str, capture_us: np.ndarray, rng: np.random.Generator) -
     return CameraMotion(capture_us.copy(), pitch, np.zeros(n), np.zeros(n), temp, step=True)
 
 
-def _longterm_motion(start_us: int, stop_us: int, rng: np.random.Generator) -> CameraMotion:
+def _longterm_motion(start_us: int, stop_us: int, seed: int) -> CameraMotion:
     """Six days of a daily temperature cycle; the cantilever follows it with a lag (thermal drift)."""
     knots = np.arange(start_us - 120_000_000, stop_us + 120_000_000, 60_000_000, dtype=np.int64)
     hours = (knots - START_US) / 3.6e9 + 8.0
     temp = (21.0 + 1.8 * np.sin(2 * np.pi * (hours - 9.0) / 24.0)
-            + 0.6 * np.sin(2 * np.pi * hours / 72.0) + _smooth_noise(len(knots), rng, 0.15, 30))
+            + 0.6 * np.sin(2 * np.pi * hours / 72.0) + _smooth_noise(len(knots), _rng(seed, 21), 0.15, 30))
     lag = np.empty_like(temp)
     alpha = 1.0 - np.exp(-1.0 / 40.0)               # first-order lag, 40 min time constant
     lag[0] = temp[0]
     for i in range(1, len(temp)):
         lag[i] = lag[i - 1] + alpha * (temp[i] - lag[i - 1])
     d_temp = lag - lag[0]
-    pitch = -3.0e-4 * d_temp + _smooth_noise(len(knots), rng, 2e-5, 60)   # rad
-    roll = 6.0e-5 * d_temp + _smooth_noise(len(knots), rng, 1e-5, 60)
-    yaw = 4.0e-5 * d_temp + _smooth_noise(len(knots), rng, 1e-5, 60)      # unseen by tilt
+    pitch = -3.0e-4 * d_temp + _smooth_noise(len(knots), _rng(seed, 22), 2e-5, 60)   # rad
+    roll = 6.0e-5 * d_temp + _smooth_noise(len(knots), _rng(seed, 23), 1e-5, 60)
+    yaw = 4.0e-5 * d_temp + _smooth_noise(len(knots), _rng(seed, 24), 1e-5, 60)  # unseen by tilt
     shift = np.interp(float(start_us), knots.astype(float), pitch)
     return CameraMotion(knots, pitch - shift, yaw, roll, temp, step=False)
 
@@ -353,7 +371,6 @@ def make_scenario(name: str, *, captures: int | None = None, frames_per_capture:
     if name not in SCENARIOS:
         raise ValueError(f"unknown scenario {name!r}; known: {', '.join(SCENARIOS)}")
     profile = get_profile(noise)
-    rng = np.random.default_rng([seed, 1001])
     longterm = name == "longterm-6d"
     n = captures if captures is not None else (864 if longterm else 1 + len(TABLE_DISPLACEMENTS_MM))
     frames = frames_per_capture if frames_per_capture is not None else 10
@@ -362,15 +379,15 @@ def make_scenario(name: str, *, captures: int | None = None, frames_per_capture:
 
     interval_us = 600_000_000 if longterm else 120_000_000
     capture_start = START_US + np.arange(n, dtype=np.int64) * interval_us
-    frame_time = _frame_times(capture_start, frames, profile.frame_time_jitter_us, rng)
+    frame_time = _frame_times(capture_start, frames, profile.frame_time_jitter_us, _rng(seed, 11))
     capture_time = frame_time.mean(axis=1).round().astype(np.int64)
 
     if longterm:
-        motion = _longterm_motion(int(frame_time[0, 0]), int(frame_time[-1, -1]), rng)
+        motion = _longterm_motion(int(frame_time[0, 0]), int(frame_time[-1, -1]), seed)
         displacement = np.zeros((n, 3))
     else:
         kind, axis = name.split("-")
-        motion = _table_motion(kind, capture_time, rng)
+        motion = _table_motion(kind, capture_time, _rng(seed, 12))
         steps = np.array([0.0] + [TABLE_DISPLACEMENTS_MM[(i - 1) % 7] for i in range(1, n)])
         displacement = np.zeros((n, 3))
         displacement[:, "xyz".index(axis)] = steps
@@ -381,14 +398,14 @@ def make_scenario(name: str, *, captures: int | None = None, frames_per_capture:
     board = Board(5, 4, SQUARE_MM)
     R_wb, t_wb = _board_world_poses(R_wc_rest, board)
     true = Intrinsics(fx=FOCAL_PX, fy=FOCAL_PX, cx=1299.4, cy=1021.7, dist=(-0.05, 0.08, 2e-4, -1e-4, 0.0))
-    misalign = rotation_matrix(np.radians(profile.mounting_error_deg) * rng.normal(size=3))
+    misalign = rotation_matrix(np.radians(profile.mounting_error_deg) * _rng(seed, 13).normal(size=3))
     hours = (capture_time - START_US) / 3.6e9 + 8.0
     light = (1 + profile.light_day_amplitude * np.cos(2 * np.pi * (hours - 13.0) / 24.0)) * (
-        1 + profile.light_capture_jitter * rng.normal(size=n))
+        1 + profile.light_capture_jitter * _rng(seed, 14).normal(size=n))
 
     scn = Scenario(
         name=name, noise=profile, width=WIDTH, height=HEIGHT, intrinsics_true=true,
-        intrinsics_config=_config_intrinsics(true, profile, rng),
+        intrinsics_config=_config_intrinsics(true, profile, _rng(seed, 15)),
         boards={"moving": board, "stationary": board},
         roles={"moving": "moving", "stationary": "stationary"}, rois={},
         R_cs=misalign @ DEFAULT_MOUNTING, frame_time_us=frame_time, capture_time_us=capture_time,

@@ -11,7 +11,11 @@ import pytest
 from pipeline.geometry import Intrinsics, distort_normalized
 from pipeline.noise_profiles import PROFILES, get_profile
 from pipeline.render import (
-    WHITE, distortion_jacobian_px, expose, shimmer_field, undistort_normalized,
+    WHITE,
+    distortion_jacobian_px,
+    expose,
+    shimmer_field,
+    undistort_normalized,
 )
 from pipeline.scenarios import make_scenario
 

@@ -12,7 +12,11 @@ import yaml
 
 from pipeline.geometry import displacement_eq18, rotation_vector, tilt_from_R_wc
 from pipeline.scenarios import (
-    CANTILEVER_MM, SCENARIOS, TABLE_DISPLACEMENTS_MM, make_scenario, tilt_deg_many,
+    CANTILEVER_MM,
+    SCENARIOS,
+    TABLE_DISPLACEMENTS_MM,
+    make_scenario,
+    tilt_deg_many,
 )
 from pipeline.simulate import write_archive
 
@@ -202,3 +206,16 @@ def test_write_archive_files_and_headers(tmp_path):
     assert campaign["camera"]["intrinsics"]["fx"] == pytest.approx(scn.intrinsics_config.fx)
     frame_us = np.array([np.datetime64(r[0][:-1], "us").astype(np.int64) for r in frames[1:]])
     assert np.array_equal(frame_us, scn.frame_time_us.ravel())
+
+
+def test_fewer_captures_keep_the_same_world():
+    """--captures N changes only how many captures there are, not the camera or its motion."""
+    full = make_scenario("table4-z", seed=9)
+    part = make_scenario("table4-z", seed=9, captures=3)
+    assert part.intrinsics_config == full.intrinsics_config
+    assert np.array_equal(part.frame_time_us, full.frame_time_us[:3])
+    assert np.allclose(part.R_wc, full.R_wc[:3]) and part.rois == full.rois
+    long_part = make_scenario("longterm-6d", seed=9, captures=20)
+    long_full = make_scenario("longterm-6d", seed=9)
+    assert np.allclose(long_part.R_wc, long_full.R_wc[:20])
+    assert np.allclose(long_part.temperature_c, long_full.temperature_c[:20])
