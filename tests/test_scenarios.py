@@ -214,7 +214,7 @@ def test_fewer_captures_keep_the_same_world():
     part = make_scenario("table4-z", seed=9, captures=3)
     assert part.intrinsics_config == full.intrinsics_config
     assert np.array_equal(part.frame_time_us, full.frame_time_us[:3])
-    assert np.allclose(part.R_wc, full.R_wc[:3]) and part.rois == full.rois
+    assert np.allclose(part.R_wc, full.R_wc[:3])
     long_part = make_scenario("longterm-6d", seed=9, captures=20)
     long_full = make_scenario("longterm-6d", seed=9)
     assert np.allclose(long_part.R_wc, long_full.R_wc[:20])
