@@ -1,0 +1,517 @@
+"""The ``graph`` method: one GTSAM factor graph over all captures, with marginal covariances.
+
+Frames (metres inside the graph, mm outside):
+- L, the level frame: y down along the sensed gravity, origin at the (first) moving board's
+  origin at the reference capture, x its x axis made horizontal (that frame without tilt);
+- ``W_i = L T c_i``: camera pose per capture;
+- ``H_b = b T L``: each stationary board's (constant) pose, seen from L;
+- ``N_i = m_i T L``: the moving board's pose at capture i, inverted; ``N_ref`` is its
+  reference pose and a BetweenFactor(N_ref, N_i) holds its rotation (translation-only
+  structure) while leaving the translation free, so ``d_i = t(N_ref · N_i⁻¹)`` is the
+  displacement in the moving board's frame at the reference capture.
+
+Factors, all native: ``ProjectionFactorPPPCCal3DS2`` (camera ``N_i · W_i`` or ``H_b · W_i``,
+board points on tight priors, shared Cal3DS2 on its calibration prior), one
+``AttitudeFactorPose3`` per capture from the CX-1 (2 DOF), a yaw prior about gravity vs the
+reference capture (the DOF the inclinometer cannot see), optional drift between-factors.
+Plain least squares first, then Huber. The constant tilt offset / mounting correction of the
+sensor is absorbed by the boards' tilts w.r.t. L (L is "the frame in which the sensor reads
+level"). See
+docs/estimation.md.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from pipeline.estimate import (
+    CORNER_SIGMA_PX, FOCAL_SIGMA_REL, K1_SIGMA, K2_SIGMA, P_SIGMA, PIER_ROTATION_SIGMA_DEG,
+    PRINCIPAL_POINT_SIGMA_PX, SolveOptions, _tilt_constrained, board_poses, level_basis,
+    tilt_up_vectors, usable_corners,
+)
+from pipeline.geometry import Intrinsics, distort_normalized, rotation_vector
+from pipeline.measurements import CaptureData, MethodResult
+from pipeline.quality import Quality
+
+MM = 1e-3                       # metres per millimetre
+POINT_SIGMA_M = 1e-7            # board points: known geometry, held by tight priors
+GAUGE_SIGMA = 1e-7              # gauge of the level frame (origin, and yaw about gravity)
+GAUGE_LOOSE_RAD = 1.0           # the board's tilt w.r.t. gravity: left to the attitude factors
+RIGID_ROTATION_SIGMA_RAD = 1e-6  # the moving board translates only
+FREE_TRANSLATION_M = 10.0       # displacement left free by the rigid-rotation factor
+SKEW_SIGMA = 1e-6
+UP_L = np.array([0.0, -1.0, 0.0])
+
+
+def _g():
+    import gtsam
+    import gtsam_unstable
+
+    return gtsam, gtsam_unstable
+
+
+def cam_key(i: int) -> int:
+    return _g()[0].symbol("c", i)
+
+
+def mov_key(j: int, i: int) -> int:
+    return _g()[0].symbol("n", j * 1_000_000 + i)
+
+
+def stat_key(b: int) -> int:
+    return _g()[0].symbol("h", b)
+
+
+def point_key(b: int, k: int) -> int:
+    return _g()[0].symbol("p", b * 1000 + k)
+
+
+CAL_KEY_INDEX = 0
+
+
+def cal_key() -> int:
+    return _g()[0].symbol("k", CAL_KEY_INDEX)
+
+
+@dataclass
+class Prepared:
+    """Measurements ready for the graph: masks, corrected corners, sigmas, closed-form poses."""
+
+    data: CaptureData
+    options: SolveOptions
+    boards: list[str]                       # stationary first, then moving
+    corners: dict[str, np.ndarray]          # (C,K,2) with the k3 term folded in
+    masks: dict[str, np.ndarray]            # (C,K) usable corners (False for unusable boards)
+    sigma_px: dict[str, np.ndarray]         # (C,)
+    up_cam: np.ndarray                      # (C,3) NaN where no tilt (or tilt unused)
+    included: np.ndarray                    # (C,) captures in the graph
+    closed: dict                            # board -> BoardPoses (free closed-form poses)
+    init: dict                              # board -> (R_cb, t_cb_mm): tilt-constrained if possible
+    quality: np.ndarray
+    notes: list[str] = field(default_factory=list)
+
+    @property
+    def use_tilt(self) -> bool:
+        return bool(np.isfinite(self.up_cam).all(axis=1).any())
+
+
+def _fold_k3(corners: np.ndarray, intr: Intrinsics) -> np.ndarray:
+    """Cal3DS2 has no k3: re-express pixels as if distorted by (k1,k2,p1,p2) only."""
+    if intr.dist[4] == 0.0:
+        return corners
+    import cv2
+
+    flat = corners.reshape(-1, 2)
+    ok = np.isfinite(flat).all(axis=1)
+    out = np.full_like(flat, np.nan)
+    xy = cv2.undistortPoints(flat[ok].reshape(-1, 1, 2), intr.K, intr.dist_array).reshape(-1, 2)
+    four = Intrinsics(intr.fx, intr.fy, intr.cx, intr.cy, (*intr.dist[:4], 0.0))
+    out[ok] = distort_normalized(xy, four)
+    return out.reshape(corners.shape)
+
+
+def prepare(data: CaptureData, options: SolveOptions) -> Prepared:
+    """Select usable captures and corners, fold k3, gather sigmas and closed-form poses."""
+    C = data.n_captures
+    boards = [*data.stationary, *data.moving]
+    quality = np.full(C, int(Quality.OK), dtype=np.int8)
+    if data.quality is not None:
+        np.maximum(quality, np.asarray(data.quality, dtype=np.int8), out=quality)
+    notes: list[str] = []
+    closed = {n: board_poses(data, n, options.min_corners) for n in boards}
+    masks, corners, sigma = {}, {}, {}
+    for n in boards:
+        pts = data.boards[n].points_mm
+        masks[n] = np.zeros((C, data.boards[n].n_corners), dtype=bool)
+        for i in range(C):
+            m, why = usable_corners(data.corners_px[n][i], pts, options.min_corners)
+            if not why and closed[n].ok(i):
+                masks[n][i] = m
+        corners[n] = _fold_k3(np.asarray(data.corners_px[n], dtype=float), data.intrinsics)
+        given = np.asarray(data.corner_sigma_px.get(n, np.full(C, np.nan)), dtype=float)
+        default = options.corner_sigma_px or CORNER_SIGMA_PX
+        sigma[n] = default if options.corner_sigma_px else np.where(np.isfinite(given), given, default)
+        sigma[n] = np.broadcast_to(sigma[n], (C,)).astype(float)
+        notes.extend(closed[n].notes)
+    s0 = data.stationary[0]
+    included = masks[s0].any(axis=1)
+    for n in boards:
+        for i in np.flatnonzero(included & ~masks[n].any(axis=1)):
+            quality[i] = max(int(quality[i]), int(closed[n].quality[i]))
+        partial = included & masks[n].any(axis=1) & ~masks[n].all(axis=1)
+        quality[partial] = np.maximum(quality[partial], int(Quality.DEGRADED))
+    up = tilt_up_vectors(data) if options.use_tilt else np.full((C, 3), np.nan)
+    if options.use_tilt and data.tilt_deg is None:
+        notes.append("graph: no tilt data, solved without attitude factors")
+    elif options.use_tilt:
+        for i in np.flatnonzero(included & ~np.isfinite(up).all(axis=1)):
+            quality[i] = max(int(quality[i]), int(Quality.DEGRADED))
+            notes.append(f"capture {i}: no tilt reading, camera rotation from the targets only")
+    init = {n: (p.R_cb, p.t_cb_mm) for n, p in closed.items()}
+    if np.isfinite(up[data.reference]).all():
+        for n in boards:
+            tc = _tilt_constrained(data, n, closed[n], up, options)
+            R, t = tc.R_cb, tc.t_cb_mm
+            ok = np.isfinite(t).all(axis=1)
+            init[n] = (np.where(ok[:, None, None], R, closed[n].R_cb),
+                       np.where(ok[:, None], t, closed[n].t_cb_mm))
+    return Prepared(data, options, boards, corners, masks, sigma, up, included, closed, init,
+                    quality, notes)
+
+
+# --- values ----------------------------------------------------------------------------------
+
+def _pose(R: np.ndarray, t_mm: np.ndarray):
+    gtsam = _g()[0]
+    return gtsam.Pose3(gtsam.Rot3(np.asarray(R, dtype=float)), np.asarray(t_mm, dtype=float) * MM)
+
+
+def level_rotation_in_board(R_cs_ref: np.ndarray, up_cam_ref: np.ndarray) -> np.ndarray:
+    """R_sl: level-frame axes (y down, x = board x made horizontal) in the stationary board."""
+    down_s = R_cs_ref.T @ (-up_cam_ref / np.linalg.norm(up_cam_ref))
+    x = np.array([1.0, 0.0, 0.0]) - down_s[0] * down_s
+    x /= np.linalg.norm(x)
+    return np.stack([x, down_s, np.cross(x, down_s)], axis=1)
+
+
+def gauge_target(prep: Prepared) -> int | None:
+    """Index of the moving target whose reference pose anchors the level frame (None: none)."""
+    ref = prep.data.reference
+    if not prep.included[ref]:
+        return None
+    return next((j for j, m in enumerate(prep.data.moving) if prep.masks[m][ref].any()), None)
+
+
+def initial_values(prep: Prepared, poses: dict[str, tuple[np.ndarray, np.ndarray]]):
+    """Values from per-capture board poses in the camera (closed forms, or the truth for a CRB).
+
+    The level frame L has its origin at the gauge target's origin at the reference capture and
+    its x axis along that target's x made horizontal (L is that target's frame without tilt).
+    """
+    gtsam = _g()[0]
+    data, ref = prep.data, prep.data.reference
+    j0 = gauge_target(prep)
+    m0 = data.moving[j0]
+    R_cm, t_cm = poses[m0]
+    R_ml = (level_rotation_in_board(R_cm[ref], prep.up_cam[ref])
+            if np.isfinite(prep.up_cam[ref]).all() else np.eye(3))
+    N0 = gtsam.Pose3(gtsam.Rot3(R_ml), np.zeros(3))
+    W_ref = N0.inverse().compose(_pose(R_cm[ref], t_cm[ref]).inverse())
+    v = gtsam.Values()
+    s0 = data.stationary[0]
+    R_cs, t_cs = poses[s0]
+    H0 = W_ref.compose(_pose(R_cs[ref], t_cs[ref])).inverse()
+    v.insert(stat_key(0), H0)
+    W = {}
+    for i in np.flatnonzero(prep.included):
+        W[i] = H0.inverse().compose(_pose(R_cs[i], t_cs[i]).inverse())
+        v.insert(cam_key(i), W[i])
+    for b, n in enumerate(data.stationary[1:], start=1):
+        R, t = poses[n]
+        first = next((i for i in [ref, *W] if i in W and prep.masks[n][i].any()), None)
+        if first is not None:
+            v.insert(stat_key(b), W[first].compose(_pose(R[first], t[first])).inverse())
+    for j, m in enumerate(data.moving):
+        R, t = poses[m]
+        if not prep.masks[m][ref].any():
+            continue
+        M_ref = W[ref].compose(_pose(R[ref], t[ref])) if j != j0 else N0.inverse()
+        for i in W:
+            if not prep.masks[m][i].any():
+                continue
+            M_i = W[i].compose(_pose(R[i], t[i])) if i != ref else M_ref
+            if not prep.options.pier_rotation:
+                M_i = gtsam.Pose3(M_ref.rotation(), M_i.translation())
+            v.insert(mov_key(j, i), M_i.inverse())
+    v.insert(cal_key(), _cal3ds2(data.intrinsics))
+    for b, n in enumerate(prep.boards):
+        for k, p in enumerate(data.boards[n].points_mm):
+            v.insert(point_key(b, k), p * MM)
+    return v
+
+
+def _cal3ds2(intr: Intrinsics):
+    gtsam = _g()[0]
+    return gtsam.Cal3DS2(intr.fx, intr.fy, 0.0, intr.cx, intr.cy, *intr.dist[:4])
+
+
+def _cal_sigmas(data: CaptureData, options: SolveOptions) -> np.ndarray:
+    """Cal3DS2 prior sigmas (fx, fy, s, u0, v0, k1, k2, p1, p2) from the calibration."""
+    intr = data.intrinsics
+    given = {**(data.intrinsics_sigma or {}), **(options.intrinsics_sigma or {})}
+    default = {"fx": FOCAL_SIGMA_REL * intr.fx, "fy": FOCAL_SIGMA_REL * intr.fy,
+               "cx": PRINCIPAL_POINT_SIGMA_PX, "cy": PRINCIPAL_POINT_SIGMA_PX,
+               "k1": K1_SIGMA, "k2": K2_SIGMA, "p1": P_SIGMA, "p2": P_SIGMA}
+    s = {k: float(given.get(k, d)) for k, d in default.items()}
+    if not options.refine_intrinsics:
+        s = {k: 1e-9 for k in s}
+    return np.array([s["fx"], s["fy"], SKEW_SIGMA, s["cx"], s["cy"], s["k1"], s["k2"],
+                     s["p1"], s["p2"]])
+
+
+# --- factors ---------------------------------------------------------------------------------
+
+def build_graph(prep: Prepared, values, robust: bool):
+    """The factor graph; ``values`` gives the keys present and the yaw-prior gravity axis."""
+    gtsam, gtsam_u = _g()
+    data, opts, ref = prep.data, prep.options, prep.data.reference
+    noise = gtsam.noiseModel
+    huber = (noise.mEstimator.Huber.Create(opts.huber_k) if robust and opts.huber_k else None)
+
+    def model(base):
+        return noise.Robust.Create(huber, base) if huber is not None else base
+
+    cache: dict[float, object] = {}
+
+    def pixel_model(sigma: float):
+        if sigma not in cache:
+            cache[sigma] = model(noise.Isotropic.Sigma(2, float(sigma)))
+        return cache[sigma]
+
+    g = gtsam.NonlinearFactorGraph()
+    g.add(gtsam.PriorFactorCal3DS2(cal_key(), _cal3ds2(data.intrinsics),
+                                   noise.Diagonal.Sigmas(_cal_sigmas(data, opts))))
+    point_model = noise.Isotropic.Sigma(3, POINT_SIGMA_M)
+    for b, n in enumerate(prep.boards):
+        for k, p in enumerate(data.boards[n].points_mm):
+            g.add(gtsam.PriorFactorPoint3(point_key(b, k), p * MM, point_model))
+    gauge = mov_key(gauge_target(prep), ref)
+    rot_gauge = [GAUGE_LOOSE_RAD, GAUGE_SIGMA, GAUGE_LOOSE_RAD] if prep.use_tilt else [GAUGE_SIGMA] * 3
+    g.add(gtsam.PriorFactorPose3(gauge, values.atPose3(gauge),
+                                 noise.Diagonal.Sigmas(np.array(rot_gauge + [GAUGE_SIGMA] * 3))))
+    rot_sigma = (np.radians(PIER_ROTATION_SIGMA_DEG) if opts.pier_rotation
+                 else RIGID_ROTATION_SIGMA_RAD)
+    rigid = noise.Diagonal.Sigmas(np.array([rot_sigma] * 3 + [FREE_TRANSLATION_M] * 3))
+    tilt_model = model(noise.Isotropic.Sigma(2, np.radians(opts.tilt_sigma_deg or data.tilt_sigma_deg)))
+    yaw_model = _yaw_model(values, ref, opts) if prep.use_tilt else None
+    drift_model = (noise.Diagonal.Sigmas(np.array([1.0] * 3 + [opts.drift_sigma_mm * MM] * 3))
+                   if opts.drift_sigma_mm else None)
+    previous = None
+    for i in np.flatnonzero(prep.included):
+        add_capture_factors(g, prep, values, i, pixel_model, rigid, tilt_model, yaw_model)
+        if drift_model is not None and previous is not None:
+            g.add(gtsam.BetweenFactorPose3(cam_key(previous), cam_key(i), gtsam.Pose3(), drift_model))
+        previous = i
+    return g
+
+
+def _yaw_model(values, ref: int, opts: SolveOptions):
+    """Information only on rotation about gravity (in the reference camera's axes)."""
+    if opts.yaw_sigma_deg is None or not values.exists(cam_key(ref)):
+        return None
+    gtsam = _g()[0]
+    R_lc = values.atPose3(cam_key(ref)).rotation().matrix()
+    gc = R_lc.T @ np.array([0.0, 1.0, 0.0])
+    info = np.zeros((6, 6))
+    info[:3, :3] = np.outer(gc, gc) / np.radians(opts.yaw_sigma_deg) ** 2 + 1e-6 * np.eye(3)
+    info[3:, 3:] = 1e-6 * np.eye(3)
+    return gtsam.noiseModel.Gaussian.Information(info)
+
+
+def add_capture_factors(g, prep: Prepared, values, i: int, pixel_model, rigid, tilt_model, yaw_model):
+    """Reprojection of both boards, rigid-rotation link, attitude and yaw factors of capture i."""
+    gtsam, gtsam_u = _g()
+    data, ref = prep.data, prep.data.reference
+    W = cam_key(i)
+    n_stat = len(data.stationary)
+    for b, n in enumerate(prep.boards):
+        if b < n_stat:
+            pose_key = stat_key(b)
+        else:
+            pose_key = mov_key(b - n_stat, i)
+        if not values.exists(pose_key):
+            continue
+        model = pixel_model(prep.sigma_px[n][i])
+        for k in np.flatnonzero(prep.masks[n][i]):
+            g.add(gtsam_u.ProjectionFactorPPPCCal3DS2(
+                prep.corners[n][i, k], model, pose_key, W, point_key(b, k), cal_key()))
+        if b >= n_stat and i != ref and values.exists(mov_key(b - n_stat, ref)):
+            g.add(gtsam.BetweenFactorPose3(mov_key(b - n_stat, ref), pose_key, gtsam.Pose3(), rigid))
+    if np.isfinite(prep.up_cam[i]).all():
+        g.add(gtsam.AttitudeFactorPose3(W, gtsam.Unit3(UP_L), tilt_model, gtsam.Unit3(prep.up_cam[i])))
+    if yaw_model is not None and i != ref:
+        g.add(gtsam.BetweenFactorPose3(cam_key(ref), W, gtsam.Pose3(), yaw_model))
+
+
+# --- solve and read out ----------------------------------------------------------------------
+
+def optimize(graph, values):
+    """Batch Levenberg–Marquardt."""
+    gtsam = _g()[0]
+    params = gtsam.LevenbergMarquardtParams()
+    params.setDiagonalDamping(True)   # scale-free damping: pixels, metres and radians mix here
+    params.setMaxIterations(100)
+    params.setRelativeErrorTol(1e-6)
+    return gtsam.LevenbergMarquardtOptimizer(graph, values, params).optimize()
+
+
+def displacement_jacobian(N_ref, N_i) -> tuple[np.ndarray, np.ndarray]:
+    """d = t(N_ref · N_i⁻¹) (m) and its 3×12 Jacobian w.r.t. the tangent spaces [N_ref, N_i]."""
+    R0 = N_ref.rotation().matrix()
+    Ri = N_i.rotation().matrix()
+    u = Ri.T @ N_i.translation()
+    ux = np.array([[0, -u[2], u[1]], [u[2], 0, -u[0]], [-u[1], u[0], 0]])
+    d = N_ref.translation() - R0 @ u
+    J = np.hstack([R0 @ ux, R0, -R0 @ ux, -R0])
+    return d, J
+
+
+def displacement_covariances(prep: Prepared, graph, values):
+    """Displacement (C,3) mm and covariance (C,3,3) mm² per moving target from the marginals."""
+    gtsam = _g()[0]
+    marginals = gtsam.Marginals(graph, values)
+    blocks = _marginal_blocks(marginals, prep, values)
+    return _read_displacements(prep, values, blocks.__getitem__,
+                               lambda keys: marginals.jointMarginalCovariance(keys).fullMatrix())
+
+
+MARGINAL_CHUNK = 24  # keys per joint-marginal call: one call per key costs ~15 ms, a chunk ~20
+
+
+def _marginal_blocks(marginals, prep: Prepared, values) -> dict[int, np.ndarray]:
+    """Diagonal 6×6 blocks of the gauge target's poses, from a few chunked joint marginals."""
+    j0 = gauge_target(prep)
+    keys = [mov_key(j0, i) for i in range(prep.data.n_captures)
+            if i != prep.data.reference and values.exists(mov_key(j0, i))]
+    out = {}
+    for start in range(0, len(keys), MARGINAL_CHUNK):
+        chunk = keys[start:start + MARGINAL_CHUNK]
+        joint = marginals.jointMarginalCovariance(chunk)
+        for k in chunk:
+            out[k] = joint.at(k, k)
+    return out
+
+
+def _read_displacements(prep: Prepared, values, marginal_cov=None, joint_cov=None):
+    """d_i = t(N_ref · N_i⁻¹). For the gauge target N_ref's translation is fixed and its rotation
+    equals N_i's (rigid), so Σ_d = R Σ_tt Rᵀ from one marginal; other targets use joint ones."""
+    C, ref = prep.data.n_captures, prep.data.reference
+    j0 = gauge_target(prep)
+    disp, cov = {}, {}
+    for j, m in enumerate(prep.data.moving):
+        disp[m] = np.full((C, 3), np.nan)
+        cov[m] = np.full((C, 3, 3), np.nan)
+        if not values.exists(mov_key(j, ref)):
+            continue
+        N_ref = values.atPose3(mov_key(j, ref))
+        for i in range(C):
+            if not values.exists(mov_key(j, i)):
+                continue
+            d, J = displacement_jacobian(N_ref, values.atPose3(mov_key(j, i)))
+            disp[m][i] = d / MM
+            if i == ref:
+                cov[m][i] = 0.0
+            elif j == j0 and marginal_cov is not None and not prep.options.pier_rotation:
+                R_i = values.atPose3(mov_key(j, i)).rotation().matrix()
+                cov[m][i] = R_i @ marginal_cov(mov_key(j, i))[3:, 3:] @ R_i.T / MM**2
+            elif joint_cov is not None:
+                S = joint_cov([mov_key(j, ref), mov_key(j, i)])
+                cov[m][i] = J @ S @ J.T / MM**2
+    return disp, cov
+
+
+def solve_graph(data: CaptureData, options: SolveOptions | None = None) -> MethodResult:
+    """Batch solve (LS, then Huber) with marginal sigmas; failures become NaN with a note."""
+    from pipeline.estimate import _empty_result
+
+    options = options or SolveOptions()
+    res = _empty_result("graph", data)
+    prep = prepare(data, options)
+    res.notes.extend(prep.notes)
+    res.quality[:] = prep.quality
+    for n in prep.boards:
+        res.corners_used[n] = prep.masks[n].sum(axis=1)
+    ref = data.reference
+    if gauge_target(prep) is None:
+        res.notes.append(f"graph: reference capture {ref} lacks the stationary or every moving "
+                         "target: all NaN")
+        res.quality[:] = np.maximum(res.quality, int(Quality.SOLVER_FAILED))
+        return res
+    try:
+        values = initial_values(prep, prep.init)
+        values = optimize(build_graph(prep, values, robust=False), values)
+        graph = build_graph(prep, values, robust=options.huber_k is not None)
+        if options.huber_k is not None:
+            values = optimize(graph, values)
+    except RuntimeError as exc:
+        res.notes.append(f"graph: optimizer failed ({exc}): all NaN")
+        res.quality[:] = np.maximum(res.quality, int(Quality.SOLVER_FAILED))
+        return res
+    disp, cov = _read_displacements(prep, values)
+    if options.marginals:
+        try:
+            disp, cov = displacement_covariances(prep, graph, values)
+        except RuntimeError as exc:
+            res.notes.append(f"graph: marginals failed ({exc}): sigmas NaN")
+    return fill_result(res, prep, values, disp, cov)
+
+
+def fill_result(res: MethodResult, prep: Prepared, values, disp, cov) -> MethodResult:
+    """Displacements, sigmas, level frame, camera motion, residuals and tilt residuals."""
+    data, ref = prep.data, prep.data.reference
+    C = data.n_captures
+    W = {i: values.atPose3(cam_key(i)) for i in range(C) if values.exists(cam_key(i))}
+    for m in data.moving:
+        res.displacement_mm[m] = disp[m]
+        res.sigma_mm[m] = np.sqrt(np.clip(np.einsum("cii->ci", cov[m]), 0, None))
+        bad = ~np.isfinite(disp[m]).all(axis=1)
+        res.quality[bad] = np.maximum(res.quality[bad], int(Quality.SOLVER_FAILED))
+    for i, Wi in W.items():
+        rel = W[ref].between(Wi)
+        res.camera_t_mm[i] = rel.translation() / MM
+        res.camera_r_deg[i] = np.degrees(rotation_vector(rel.rotation().matrix()))
+    res.reproj_rms_px = reprojection_rms(prep, values)
+    if prep.use_tilt:
+        down_cam = W[ref].rotation().matrix().T @ np.array([0.0, 1.0, 0.0])
+        res.level_displacement_mm, res.level_sigma_mm = {}, {}
+        for j, m in enumerate(data.moving):
+            if not values.exists(mov_key(j, ref)):
+                res.level_displacement_mm[m] = np.full((C, 3), np.nan)
+                res.level_sigma_mm[m] = np.full((C, 3), np.nan)
+                continue
+            B = level_basis(_R_cm(W[ref], values, j, ref), down_cam)
+            res.level_displacement_mm[m] = disp[m] @ B.T
+            res.level_sigma_mm[m] = np.sqrt(np.clip(np.einsum("ij,cjk,ik->ci", B, cov[m], B), 0, None))
+        tilt_res = np.full(C, np.nan)
+        for i, Wi in W.items():
+            if np.isfinite(prep.up_cam[i]).all():
+                est = Wi.rotation().matrix().T @ UP_L
+                tilt_res[i] = np.degrees(np.arccos(np.clip(est @ prep.up_cam[i], -1, 1)))
+        res.extras["tilt_residual_deg"] = tilt_res
+    return res
+
+
+def _R_cm(W_ref, values, j: int, ref: int) -> np.ndarray:
+    """Rotation of the moving board in the reference camera: (W_ref⁻¹ · N_ref⁻¹).R."""
+    return W_ref.inverse().compose(values.atPose3(mov_key(j, ref)).inverse()).rotation().matrix()
+
+
+def reprojection_rms(prep: Prepared, values) -> np.ndarray:
+    """RMS (px) over every corner of every board used in each capture."""
+    from pipeline.geometry import project_points
+
+    data = prep.data
+    cal = values.atCal3DS2(cal_key())
+    k = cal.k()
+    intr = Intrinsics(cal.fx(), cal.fy(), cal.px(), cal.py(), (k[0], k[1], k[2], k[3], 0.0))
+    n_stat = len(data.stationary)
+    C = data.n_captures
+    sq, cnt = np.zeros(C), np.zeros(C)
+    for i in range(C):
+        if not values.exists(cam_key(i)):
+            continue
+        W = values.atPose3(cam_key(i))
+        for b, n in enumerate(prep.boards):
+            key = stat_key(b) if b < n_stat else mov_key(b - n_stat, i)
+            mask = prep.masks[n][i]
+            if not (values.exists(key) and mask.any()):
+                continue
+            cTb = values.atPose3(key).compose(W).inverse()
+            proj = project_points(data.boards[n].points_mm[mask], cTb.rotation().matrix(),
+                                  cTb.translation() / MM, intr)
+            sq[i] += np.sum((proj - prep.corners[n][i][mask]) ** 2)
+            cnt[i] += mask.sum()
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return np.where(cnt > 0, np.sqrt(sq / np.maximum(cnt, 1)), np.nan)
