@@ -121,7 +121,8 @@ def render_ring(scenario: str, width: int, height: int, captures: int, frames: i
     ring = {}
     for c in range(captures):
         for f in range(frames):
-            path = cache / f"{scenario}-{noise}-s{seed}-c{c}-f{f}.npy" if cache else None
+            key = f"{scenario}-{noise or 'default'}-s{seed}-n{captures}x{frames}-c{c}-f{f}"
+            path = cache / f"{key}.npy" if cache else None
             if path is not None and path.exists():
                 image = np.load(path)
             else:
@@ -198,7 +199,8 @@ class EmulatedCamera:
         self.callback_errors = 0
         self._burst = -1
         self._frame_in_burst = 0
-        self._converted: dict[tuple[int, int, str], np.ndarray] = {}
+        self._converted: dict[tuple[int, int], np.ndarray] = {}
+        self._setting: tuple | None = None
         self._truth = open(truth, "a", buffering=1) if truth else None
         self._callback = FillPattern(self._fill)       # kept alive as long as the camera
         self.lib.arv_fake_camera_set_fill_pattern(hash(self.fake), self._callback, None)
@@ -215,11 +217,17 @@ class EmulatedCamera:
     def _register(self, address: int) -> int:
         return int(self.fake.read_register(address)[1])
 
-    def _image(self, capture: int, frame: int, pixel_format: str) -> np.ndarray:
-        key = (capture, frame, pixel_format)
+    def _image(self, capture: int, frame: int, pixel_format: str,
+               roi: tuple[int, int, int, int]) -> np.ndarray:
+        """The frame as sent for this format and ROI, cached so a fill is one memmove."""
+        setting = (pixel_format, roi)
+        if setting != self._setting:
+            self._setting = setting
+            self._converted.clear()
+        key = (capture, frame)
         if key not in self._converted:
-            self._converted[key] = np.ascontiguousarray(
-                to_pixel_format(self.ring[(capture, frame)], pixel_format))
+            full = to_pixel_format(self.ring[key], pixel_format)
+            self._converted[key] = np.ascontiguousarray(crop_roi(full, *roi))
         return self._converted[key]
 
     def _fill(self, buffer, _user_data, exposure_us, gain, pixel_format) -> None:
@@ -247,7 +255,7 @@ class EmulatedCamera:
         camera_ns = self.clock.camera_ns(host_ns)
         lib.arv_buffer_set_timestamp(buffer, camera_ns)
         if name is not None:
-            roi = crop_roi(self._image(capture, frame, name), x, y, width, height)
+            roi = self._image(capture, frame, name, (x, y, width, height))
             ctypes.memmove(lib.arv_buffer_get_data(buffer, None), roi.ctypes.data, roi.nbytes)
         self.served += 1
         self.log({"frame_id": lib.arv_buffer_get_frame_id(buffer), "camera_time_ns": camera_ns,
