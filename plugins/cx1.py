@@ -110,7 +110,7 @@ class CX1Tilt(SeriesPlugin):
     class Config(PluginConfig):
         """Keys of the ``tilt`` section for the CX-1 (see CONTRACT and docs/sensors.md)."""
 
-        port: str
+        port: str | None = None                    # needed only to acquire (archives omit it)
         baudrate: int = 115200
         rate_hz: float = 100.0
         format: str = DEFAULT_FORMAT
@@ -146,6 +146,8 @@ class CX1Tilt(SeriesPlugin):
 
     def open(self) -> None:
         """Open the port; a failure here is a SensorFault (the engine retries through read)."""
+        if self.config.port is None:
+            raise SensorFault("config", "tilt.port: required to acquire (device path or URL)")
         if not self._connect():
             raise SensorFault("connect", f"cannot open {self.config.port}")
 
@@ -194,6 +196,8 @@ class CX1Tilt(SeriesPlugin):
         deadline = time.monotonic() + timeout_s
         stamps: list[int] = []
         rows: list[dict[str, float]] = []
+        if self.config.port is None:
+            raise SensorFault("config", "tilt.port: required to acquire (device path or URL)")
         while (now := time.monotonic()) < deadline:
             if self._port is None:
                 if now < self._next_attempt:

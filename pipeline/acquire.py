@@ -1,0 +1,567 @@
+"""Acquisition engine: camera bursts on a schedule, series sensors logged continuously, one clock.
+
+Every sample is stamped on the host clock (``plugins.base.host_time_us``). Each series sensor
+runs in its own thread and appends to ``raw/<section>`` in batches (each append commits).
+Camera frames go through a bounded queue to a writer thread: when the queue is full a frame
+is dropped and counted, memory never grows. Camera timestamps are mapped to host time by an
+offset and drift fitted over (camera time, host arrival) pairs (:func:`fit_camera_clock`);
+the mapping is kept in ``raw/<camera>`` attrs. Faults go to the store's event log. A stop
+(``stop_event`` or Ctrl-C) finishes the current burst, flushes what arrived and commits it.
+"""
+
+from __future__ import annotations
+
+import collections
+import dataclasses
+import queue
+import sys
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from pipeline.quality import FrameStatus
+from plugins.base import CameraPlugin, Frame, SensorContext, SensorFault, SeriesPlugin, host_time_us
+
+MAX_DRIFT = 1e-3               # |slope − 1| above this is not a clock (1000 ppm)
+MAX_CLOCK_RMS_US = 20_000.0    # scatter above this: camera time is not a usable clock
+DRIFT_MIN_SPAN_S = 30.0        # fit the drift only over at least this much camera time
+CLOCK_PAIRS_KEPT = 4000        # sliding window of the fit (≈ 3 days at 10 frames / 10 min)
+ENVELOPE_QUANTILE = 2.0        # percent: the offset follows the earliest arrivals
+ENVELOPE_KEEP_PERCENT = 25.0   # refit the drift on the earliest quarter of arrivals ...
+ENVELOPE_ITERATIONS = 2        # ... this many times (the lower envelope is a sharp line)
+BACK_TO_BACK_ABOVE_S = 60.0    # with `captures` given, longer schedules run bursts back to back
+SERIES_FLUSH_S = 1.0
+SERIES_WARMUP_S = 3.0          # longest wait for the series sensors to open before a burst
+SERIES_TAIL_S = 0.5            # series keep logging this long after the last burst
+SERIES_READ_S = 0.25
+REOPEN_BACKOFF_S = (0.2, 5.0)
+
+
+# ---- camera clock: pure functions ------------------------------------------------------------
+
+@dataclass(frozen=True)
+class ClockMap:
+    """host_us = host_ref_us + offset_us + slope × (camera_us − camera_ref_us)."""
+
+    camera_ref_us: int
+    host_ref_us: int
+    offset_us: float
+    slope: float
+    rms_us: float              # scatter of arrivals about the envelope (latency jitter)
+    n_pairs: int
+    valid: bool
+    reason: str = ""
+
+    def to_host(self, camera_time_us) -> np.ndarray:
+        """Host time (µs, int64) of camera timestamps."""
+        dc = np.asarray(camera_time_us, dtype=np.int64) - self.camera_ref_us
+        return self.host_ref_us + np.round(self.offset_us + self.slope * dc).astype(np.int64)
+
+    @property
+    def drift_ppm(self) -> float:
+        return (self.slope - 1.0) * 1e6
+
+    def attrs(self) -> dict:
+        """JSON-able form stored in ``raw/<camera>`` attrs under ``clock_map``."""
+        return {**dataclasses.asdict(self), "drift_ppm": self.drift_ppm,
+                "model": "host_us = host_ref_us + offset_us + slope*(camera_us - camera_ref_us)"}
+
+
+def fit_camera_clock(camera_time_us, host_time_us, *,
+                     drift_min_span_s: float = DRIFT_MIN_SPAN_S) -> ClockMap:
+    """Offset and drift of the camera clock from (camera time, host arrival) pairs.
+
+    Arrival lags the camera's stamp by a transfer time plus a non-negative jitter, so the fit
+    follows the lower envelope: least squares, refitted on the earliest quarter of arrivals,
+    then the offset moved down to a low quantile of the residuals. Below
+    ``drift_min_span_s`` of camera time the slope is 1 (drift is unobservable).
+    """
+    cam = np.asarray(camera_time_us, dtype=np.int64)
+    host = np.asarray(host_time_us, dtype=np.int64)
+    n = len(cam)
+    if n == 0:
+        return ClockMap(0, 0, 0.0, 1.0, np.nan, 0, False, "no camera timestamps")
+    cam_ref, host_ref = int(cam[0]), int(host[0])
+    dc = (cam - cam_ref).astype(np.float64)
+    dh = (host - host_ref).astype(np.float64)
+    span_s = (dc.max() - dc.min()) / 1e6
+    if n >= 3 and span_s >= drift_min_span_s:
+        keep = np.ones(n, dtype=bool)
+        for _ in range(ENVELOPE_ITERATIONS + 1):
+            intercept, slope = _line(dc[keep], dh[keep])
+            residual = dh - (intercept + slope * dc)
+            lower = residual <= np.percentile(residual, ENVELOPE_KEEP_PERCENT)
+            if lower.sum() < 10:
+                break
+            keep = lower
+    else:
+        slope = 1.0
+        intercept = float(np.mean(dh - dc))
+    residual = dh - (intercept + slope * dc)
+    floor = float(np.percentile(residual, ENVELOPE_QUANTILE))
+    rms = float(np.sqrt(np.mean((residual - floor) ** 2)))
+    valid, reason = True, ""
+    if not abs(slope - 1.0) <= MAX_DRIFT:
+        valid, reason = False, f"slope {slope:.6g} is not a clock (>{MAX_DRIFT * 1e6:.0f} ppm)"
+    elif not rms <= MAX_CLOCK_RMS_US:
+        valid, reason = False, f"arrival scatter {rms / 1e3:.1f} ms about the fit"
+    return ClockMap(cam_ref, host_ref, float(intercept + floor), float(slope), rms, n,
+                    valid, reason)
+
+
+def _line(x: np.ndarray, y: np.ndarray) -> tuple[float, float]:
+    """Least-squares (intercept, slope) of y over x, centred for conditioning."""
+    xm, ym = x.mean(), y.mean()
+    denom = float(np.sum((x - xm) ** 2))
+    slope = float(np.sum((x - xm) * (y - ym)) / denom) if denom > 0 else 1.0
+    return float(ym - slope * xm), slope
+
+
+def frame_times_us(frames: list[Frame], clock: ClockMap | None) -> np.ndarray:
+    """Each frame's host time: its mapped camera timestamp when the mapping holds, else arrival."""
+    out = np.array([f.time_us for f in frames], dtype=np.int64)
+    if clock is not None and clock.valid:
+        cam = np.array([f.camera_time_us for f in frames], dtype=np.int64)
+        has = cam >= 0
+        out[has] = clock.to_host(cam[has])
+    return out
+
+
+# ---- the engine --------------------------------------------------------------------------------
+
+@dataclass
+class SeriesStats:
+    """What one series thread did."""
+
+    samples: int = 0
+    batches: int = 0
+    faults: dict[str, int] = field(default_factory=dict)
+    first_us: int = -1
+    last_us: int = -1
+
+    @property
+    def rate_hz(self) -> float:
+        span = (self.last_us - self.first_us) / 1e6
+        return (self.samples - 1) / span if self.samples > 1 and span > 0 else 0.0
+
+
+@dataclass
+class AcquisitionReport:
+    """The outcome of a run: counts per sensor, the clock mapping, how it ended."""
+
+    captures: int = 0
+    frames_stored: int = 0
+    frames_flagged: int = 0
+    frames_dropped: int = 0
+    camera_faults: dict[str, int] = field(default_factory=dict)
+    series: dict[str, SeriesStats] = field(default_factory=dict)
+    clock: ClockMap | None = None
+    duration_s: float = 0.0
+    interrupted: bool = False
+
+    def lines(self) -> list[str]:
+        """A human summary, one line per sensor."""
+        out = [f"camera: {self.captures} captures, {self.frames_stored} frames stored "
+               f"({self.frames_flagged} flagged, {self.frames_dropped} dropped) in "
+               f"{self.duration_s:.1f} s" + _faults_text(self.camera_faults)]
+        if self.clock is not None:
+            c = self.clock
+            out.append(f"camera clock: {'fitted' if c.valid else 'NOT USED (' + c.reason + ')'}"
+                       f" over {c.n_pairs} frames, drift {c.drift_ppm:+.2f} ppm, "
+                       f"jitter {c.rms_us / 1e3:.2f} ms")
+        for name, s in self.series.items():
+            out.append(f"{name}: {s.samples} samples at {s.rate_hz:.1f} Hz" + _faults_text(s.faults))
+        return out
+
+
+def _faults_text(faults: dict[str, int]) -> str:
+    return "; faults " + ", ".join(f"{k} {v}" for k, v in sorted(faults.items())) if faults else ""
+
+
+class _SeriesThread(threading.Thread):
+    """Reads one series plugin until stopped, appending to the store in committed batches."""
+
+    def __init__(self, section: str, plugin: SeriesPlugin, store, stop: threading.Event,
+                 log: Callable[[str, str, str], None], stats: SeriesStats,
+                 flush_s: float = SERIES_FLUSH_S):
+        super().__init__(name=f"series-{section}", daemon=True)
+        self.section, self.plugin, self.store = section, plugin, store
+        self.stop, self.log, self.stats, self.flush_s = stop, log, stats, flush_s
+        self.ready = threading.Event()      # set once the sensor was opened (or failed to)
+
+    def run(self) -> None:
+        pending: list = []
+        last_flush = time.monotonic()
+        backoff = REOPEN_BACKOFF_S[0]
+        opened = self._open()
+        self.ready.set()
+        while not self.stop.is_set():
+            if not opened:
+                self.stop.wait(backoff)
+                backoff = min(backoff * 2, REOPEN_BACKOFF_S[1])
+                opened = self._open()
+                continue
+            try:
+                batch = self.plugin.read(SERIES_READ_S)
+                backoff = REOPEN_BACKOFF_S[0]
+            except SensorFault as exc:
+                self._fault(exc.kind, exc.message)
+                opened = self._reopen()
+                continue
+            except Exception as exc:     # noqa: BLE001 - a plugin bug must not stop the others
+                self._fault("error", f"{type(exc).__name__}: {exc}")
+                opened = self._reopen()
+                continue
+            if len(batch):
+                pending.append(batch)
+            if pending and time.monotonic() - last_flush >= self.flush_s:
+                self._flush(pending)
+                pending, last_flush = [], time.monotonic()
+        self._flush(pending)
+        self.plugin.close()
+
+    def _open(self) -> bool:
+        try:
+            self.plugin.open()
+            return True
+        except SensorFault as exc:
+            self._fault(exc.kind, exc.message)
+        except Exception as exc:         # noqa: BLE001
+            self._fault("error", f"open: {type(exc).__name__}: {exc}")
+        return False
+
+    def _reopen(self) -> bool:
+        self.plugin.close()
+        self.stop.wait(REOPEN_BACKOFF_S[0])
+        return self._open()
+
+    def _fault(self, kind: str, message: str) -> None:
+        self.stats.faults[kind] = self.stats.faults.get(kind, 0) + 1
+        self.log(self.section, kind, message)
+
+    def _flush(self, pending: list) -> None:
+        """One committed append of everything pending."""
+        if not pending:
+            return
+        t = np.concatenate([b.time_us for b in pending]).astype(np.int64)
+        names = list(pending[0].values)
+        values = {v: np.concatenate([b.values[v] for b in pending]) for v in names}
+        self.store.append_series(self.section, t, values, variables=dict(self.plugin.variables))
+        self.stats.samples += len(t)
+        self.stats.batches += 1
+        if self.stats.first_us < 0:
+            self.stats.first_us = int(t[0])
+        self.stats.last_us = int(t[-1])
+
+
+class Acquisition:
+    """The core loop over already-built plugins (``run_acquisition`` builds them from a campaign)."""
+
+    def __init__(self, camera: CameraPlugin | None, series: dict[str, SeriesPlugin], store, *,
+                 burst_frames: int, burst_fps: float, every_s: float,
+                 captures: int | None = None, back_to_back: bool | None = None,
+                 camera_section: str = "camera", frame_shape: tuple[int, int] | None = None,
+                 queue_frames: int = 24, stop_event: threading.Event | None = None,
+                 progress: Callable[[dict], None] | None = None,
+                 clock_us: Callable[[], int] = host_time_us, series_flush_s: float = SERIES_FLUSH_S):
+        self.camera, self.series, self.store = camera, dict(series), store
+        self.burst_frames, self.burst_fps, self.every_s = burst_frames, burst_fps, every_s
+        self.captures = captures
+        if back_to_back is None:
+            back_to_back = captures is not None and every_s > BACK_TO_BACK_ABOVE_S
+        self.back_to_back = back_to_back
+        self.camera_section = camera_section
+        self.frame_shape = frame_shape
+        self.stop = stop_event or threading.Event()
+        self.progress = progress
+        self.clock_us = clock_us
+        self.series_flush_s = series_flush_s
+        self.report = AcquisitionReport(series={name: SeriesStats() for name in self.series})
+        self._frames: queue.Queue = queue.Queue(maxsize=queue_frames)
+        self._pairs: collections.deque = collections.deque(maxlen=CLOCK_PAIRS_KEPT)
+        self._log_lock = threading.Lock()
+        self._dtype = None
+        for name, plugin in self.series.items():
+            self._wire(name, plugin)
+        if camera is not None:
+            self._wire(camera_section, camera)
+
+    def _wire(self, section: str, plugin) -> None:
+        """Give a plugin the engine's clock and fault sink (its counters are kept)."""
+        if plugin.context is None:
+            plugin.context = SensorContext(section=section)
+        plugin.context.clock_us = self.clock_us
+        plugin.context.fault = lambda kind, message, s=section: self.log(s, kind, message)
+
+    def log(self, section: str, kind: str, message: str) -> None:
+        """A fault or a drop: to the store's event log and the counts (never raises)."""
+        if section == self.camera_section:
+            faults = self.report.camera_faults
+            faults[kind] = faults.get(kind, 0) + 1
+        elif section in self.report.series:
+            # plugin-reported faults (context.report) land here; thread-level ones in _fault
+            stats = self.report.series[section]
+            stats.faults[kind] = stats.faults.get(kind, 0) + 1
+        with self._log_lock:
+            try:
+                self.store.log_event(section, kind, message[:500])
+            except Exception as exc:     # noqa: BLE001 - logging must not kill acquisition
+                print(f"hivbdm acquire: cannot log event {section}/{kind}: {exc}", file=sys.stderr)
+
+    def run(self) -> AcquisitionReport:
+        """Acquire until ``captures`` bursts are done or a stop; commit what arrived."""
+        start = time.monotonic()
+        threads = [
+            _SeriesThread(name, plugin, self.store, self.stop, self._series_log(name),
+                          self.report.series[name], self.series_flush_s)
+            for name, plugin in self.series.items()
+        ]
+        writer = threading.Thread(target=self._write_frames, name="frame-writer", daemon=True)
+        for t in threads:
+            t.start()
+        writer.start()
+        try:
+            warmup_end = time.monotonic() + SERIES_WARMUP_S
+            for t in threads:
+                t.ready.wait(max(0.0, warmup_end - time.monotonic()))
+            self._bursts(time.monotonic())
+            if self.captures is not None:
+                self.stop.wait(SERIES_TAIL_S)
+        except KeyboardInterrupt:
+            self.report.interrupted = True
+        finally:
+            self.stop.set()
+            for t in threads:
+                t.join(timeout=30)
+            self._frames.put(None)
+            writer.join(timeout=120)
+            if self.camera is not None:
+                self.camera.close()
+            self._store_clock()
+            self.report.duration_s = time.monotonic() - start
+            self._notify()
+        return self.report
+
+    def _series_log(self, section: str):
+        """Thread-level faults (SensorFault, open errors): counted by the thread, logged here."""
+        def log(s: str, kind: str, message: str) -> None:
+            with self._log_lock:
+                try:
+                    self.store.log_event(s, kind, message[:500])
+                except Exception as exc:     # noqa: BLE001
+                    print(f"hivbdm acquire: cannot log event {s}/{kind}: {exc}", file=sys.stderr)
+        return log
+
+    # ---- camera side -----------------------------------------------------------------------
+
+    def _bursts(self, start: float) -> None:
+        if self.camera is None:
+            if self.captures is None:
+                self.stop.wait()
+            else:
+                self.stop.wait(self.captures * max(self.every_s, 0.0))
+            return
+        capture = self._next_capture()
+        opened = self._open_camera()
+        done, due = 0, start
+        while not self.stop.is_set() and (self.captures is None or done < self.captures):
+            if not self.back_to_back and self.stop.wait(max(0.0, due - time.monotonic())):
+                break
+            if not opened:
+                opened = self._open_camera()
+            frames = self._grab() if opened else []
+            if frames is None:
+                opened = False
+                frames = []
+            self._enqueue(capture, frames)
+            capture += 1
+            done += 1
+            self.report.captures = done
+            self._notify()
+            due += self.every_s
+            if not self.back_to_back and due < time.monotonic():
+                late_s = time.monotonic() - due
+                self.log(self.camera_section, "schedule", f"burst overran its slot by {late_s:.1f} s")
+                due = time.monotonic()
+
+    def _next_capture(self) -> int:
+        index = self.store.frame_index(self.camera_section)
+        return int(index["capture"].max()) + 1 if len(index["capture"]) else 0
+
+    def _open_camera(self) -> bool:
+        try:
+            self.camera.open()
+            return True
+        except SensorFault as exc:
+            self.log(self.camera_section, exc.kind, exc.message)
+        except Exception as exc:         # noqa: BLE001
+            self.log(self.camera_section, "error", f"open: {type(exc).__name__}: {exc}")
+        return False
+
+    def _grab(self) -> list[Frame] | None:
+        """One burst; None when the camera must be reopened."""
+        try:
+            return self.camera.grab_burst(self.burst_frames, self.burst_fps)
+        except SensorFault as exc:
+            self.log(self.camera_section, exc.kind, exc.message)
+        except Exception as exc:         # noqa: BLE001
+            self.log(self.camera_section, "error", f"grab: {type(exc).__name__}: {exc}")
+        self.camera.close()
+        return None
+
+    def _enqueue(self, capture: int, frames: list[Frame]) -> None:
+        """Refit the clock with this burst, stamp its frames, queue them (drop when full)."""
+        if len(frames) < self.burst_frames:
+            self.log(self.camera_section, "short_burst",
+                     f"capture {capture}: {len(frames)} of {self.burst_frames} frames")
+        for f in frames:
+            if f.camera_time_us >= 0 and f.image is not None and f.status == FrameStatus.OK:
+                self._pairs.append((f.camera_time_us, f.time_us))
+        if self._pairs:
+            previous = self.report.clock
+            cam, host = np.array(self._pairs, dtype=np.int64).T
+            self.report.clock = fit_camera_clock(cam, host)
+            if not self.report.clock.valid and (previous is None or previous.valid):
+                self.log(self.camera_section, "clock",
+                         f"camera timestamps not used: {self.report.clock.reason}")
+        times = frame_times_us(frames, self.report.clock)
+        for f, t in zip(frames, times):
+            if f.image is None or f.status != FrameStatus.OK:
+                self.log(self.camera_section, "frame_failed",
+                         f"capture {capture}: frame status {FrameStatus(f.status).name}")
+            try:
+                self._frames.put_nowait((capture, f, int(t)))
+            except queue.Full:
+                self.report.frames_dropped += 1
+                self.log(self.camera_section, "dropped",
+                         f"capture {capture}: frame queue full (writer behind)")
+
+    def _write_frames(self) -> None:
+        """Writer thread: one committed append per frame (frames are one chunk each)."""
+        while True:
+            item = self._frames.get()
+            if item is None:
+                return
+            capture, frame, t_us = item
+            image = frame.image
+            if image is None or frame.status != FrameStatus.OK:
+                image = self._blank(image)
+                if image is None:
+                    continue
+            elif self._dtype is None:
+                self._dtype, self.frame_shape = image.dtype, image.shape
+            try:
+                self.store.append_frames(self.camera_section, image[None], t_us, capture,
+                                         int(frame.status), camera_time_us=frame.camera_time_us)
+            except Exception as exc:     # noqa: BLE001 - a full disk must not hang the engine
+                self.log(self.camera_section, "write_failed", f"{type(exc).__name__}: {exc}")
+                continue
+            self.report.frames_stored += 1
+            if frame.status != FrameStatus.OK:
+                self.report.frames_flagged += 1
+
+    def _blank(self, image) -> np.ndarray | None:
+        """Pixels to store beside a flagged frame (never its partial data): zeros."""
+        if self.frame_shape is None:
+            return None
+        return np.zeros(self.frame_shape, dtype=self._dtype or np.uint8)
+
+    def _store_clock(self) -> None:
+        clock = self.report.clock
+        if clock is None or self.camera_section not in self.store.sections():
+            return
+        try:
+            group = self.store._group(f"raw/{self.camera_section}", write=True)
+            group.update_attributes({"clock_map": clock.attrs()})
+        except Exception as exc:         # noqa: BLE001
+            self.log(self.camera_section, "write_failed", f"clock map: {exc}")
+
+    def _notify(self) -> None:
+        if self.progress is not None:
+            self.progress(self.snapshot())
+
+    def snapshot(self) -> dict:
+        """Progress: frames, rates and drops per sensor."""
+        r = self.report
+        return {
+            "captures": r.captures, "frames_stored": r.frames_stored,
+            "frames_dropped": r.frames_dropped, "frames_flagged": r.frames_flagged,
+            "queued": self._frames.qsize(), "camera_faults": dict(r.camera_faults),
+            "series": {n: {"samples": s.samples, "rate_hz": s.rate_hz, "faults": dict(s.faults)}
+                       for n, s in r.series.items()},
+        }
+
+
+# ---- from a campaign -----------------------------------------------------------------------
+
+def build_plugins(campaign, log: Callable[[str, str, str], None] | None = None):
+    """(camera plugin or None, {section: series plugin}) from the campaign's sensor sections."""
+    from plugins.registry import get_plugin
+
+    camera, series = None, {}
+    for name, section in campaign.sensor_sections().items():
+        cls = get_plugin(section.plugin)
+        config = section.plugin_config or cls.Config.model_validate(section.plugin_keys())
+        context = SensorContext(section=name, campaign=campaign)
+        if log is not None:
+            context.fault = lambda kind, message, s=name: log(s, kind, message)
+        plugin = cls(config=config, context=context)
+        if cls.kind == "camera":
+            camera = plugin
+        else:
+            series[name] = plugin
+    return camera, series
+
+
+def run_acquisition(campaign, store, *, captures: int | None, stop_event=None, progress=None,
+                    back_to_back: bool | None = None, queue_frames: int = 24) -> AcquisitionReport:
+    """Acquire the campaign's sensors into ``store``: N captures (None: until stopped)."""
+    camera, series = build_plugins(campaign)
+    burst = campaign.camera.burst
+    engine = Acquisition(
+        camera, series, store, burst_frames=burst.frames, burst_fps=burst.fps,
+        every_s=campaign.schedule.every_s, captures=captures, back_to_back=back_to_back,
+        frame_shape=(campaign.camera.height, campaign.camera.width), queue_frames=queue_frames,
+        stop_event=stop_event, progress=progress,
+    )
+    return engine.run()
+
+
+def print_progress(snapshot: dict) -> None:
+    """One status line per burst on stderr."""
+    series = ", ".join(
+        f"{n} {s['samples']} ({s['rate_hz']:.0f} Hz{', ' + str(sum(s['faults'].values())) + ' faults' if s['faults'] else ''})"
+        for n, s in snapshot["series"].items()
+    )
+    print(f"capture {snapshot['captures']}: {snapshot['frames_stored']} frames "
+          f"({snapshot['frames_dropped']} dropped, {snapshot['frames_flagged']} flagged); {series}",
+          file=sys.stderr, flush=True)
+
+
+def acquire_command(config_path: str, *, captures: int | None = None,
+                    store: str | None = None) -> int:
+    """`hivbdm acquire CONFIG [--captures N] [--store S]`: run until N captures or Ctrl-C."""
+    from pathlib import Path
+
+    from pipeline.cli import UserError
+    from pipeline.config import load_campaign
+    from stores.campaign import CampaignStore
+
+    campaign = load_campaign(config_path)
+    path = store or campaign.store
+    if not path:
+        raise UserError(f"{config_path}: store: not set; pass --store")
+    target = CampaignStore.create(path, campaign_yaml=Path(config_path).read_text())
+    what = f"{captures} captures" if captures is not None else "until Ctrl-C"
+    print(f"acquiring {campaign.name!r} into {path}: {what}, bursts of "
+          f"{campaign.camera.burst.frames} at {campaign.camera.burst.fps:g} fps every "
+          f"{campaign.schedule.every_s:g} s", file=sys.stderr)
+    report = run_acquisition(campaign, target, captures=captures, progress=print_progress)
+    for line in report.lines():
+        print(line)
+    if report.interrupted:
+        print("stopped by Ctrl-C; everything that arrived is committed")
+    return 0

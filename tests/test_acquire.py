@@ -1,0 +1,292 @@
+"""Acquisition engine: real CX-1 (pty) and Modbus (TCP) emulators into a real campaign store."""
+
+from __future__ import annotations
+
+import signal
+import subprocess
+import sys
+import textwrap
+import threading
+import time
+
+import cv2
+import numpy as np
+import pytest
+import xarray as xr
+
+from pipeline.acquire import Acquisition, fit_camera_clock, run_acquisition
+from pipeline.quality import FrameStatus
+from plugins.base import CameraPlugin, Frame, SensorContext, host_time_us
+from plugins.cx1 import CX1Tilt
+from plugins.emulators.cx1 import CX1Emulator, Faults, PtyTransport
+from plugins.emulators.modbus_lvdt import ModbusLvdtEmulator
+from plugins.lvdt_modbus import ModbusLvdt
+from stores.campaign import CampaignStore
+
+SHAPE = (48, 64)
+
+
+class ClockedCamera(CameraPlugin):
+    """A small camera with its own drifting oscillator and a transfer latency before arrival.
+
+    ``truth_us`` keeps each frame's exposure instant on the host clock; frames whose index is
+    in ``fail`` come back UNREADABLE without pixels, as a camera that lost packets would.
+    """
+
+    name = "clocked-test-camera"
+
+    def __init__(self, offset_us=12_345_678, drift_ppm=35.0,
+                 latency_us=(300, 900), fail=(), seed=0):
+        super().__init__(config=None, context=SensorContext(section="camera"))
+        self.offset_us, self.drift_ppm, self.latency_us = offset_us, drift_ppm, latency_us
+        self.fail = set(fail)
+        self.rng = np.random.default_rng(seed)
+        self.boot_us = host_time_us()
+        self.truth_us: list[int] = []
+        self.served = 0
+
+    def grab_burst(self, frames: int, fps: float) -> list[Frame]:
+        out, start = [], time.monotonic()
+        for k in range(frames):
+            time.sleep(max(0.0, start + k / fps - time.monotonic()))
+            exposure_us = host_time_us()
+            camera_us = self.offset_us + round((exposure_us - self.boot_us) *
+                                               (1 + self.drift_ppm * 1e-6))
+            time.sleep(self.rng.uniform(*self.latency_us) / 1e6)
+            arrival_us = self.context.clock_us()
+            self.truth_us.append(exposure_us)
+            if self.served in self.fail:
+                out.append(Frame(None, arrival_us, camera_us, int(FrameStatus.UNREADABLE)))
+            else:
+                image = np.full(SHAPE, self.served % 256, np.uint8)
+                out.append(Frame(image, arrival_us, camera_us, int(FrameStatus.OK)))
+            self.served += 1
+        return out
+
+
+class SlowStore(CampaignStore):
+    """A campaign store on a disk that takes ``delay_s`` per frame write."""
+
+    delay_s = 0.15
+
+    def append_frames(self, *args, **kwargs):
+        time.sleep(self.delay_s)
+        return super().append_frames(*args, **kwargs)
+
+
+def test_clock_fit_recovers_drift_and_offset_below_the_latency_jitter():
+    rng = np.random.default_rng(1)
+    host_true = 1_765_000_000_000_000 + np.sort(rng.uniform(0, 3600e6, 400)).astype(np.int64)
+    camera = (-5_000_000 + (host_true - host_true[0]) * (1 + 40e-6)).astype(np.int64)
+    arrival = host_true + 3000 + rng.exponential(2000, 400).astype(np.int64)
+    clock = fit_camera_clock(camera, arrival)
+    assert clock.valid
+    assert clock.drift_ppm == pytest.approx(-40.0, abs=1.0)   # camera runs fast: host slope < 1
+    error_us = clock.to_host(camera) - host_true
+    assert 2900 < np.median(error_us) < 3300    # only the constant transfer time is left
+    assert np.ptp(error_us) < 300               # jitter (ms) removed, not averaged in
+
+
+def test_clock_fit_over_a_short_span_keeps_slope_one_and_rejects_a_non_clock():
+    cam = np.arange(10) * 100_000
+    short = fit_camera_clock(cam, 5_000_000 + cam + 700)
+    assert short.valid and short.slope == 1.0
+    assert np.all(short.to_host(cam) == 5_000_000 + cam + 700)
+    # scenario times 10 min apart played back within seconds: not a clock
+    scenario = np.repeat(np.arange(6) * 600_000_000, 3) + np.tile(np.arange(3) * 100_000, 6)
+    played = 1_765_000_000_000_000 + np.arange(18) * 100_000
+    bad = fit_camera_clock(scenario, played, drift_min_span_s=1.0)
+    assert not bad.valid and "not a clock" in bad.reason
+
+
+@pytest.fixture
+def devices():
+    faults = Faults(garbage=0.02, drop=0.01)
+    with CX1Emulator(PtyTransport(), rate_hz=100, faults=faults, seed=5) as cx1, \
+            ModbusLvdtEmulator("tcp", exceptions=0.05, timeouts=0.05, seed=5) as lvdt:
+        yield cx1, lvdt
+
+
+def match_tilt(stored: dict, truth: list) -> list:
+    """The truth line of each stored tilt sample (equal values, nearest in time)."""
+    by_value: dict[tuple, list] = {}
+    for t in truth:
+        by_value.setdefault((round(t.tilt_x_deg, 4), round(t.tilt_y_deg, 4)), []).append(t)
+    return [min(by_value[(round(float(x), 4), round(float(y), 4))],
+                key=lambda t, s=s: abs(t.time_us - s))
+            for x, y, s in zip(stored["tilt_x_deg"], stored["tilt_y_deg"], stored["time_us"])]
+
+
+def series_plugins(cx1, lvdt) -> dict:
+    return {
+        "tilt": CX1Tilt(CX1Tilt.Config(port=cx1.url), SensorContext(section="tilt")),
+        "lvdt": ModbusLvdt(ModbusLvdt.Config(port=lvdt.port, register=2, datatype="float32",
+                                             rate_hz=10, timeout_s=0.05),
+                           SensorContext(section="lvdt")),
+    }
+
+
+def test_bursts_series_faults_and_time_alignment_into_the_store(tmp_path, devices):
+    cx1, lvdt = devices
+    store = CampaignStore.create(tmp_path / "c.zarr")
+    camera = ClockedCamera(fail={7})
+    engine = Acquisition(camera, series_plugins(cx1, lvdt), store, burst_frames=5, burst_fps=10,
+                         every_s=1.0, captures=3, series_flush_s=0.3)
+    report = engine.run()
+    end_us = host_time_us()
+
+    # camera: every frame stored, the failed one flagged, capture numbers 0..2
+    index = store.frame_index("camera")
+    assert report.captures == 3 and report.frames_stored == 15 and report.frames_dropped == 0
+    assert list(index["capture"]) == [c for c in range(3) for _ in range(5)]
+    assert int(np.sum(index["status"] == FrameStatus.UNREADABLE)) == 1
+    assert index["status"][7] == FrameStatus.UNREADABLE and not store.read_frame("camera", 7).any()
+    # camera timestamps mapped to host time within 1 ms of the exposure truth
+    error_us = index["time_us"] - np.array(camera.truth_us)
+    assert np.max(np.abs(error_us)) <= 1000, error_us
+    ds = xr.open_zarr(store.path, group="raw/camera", consolidated=False)
+    clock = ds.attrs["clock_map"]
+    assert clock["valid"] and clock["n_pairs"] == 14
+    assert ds["frames"].attrs["units"] == "1"
+
+    # tilt: every good line of the emulator inside the run, once, stamped within 1 ms
+    tilt = store.read_series("tilt")
+    matched = match_tilt(tilt, [t for t in cx1.truth if t.status == "ok"])
+    assert len({t.time_us for t in matched}) == len(matched) == report.series["tilt"].samples
+    sent = [t for t in cx1.truth if matched[0].time_us <= t.time_us <= matched[-1].time_us]
+    assert len(matched) == sum(t.status == "ok" for t in sent), "a good line was lost"
+    lag_us = tilt["time_us"] - np.array([t.time_us for t in matched])
+    assert np.median(lag_us) <= 1000
+    # lvdt: one sample per good reply; the injected faults are all in the event log
+    lvdt_store = store.read_series("lvdt")
+    good = [r for r in lvdt.truth if r.status == "ok"]
+    assert len(lvdt_store["time_us"]) == len(good)
+    np.testing.assert_allclose(lvdt_store["displacement_mm"], [r.displacement_mm for r in good],
+                               atol=1e-5)
+    counts = store.event_counts()
+    assert counts["lvdt"].get("timeout", 0) == sum(r.status == "timeout" for r in lvdt.truth)
+    assert counts["lvdt"].get("modbus_exception", 0) == \
+        sum(r.status == "exception" for r in lvdt.truth)
+    garbage_in_run = [t for t in cx1.truth if matched[0].time_us <= t.time_us <= end_us
+                      and t.status == "garbage"]
+    assert sum(t.status == "garbage" for t in sent) <= counts["tilt"].get("garbled", 0) \
+        <= len(garbage_in_run)
+    assert counts["camera"]["frame_failed"] == 1
+    assert report.series["lvdt"].faults == counts["lvdt"]
+
+
+def test_full_queue_drops_and_counts_frames_and_never_grows(tmp_path):
+    store = SlowStore.create(tmp_path / "slow.zarr")
+    engine = Acquisition(ClockedCamera(latency_us=(0, 1)), {}, store, burst_frames=10,
+                         burst_fps=50, every_s=0.0, captures=2, queue_frames=4)
+    report = engine.run()
+    assert report.frames_dropped >= 5
+    assert report.frames_stored + report.frames_dropped == 20
+    assert len(store.frame_index("camera")["time_us"]) == report.frames_stored
+    assert store.event_counts()["camera"]["dropped"] == report.frames_dropped
+
+
+def test_stop_event_ends_an_open_ended_run_and_commits_what_arrived(tmp_path, devices):
+    cx1, lvdt = devices
+    store = CampaignStore.create(tmp_path / "s.zarr")
+    stop = threading.Event()
+    snapshots = []
+    engine = Acquisition(ClockedCamera(), series_plugins(cx1, lvdt), store, burst_frames=3,
+                         burst_fps=10, every_s=0.5, captures=None, stop_event=stop,
+                         progress=snapshots.append)
+    threading.Timer(1.6, stop.set).start()
+    t0 = time.monotonic()
+    report = engine.run()
+    assert time.monotonic() - t0 < 4.0
+    assert not report.interrupted and report.captures >= 3
+    reopened = CampaignStore.open(store.path)
+    assert len(reopened.read_series("tilt")["time_us"]) == report.series["tilt"].samples > 100
+    assert len(reopened.read_series("lvdt")["time_us"]) == report.series["lvdt"].samples > 5
+    assert len(reopened.frame_index("camera")["time_us"]) == 3 * report.captures
+    assert snapshots[-1]["series"]["tilt"]["rate_hz"] == pytest.approx(100, rel=0.15)
+
+
+def test_schedule_spaces_bursts_unless_back_to_back(tmp_path):
+    store = CampaignStore.create(tmp_path / "sched.zarr")
+    camera = ClockedCamera()
+    Acquisition(camera, {}, store, burst_frames=2, burst_fps=20, every_s=0.6, captures=3,
+                back_to_back=False).run()
+    starts = np.array(camera.truth_us[::2])
+    np.testing.assert_allclose(np.diff(starts) / 1e6, 0.6, atol=0.05)
+    camera = ClockedCamera()
+    Acquisition(camera, {}, store, burst_frames=2, burst_fps=20, every_s=600, captures=3).run()
+    assert (camera.truth_us[-1] - camera.truth_us[0]) / 1e6 < 1.0   # captures given: no 10 min wait
+    assert list(np.unique(store.frame_index("camera")["capture"])) == list(range(6))
+
+
+def test_ctrl_c_is_a_clean_stop(tmp_path):
+    script = textwrap.dedent(f"""
+        import sys
+        sys.path.insert(0, {str(tmp_path.parent.parent)!r})
+        from tests.test_acquire import ClockedCamera
+        from pipeline.acquire import Acquisition
+        from stores.campaign import CampaignStore
+        store = CampaignStore.create({str(tmp_path / 'int.zarr')!r})
+        report = Acquisition(ClockedCamera(), {{}}, store, burst_frames=4, burst_fps=20,
+                             every_s=0.3, captures=None).run()
+        print("interrupted", report.interrupted, report.frames_stored, flush=True)
+    """)
+    proc = subprocess.Popen([sys.executable, "-c", script], stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True)
+    time.sleep(2.5)
+    proc.send_signal(signal.SIGINT)
+    out, err = proc.communicate(timeout=20)
+    assert proc.returncode == 0, err
+    word, flag, stored = out.split()
+    assert flag == "True" and int(stored) >= 4
+    assert len(CampaignStore.open(tmp_path / "int.zarr").frame_index()["time_us"]) == int(stored)
+
+
+def test_run_acquisition_from_a_campaign_with_a_third_party_section(tmp_path, devices):
+    cx1, lvdt = devices
+    archive = tmp_path / "archive"
+    (archive / "frames").mkdir(parents=True)
+    rows = ["time,capture,file"]
+    for i in range(4):
+        cv2.imwrite(str(archive / "frames" / f"{i}.png"), np.full(SHAPE, 10 * i, np.uint8))
+        rows.append(f"2026-06-01T08:00:0{i}Z,{i // 2},frames/{i}.png")
+    (archive / "frames.csv").write_text("\n".join(rows) + "\n")
+    config = tmp_path / "campaign.yaml"
+    config.write_text(textwrap.dedent(f"""
+        name: rehearsal
+        store: {tmp_path / 'r.zarr'}
+        camera:
+          plugin: replay
+          archive: {archive}
+          width: {SHAPE[1]}
+          height: {SHAPE[0]}
+          intrinsics: {{fx: 100.0, fy: 100.0, cx: 32.0, cy: 24.0, dist: [0, 0, 0, 0, 0]}}
+          burst: {{frames: 2, fps: 10}}
+        tilt:
+          plugin: cx1
+          port: {cx1.url}
+        lvdt:
+          plugin: lvdt-modbus
+          port: {lvdt.port}
+          register: 0
+          datatype: uint16
+          scale: {50 / 65535}
+        air:
+          plugin: thermometer
+          rate_hz: 20
+        targets:
+          stationary: {{cols: 5, rows: 4, square_mm: 31.75, roi: [0, 0, 30, 48]}}
+          moving: {{cols: 5, rows: 4, square_mm: 31.75, roi: [31, 0, 64, 48]}}
+        schedule: {{every: 10min}}
+    """))
+    from pipeline.config import load_campaign
+
+    campaign = load_campaign(config)
+    store = CampaignStore.create(campaign.store, campaign_yaml=config.read_text())
+    report = run_acquisition(campaign, store, captures=2)
+    assert report.frames_stored == 4 and report.captures == 2
+    assert set(store.sections()) >= {"camera", "tilt", "lvdt", "air"}
+    air = xr.open_zarr(store.path, group="raw/air", consolidated=False)
+    assert air["air_temperature_c"].attrs["units"] == "degC" and air.sizes["time"] >= 1
+    tilt = xr.open_zarr(store.path, group="raw/tilt", consolidated=False)
+    assert tilt["tilt_x_deg"].attrs["units"] == "deg" and tilt.sizes["time"] > 20
