@@ -237,7 +237,7 @@ def test_ctrl_c_is_a_clean_stop(tmp_path):
     proc.send_signal(signal.SIGINT)
     out, err = proc.communicate(timeout=20)
     assert proc.returncode == 0, err
-    word, flag, stored = out.split()
+    _, flag, stored = out.split()
     assert flag == "True" and int(stored) >= 4
     assert len(CampaignStore.open(tmp_path / "int.zarr").frame_index()["time_us"]) == int(stored)
 
