@@ -59,9 +59,13 @@ class SyntheticCamera(CameraPlugin):
 
     def open(self) -> None:
         self._stage = open_stage(self.config)
+        self._boot_us = int(self.context.clock_us())     # the camera's own clock starts here
 
     def grab_burst(self, frames: int, fps: float) -> list[Frame]:
-        """Render the next capture's ``frames`` frames (captures cycle when the scenario ends)."""
+        """Render the next capture's ``frames`` frames (captures cycle when the scenario ends).
+
+        Frames carry host time and a camera clock counting µs since ``open()``.
+        """
         stage_ = self._stage
         scenario = stage_.scenario
         capture = stage_.bursts % scenario.n_captures
@@ -73,6 +77,6 @@ class SyntheticCamera(CameraPlugin):
             image = scenario.render(capture, k, self.config.bit_depth)
             if self.config.pace:
                 time.sleep(max(0.0, start + k * period_s - time.monotonic()))
-            cam_t = scenario.frame_time_us[capture, k % scenario.frames_per_capture]
-            out.append(Frame(image=image, time_us=int(self.context.clock_us()), camera_time_us=int(cam_t)))
+            now_us = int(self.context.clock_us())
+            out.append(Frame(image=image, time_us=now_us, camera_time_us=now_us - self._boot_us))
         return out

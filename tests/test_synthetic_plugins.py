@@ -116,4 +116,5 @@ def test_camera_cycles_captures_and_paces_frames():
         first = cam.grab_burst(1, fps=20.0)
     assert last[1].time_us - last[0].time_us >= 45_000               # 1/fps apart
     assert np.array_equal(first[0].image, scn.render(0, 0))
-    assert last[0].camera_time_us == scn.frame_time_us[-1, 0]
+    cam_dt = last[1].camera_time_us - last[0].camera_time_us
+    assert cam_dt == last[1].time_us - last[0].time_us and last[0].camera_time_us >= 0
