@@ -25,7 +25,7 @@ from pathlib import Path
 
 import numpy as np
 
-CODECS = ("zstd-1", "blosc-lz4", "zstd-3", "none")
+CODECS = ("zstd-1", "blosc-lz4", "blosc-zstd1", "zstd-3", "none")
 T0_US = 1_780_300_800_000_000
 
 
@@ -72,15 +72,18 @@ def codec_table(n_frames: int, repeats: int, batch: int) -> None:
     frames = checkerboard_frames(4)
     raw = frames[0].nbytes
     print(f"\nTable 1. Frame codecs: {n_frames} frames of 2592x2048 uint8 (noise σ 3), "
-          f"batches of {batch}, median of {repeats} runs")
-    print(f"{'codec':<10} {'write fps':>10} {'ms/frame':>9} {'read fps':>9} {'bytes/frame':>12} {'ratio':>6}")
+          f"one chunk per frame, median of {repeats} runs")
+    print(f"{'codec':<12} {'batch':>5} {'write fps':>10} {'ms/frame':>9} {'read fps':>9} "
+          f"{'bytes/frame':>12} {'ratio':>6}")
+    runs_of = [(codec, batch) for codec in CODECS] + [("zstd-1", 1)]
     with tempfile.TemporaryDirectory(prefix="hivbdm-bench-") as tmp:
-        for codec in CODECS:
-            runs = [bench_codec(codec, frames, n_frames, batch, Path(tmp)) for _ in range(repeats)]
+        for codec, size in runs_of:
+            runs = [bench_codec(codec, frames, n_frames, size, Path(tmp)) for _ in range(repeats)]
             w = statistics.median(r["write_fps"] for r in runs)
             rd = statistics.median(r["read_fps"] for r in runs)
             b = statistics.median(r["bytes"] for r in runs)
-            print(f"{codec:<10} {w:>10.1f} {1000 / w:>9.1f} {rd:>9.1f} {b:>12.0f} {raw / b:>6.2f}")
+            print(f"{codec:<12} {size:>5} {w:>10.1f} {1000 / w:>9.1f} {rd:>9.1f} {b:>12.0f} "
+                  f"{raw / b:>6.2f}")
 
 
 # VmHWM, not ru_maxrss: Linux carries ru_maxrss of the forking parent across exec.
@@ -143,6 +146,34 @@ def import_rss_table(counts: list[int], width: int, height: int) -> None:
     print(f"peak RSS ratio {counts[-1]} vs {counts[0]} frames: {peaks[-1] / peaks[0]:.3f} (streaming: < 1.2)")
 
 
+def small_writes_table(calls: int) -> None:
+    """Latency of the small appends the acquisition engine makes (each one commits)."""
+    from stores.campaign import CampaignStore
+
+    print(f"\nTable 3. Small committed writes, local store, median of {calls} calls")
+    print(f"{'operation':<44} {'ms/call':>8}")
+    with tempfile.TemporaryDirectory(prefix="hivbdm-small-") as tmp:
+        store = CampaignStore.create(str(Path(tmp) / "s.zarr"))
+        ops = {
+            "append_series tilt (10 samples, 3 variables)": lambda i: store.append_series(
+                "tilt", T0_US + i * 10 + np.arange(10),
+                {"tilt_x_deg": np.zeros(10), "tilt_y_deg": np.zeros(10), "temperature_c": np.zeros(10)}),
+            "append_detections (10 frames, 2 targets x 20)": lambda i: store.append_detections(
+                np.arange(10) + 10 * i, T0_US + np.arange(10), i, ["moving", "stationary"],
+                np.zeros((10, 2, 20, 2)), np.zeros((10, 2)), np.zeros((10, 2))),
+            "log_event": lambda i: store.log_event("tilt", "timeout", f"no line {i}"),
+            "read_series tilt (whole, growing)": lambda i: store.read_series("tilt"),
+            "frame_index (no camera yet)": lambda i: store.frame_index(),
+        }
+        for name, op in ops.items():
+            times = []
+            for i in range(calls):
+                t = time.perf_counter()
+                op(i)
+                times.append(time.perf_counter() - t)
+            print(f"{name:<44} {1000 * statistics.median(times):>8.2f}")
+
+
 def main(argv=None) -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--quick", action="store_true", help="fewer frames and repeats (< 2 min)")
@@ -159,6 +190,7 @@ def main(argv=None) -> None:
     print(f"hivbdm store benchmark (zarr {__import__('zarr').__version__}, "
           f"{'quick' if args.quick else 'full'}, load average {os.getloadavg()[0]:.1f})")
     codec_table(n_frames, repeats, args.batch)
+    small_writes_table(30 if args.quick else 200)
     import_rss_table([int(c) for c in args.import_frames.split(",")], width, height)
 
 

@@ -22,6 +22,7 @@ CODECS = {
     "zstd-1": lambda: [ZstdCodec(level=1)],
     "zstd-3": lambda: [ZstdCodec(level=3)],
     "blosc-lz4": lambda: [BloscCodec(cname="lz4", clevel=5, shuffle="bitshuffle")],
+    "blosc-zstd1": lambda: [BloscCodec(cname="zstd", clevel=1, shuffle="bitshuffle")],
     "none": lambda: None,
 }
 DEFAULT_CODEC = "zstd-1"

@@ -12,10 +12,13 @@ flow writes detections and both log events; recovery never cuts a live writer's 
 
 from __future__ import annotations
 
+import asyncio
 import os
+
 import numpy as np
 import zarr
 import zarr.errors
+from zarr.core.sync import sync as zarr_sync
 from zarr.storage import FsspecStore, LocalStore
 
 from pipeline.quality import FrameStatus, flag_attrs
@@ -82,16 +85,37 @@ def _truncate(group) -> int:
 def _append_rows(group, rows: dict[str, np.ndarray], attrs: dict | None = None) -> int:
     """Write ``rows`` after the committed rows of ``group``, then commit; return the first row.
 
-    Resizing to ``committed + n`` first also cuts or overwrites any uncommitted tail.
+    All arrays are resized and written concurrently in one trip to zarr's event loop;
+    the commit (one attribute write) follows only once every write has finished. Resizing to
+    ``committed + n`` also cuts or overwrites any uncommitted tail.
     """
     start = _committed(group)
     n = len(next(iter(rows.values())))
-    for name, data in rows.items():
-        arr = group[name]
-        arr.resize((start + n,) + arr.shape[1:])
-        arr[start:start + n] = data
+
+    async def grow_and_write(name: str, data: np.ndarray) -> None:
+        arr = await group._async_group.getitem(name)
+        await arr.resize((start + n,) + arr.shape[1:])
+        await arr.setitem(slice(start, start + n), data)
+
+    async def write_all() -> None:
+        await asyncio.gather(*(grow_and_write(k, v) for k, v in rows.items()))
+
+    zarr_sync(write_all())
     group.update_attributes({"committed": start + n, **(attrs or {})})
     return start
+
+
+def _read_rows(group, names, rows) -> dict[str, np.ndarray]:
+    """``array[rows]`` of each named array of ``group``, read concurrently in one trip."""
+
+    async def read(name: str):
+        arr = await group._async_group.getitem(name)
+        return await arr.getitem(rows)
+
+    async def read_all():
+        return await asyncio.gather(*(read(k) for k in names))
+
+    return dict(zip(names, zarr_sync(read_all())))
 
 
 def _create(group, name, shape, dtype, attrs, dims, chunks=None, fill_value=0, compressors="auto"):
@@ -278,10 +302,10 @@ class CampaignStore:
             empty = np.zeros(0, np.int64)
             return {"time_us": empty, "capture": empty, "status": np.zeros(0, np.int8),
                     "camera_time_us": empty, "source": np.zeros(0, str)}
-        n = _committed(group)
-        return {"time_us": group["time"][:n], "capture": group["capture"][:n],
-                "status": group["status"][:n], "camera_time_us": group["camera_time"][:n],
-                "source": _strings(group["source"][:n])}
+        cols = _read_rows(group, ("time", "capture", "status", "camera_time", "source"),
+                          slice(0, _committed(group)))
+        return {"time_us": cols["time"], "capture": cols["capture"], "status": cols["status"],
+                "camera_time_us": cols["camera_time"], "source": _strings(cols["source"])}
 
     def read_frame(self, section: str, index: int) -> np.ndarray:
         """One committed frame (H, W); IndexError past the committed rows."""
@@ -322,21 +346,22 @@ class CampaignStore:
                         chunks=(L.SERIES_CHUNK,))
             rows = {"time": t}
             committed = _committed(group)
-            existing = {k for k in group.array_keys() if k != "time"}
-            for name in sorted(existing | set(values)):
-                if name not in existing:
-                    self._add_series_variable(group, name, np.asarray(values[name]), variables, committed)
-                arr = group[name]
+            arrays = {k: a for k, a in group.arrays() if k != "time"}
+            for name in sorted(arrays.keys() | values.keys()):
+                if name not in arrays:
+                    arrays[name] = self._add_series_variable(group, name, np.asarray(values[name]),
+                                                             variables, committed)
+                dtype = arrays[name].dtype
                 if name in values:
-                    rows[name] = L.per_row(values[name], n).astype(arr.dtype, casting="same_kind")
-                elif arr.dtype.kind == "f":
-                    rows[name] = np.full(n, np.nan, arr.dtype)
+                    rows[name] = L.per_row(values[name], n).astype(dtype, casting="same_kind")
+                elif dtype.kind == "f":
+                    rows[name] = np.full(n, np.nan, dtype)
                 else:
                     raise ValueError(f"{gpath}: batch lacks integer variable {name!r}")
-            monotonic = bool(group.attrs.get("monotonic", True)) and bool(np.all(np.diff(t) >= 0))
-            if committed and monotonic:
-                monotonic = int(group["time"][committed - 1]) <= int(t[0])
-            _append_rows(group, rows, {"monotonic": monotonic})
+            last = group.attrs.get("last_time_us")
+            monotonic = (bool(group.attrs.get("monotonic", True)) and bool(np.all(np.diff(t) >= 0))
+                         and (last is None or committed == 0 or int(last) <= int(t[0])))
+            _append_rows(group, rows, {"monotonic": monotonic, "last_time_us": int(t[-1])})
         return n
 
     @staticmethod
@@ -350,6 +375,7 @@ class CampaignStore:
                       chunks=(L.SERIES_CHUNK,), fill_value=fill)
         if committed:
             arr.resize((committed,))
+        return arr
 
     def read_series(self, section: str, t0_us: int | None = None,
                     t1_us: int | None = None) -> dict[str, np.ndarray]:
@@ -358,22 +384,22 @@ class CampaignStore:
         if group is None:
             raise KeyError(f"no series section raw/{section}")
         n = _committed(group)
-        t = group["time"][:n]
+        t = _read_rows(group, ("time",), slice(0, n))["time"]
         if group.attrs.get("monotonic", False):
             lo = 0 if t0_us is None else int(np.searchsorted(t, t0_us, "left"))
             hi = n if t1_us is None else int(np.searchsorted(t, t1_us, "left"))
-            sel = slice(lo, hi)
+            keep = np.arange(lo, hi)
         else:
-            sel = np.ones(n, bool)
+            mask = np.ones(n, bool)
             if t0_us is not None:
-                sel &= t >= t0_us
+                mask &= t >= t0_us
             if t1_us is not None:
-                sel &= t < t1_us
-        out = {"time_us": t[sel]}
-        for name in group.array_keys():
-            if name != "time":
-                out[name] = group[name][:n][sel]
-        return out
+                mask &= t < t1_us
+            keep = np.flatnonzero(mask)
+        lo, hi = (int(keep[0]), int(keep[-1]) + 1) if len(keep) else (0, 0)
+        names = [k for k in group.array_keys() if k != "time"]
+        cols = _read_rows(group, names, slice(lo, hi))
+        return {"time_us": t[keep], **{k: v[keep - lo] for k, v in cols.items()}}
 
     def series_variables(self, section: str) -> dict[str, tuple[str, str]]:
         """(units, long_name) of each variable of ``raw/<section>``."""
@@ -439,9 +465,9 @@ class CampaignStore:
         group = self._group("detections")
         if group is None:
             return None
-        n = _committed(group)
-        out = {k: group[k][:n] for k in ("frame", "capture", "corners_px", "status", "residual_px")}
-        out["time_us"] = group["time"][:n]
+        out = _read_rows(group, ("frame", "capture", "corners_px", "status", "residual_px", "time"),
+                         slice(0, _committed(group)))
+        out["time_us"] = out.pop("time")
         out["targets"] = list(group.attrs["targets"])
         return out
 
@@ -529,7 +555,7 @@ class CampaignStore:
         if group is None:
             return []
         n = _committed(group)
-        cols = {k: group[k][:n] for k in ("time", "section", "kind", "message")}
+        cols = _read_rows(group, ("time", "section", "kind", "message"), slice(0, n))
         cols.update({k: _strings(cols[k]) for k in ("section", "kind", "message")})
         return [{"time_us": int(cols["time"][i]), "section": str(cols["section"][i]),
                  "kind": str(cols["kind"][i]), "message": str(cols["message"][i])} for i in range(n)]
@@ -538,6 +564,22 @@ class CampaignStore:
         """Number of events per section and kind."""
         group = self._group("events")
         return {} if group is None else {s: dict(k) for s, k in group.attrs.get("counts", {}).items()}
+
+    # ---- xarray ----------------------------------------------------------------------------
+
+    def dataset(self, group: str):
+        """``group`` (``raw/tilt``, ``detections``, ``results/graph``...) as a lazy xarray Dataset,
+        cut to its committed rows (plain ``xarray.open_zarr`` also shows an uncommitted tail)."""
+        import xarray as xr
+
+        zgroup = self._group(group)
+        if zgroup is None:
+            raise KeyError(f"{self.path}: no group {group}")
+        row_dim, committed = zgroup.attrs.get("row_dim"), zgroup.attrs.get("committed")
+        ds = xr.open_zarr(self._store, group=group, consolidated=False)
+        if row_dim in ds.dims and committed is not None:
+            ds = ds.isel({row_dim: slice(0, int(committed))})
+        return ds
 
     # ---- disk ----------------------------------------------------------------------------
 

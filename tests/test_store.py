@@ -161,6 +161,8 @@ def test_reader_ignores_uncommitted_rows_and_append_open_truncates(store):
         arr.resize((3,) + arr.shape[1:])
     group["frames"][2] = 7
     assert len(CampaignStore.open(store.path, "r").frame_index()["time_us"]) == 2
+    assert open_group(store, "raw/camera").sizes["frame"] == 3                # plain xarray: the tail
+    assert CampaignStore.open(store.path, "r").dataset("raw/camera").sizes["frame"] == 2
     reopened = CampaignStore.open(store.path, "a")
     assert zarr.open_group(store.path, mode="r")["raw/camera/frames"].shape[0] == 2
     assert reopened.event_counts()["camera"]["truncated"] == 1
