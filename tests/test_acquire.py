@@ -242,8 +242,8 @@ def test_ctrl_c_is_a_clean_stop(tmp_path):
     assert len(CampaignStore.open(tmp_path / "int.zarr").frame_index()["time_us"]) == int(stored)
 
 
-def test_run_acquisition_from_a_campaign_with_a_third_party_section(tmp_path, devices):
-    cx1, lvdt = devices
+def write_rehearsal(tmp_path, cx1, lvdt):
+    """A campaign YAML: a replayed 4-frame archive, the emulated CX-1 and LVDT, a thermometer."""
     archive = tmp_path / "archive"
     (archive / "frames").mkdir(parents=True)
     rows = ["time,capture,file"]
@@ -279,8 +279,14 @@ def test_run_acquisition_from_a_campaign_with_a_third_party_section(tmp_path, de
           moving: {{cols: 5, rows: 4, square_mm: 31.75, roi: [31, 0, 64, 48]}}
         schedule: {{every: 10min}}
     """))
+    return config
+
+
+def test_run_acquisition_from_a_campaign_with_a_third_party_section(tmp_path, devices):
     from pipeline.config import load_campaign
 
+    cx1, lvdt = devices
+    config = write_rehearsal(tmp_path, cx1, lvdt)
     campaign = load_campaign(config)
     store = CampaignStore.create(campaign.store, campaign_yaml=config.read_text())
     report = run_acquisition(campaign, store, captures=2)
@@ -290,3 +296,17 @@ def test_run_acquisition_from_a_campaign_with_a_third_party_section(tmp_path, de
     assert air["air_temperature_c"].attrs["units"] == "degC" and air.sizes["time"] >= 1
     tilt = xr.open_zarr(store.path, group="raw/tilt", consolidated=False)
     assert tilt["tilt_x_deg"].attrs["units"] == "deg" and tilt.sizes["time"] > 20
+
+
+def test_hivbdm_acquire_checks_the_link_with_one_capture(tmp_path, devices):
+    from tests.conftest import run_cli
+
+    config = write_rehearsal(tmp_path, *devices)
+    done = run_cli("acquire", str(config), "--captures", "1", "--store", str(tmp_path / "cli.zarr"),
+                   timeout=120)
+    assert done.returncode == 0, done.stderr
+    assert "camera: 1 captures, 2 frames stored" in done.stdout
+    assert "tilt:" in done.stdout and "lvdt:" in done.stdout and "air:" in done.stdout
+    assert len(CampaignStore.open(tmp_path / "cli.zarr").frame_index()["time_us"]) == 2
+    bad = run_cli("acquire", str(tmp_path / "missing.yaml"), "--captures", "1")
+    assert bad.returncode == 2 and "Traceback" not in bad.stderr
