@@ -219,3 +219,15 @@ def test_fewer_captures_keep_the_same_world():
     long_full = make_scenario("longterm-6d", seed=9)
     assert np.allclose(long_part.R_wc, long_full.R_wc[:20])
     assert np.allclose(long_part.temperature_c, long_full.temperature_c[:20])
+
+
+def test_longterm_light_follows_the_day_and_the_thermometer_the_temperature():
+    scn = make_scenario("longterm-6d", frames_per_capture=1)
+    amp = scn.noise.light_day_amplitude
+    hours = ((scn.capture_time_us - scn.capture_time_us[0]) / 3.6e9) % 24
+    noon = np.abs(hours - 5.0) < 1.0          # 13:00 UTC, five hours after the 08:00 start
+    night = np.abs(hours - 17.0) < 1.0
+    assert scn.light[noon].mean() - scn.light[night].mean() == pytest.approx(2 * amp, rel=0.2)
+    tilt = scn.tilt_series()
+    at = np.searchsorted(tilt["time_us"], scn.capture_time_us)
+    assert np.abs(tilt["temperature_c"][at] - scn.temperature_c).max() < 0.3
