@@ -70,6 +70,8 @@ class ImportReport:
                 f"({self.unreadable} unreadable, {self.frames_skipped_existing} already in the store), "
                 f"{self.tilt_added} tilt and {self.lvdt_added} LVDT samples added"
                 + (f", {other}" if other else "")
+                + (f" ({self.samples_skipped_existing} samples already in the store)"
+                   if self.samples_skipped_existing else "")
                 + f"; {self.duplicates_dropped} duplicate rows dropped" + (f" ({dup})" if dup else "")
                 + (f"; sorted {', '.join(Path(f).name for f in self.unsorted_files)}"
                    if self.unsorted_files else ""))

@@ -205,3 +205,40 @@ def test_interrupted_import_leaves_whole_rows_and_resumes(tmp_path, store):
     report = import_archive(archive, CampaignStore.open(store.path, "a"))
     assert report.frames_added == 4 and report.frames_skipped_existing == 8
     assert store.frame_index("camera")["source"].tolist() == [f"frames/{i:04d}.png" for i in range(12)]
+
+
+IMPORTER = """
+import sys
+from pipeline.archive import import_archive
+from stores.campaign import CampaignStore
+store = CampaignStore.create(sys.argv[2])
+import_archive(sys.argv[1], store, progress=lambda done, total: print(done, flush=True))
+"""
+
+
+def test_sigkilled_import_resumes_to_the_same_store(tmp_path):
+    import signal
+    import subprocess
+    import sys
+
+    archive = write_archive(tmp_path / "A", n_frames=40)
+    path = str(tmp_path / "killed.zarr")
+    proc = subprocess.Popen([sys.executable, "-c", IMPORTER, str(archive), path],
+                            stdout=subprocess.PIPE, text=True)
+    try:
+        while int(proc.stdout.readline() or 40) < 12:
+            pass
+        proc.send_signal(signal.SIGKILL)
+        proc.wait(timeout=10)
+    finally:
+        proc.kill()
+    store = CampaignStore.open(path, "a")
+    n = len(store.frame_index("camera")["time_us"])
+    assert 12 <= n < 40
+    for i in range(n):
+        np.testing.assert_array_equal(store.read_frame("camera", i), frame_pixels(i))
+    report = import_archive(archive, store)
+    assert report.frames_added == 40 - n and report.frames_skipped_existing == n
+    index = store.frame_index("camera")
+    np.testing.assert_array_equal(index["time_us"], T0_US + np.arange(40) * 100_000 + 7)
+    np.testing.assert_array_equal(store.read_frame("camera", 39), frame_pixels(39))
