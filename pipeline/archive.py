@@ -10,6 +10,7 @@ an interrupted import leaves only whole rows; importing again adds only what is 
 from __future__ import annotations
 
 import csv
+from array import array
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from datetime import UTC, datetime
@@ -26,6 +27,8 @@ FRAME_COLUMNS = {"capture": int, "file": str}
 TILT_COLUMNS = {"tilt_x_deg": float, "tilt_y_deg": float, "temperature_c": float}
 LVDT_COLUMNS = {"displacement_mm": float}
 NOT_SERIES = {"frames.csv", "truth.csv"}
+_TYPECODES = {float: "d", int: "q"}
+_NUMPY = {float: np.float64, int: np.int64}
 
 
 class ArchiveError(ValueError):
@@ -135,13 +138,14 @@ def read_archive_table(path, columns: dict[str, type], *, key: tuple[str, ...] =
             times, values, lines = _parse_rows(reader, header, path, columns, optional)
     except (OSError, UnicodeDecodeError, csv.Error) as exc:
         raise ArchiveError(f"{path}: cannot read ({exc})") from None
-    return _sorted_unique(path, np.array(times, np.int64), values, columns, np.array(lines, np.int64), key)
+    return _sorted_unique(path, np.frombuffer(times, np.int64), values, columns,
+                          np.frombuffer(lines, np.int64), key)
 
 
 def _parse_rows(reader, header, path, columns, optional):
-    """Time, converted columns and source line of every non-blank row."""
-    times, lines = [], []
-    values: dict[str, list] = {name: [] for name in columns}
+    """Time, converted columns and source line of every non-blank row (8 bytes per number)."""
+    times, lines = array("q"), array("q")
+    values = {name: array(_TYPECODES[kind]) if kind in _TYPECODES else [] for name, kind in columns.items()}
     for row in reader:
         if not row or all(not c.strip() for c in row):
             continue
@@ -157,7 +161,7 @@ def _parse_rows(reader, header, path, columns, optional):
             cell = cells.get(name, "")
             try:
                 values[name].append(_convert(kind, cell, name in optional))
-            except ValueError:
+            except (ValueError, OverflowError):
                 raise ArchiveError(f"{path}:{line}: bad {name} {cell!r} "
                                    f"(expected {kind.__name__})") from None
         lines.append(line)
@@ -179,18 +183,21 @@ def _header(reader, path: Path, columns: dict[str, type], optional: tuple[str, .
 
 def _sorted_unique(path, time_us, values, columns, lines, key) -> ArchiveTable:
     """Stable sort by time, then keep the first row of each key."""
-    cols = {n: np.array(v, dtype=object if k is str else k) for (n, k), v in
-            zip(columns.items(), values.values())}
-    cols = {n: (a.astype(str) if columns[n] is str else a) for n, a in cols.items()}
+    cols = {n: (np.frombuffer(v, _NUMPY[columns[n]]) if isinstance(v, array) else np.array(v, str))
+            for n, v in values.items()}
     order = np.argsort(time_us, kind="stable")
     unsorted = bool(np.any(order != np.arange(len(order))))
-    seen, keep = set(), []
-    for i in order:
-        k = tuple(time_us[i] if n == "time" else cols[n][i] for n in key)
-        if k not in seen:
-            seen.add(k)
-            keep.append(i)
-    keep = np.array(keep, np.int64)
+    if tuple(key) == ("time",):
+        t = time_us[order]
+        keep = order[np.r_[True, t[1:] != t[:-1]]] if len(t) else order
+    else:
+        seen, kept = set(), []
+        for i in order:
+            k = tuple(time_us[i] if n == "time" else cols[n][i] for n in key)
+            if k not in seen:
+                seen.add(k)
+                kept.append(i)
+        keep = np.array(kept, np.int64)
     return ArchiveTable(str(path), time_us[keep], {n: a[keep] for n, a in cols.items()},
                         lines[keep], len(order) - len(keep), unsorted)
 
