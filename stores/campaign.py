@@ -67,15 +67,14 @@ def _row_arrays(group):
 
 
 def _truncate(group) -> int:
-    """Cut every row array of ``group`` back to its committed length; return rows dropped."""
+    """Cut every row array of ``group`` back to its committed length; return rows dropped.
+
+    An array shorter than ``committed`` cannot come from the protocol; it is grown with its
+    fill value rather than cutting the other arrays' committed rows.
+    """
     committed = _committed(group)
-    arrays = list(_row_arrays(group))
-    shortest = min((a.shape[0] for _, a in arrays), default=committed)
-    if shortest < committed:            # cannot happen under the protocol; never read past data
-        committed = shortest
-        group.attrs["committed"] = committed
     dropped = 0
-    for _, arr in arrays:
+    for _, arr in _row_arrays(group):
         if arr.shape[0] != committed:
             dropped = max(dropped, arr.shape[0] - committed)
             arr.resize((committed,) + arr.shape[1:])
@@ -201,13 +200,22 @@ class CampaignStore:
             raise PermissionError(f"campaign store {self.path} is open read-only")
 
     def _group(self, gpath: str, write: bool = False):
-        return _open_group(self._store, gpath, "r+" if write else "r")
+        """An appendable group whose layout is complete (it has ``committed``), else None.
+
+        A group left without ``committed`` by a crash during its creation holds no rows;
+        writers recreate it. Other groups (``raw``, ``results``) are returned as they are.
+        """
+        group = _open_group(self._store, gpath, "r+" if write else "r")
+        if group is not None and "row_dim" in group.attrs and "committed" not in group.attrs:
+            return None
+        return group
 
     def _root_meta(self) -> dict:
         return dict(_open_group(self._store).attrs["hivbdm"])
 
     def _new_group(self, gpath: str, kind: str, attrs: dict | None = None):
-        meta = {"committed": 0, "row_dim": APPENDABLE_ROW_DIMS[kind], "kind": kind,
+        """A fresh appendable group; its creator sets ``committed`` once its arrays exist."""
+        meta = {"row_dim": APPENDABLE_ROW_DIMS[kind], "kind": kind,
                 **L.provenance(self.campaign_yaml()), **(attrs or {})}
         return zarr.open_group(store=self._store, path=gpath, mode="w", zarr_format=3,
                                attributes=meta)
@@ -236,7 +244,7 @@ class CampaignStore:
     def sections(self) -> list[str]:
         """Names of the ``raw/<section>`` groups present."""
         raw = self._group("raw")
-        return sorted(raw.group_keys()) if raw is not None else []
+        return sorted(k for k, g in raw.groups() if "committed" in g.attrs) if raw is not None else []
 
     def codec(self) -> str:
         return self._root_meta().get("codec", L.DEFAULT_CODEC)
@@ -293,6 +301,7 @@ class CampaignStore:
         _create(group, "source", (0,), str,
                 {"units": "1", "long_name": "file the frame was imported from ('' when acquired)"},
                 ["frame"])
+        group.update_attributes({"committed": 0})
         return group
 
     def frame_index(self, section: str = "camera") -> dict[str, np.ndarray]:
@@ -340,17 +349,18 @@ class CampaignStore:
         gpath = f"raw/{section}"
         with self._locks.hold(gpath):
             group = self._group(gpath, write=True)
+            arrays = {k: a for k, a in group.arrays() if k != "time"} if group is not None else {}
+            new_attrs = {k: L.variable_attrs(k, variables) for k in values if k not in arrays}
             if group is None:
                 group = self._new_group(gpath, "series", {"monotonic": True})
                 _create(group, "time", (0,), np.int64, L.time_attrs("sample time"), ["time"],
                         chunks=(L.SERIES_CHUNK,))
             rows = {"time": t}
             committed = _committed(group)
-            arrays = {k: a for k, a in group.arrays() if k != "time"}
             for name in sorted(arrays.keys() | values.keys()):
                 if name not in arrays:
                     arrays[name] = self._add_series_variable(group, name, np.asarray(values[name]),
-                                                             variables, committed)
+                                                             new_attrs[name], committed)
                 dtype = arrays[name].dtype
                 if name in values:
                     rows[name] = L.per_row(values[name], n).astype(dtype, casting="same_kind")
@@ -365,17 +375,14 @@ class CampaignStore:
         return n
 
     @staticmethod
-    def _add_series_variable(group, name, sample, declared, committed):
+    def _add_series_variable(group, name, sample, attrs, committed):
         """A new (time,) variable; rows before it existed are NaN."""
         dtype = sample.dtype if sample.dtype.kind in "fiub" else np.dtype(np.float64)
         if sample.dtype.kind in "iub" and committed:
             dtype = np.dtype(np.float64)       # earlier rows need NaN
         fill = np.nan if dtype.kind == "f" else 0
-        arr = _create(group, name, (0,), dtype, L.variable_attrs(name, declared), ["time"],
-                      chunks=(L.SERIES_CHUNK,), fill_value=fill)
-        if committed:
-            arr.resize((committed,))
-        return arr
+        return _create(group, name, (committed,), dtype, attrs, ["time"],
+                       chunks=(L.SERIES_CHUNK,), fill_value=fill)
 
     def read_series(self, section: str, t0_us: int | None = None,
                     t1_us: int | None = None) -> dict[str, np.ndarray]:
@@ -458,6 +465,7 @@ class CampaignStore:
         names = group.create_array("target", shape=(n_t,), dtype=str, dimension_names=["target"],
                                    attributes={"units": "1", "long_name": "target name"})
         names[:] = np.asarray(targets, dtype=str)
+        group.update_attributes({"committed": 0})
         return group
 
     def read_detections(self) -> dict[str, np.ndarray] | None:
@@ -547,6 +555,7 @@ class CampaignStore:
         for name, long_name in (("section", "section the event concerns"),
                                 ("kind", "kind of event"), ("message", "what happened")):
             _create(group, name, (0,), str, {"units": "1", "long_name": long_name}, ["event"])
+        group.update_attributes({"committed": 0})
         return group
 
     def events(self) -> list[dict]:

@@ -350,3 +350,23 @@ def test_processes_logging_events_concurrently_lose_nothing(store):
     for name in ("a", "b"):
         assert [e["message"] for e in events if e["section"] == name] == [f"{name} {i}" for i in range(25)]
         np.testing.assert_array_equal(store.read_series(name)["value_mm"], np.arange(25.0))
+
+
+def test_group_half_created_by_a_crash_is_ignored_then_recreated(store):
+    half = zarr.open_group(store.path, path="raw/camera", mode="w",
+                           attributes={"row_dim": "frame", "kind": "camera"})
+    half.create_array("time", shape=(0,), dtype="int64", dimension_names=["frame"])
+    assert store.sections() == [] and len(store.frame_index()["time_us"]) == 0
+    assert list(store.append_frames("camera", noisy_frames(2), T0_US + np.arange(2), 0, 0)) == [0, 1]
+    assert store.sections() == ["camera"]
+    np.testing.assert_array_equal(store.read_frame("camera", 1), noisy_frames(2)[1])
+
+
+def test_bad_new_variable_writes_nothing(store):
+    with pytest.raises(ValueError, match="mystery"):
+        store.append_series("thermo", [T0_US], {"mystery": [1.0]})
+    assert store.sections() == []
+    store.append_series("thermo", [T0_US], {"air_c": [20.0]})
+    with pytest.raises(ValueError, match="mystery"):
+        store.append_series("thermo", [T0_US + 1], {"air_c": [21.0], "mystery": [1.0]})
+    np.testing.assert_array_equal(store.read_series("thermo")["air_c"], [20.0])
