@@ -103,7 +103,7 @@ def crb_sigma_mm(data: CaptureData, truth: Truth, options=None) -> dict[str, np.
     from dataclasses import replace
 
     from pipeline.estimate import SolveOptions
-    from pipeline.graph import prepare, build_graph, initial_values, displacement_covariances
+    from pipeline.graph import build_graph, displacement_covariances, initial_values, prepare
 
     options = replace(options or SolveOptions(), huber_k=None)
     exact = replace(data, intrinsics=truth.intrinsics)

@@ -15,7 +15,11 @@ import cv2
 import numpy as np
 
 from pipeline.geometry import (
-    Intrinsics, displacement_eq18, rotation_matrix, rotation_vector, up_camera_from_tilt,
+    Intrinsics,
+    displacement_eq18,
+    rotation_matrix,
+    rotation_vector,
+    up_camera_from_tilt,
 )
 from pipeline.measurements import CaptureData, MethodResult
 from pipeline.quality import Quality
@@ -29,6 +33,9 @@ HUBER_K = 1.345                 # Huber threshold in sigmas (95% efficiency on G
 PRINCIPAL_POINT_SIGMA_PX = 5.0  # calibration prior when the campaign gives no sigmas
 FOCAL_SIGMA_REL = 0.002
 K1_SIGMA, K2_SIGMA, P_SIGMA = 0.02, 0.2, 2e-4
+TILT_GATE_DEG = 0.5             # a reading this far from its neighbours' median is an outlier
+TILT_GATE_WINDOW = 2            # neighbours on each side for that median
+CORNER_OUTLIER_PX = 1.0         # a corner this far (and 5x the median) from its pose is dropped
 YAW_SIGMA_DEG = 0.01            # camera yaw about gravity vs the reference (the tilt cannot see it)
 PIER_ROTATION_SIGMA_DEG = 1.0   # moving-target rotation freedom when pier_rotation is on
 
@@ -77,6 +84,7 @@ class BoardPoses:
     rms_px: np.ndarray
     n_used: np.ndarray
     quality: np.ndarray
+    used: np.ndarray | None = None     # (C,K) corners used
     notes: tuple[str, ...] = ()
 
     def ok(self, i: int) -> bool:
@@ -143,6 +151,7 @@ def board_poses(data: CaptureData, name: str, min_corners: int = MIN_CORNERS) ->
     rms = np.full(C, np.nan)
     n_used = np.zeros(C, dtype=int)
     q = np.full(C, int(Quality.OK), dtype=np.int8)
+    used = np.zeros(corners.shape[:2], dtype=bool)
     notes = []
     for i in range(C):
         mask, why = usable_corners(corners[i], pts, min_corners)
@@ -153,6 +162,13 @@ def board_poses(data: CaptureData, name: str, min_corners: int = MIN_CORNERS) ->
             continue
         try:
             R_i, t_i, rms_i = solve_board_pose(pts[mask], corners[i][mask], data.intrinsics)
+            if rms_i > MAX_RMS_PX:
+                mask = _drop_outlier_corners(pts, corners[i], mask, R_i, t_i, data.intrinsics)
+                if mask.sum() >= min_corners:
+                    R_i, t_i, rms_i = solve_board_pose(pts[mask], corners[i][mask], data.intrinsics)
+                    notes.append(f"capture {i}: target {name!r}: "
+                                 f"{n_used[i] - int(mask.sum())} outlier corners dropped")
+                    n_used[i] = int(mask.sum())
         except (cv2.error, ValueError, np.linalg.LinAlgError) as exc:
             q[i] = Quality.SOLVER_FAILED
             notes.append(f"capture {i}: target {name!r}: pose failed ({exc})")
@@ -162,9 +178,19 @@ def board_poses(data: CaptureData, name: str, min_corners: int = MIN_CORNERS) ->
             notes.append(f"capture {i}: target {name!r}: reprojection RMS {rms_i:.2f} px")
             continue
         R[i], t[i], rms[i] = R_i, t_i, rms_i
+        used[i] = mask
         if n_used[i] < len(pts):
             q[i] = Quality.DEGRADED
-    return BoardPoses(R, t, rms, n_used, q, tuple(notes))
+    return BoardPoses(R, t, rms, n_used, q, used, tuple(notes))
+
+
+def _drop_outlier_corners(pts, img, mask, R, t, intr: Intrinsics) -> np.ndarray:
+    """Mask without corners far from the pose's reprojection (a wrong detection)."""
+    from pipeline.geometry import project_points
+
+    r = np.full(len(pts), np.inf)
+    r[mask] = np.linalg.norm(project_points(pts[mask], R, t, intr) - img[mask], axis=1)
+    return mask & (r < max(CORNER_OUTLIER_PX, 5 * np.median(r[mask])))
 
 
 # --- frames: camera motion, tilt increments, level frame -------------------------------------
@@ -209,13 +235,33 @@ def level_basis(R_cm: np.ndarray, down_cam: np.ndarray) -> np.ndarray:
     return np.stack([e_x, down_m, np.cross(e_x, down_m)])
 
 
-def tilt_up_vectors(data: CaptureData) -> np.ndarray:
-    """'Up' unit vectors in the camera frame per capture from the CX-1 readings, NaN if missing."""
+def tilt_outliers(tilt_deg: np.ndarray, gate_deg: float = TILT_GATE_DEG,
+                  window: int = TILT_GATE_WINDOW) -> np.ndarray:
+    """Captures whose reading is ``gate_deg`` from the median of its neighbours (spikes)."""
+    C = len(tilt_deg)
+    out = np.zeros(C, dtype=bool)
+    for i in range(C):
+        nb = np.r_[tilt_deg[max(0, i - window):i], tilt_deg[i + 1:i + 1 + window]]
+        nb = nb[np.isfinite(nb).all(axis=1)]
+        if len(nb) >= 2 and np.isfinite(tilt_deg[i]).all():
+            out[i] = np.abs(tilt_deg[i] - np.median(nb, axis=0)).max() > gate_deg
+    return out
+
+
+def tilt_up_vectors(data: CaptureData, notes: list[str] | None = None) -> np.ndarray:
+    """'Up' unit vectors in the camera frame per capture from the CX-1 readings; NaN if missing
+    or gated out as a spike (with a note)."""
     C = data.n_captures
     up = np.full((C, 3), np.nan)
     if data.tilt_deg is None:
         return up
+    spikes = tilt_outliers(np.asarray(data.tilt_deg, dtype=float))
+    for i in np.flatnonzero(spikes):
+        if notes is not None:
+            notes.append(f"capture {i}: tilt reading {data.tilt_deg[i]} deg is a spike: ignored")
     for i in range(C):
+        if spikes[i]:
+            continue
         tx, ty = data.tilt_deg[i]
         if np.isfinite(tx) and np.isfinite(ty):
             up[i] = up_camera_from_tilt(tx, ty, data.R_cs)
@@ -226,7 +272,7 @@ def tilt_up_vectors(data: CaptureData) -> np.ndarray:
 
 def _empty_result(method: str, data: CaptureData) -> MethodResult:
     C = data.n_captures
-    nan3 = lambda: np.full((C, 3), np.nan)  # noqa: E731
+    nan3 = lambda: np.full((C, 3), np.nan)
     return MethodResult(
         method=method,
         displacement_mm={m: nan3() for m in data.moving},
@@ -286,7 +332,7 @@ def solve_tilt(data: CaptureData, options: SolveOptions) -> MethodResult:
     s = data.stationary[0]
     res, free = _start("tilt", data, options, [s, *data.moving])
     ref = data.reference
-    up = tilt_up_vectors(data)
+    up = tilt_up_vectors(data, res.notes)
     no_tilt = ~np.isfinite(up).all(axis=1)
     for i in np.flatnonzero(no_tilt):
         res.quality[i] = max(int(res.quality[i]), int(Quality.NO_TILT))
@@ -305,17 +351,17 @@ def _tilt_constrained(data, name, free: BoardPoses, up, options) -> BoardPoses:
     t = np.full_like(free.t_cb_mm, np.nan)
     rms = np.full_like(free.rms_px, np.nan)
     if not free.ok(ref):
-        return BoardPoses(R, t, rms, free.n_used, free.quality)
+        return BoardPoses(R, t, rms, free.n_used, free.quality, free.used)
     rvec_ref = rotation_vector(free.R_cb[ref])
     pts = data.boards[name].points_mm
     for i in range(data.n_captures):
         if not (free.ok(i) and np.isfinite(up[i]).all()):
             continue
         R[i] = rotation_matrix(rvec_ref + tilt_increment_rvec(up[ref], up[i]))
-        mask = np.isfinite(data.corners_px[name][i]).all(axis=1)
+        mask = free.used[i]
         t[i], rms[i] = solve_translation(pts[mask], data.corners_px[name][i][mask], R[i],
                                          free.t_cb_mm[i], data.intrinsics)
-    return BoardPoses(R, t, rms, free.n_used, free.quality)
+    return BoardPoses(R, t, rms, free.n_used, free.quality, free.used)
 
 
 def _compose_eq18(res: MethodResult, data: CaptureData, stat: BoardPoses,

@@ -27,9 +27,19 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from pipeline.estimate import (
-    CORNER_SIGMA_PX, FOCAL_SIGMA_REL, K1_SIGMA, K2_SIGMA, P_SIGMA, PIER_ROTATION_SIGMA_DEG,
-    PRINCIPAL_POINT_SIGMA_PX, SolveOptions, _tilt_constrained, board_poses, level_basis,
-    tilt_up_vectors, usable_corners,
+    CORNER_SIGMA_PX,
+    FOCAL_SIGMA_REL,
+    K1_SIGMA,
+    K2_SIGMA,
+    P_SIGMA,
+    PIER_ROTATION_SIGMA_DEG,
+    PRINCIPAL_POINT_SIGMA_PX,
+    SolveOptions,
+    _tilt_constrained,
+    board_poses,
+    level_basis,
+    tilt_up_vectors,
+    usable_corners,
 )
 from pipeline.geometry import Intrinsics, distort_normalized, rotation_vector
 from pipeline.measurements import CaptureData, MethodResult
@@ -42,6 +52,7 @@ GAUGE_LOOSE_RAD = 1.0           # the board's tilt w.r.t. gravity: left to the a
 RIGID_ROTATION_SIGMA_RAD = 1e-6  # the moving board translates only
 FREE_TRANSLATION_M = 10.0       # displacement left free by the rigid-rotation factor
 SKEW_SIGMA = 1e-6
+RELINEARIZE_THRESHOLD = 1e-4  # iSAM2: tangent-space change (m, rad) that triggers relinearization
 UP_L = np.array([0.0, -1.0, 0.0])
 
 
@@ -123,26 +134,26 @@ def prepare(data: CaptureData, options: SolveOptions) -> Prepared:
     closed = {n: board_poses(data, n, options.min_corners) for n in boards}
     masks, corners, sigma = {}, {}, {}
     for n in boards:
-        pts = data.boards[n].points_mm
         masks[n] = np.zeros((C, data.boards[n].n_corners), dtype=bool)
         for i in range(C):
-            m, why = usable_corners(data.corners_px[n][i], pts, options.min_corners)
-            if not why and closed[n].ok(i):
-                masks[n][i] = m
+            if closed[n].ok(i):
+                masks[n][i] = closed[n].used[i]
         corners[n] = _fold_k3(np.asarray(data.corners_px[n], dtype=float), data.intrinsics)
         given = np.asarray(data.corner_sigma_px.get(n, np.full(C, np.nan)), dtype=float)
         default = options.corner_sigma_px or CORNER_SIGMA_PX
-        sigma[n] = default if options.corner_sigma_px else np.where(np.isfinite(given), given, default)
+        known = np.isfinite(given) & (given > 0)
+        sigma[n] = default if options.corner_sigma_px else np.where(known, given, default)
         sigma[n] = np.broadcast_to(sigma[n], (C,)).astype(float)
         notes.extend(closed[n].notes)
     s0 = data.stationary[0]
     included = masks[s0].any(axis=1)
+    quality[~included] = np.maximum(quality[~included], closed[s0].quality[~included])
     for n in boards:
         for i in np.flatnonzero(included & ~masks[n].any(axis=1)):
             quality[i] = max(int(quality[i]), int(closed[n].quality[i]))
         partial = included & masks[n].any(axis=1) & ~masks[n].all(axis=1)
         quality[partial] = np.maximum(quality[partial], int(Quality.DEGRADED))
-    up = tilt_up_vectors(data) if options.use_tilt else np.full((C, 3), np.nan)
+    up = tilt_up_vectors(data, notes) if options.use_tilt else np.full((C, 3), np.nan)
     if options.use_tilt and data.tilt_deg is None:
         notes.append("graph: no tilt data, solved without attitude factors")
     elif options.use_tilt:
@@ -232,6 +243,11 @@ def initial_values(prep: Prepared, poses: dict[str, tuple[np.ndarray, np.ndarray
     return v
 
 
+def _four_term(intr: Intrinsics) -> Intrinsics:
+    """The intrinsics the graph uses (k3 folded into the measurements)."""
+    return Intrinsics(intr.fx, intr.fy, intr.cx, intr.cy, (*intr.dist[:4], 0.0))
+
+
 def _cal3ds2(intr: Intrinsics):
     gtsam = _g()[0]
     return gtsam.Cal3DS2(intr.fx, intr.fy, 0.0, intr.cx, intr.cy, *intr.dist[:4])
@@ -253,10 +269,21 @@ def _cal_sigmas(data: CaptureData, options: SolveOptions) -> np.ndarray:
 
 # --- factors ---------------------------------------------------------------------------------
 
-def build_graph(prep: Prepared, values, robust: bool):
-    """The factor graph; ``values`` gives the keys present and the yaw-prior gravity axis."""
-    gtsam, gtsam_u = _g()
-    data, opts, ref = prep.data, prep.options, prep.data.reference
+@dataclass
+class NoiseModels:
+    """The noise models shared by every capture's factors."""
+
+    pixel: object       # callable sigma_px -> model
+    rigid: object
+    tilt: object
+    yaw: object | None
+    drift: object | None
+
+
+def noise_models(prep: Prepared, values, robust: bool) -> NoiseModels:
+    """Isotropic pixel noise per sigma, rigid-rotation link, attitude, yaw prior, drift."""
+    gtsam = _g()[0]
+    data, opts = prep.data, prep.options
     noise = gtsam.noiseModel
     huber = (noise.mEstimator.Huber.Create(opts.huber_k) if robust and opts.huber_k else None)
 
@@ -265,14 +292,29 @@ def build_graph(prep: Prepared, values, robust: bool):
 
     cache: dict[float, object] = {}
 
-    def pixel_model(sigma: float):
+    def pixel(sigma: float):
         if sigma not in cache:
             cache[sigma] = model(noise.Isotropic.Sigma(2, float(sigma)))
         return cache[sigma]
 
+    rot_sigma = (np.radians(PIER_ROTATION_SIGMA_DEG) if opts.pier_rotation
+                 else RIGID_ROTATION_SIGMA_RAD)
+    rigid = noise.Diagonal.Sigmas(np.array([rot_sigma] * 3 + [FREE_TRANSLATION_M] * 3))
+    tilt = model(noise.Isotropic.Sigma(2, np.radians(opts.tilt_sigma_deg or data.tilt_sigma_deg)))
+    yaw = _yaw_model(values, data.reference, opts) if prep.use_tilt else None
+    drift = (noise.Diagonal.Sigmas(np.array([1.0] * 3 + [opts.drift_sigma_mm * MM] * 3))
+             if opts.drift_sigma_mm else None)
+    return NoiseModels(pixel, rigid, tilt, yaw, drift)
+
+
+def build_graph(prep: Prepared, values, robust: bool):
+    """The factor graph; ``values`` gives the keys present and the yaw-prior gravity axis."""
+    gtsam = _g()[0]
+    data, ref = prep.data, prep.data.reference
+    noise = gtsam.noiseModel
     g = gtsam.NonlinearFactorGraph()
     g.add(gtsam.PriorFactorCal3DS2(cal_key(), _cal3ds2(data.intrinsics),
-                                   noise.Diagonal.Sigmas(_cal_sigmas(data, opts))))
+                                   noise.Diagonal.Sigmas(_cal_sigmas(data, prep.options))))
     point_model = noise.Isotropic.Sigma(3, POINT_SIGMA_M)
     for b, n in enumerate(prep.boards):
         for k, p in enumerate(data.boards[n].points_mm):
@@ -281,18 +323,10 @@ def build_graph(prep: Prepared, values, robust: bool):
     rot_gauge = [GAUGE_LOOSE_RAD, GAUGE_SIGMA, GAUGE_LOOSE_RAD] if prep.use_tilt else [GAUGE_SIGMA] * 3
     g.add(gtsam.PriorFactorPose3(gauge, values.atPose3(gauge),
                                  noise.Diagonal.Sigmas(np.array(rot_gauge + [GAUGE_SIGMA] * 3))))
-    rot_sigma = (np.radians(PIER_ROTATION_SIGMA_DEG) if opts.pier_rotation
-                 else RIGID_ROTATION_SIGMA_RAD)
-    rigid = noise.Diagonal.Sigmas(np.array([rot_sigma] * 3 + [FREE_TRANSLATION_M] * 3))
-    tilt_model = model(noise.Isotropic.Sigma(2, np.radians(opts.tilt_sigma_deg or data.tilt_sigma_deg)))
-    yaw_model = _yaw_model(values, ref, opts) if prep.use_tilt else None
-    drift_model = (noise.Diagonal.Sigmas(np.array([1.0] * 3 + [opts.drift_sigma_mm * MM] * 3))
-                   if opts.drift_sigma_mm else None)
+    models = noise_models(prep, values, robust)
     previous = None
     for i in np.flatnonzero(prep.included):
-        add_capture_factors(g, prep, values, i, pixel_model, rigid, tilt_model, yaw_model)
-        if drift_model is not None and previous is not None:
-            g.add(gtsam.BetweenFactorPose3(cam_key(previous), cam_key(i), gtsam.Pose3(), drift_model))
+        add_capture_factors(g, prep, values, i, models, previous)
         previous = i
     return g
 
@@ -310,8 +344,9 @@ def _yaw_model(values, ref: int, opts: SolveOptions):
     return gtsam.noiseModel.Gaussian.Information(info)
 
 
-def add_capture_factors(g, prep: Prepared, values, i: int, pixel_model, rigid, tilt_model, yaw_model):
-    """Reprojection of both boards, rigid-rotation link, attitude and yaw factors of capture i."""
+def add_capture_factors(g, prep: Prepared, values, i: int, models: NoiseModels,
+                        previous: int | None = None) -> None:
+    """Reprojection of every board, rigid-rotation link, attitude, yaw and drift of capture i."""
     gtsam, gtsam_u = _g()
     data, ref = prep.data, prep.data.reference
     W = cam_key(i)
@@ -323,16 +358,19 @@ def add_capture_factors(g, prep: Prepared, values, i: int, pixel_model, rigid, t
             pose_key = mov_key(b - n_stat, i)
         if not values.exists(pose_key):
             continue
-        model = pixel_model(prep.sigma_px[n][i])
+        model = models.pixel(prep.sigma_px[n][i])
         for k in np.flatnonzero(prep.masks[n][i]):
             g.add(gtsam_u.ProjectionFactorPPPCCal3DS2(
                 prep.corners[n][i, k], model, pose_key, W, point_key(b, k), cal_key()))
         if b >= n_stat and i != ref and values.exists(mov_key(b - n_stat, ref)):
-            g.add(gtsam.BetweenFactorPose3(mov_key(b - n_stat, ref), pose_key, gtsam.Pose3(), rigid))
+            g.add(gtsam.BetweenFactorPose3(mov_key(b - n_stat, ref), pose_key, gtsam.Pose3(),
+                                           models.rigid))
     if np.isfinite(prep.up_cam[i]).all():
-        g.add(gtsam.AttitudeFactorPose3(W, gtsam.Unit3(UP_L), tilt_model, gtsam.Unit3(prep.up_cam[i])))
-    if yaw_model is not None and i != ref:
-        g.add(gtsam.BetweenFactorPose3(cam_key(ref), W, gtsam.Pose3(), yaw_model))
+        g.add(gtsam.AttitudeFactorPose3(W, gtsam.Unit3(UP_L), models.tilt, gtsam.Unit3(prep.up_cam[i])))
+    if models.yaw is not None and i != ref:
+        g.add(gtsam.BetweenFactorPose3(cam_key(ref), W, gtsam.Pose3(), models.yaw))
+    if models.drift is not None and previous is not None:
+        g.add(gtsam.BetweenFactorPose3(cam_key(previous), W, gtsam.Pose3(), models.drift))
 
 
 # --- solve and read out ----------------------------------------------------------------------
@@ -435,6 +473,8 @@ def solve_graph(data: CaptureData, options: SolveOptions | None = None) -> Metho
         graph = build_graph(prep, values, robust=options.huber_k is not None)
         if options.huber_k is not None:
             values = optimize(graph, values)
+        if not np.isfinite(graph.error(values)):
+            raise RuntimeError("non-finite error at the solution")
     except RuntimeError as exc:
         res.notes.append(f"graph: optimizer failed ({exc}): all NaN")
         res.quality[:] = np.maximum(res.quality, int(Quality.SOLVER_FAILED))
@@ -457,7 +497,7 @@ def fill_result(res: MethodResult, prep: Prepared, values, disp, cov) -> MethodR
         res.displacement_mm[m] = disp[m]
         res.sigma_mm[m] = np.sqrt(np.clip(np.einsum("cii->ci", cov[m]), 0, None))
         bad = ~np.isfinite(disp[m]).all(axis=1)
-        res.quality[bad] = np.maximum(res.quality[bad], int(Quality.SOLVER_FAILED))
+        res.quality[bad & (res.quality <= Quality.DEGRADED)] = Quality.SOLVER_FAILED
     for i, Wi in W.items():
         rel = W[ref].between(Wi)
         res.camera_t_mm[i] = rel.translation() / MM
@@ -515,3 +555,123 @@ def reprojection_rms(prep: Prepared, values) -> np.ndarray:
             cnt[i] += mask.sum()
     with np.errstate(invalid="ignore", divide="ignore"):
         return np.where(cnt > 0, np.sqrt(sq / np.maximum(cnt, 1)), np.nan)
+
+
+# --- incremental (iSAM2) -------------------------------------------------------------------
+
+class IncrementalGraph:
+    """iSAM2 over a running campaign: a batch start, then :meth:`append` one capture at a time."""
+
+    def __init__(self, data: CaptureData, options: SolveOptions | None = None):
+        gtsam = _g()[0]
+        self.options = options or SolveOptions()
+        self.prep = prepare(data, self.options)
+        if gauge_target(self.prep) is None:
+            raise ValueError("the reference capture must show the stationary and a moving target")
+        values = initial_values(self.prep, self.prep.init)
+        values = optimize(build_graph(self.prep, values, robust=False), values)
+        robust = self.options.huber_k is not None
+        graph = build_graph(self.prep, values, robust=robust)
+        if robust:
+            values = optimize(graph, values)
+        self.models = noise_models(self.prep, values, robust=robust)
+        params = gtsam.ISAM2Params()
+        params.relinearizeSkip = 1          # new captures' Huber weights follow their estimate
+        params.setRelinearizeThreshold(RELINEARIZE_THRESHOLD)
+        self.isam = gtsam.ISAM2(params)
+        self.isam.update(graph, values)
+        self.values = self.isam.calculateEstimate()
+        self.last = int(np.flatnonzero(self.prep.included)[-1])
+
+    @property
+    def n_captures(self) -> int:
+        return self.prep.data.n_captures
+
+    def append(self, corners_px: dict[str, np.ndarray], tilt_deg=None, time_us: int = 0,
+               corner_sigma_px: dict[str, float] | None = None):
+        """Add one capture; returns ({target: d (3,) mm}, {target: sigma (3,) mm}), NaN if unusable."""
+        gtsam = _g()[0]
+        i = self._extend(corners_px, tilt_deg, time_us, corner_sigma_px or {})
+        nan = {m: np.full(3, np.nan) for m in self.prep.data.moving}
+        if not self.prep.included[i]:
+            return nan, dict(nan)
+        new = gtsam.Values()
+        ref = self.prep.data.reference
+        s0 = self.prep.data.stationary[0]
+        W = self.values.atPose3(cam_key(self.last))
+        R_cs, t_cs = self._pose(s0, self.values.atPose3(stat_key(0)), W)
+        W = self.values.atPose3(stat_key(0)).inverse().compose(_pose(R_cs, t_cs).inverse())
+        new.insert(cam_key(i), W)
+        for j, m in enumerate(self.prep.data.moving):
+            if not (self.prep.masks[m][i].any() and self.values.exists(mov_key(j, ref))):
+                continue
+            N_ref = self.values.atPose3(mov_key(j, ref))
+            R, t = self._pose(m, N_ref, W)
+            M_i = W.compose(_pose(R, t))
+            new.insert(mov_key(j, i), gtsam.Pose3(N_ref.inverse().rotation(), M_i.translation()).inverse())
+        g = gtsam.NonlinearFactorGraph()
+        both = gtsam.Values(self.values)
+        both.insert(new)
+        add_capture_factors(g, self.prep, both, i, self.models, self.last)
+        self.isam.update(g, new)
+        self.isam.update()
+        self.values = self.isam.calculateEstimate()
+        self.last = i
+        disp, sig = {}, {}
+        for j, m in enumerate(self.prep.data.moving):
+            key = mov_key(j, i)
+            if not self.values.exists(key):
+                disp[m], sig[m] = nan[m], nan[m]
+                continue
+            d, J = displacement_jacobian(self.values.atPose3(mov_key(j, ref)), self.values.atPose3(key))
+            S = self.isam.jointMarginalCovariance([mov_key(j, ref), key]).fullMatrix()
+            disp[m] = d / MM
+            sig[m] = np.sqrt(np.clip(np.diag(J @ S @ J.T), 0, None)) / MM
+        return disp, sig
+
+    def _pose(self, name: str, bTl, W_guess):
+        """Pose of board ``name`` in the newest capture for the initial values: rotation from the
+        current estimate turned by the tilt increment (yaw unchanged), translation re-solved."""
+        from pipeline.estimate import solve_translation, tilt_increment_rvec
+        from pipeline.geometry import rotation_matrix
+
+        p, i, ref = self.prep, self.n_captures - 1, self.prep.data.reference
+        W_ref = self.values.atPose3(cam_key(ref))
+        R_cb_ref = bTl.compose(W_ref).inverse().rotation().matrix()
+        R_cb = bTl.compose(W_guess).inverse().rotation().matrix()
+        if np.isfinite(p.up_cam[i]).all() and np.isfinite(p.up_cam[ref]).all():
+            R_cb = rotation_matrix(tilt_increment_rvec(p.up_cam[ref], p.up_cam[i])) @ R_cb_ref
+        t0 = bTl.compose(W_guess).inverse().translation() / MM
+        mask = p.masks[name][i]
+        t, _ = solve_translation(p.data.boards[name].points_mm[mask], p.corners[name][i][mask],
+                                 R_cb, t0, _four_term(p.data.intrinsics))
+        return R_cb, t
+
+    def _extend(self, corners_px, tilt_deg, time_us, corner_sigma_px) -> int:
+        """Append one capture's measurements to the prepared arrays; returns its index."""
+        from dataclasses import replace
+
+        from pipeline.geometry import up_camera_from_tilt
+
+        p, data = self.prep, self.prep.data
+        i = data.n_captures
+        corners = {n: np.concatenate([data.corners_px[n], np.asarray(corners_px[n], float)[None]])
+                   for n in p.boards}
+        tilt = None if data.tilt_deg is None else np.concatenate(
+            [data.tilt_deg, np.asarray(tilt_deg if tilt_deg is not None else [np.nan] * 2, float)[None]])
+        p.data = replace(data, time_us=np.append(data.time_us, time_us), corners_px=corners,
+                         tilt_deg=tilt, quality=None)
+        for n in p.boards:
+            mask, why = usable_corners(corners[n][i], data.boards[n].points_mm, self.options.min_corners)
+            if why:
+                mask = np.zeros_like(mask)
+            p.masks[n] = np.concatenate([p.masks[n], mask[None]])
+            p.corners[n] = np.concatenate([p.corners[n], _fold_k3(corners[n][i:], data.intrinsics)])
+            default = self.options.corner_sigma_px or CORNER_SIGMA_PX
+            p.sigma_px[n] = np.append(p.sigma_px[n], corner_sigma_px.get(n, default))
+        up = np.full(3, np.nan)
+        if self.options.use_tilt and tilt is not None and np.isfinite(tilt[i]).all():
+            up = up_camera_from_tilt(*tilt[i], data.R_cs)
+        p.up_cam = np.concatenate([p.up_cam, up[None]])
+        p.included = np.append(p.included, p.masks[data.stationary[0]][i].any())
+        return i

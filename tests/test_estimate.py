@@ -7,9 +7,13 @@ import pytest
 
 from pipeline.crb import capture_data, lab_truth, table4_truth
 from pipeline.estimate import (
-    METHODS, level_basis, solve, tilt_increment_rvec, usable_corners,
+    METHODS,
+    level_basis,
+    solve,
+    tilt_increment_rvec,
+    usable_corners,
 )
-from pipeline.geometry import rot_x, rotation_matrix, up_camera_from_tilt, tilt_from_R_wc
+from pipeline.geometry import rot_x, rotation_matrix, tilt_from_R_wc, up_camera_from_tilt
 from pipeline.measurements import DEFAULT_MOUNTING
 from pipeline.quality import Quality
 
@@ -101,7 +105,7 @@ def test_level_frame_reads_settlement_as_positive_dy():
 
 
 def test_bad_captures_get_nan_and_a_reason(table4_x):
-    truth, data = table4_x
+    _, data = table4_x
     corners = {n: c.copy() for n, c in data.corners_px.items()}
     corners["moving"][2] = np.nan                       # target lost
     corners["stationary"][3, 3:] = np.nan               # 3 corners left
@@ -133,7 +137,7 @@ def test_usable_corners_reasons():
 
 
 def test_reference_without_target_gives_all_nan_without_exception(table4_x):
-    truth, data = table4_x
+    _, data = table4_x
     corners = {n: c.copy() for n, c in data.corners_px.items()}
     corners["stationary"][0] = np.nan
     res = solve("target", replace(data, corners_px=corners))
