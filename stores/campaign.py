@@ -154,9 +154,11 @@ class CampaignStore:
             if campaign_yaml is not None and campaign_yaml != self.campaign_yaml():
                 self.set_campaign_yaml(campaign_yaml)
             return self
+        if isinstance(store, LocalStore) and os.path.isdir(path) and os.listdir(path):
+            raise StoreError(f"{path}: exists and is not a campaign store (refusing to write into it)")
         meta = {"format": L.FORMAT, "format_version": L.FORMAT_VERSION, "codec": codec,
                 "campaign_yaml": campaign_yaml, **L.provenance(campaign_yaml)}
-        root = zarr.open_group(store=store, mode="w", zarr_format=3, attributes={"hivbdm": meta})
+        root = zarr.open_group(store=store, mode="w-", zarr_format=3, attributes={"hivbdm": meta})
         root.create_group("raw", attributes=L.provenance(campaign_yaml))
         return cls(path, store, "a")
 

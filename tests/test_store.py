@@ -285,6 +285,16 @@ def test_campaign_yaml_provenance_and_reopen(tmp_path):
     zarr.open_group(str(tmp_path / "plain.zarr"), mode="w")
     with pytest.raises(StoreError, match="not a hivbdm"):
         CampaignStore.open(tmp_path / "plain.zarr")
+    with pytest.raises(StoreError, match="not a hivbdm"):
+        CampaignStore.create(tmp_path / "plain.zarr")
+    folder = tmp_path / "ARCHIVE"
+    folder.mkdir()
+    (folder / "frames.csv").write_text("time,capture,file\n")
+    with pytest.raises(StoreError, match="refusing"):
+        CampaignStore.create(folder)
+    assert (folder / "frames.csv").read_text() == "time,capture,file\n"
+    (tmp_path / "empty").mkdir()
+    assert CampaignStore.create(tmp_path / "empty").sections() == []
 
 
 def test_memory_url_store():
