@@ -117,6 +117,12 @@ def _read_rows(group, names, rows) -> dict[str, np.ndarray]:
     return dict(zip(names, zarr_sync(read_all())))
 
 
+def _require_kind(group, gpath: str, kind: str) -> None:
+    """Frames go to camera sections and samples to series sections, never the other way."""
+    if group.attrs.get("kind") != kind:
+        raise ValueError(f"{gpath} is a {group.attrs.get('kind')} section, not {kind}")
+
+
 def _create(group, name, shape, dtype, attrs, dims, chunks=None, fill_value=0, compressors="auto"):
     """One array of the layout: ``dimension_names``, CF attributes, explicit chunks and fill."""
     if np.dtype(dtype).kind == "U" or dtype is str:
@@ -278,8 +284,9 @@ class CampaignStore:
         gpath = f"raw/{section}"
         with self._locks.hold(gpath):
             group = self._group(gpath, write=True) or self._create_camera(gpath, frames)
-            shape = group["frames"].shape[1:]
-            dtype = group["frames"].dtype
+            _require_kind(group, gpath, "camera")
+            stored = group["frames"]
+            shape, dtype = stored.shape[1:], stored.dtype
             if frames.shape[1:] != shape or frames.dtype != dtype:
                 raise ValueError(f"{gpath}: frames are {shape} {dtype}, got {frames.shape[1:]} {frames.dtype}")
             start = _append_rows(group, rows)
@@ -351,6 +358,8 @@ class CampaignStore:
         gpath = f"raw/{section}"
         with self._locks.hold(gpath):
             group = self._group(gpath, write=True)
+            if group is not None:
+                _require_kind(group, gpath, "series")
             arrays = {k: a for k, a in group.arrays() if k != "time"} if group is not None else {}
             new_attrs = {k: L.variable_attrs(k, variables) for k in values if k not in arrays}
             if group is None:
@@ -501,9 +510,9 @@ class CampaignStore:
         self._writable()
         ds = ds.copy()
         for name, var in ds.variables.items():
+            var.encoding = {}                    # e.g. chunks of a dataset read from another store
             if var.dtype.kind == "M":
-                var.encoding.update(units=L.TIME_UNITS, calendar=L.CALENDAR, dtype="int64")
-                var.encoding.pop("chunks", None)
+                var.encoding = {"units": L.TIME_UNITS, "calendar": L.CALENDAR, "dtype": "int64"}
             elif var.dtype.kind in "fiub" and not {"units", "long_name"} <= set(var.attrs):
                 raise ValueError(f"results/{method}: variable {name!r} needs 'units' and 'long_name'")
         for key, value in L.provenance(self.campaign_yaml()).items():

@@ -62,6 +62,11 @@ def test_frames_reject_wrong_shape_and_dtype(store):
         store.append_frames("camera", noisy_frames(1, dtype=np.uint16), T0_US, 0, 0)
     with pytest.raises(ValueError):
         store.append_frames("camera", np.zeros((2, 48, 64), np.float32), T0_US, 0, 0)
+    with pytest.raises(ValueError, match="camera section"):
+        store.append_series("camera", [T0_US], {"tilt_x_deg": [0.0]})
+    store.append_series("tilt", [T0_US], {"tilt_x_deg": [0.0]})
+    with pytest.raises(ValueError, match="series section"):
+        store.append_frames("tilt", noisy_frames(1), T0_US, 0, 0)
 
 
 def test_one_chunk_per_frame_zstd1_and_16bit(tmp_path):
@@ -253,6 +258,11 @@ def test_results_replace_whole_and_carry_provenance(store):
     direct = xr.open_zarr(store.path, group="results/graph", consolidated=False)
     assert direct.dx_mm.attrs["units"] == "mm"
     assert store.read_results("tilt") is None
+    edited = store.read_results("graph")
+    edited["dx_mm"] = edited.dx_mm + 1.0
+    edited["dx_mm"].attrs.update(units="mm", long_name="displacement")
+    store.write_results("graph", edited)                      # a re-read dataset writes back
+    np.testing.assert_allclose(store.read_results("graph").dx_mm, results_dataset(3).dx_mm + 1.0)
     bad = results_dataset(2)
     bad["dy_mm"] = ("capture", np.zeros(2))
     with pytest.raises(ValueError, match="dy_mm"):
