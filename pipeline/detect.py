@@ -11,14 +11,16 @@ Tracking over frames is in :mod:`pipeline.detect_track`, burst averaging in
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import cv2
 import numpy as np
 
+from pipeline.detect_refine import refine_grid
 from pipeline.quality import FrameStatus
 
-SB_FLAGS = cv2.CALIB_CB_ACCURACY
+SB_FLAGS = cv2.CALIB_CB_ACCURACY   # SB's own sub-pixel mode (2× upsampling): used without refine
+SB_LOCATE_FLAGS = 0                # fast SB, then refine_grid (more accurate than ACCURACY)
 SB_RETRY_FLAGS = cv2.CALIB_CB_ACCURACY | cv2.CALIB_CB_EXHAUSTIVE | cv2.CALIB_CB_NORMALIZE_IMAGE
 MIN_RANGE_DN = 16.0     # a window whose 1st–99th percentile spread is below this holds no board
 OUTLIER_PX = 0.35       # a corner farther than this from the board's homography is dropped
@@ -53,6 +55,13 @@ class TargetDetection:
     status: FrameStatus
     residual_px: float              # RMS residual of a homography fit of the found corners
     window: Window                  # the search window finally used
+    H_px_sq: np.ndarray | None = field(default=None, repr=False)  # board squares -> px
+
+    def filled_px(self, cols: int, rows: int) -> np.ndarray | None:
+        """All K corners through the board's homography (for prediction and masks, not output)."""
+        if self.H_px_sq is None:
+            return fill_grid(self.corners_px, cols, rows)
+        return _apply(self.H_px_sq, grid_indices(cols, rows))
 
     @property
     def n_found(self) -> int:
@@ -222,7 +231,7 @@ def validated(corners_px: np.ndarray, spec: TargetSpec, window: Window) -> Targe
         return missing(spec, window)
     out = np.where(keep[:, None], corners_px, np.nan)
     status = FrameStatus.OK if keep.all() else FrameStatus.PARTIAL
-    return TargetDetection(out, status, float(np.sqrt(np.mean(res[keep] ** 2))), window)
+    return TargetDetection(out, status, float(np.sqrt(np.mean(res[keep] ** 2))), window, H)
 
 
 def place_subgrid(sub: np.ndarray, predicted_px: np.ndarray, cols: int, rows: int) -> np.ndarray | None:
@@ -255,35 +264,37 @@ def place_subgrid(sub: np.ndarray, predicted_px: np.ndarray, cols: int, rows: in
 
 def detect_target(
     image: np.ndarray, spec: TargetSpec, window: Window, mask_boxes=(), *,
-    predicted_px: np.ndarray | None = None, retry: bool = True,
+    predicted_px: np.ndarray | None = None, refine: bool = True,
 ) -> TargetDetection:
     """Find ``spec``'s board inside ``window`` (other boards masked): a TargetDetection.
 
-    The full pattern first (SB with ACCURACY, then with EXHAUSTIVE and NORMALIZE if the window
-    has contrast); corners off the board's homography are dropped (PARTIAL). If the full pattern
-    is not found and ``predicted_px`` (K, 2) gives the expected corners, the largest visible
-    sub-grid is placed at the indices the prediction names (PARTIAL); otherwise MISSING.
+    The full pattern first: fast SB then :func:`refine_grid` (or, with ``refine=False``, SB with
+    CALIB_CB_ACCURACY), retried with EXHAUSTIVE and NORMALIZE if the window has contrast;
+    corners off the board's homography are dropped (PARTIAL). If the full pattern is not found
+    and ``predicted_px`` (K, 2) gives the expected corners, the largest visible sub-grid is
+    placed at the indices the prediction names (PARTIAL); otherwise MISSING.
     """
     gray = as_gray8(image)
     window = clip_window(window, gray.shape)
     pattern = (spec.cols, spec.rows)
-    grid = find_grid(gray, window, pattern, mask_boxes)
-    if grid is None and retry and has_contrast(gray[window[1]:window[3], window[0]:window[2]]):
+    first = SB_LOCATE_FLAGS if refine else SB_FLAGS
+    grid = find_grid(gray, window, pattern, mask_boxes, flags=first)
+    if grid is None and has_contrast(gray[window[1]:window[3], window[0]:window[2]]):
         grid = find_grid(gray, window, pattern, mask_boxes, flags=SB_RETRY_FLAGS)
     if grid is not None:
-        det = validated(canonical_grid(grid, allow_transpose=False).reshape(-1, 2), spec, window)
+        grid = canonical_grid(grid, allow_transpose=False)
+        det = validated((refine_grid(gray, grid) if refine else grid).reshape(-1, 2), spec, window)
         if det.usable or predicted_px is None:
             return det
     if predicted_px is None or not np.isfinite(predicted_px).all():
         return missing(spec, window)
-    sub = find_grid(gray, window, (3, 3), mask_boxes, larger=True)
+    sub = find_grid(gray, window, (3, 3), mask_boxes, flags=first, larger=True)
     if sub is None:
         return missing(spec, window)
-    placed = place_subgrid(canonical_grid(sub, allow_transpose=True), predicted_px, spec.cols, spec.rows)
-    if placed is None:
-        return missing(spec, window)
-    return validated(placed, spec, window)
-
+    sub = canonical_grid(sub, allow_transpose=True)
+    placed = place_subgrid(refine_grid(gray, sub) if refine else sub, predicted_px,
+                           spec.cols, spec.rows)
+    return missing(spec, window) if placed is None else validated(placed, spec, window)
 
 from pipeline.detect_burst import BurstAverage, average_burst  # noqa: E402  (public API here)
 from pipeline.detect_track import Tracker  # noqa: E402

@@ -67,8 +67,9 @@ def render_radiance(
 ) -> np.ndarray:
     """Float32 image in [0, 1]: a flat background with the boards.
 
-    Pixels are box-filtered with ``ss``×``ss`` samples, and those an edge crosses again with
-    ``ss_edge``×``ss_edge`` (coarse supersampling alone biases corners by several 0.01 px).
+    Pixels are box-filtered with ``ss``×``ss`` samples, and those next to any change of the
+    coarse image again with ``ss_edge``×``ss_edge`` (coarse supersampling alone biases corners
+    by several 0.01 px, and misses edges that pass between its samples).
     """
     img = np.full(shape, background, dtype=np.float32)
     for b in boards:
@@ -79,8 +80,9 @@ def render_radiance(
             continue
         ys, xs = np.mgrid[y0:y1, x0:x1]
         val, inside = _box_samples(b, xs.ravel(), ys.ravel(), ss, black, white, background)
-        edge = (val.min(1) != val.max(1)).reshape(y1 - y0, x1 - x0).astype(np.uint8)
-        edge = cv2.dilate(edge, np.ones((3, 3), np.uint8)).ravel().astype(bool)
+        coarse = val.mean(1).reshape(y1 - y0, x1 - x0)
+        kernel = np.ones((3, 3), np.uint8)
+        edge = (cv2.dilate(coarse, kernel) != cv2.erode(coarse, kernel)).ravel()  # near any change
         fine, _ = _box_samples(b, xs.ravel()[edge], ys.ravel()[edge], ss_edge, black, white,
                                background)
         patch = val.mean(1)

@@ -17,11 +17,11 @@ import numpy as np
 
 from pipeline.detect import (
     TargetDetection, TargetSpec, Window, as_gray8, box_around, clip_window, detect_target,
-    fill_grid, find_grid, has_contrast, missing, square_size_px,
+    find_grid, has_contrast, missing, square_size_px,
 )
 from pipeline.quality import FrameStatus
 
-BORDER_SQ = 1.5          # outer squares + white margin around the inner corners, in squares
+BORDER_SQ = 1.3          # outer squares + white margin around the inner corners, in squares
 MASK_SQ = 1.8            # painted-out box around a found board, in squares
 FULL_FRAME_MIN_SQ_PX = 24.0  # downscale the full-frame search 2× only if squares stay ≥ 12 px
 
@@ -41,7 +41,7 @@ class Tracker:
     """
 
     def __init__(self, specs: list[TargetSpec], image_shape: tuple[int, ...], *,
-                 pad_px: float = 24.0, wide_pad_px: float = 160.0):
+                 pad_px: float = 16.0, wide_pad_px: float = 160.0):
         patterns = [(s.cols, s.rows) for s in specs]
         for s in specs:
             if s.roi is None and patterns.count((s.cols, s.rows)) > 1:
@@ -72,8 +72,11 @@ class Tracker:
                 if spec.name not in found:
                     self._search_window(gray, spec, pad, found)
         for spec in self.specs:
-            if spec.name not in found:
-                self._search_full_frame(gray, spec, found)
+            if spec.name not in found and not self._search_full_frame(gray, spec, found):
+                break                                   # no further board anywhere in the frame
+        for spec in self.specs:
+            if spec.name not in found and self._prediction_trusted(spec, found):
+                self._search_window(gray, spec, self.wide_pad_px, found, partial=True)
         out = {}
         for spec in self.specs:
             det = found.get(spec.name) or missing(spec, self._window(spec, self.wide_pad_px, found))
@@ -83,32 +86,46 @@ class Tracker:
 
     # --- search ------------------------------------------------------------------------------
 
-    def _search_window(self, gray, spec: TargetSpec, pad: float, found: dict) -> None:
+    def _search_window(self, gray, spec: TargetSpec, pad: float, found: dict, *,
+                       partial: bool = False) -> None:
+        """Full pattern in the predicted window; with ``partial``, also a placed sub-grid."""
         window = self._window(spec, pad, found)
         det = detect_target(gray, spec, window, self._masks(found),
-                            predicted_px=self._predicted(spec, found))
+                            predicted_px=self._predicted(spec, found) if partial else None)
         if det.usable and self._owner(spec, det, found) == spec.name:
             found[spec.name] = det
 
-    def _search_full_frame(self, gray, spec: TargetSpec, found: dict) -> None:
-        """Locate a board over the whole frame (others masked), then measure it in a window."""
+    def _prediction_trusted(self, spec: TargetSpec, found: dict) -> bool:
+        """Sub-grid indices may come from the prediction only if it is good to a fraction of a
+        square: the target was seen in the previous frame, or another target measured the
+        camera's motion in this one."""
+        st = self._state[spec.name]
+        if st.last_px is None:
+            return False
+        return st.misses == 0 or any(self._state[n].last_px is not None for n in found)
+
+    def _search_full_frame(self, gray, spec: TargetSpec, found: dict) -> bool:
+        """Locate a board over the whole frame (others masked), then measure it in a window.
+
+        Returns whether any board was seen (False: searching the frame again is pointless)."""
         sq = self._state[spec.name].square_px or self._roi_square_px(spec)
         scale = 0.5 if sq >= FULL_FRAME_MIN_SQ_PX else 1.0
         small = gray if scale == 1.0 else cv2.resize(gray, None, fx=scale, fy=scale,
                                                      interpolation=cv2.INTER_AREA)
         if not has_contrast(small):
-            return
+            return False
         masks = [tuple(int(v * scale) for v in b) for b in self._masks(found)]
         h, w = small.shape
         grid = find_grid(small, (0, 0, w, h), (spec.cols, spec.rows), masks, flags=0)
         if grid is None:
-            return
+            return False
         coarse = grid.reshape(-1, 2) / scale
         window = box_around(coarse, BORDER_SQ * square_size_px(coarse, spec.cols, spec.rows)
                             + self.pad_px, gray.shape)
         det = detect_target(gray, spec, window, self._masks(found))
         if det.usable and self._owner(spec, det, found) == spec.name:
             found[spec.name] = det
+        return True
 
     # --- prediction ----------------------------------------------------------------------------
 
@@ -168,7 +185,7 @@ class Tracker:
         boxes = []
         for name, det in found.items():
             spec = next(s for s in self.specs if s.name == name)
-            filled = fill_grid(det.corners_px, spec.cols, spec.rows)
+            filled = det.filled_px(spec.cols, spec.rows)
             pts = det.corners_px if filled is None else filled
             boxes.append(box_around(pts, MASK_SQ * square_size_px(pts, spec.cols, spec.rows),
                                     self.image_shape))
@@ -185,7 +202,7 @@ class Tracker:
         if not det.usable:
             st.misses += 1
             return
-        filled = fill_grid(det.corners_px, spec.cols, spec.rows)
+        filled = det.filled_px(spec.cols, spec.rows)
         if filled is not None:
             st.last_px = filled
             st.square_px = square_size_px(filled, spec.cols, spec.rows)
