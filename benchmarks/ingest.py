@@ -1,27 +1,32 @@
-"""Camera ingest benchmark: the emulated GigE camera → gige plugin → bounded queue → campaign store.
+"""Ingest benchmark: the emulated GigE camera (and CX-1, LVDT) → plugins → campaign store.
 
     python benchmarks/ingest.py [--quick] [--seconds S] [--fps F] [--lost-ratio R ...]
+                                [--mode engine|direct ...]
 
 Streams 2592×2048 Mono8 frames (the simulator's renders of ``--scenario``) over GigE Vision on
-loopback for ``--seconds`` (60; ``--quick`` 10) per packet-loss ratio (0 and 0.001 by default).
-A grab thread pushes frames into a bounded queue; a writer thread appends them to the store in
-small batches (a full queue drops and counts frames instead of growing). UNREADABLE frames are
-stored as blank frames flagged UNREADABLE, so every frame the camera sent has a row.
+loopback for ``--seconds`` (60; ``--quick`` 10) per packet-loss ratio (0 and 0.001) and mode:
 
-Measures, against the emulator's truth log: frames/s committed, frames lost (served but never
+- ``engine``: through the acquisition engine (pipeline.acquire.Acquisition) in back-to-back
+  bursts of ``--burst`` frames, with the CX-1 emulator streaming tilt at 100 Hz over TCP and
+  the Modbus LVDT emulator polled at 10 Hz, each emulator in its own process;
+- ``direct``: the gige plugin's continuous stream into a bounded queue and a writer thread that
+  commits up to ``--batch`` frames per append (camera → store alone).
+
+Measured against the emulators' truth logs: frames/s committed, frames lost (served but never
 committed) and flagged, latency from exposure to commit (median, p95), CPU of the ingest and
-emulator processes, peak RSS (and its growth over the second half of the run), bytes per frame
-on disk, and the error of camera timestamps mapped to host time by a fitted offset and drift.
-This is the camera half of issue 5's benchmark, without the acquisition engine (tilt and LVDT
-are not running alongside).
+emulator processes, peak RSS and its growth over the run, bytes per frame on disk, and the
+error of the frame times (camera timestamps mapped to host time by the fitted offset and drift)
+against the true exposure times; in engine mode also tilt and LVDT rates and tilt time lag.
 """
 
 from __future__ import annotations
 
 import argparse
+import csv
 import json
 import os
 import queue
+import signal
 import subprocess
 import sys
 import tempfile
@@ -36,81 +41,146 @@ import psutil
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-from pipeline.quality import FrameStatus  # noqa: E402
-from plugins.base import SensorContext  # noqa: E402
-from plugins.gige import GigECamera, GigEConfig  # noqa: E402
-from stores.campaign import CampaignStore  # noqa: E402
+from pipeline.acquire import Acquisition, fit_camera_clock
+from pipeline.quality import FrameStatus
+from plugins.base import SensorContext
+from plugins.cx1 import CX1Tilt
+from plugins.gige import GigECamera, GigEConfig
+from plugins.lvdt_modbus import ModbusLvdt
+from stores.campaign import CampaignStore
 
 READY_TIMEOUT_S = 300.0
 RSS_SAMPLE_S = 0.5
+LVDT_REGISTER, LVDT_DATATYPE = 2, "float32"     # the LVDT emulator's float32 mm register
 
 
 @dataclass
 class Run:
     """What one run measured."""
 
+    mode: str
     lost_ratio: float
     seconds: float = 0.0
     served: int = 0
-    received_ok: int = 0
-    flagged: int = 0
-    queue_drops: int = 0
     committed: int = 0
     committed_ok: int = 0
+    flagged: int = 0
+    queue_drops: int = 0
     lost: int = 0
     duplicates: int = 0
     latency_ms: list[float] = field(default_factory=list)
-    arrival_ms: list[float] = field(default_factory=list)
-    cpu_ingest: float = 0.0
-    cpu_emulator: float = 0.0
+    time_error_ms: list[float] = field(default_factory=list)
+    clock_ppm: float = float("nan")
+    cpu: dict[str, float] = field(default_factory=dict)
     rss_peak_mib: float = 0.0
     rss_growth_mib: float = 0.0
     bytes_per_frame: float = 0.0
-    clock: dict = field(default_factory=dict)
     faults: dict = field(default_factory=dict)
+    tilt_hz: float = float("nan")
+    tilt_lag_ms: list[float] = field(default_factory=list)
+    lvdt_hz: float = float("nan")
 
 
-def fit_clock(camera_us: np.ndarray, host_us: np.ndarray) -> tuple[float, float]:
-    """host ≈ offset + (1 + drift) · camera, fitted to the earliest arrivals (lower envelope).
+class CommitTimes:
+    """The campaign store, recording the wall time at which each frame append returned."""
 
-    Arrival = exposure + transfer; the transfer delay is positive and noisy, so a least-squares
-    fit is biased by its mean. Fit, keep the residuals in the lowest 20 %, fit again.
-    """
-    c = (camera_us - camera_us[0]).astype(float)
-    h = (host_us - host_us[0]).astype(float)
-    A = np.column_stack([np.ones_like(c), c])
-    coef = np.linalg.lstsq(A, h, rcond=None)[0]
-    low = h - A @ coef <= np.quantile(h - A @ coef, 0.2)
-    coef = np.linalg.lstsq(A[low], h[low], rcond=None)[0]
-    offset_us = host_us[0] + coef[0] - camera_us[0] * coef[1]
-    return float(offset_us), float(coef[1] - 1.0)
+    def __init__(self, store: CampaignStore):
+        self._store = store
+        self.commits: list[tuple[int, int, int, int]] = []
+
+    def __getattr__(self, name):
+        return getattr(self._store, name)
+
+    def append_frames(self, section, frames, time_us, capture, status, camera_time_us=None,
+                      **kw):
+        rows = self._store.append_frames(section, frames, time_us, capture, status,
+                                         camera_time_us=camera_time_us, **kw)
+        now_ns = time.time_ns()
+        n = len(rows)
+        per = [np.broadcast_to(np.asarray(v, dtype=np.int64), (n,))
+               for v in (-1 if camera_time_us is None else camera_time_us, time_us, status)]
+        self.commits.extend((int(c), int(t), int(s), now_ns) for c, t, s in zip(*per))
+        return rows
 
 
-def start_emulator(args, lost_ratio: float, truth: Path, cache: Path) -> subprocess.Popen:
-    """The emulator subprocess, returned once it reports ready."""
-    cmd = [sys.executable, "-m", "plugins.emulators.gige_camera", "--scenario", args.scenario,
-           "--width", str(args.width), "--height", str(args.height), "--fps", str(args.fps),
-           "--frames-per-capture", str(args.ring), "--lost-ratio", str(lost_ratio),
-           "--cache", str(cache), "--truth", str(truth)]
-    proc = subprocess.Popen(cmd, cwd=REPO, stdout=subprocess.PIPE, text=True)
+def spawn(args: list[str], ready) -> subprocess.Popen:
+    """An emulator subprocess, returned with the first stdout line ``ready`` accepts."""
+    proc = subprocess.Popen([sys.executable, "-m", *args], cwd=REPO, stdout=subprocess.PIPE,
+                            text=True)
     deadline = time.monotonic() + READY_TIMEOUT_S
     while time.monotonic() < deadline:
         line = proc.stdout.readline()
         if not line:
-            raise RuntimeError(f"emulator exited with {proc.wait()}")
-        if line.startswith("{") and json.loads(line).get("event") == "ready":
+            raise RuntimeError(f"{args[0]} exited with {proc.wait()}")
+        if ready(line.strip()):
+            proc.first_line = line.strip()
             return proc
     proc.kill()
-    raise RuntimeError("emulator not ready in time")
+    raise RuntimeError(f"{args[0]} not ready in time")
+
+
+def camera_ready(line: str) -> bool:
+    return line.startswith("{") and json.loads(line).get("event") == "ready"
+
+
+def start_camera(args, lost_ratio: float, truth: Path, cache: Path) -> subprocess.Popen:
+    return spawn(["plugins.emulators.gige_camera", "--scenario", args.scenario,
+                  "--width", str(args.width), "--height", str(args.height), "--fps", str(args.fps),
+                  "--frames-per-capture", str(args.ring), "--lost-ratio", str(lost_ratio),
+                  "--cache", str(cache), "--truth", str(truth)], camera_ready)
+
+
+def stop(proc: subprocess.Popen) -> None:
+    """SIGTERM (emulators write their truth on exit), then kill if it lingers."""
+    if proc.poll() is None:
+        proc.send_signal(signal.SIGTERM)
+        try:
+            proc.wait(timeout=15)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait()
+
+
+def make_camera(args) -> tuple[GigECamera, SensorContext]:
+    context = SensorContext("camera")
+    config = GigEConfig(device="127.0.0.1", packet_size=args.packet_size, buffers=args.buffers,
+                        frame_timeout_ms=1000)
+    return GigECamera(config, context), context
+
+
+class Monitor:
+    """CPU time and RSS of the ingest process and the emulators over a run."""
+
+    def __init__(self, procs: dict[str, int]):
+        self.procs = {name: psutil.Process(pid) for name, pid in procs.items()}
+        self.rss: list[int] = []
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._sample, daemon=True)
+
+    def _sample(self) -> None:
+        me = self.procs["ingest"]
+        while not self._stop.wait(RSS_SAMPLE_S):
+            self.rss.append(me.memory_info().rss)
+
+    def __enter__(self):
+        self._cpu0 = {n: sum(p.cpu_times()[:2]) for n, p in self.procs.items()}
+        self._t0 = time.monotonic()
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc):
+        self.wall_s = time.monotonic() - self._t0
+        self.cpu = {n: 100 * (sum(p.cpu_times()[:2]) - self._cpu0[n]) / self.wall_s
+                    for n, p in self.procs.items()}
+        self._stop.set()
+        self._thread.join()
 
 
 def grab(camera: GigECamera, fps: float, seconds: float, frames_q: queue.Queue, run: Run) -> None:
-    """Grab thread: stream into the bounded queue; a full queue drops the frame and counts it."""
+    """Direct mode, grab thread: stream into the bounded queue; full queue → drop and count."""
     stop_at = time.monotonic() + seconds
     for frame in camera.stream(fps):
-        if frame.status == FrameStatus.OK:
-            run.received_ok += 1
-        else:
+        if frame.status != FrameStatus.OK:
             run.flagged += 1
         try:
             frames_q.put_nowait(frame)
@@ -121,9 +191,8 @@ def grab(camera: GigECamera, fps: float, seconds: float, frames_q: queue.Queue, 
     frames_q.put(None)
 
 
-def write(store: CampaignStore, frames_q: queue.Queue, batch: int, shape: tuple[int, int],
-          commits: list) -> None:
-    """Writer thread: append up to ``batch`` queued frames per commit; record commit times."""
+def write(store, frames_q: queue.Queue, batch: int, shape: tuple[int, int]) -> None:
+    """Direct mode, writer thread: append up to ``batch`` queued frames per commit."""
     blank = np.zeros(shape, np.uint8)
     done = False
     while not done:
@@ -136,139 +205,182 @@ def write(store: CampaignStore, frames_q: queue.Queue, batch: int, shape: tuple[
         if items[-1] is None:
             done = True
             items.pop()
-        if not items:
-            continue
-        store.append_frames(
-            "camera", np.stack([f.image if f.image is not None else blank for f in items]),
-            time_us=[f.time_us for f in items], capture=0, status=[f.status for f in items],
-            camera_time_us=[f.camera_time_us for f in items])
-        now_ns = time.time_ns()
-        commits.extend((f.camera_time_us, f.time_us, f.status, now_ns) for f in items)
+        if items:
+            store.append_frames(
+                "camera", np.stack([f.image if f.image is not None else blank for f in items]),
+                time_us=[f.time_us for f in items], capture=0, status=[f.status for f in items],
+                camera_time_us=[f.camera_time_us for f in items])
 
 
-def sample_rss(procs: list[psutil.Process], stop: threading.Event, samples: list) -> None:
-    while not stop.wait(RSS_SAMPLE_S):
-        samples.append((time.monotonic(), [p.memory_info().rss for p in procs]))
-
-
-def folder_bytes(path: Path) -> int:
-    return sum(f.stat().st_size for f in path.rglob("*") if f.is_file())
-
-
-def run_once(args, lost_ratio: float, workdir: Path) -> Run:
-    """One streaming run at ``lost_ratio``; the emulator is killed at the end whatever happens."""
-    run = Run(lost_ratio)
-    truth = workdir / f"truth-{lost_ratio}.jsonl"
-    emulator = start_emulator(args, lost_ratio, truth, workdir / "renders")
+def run_direct(args, lost_ratio: float, workdir: Path) -> Run:
+    """Camera → bounded queue → batched appends, for ``--seconds``."""
+    run = Run("direct", lost_ratio)
+    truth = workdir / f"truth-direct-{lost_ratio}.jsonl"
+    emulator = start_camera(args, lost_ratio, truth, workdir / "renders")
     try:
-        context = SensorContext("camera")
-        camera = GigECamera(GigEConfig(device="127.0.0.1", packet_size=args.packet_size,
-                                       buffers=args.buffers, frame_timeout_ms=1000), context)
-        store = CampaignStore.create(workdir / f"ingest-{lost_ratio}.zarr", codec=args.codec)
-        me, emu = psutil.Process(), psutil.Process(emulator.pid)
+        camera, context = make_camera(args)
+        store = CommitTimes(CampaignStore.create(workdir / f"direct-{lost_ratio}.zarr",
+                                                 codec=args.codec))
         frames_q: queue.Queue = queue.Queue(maxsize=args.queue)
-        commits: list = []
-        rss: list = []
-        stop = threading.Event()
-        with camera:
-            cpu0 = (me.cpu_times(), emu.cpu_times())
-            t0 = time.monotonic()
+        with camera, Monitor({"ingest": os.getpid(), "camera emulator": emulator.pid}) as mon:
             threads = [threading.Thread(target=grab, args=(camera, args.fps, args.seconds,
                                                             frames_q, run)),
                        threading.Thread(target=write, args=(store, frames_q, args.batch,
-                                                             (args.height, args.width), commits)),
-                       threading.Thread(target=sample_rss, args=([me, emu], stop, rss))]
+                                                             (args.height, args.width)))]
             for t in threads:
                 t.start()
-            threads[0].join()
-            threads[1].join()
-            run.seconds = time.monotonic() - t0
-            cpu1 = (me.cpu_times(), emu.cpu_times())
-            stop.set()
-            threads[2].join()
+            for t in threads:
+                t.join()
         run.faults = dict(context.counters)
     finally:
         emulator.kill()
         emulator.wait()
-    analyse(run, truth, commits, rss, cpu0, cpu1, workdir / f"ingest-{lost_ratio}.zarr")
-    np.save(workdir / f"commits-{lost_ratio}.npy", np.asarray(commits, dtype=np.int64))
+    finish(run, mon, store, truth, workdir / f"direct-{lost_ratio}.zarr", mapped=False)
     return run
 
 
-def analyse(run: Run, truth: Path, commits: list, rss: list, cpu0, cpu1, path: Path) -> None:
-    """Join commits with the truth log; fill in losses, latencies, CPU, RSS, disk and clock."""
-    served = {}
-    for line in truth.read_text().splitlines():
-        record = json.loads(line)
-        if "frame_id" in record:
-            served[record["camera_time_ns"] // 1000] = record
+def run_engine(args, lost_ratio: float, workdir: Path) -> Run:
+    """The acquisition engine with camera, CX-1 at 100 Hz and LVDT at 10 Hz, for ``--seconds``."""
+    run = Run("engine", lost_ratio)
+    truth = workdir / f"truth-engine-{lost_ratio}.jsonl"
+    tilt_truth, lvdt_truth = workdir / "cx1-truth.csv", workdir / "lvdt-truth.csv"
+    procs = [start_camera(args, lost_ratio, truth, workdir / "renders")]
+    try:
+        procs.append(spawn(["plugins.emulators.cx1", "--tcp", "0", "--rate", "100",
+                            "--truth", str(tilt_truth)], lambda line: "://" in line))
+        procs.append(spawn(["plugins.emulators.modbus_lvdt", "--tcp", "0",
+                            "--truth", str(lvdt_truth)], str.isdigit))
+        camera, _ = make_camera(args)
+        series = {
+            "tilt": CX1Tilt(CX1Tilt.Config(port=procs[1].first_line, rate_hz=100),
+                            SensorContext("tilt")),
+            "lvdt": ModbusLvdt(ModbusLvdt.Config(port=int(procs[2].first_line),
+                                                 register=LVDT_REGISTER, datatype=LVDT_DATATYPE,
+                                                 rate_hz=10), SensorContext("lvdt")),
+        }
+        path = workdir / f"engine-{lost_ratio}.zarr"
+        store = CommitTimes(CampaignStore.create(path, codec=args.codec))
+        bursts = max(1, round(args.seconds * args.fps / args.burst))
+        engine = Acquisition(camera, series, store, burst_frames=args.burst, burst_fps=args.fps,
+                             every_s=0.0, captures=bursts, back_to_back=True,
+                             frame_shape=(args.height, args.width), queue_frames=args.queue)
+        names = {"ingest": os.getpid(), "camera emulator": procs[0].pid,
+                 "cx1 emulator": procs[1].pid, "lvdt emulator": procs[2].pid}
+        with Monitor(names) as mon:
+            report = engine.run()
+    finally:
+        for proc in procs:
+            stop(proc)
+    run.queue_drops = report.frames_dropped
+    run.faults = dict(report.camera_faults)
+    finish(run, mon, store, truth, path, mapped=True)
+    tilt, lvdt = store.read_series("tilt"), store.read_series("lvdt")
+    span_s = mon.wall_s
+    run.tilt_hz = len(tilt["time_us"]) / span_s
+    run.lvdt_hz = len(lvdt["time_us"]) / span_s
+    run.tilt_lag_ms = tilt_lag_ms(tilt, tilt_truth)
+    return run
+
+
+def tilt_lag_ms(stored: dict, truth_csv: Path) -> list[float]:
+    """Stored tilt time minus the emulator's send time of the same sentence (matched by value)."""
+    sent: dict[tuple[float, float], list[int]] = {}
+    with open(truth_csv) as fh:
+        for row in csv.DictReader(fh):
+            if row["status"] == "ok":
+                key = (round(float(row["tilt_x_deg"]), 4), round(float(row["tilt_y_deg"]), 4))
+                sent.setdefault(key, []).append(int(row["time_us"]))
+    lags = []
+    for x, y, t in zip(stored["tilt_x_deg"], stored["tilt_y_deg"], stored["time_us"]):
+        times = sent.get((round(float(x), 4), round(float(y), 4)))
+        if times:
+            lags.append((int(t) - min(times, key=lambda s: abs(s - int(t)))) / 1e3)
+    return lags
+
+
+def served_frames(truth: Path) -> dict[int, dict]:
+    """The camera emulator's truth records by camera timestamp (µs)."""
+    records = (json.loads(line) for line in truth.read_text().splitlines())
+    return {r["camera_time_ns"] // 1000: r for r in records if "frame_id" in r}
+
+
+def finish(run: Run, mon: Monitor, store: CommitTimes, truth: Path, path: Path, *,
+           mapped: bool) -> None:
+    """Join the commits with the truth: losses, latency, time error, CPU, RSS and disk."""
+    served = served_frames(truth)
+    commits = store.commits
     committed = {}
-    for camera_us, host_us, status, commit_ns in commits:
-        if camera_us in committed:
-            run.duplicates += 1
-        committed[camera_us] = (host_us, status, commit_ns)
-    first, last = min(committed), max(committed)
-    window = {k: v for k, v in served.items() if first <= k <= last}   # served while streaming
-    run.served = len(window)
+    for camera_us, time_us, status, commit_ns in commits:
+        if camera_us >= 0:
+            run.duplicates += camera_us in committed
+            committed[camera_us] = (time_us, status, commit_ns)
+    run.seconds = mon.wall_s
     run.committed = len(commits)
-    run.committed_ok = sum(1 for _, s, _ in committed.values() if s == FrameStatus.OK)
-    run.lost = sum(1 for k in window if k not in committed)
-    exposure, arrival, camera = [], [], []
-    for camera_us, (host_us, status, commit_ns) in committed.items():
-        record = served.get(camera_us)
-        if record is None:
-            continue
-        run.latency_ms.append((commit_ns - record["host_time_ns"]) / 1e6)
-        if status == FrameStatus.OK:
-            run.arrival_ms.append((host_us - record["host_time_ns"] / 1e3) / 1e3)
-            camera.append(camera_us)
-            arrival.append(host_us)
-            exposure.append(record["host_time_ns"] / 1e3)
-    wall = run.seconds
-    run.cpu_ingest = 100 * sum(b - a for a, b in zip(cpu0[0][:2], cpu1[0][:2])) / wall
-    run.cpu_emulator = 100 * sum(b - a for a, b in zip(cpu0[1][:2], cpu1[1][:2])) / wall
-    ingest_rss = np.array([s[1][0] for s in rss], float) / 2**20
-    run.rss_peak_mib = float(ingest_rss.max())
-    half = len(ingest_rss) // 2
-    run.rss_growth_mib = float(ingest_rss[half:].max() - ingest_rss[:half].max())
-    run.bytes_per_frame = folder_bytes(path / "raw" / "camera" / "frames") / max(run.committed, 1)
-    if len(camera) >= 10:
-        camera, arrival, exposure = (np.asarray(x, float) for x in (camera, arrival, exposure))
-        offset_us, drift = fit_clock(camera.astype(np.int64), arrival.astype(np.int64))
-        error_ms = (offset_us + (1 + drift) * camera - exposure) / 1e3
-        run.clock = {"drift_ppm": drift * 1e6, "median_ms": float(np.median(np.abs(error_ms))),
-                     "p95_ms": float(np.quantile(np.abs(error_ms), 0.95)),
-                     "max_ms": float(np.max(np.abs(error_ms)))}
+    run.committed_ok = sum(1 for c in commits if c[2] == FrameStatus.OK)
+    run.flagged = max(run.flagged, run.committed - run.committed_ok)
+    if committed:
+        first, last = min(committed), max(committed)
+        window = [k for k in served if first <= k <= last]
+        run.served = len(window)
+        run.lost = sum(1 for k in window if k not in committed)
+    pairs = [(c, t, s, n, served[c]["host_time_ns"] / 1e3) for c, (t, s, n) in committed.items()
+             if c in served]
+    run.latency_ms = [(n / 1e3 - exposure_us) / 1e3 for _, _, _, n, exposure_us in pairs]
+    ok = [(c, t, e) for c, t, s, _, e in pairs if s == FrameStatus.OK]
+    if len(ok) >= 3:
+        cam, host, exposure = (np.asarray(v) for v in zip(*ok))
+        if not mapped:                       # direct mode stores arrival: map it like the engine
+            clock = fit_camera_clock(cam.astype(np.int64), host.astype(np.int64))
+            host = clock.to_host(cam)
+        run.time_error_ms = list((host - exposure) / 1e3)
+        clock = fit_camera_clock(cam.astype(np.int64), host.astype(np.int64))
+        run.clock_ppm = (1.0 / clock.slope - 1.0) * 1e6
+    run.cpu = mon.cpu
+    rss = np.asarray(mon.rss, float) / 2**20
+    if len(rss):
+        run.rss_peak_mib = float(rss.max())
+        half = len(rss) // 2
+        run.rss_growth_mib = float(rss[half:].max() - rss[:max(half, 1)].max())
+    frames_dir = path / "raw" / "camera" / "frames"
+    disk = sum(f.stat().st_size for f in frames_dir.rglob("*") if f.is_file())
+    run.bytes_per_frame = disk / max(run.committed, 1)
+
+
+def fmt_q(values: list[float], p: float, digits: int = 1) -> str:
+    return f"{np.quantile(np.abs(values) if p < 0 else values, abs(p)):.{digits}f}" \
+        if len(values) else "-"
 
 
 def table(runs: list[Run], args) -> str:
     """The results as a Markdown table, one column per run."""
-    def q(values, p):
-        return f"{np.quantile(values, p):.1f}" if values else "-"
+    pixels = args.width * args.height
     rows = [
+        ("mode", lambda r: r.mode),
         ("injected packet loss", lambda r: f"{100 * r.lost_ratio:g} %"),
-        ("seconds streamed", lambda r: f"{r.seconds:.1f}"),
+        ("seconds", lambda r: f"{r.seconds:.1f}"),
         ("frames served by the camera", lambda r: f"{r.served}"),
         ("frames committed (all statuses)", lambda r: f"{r.committed}"),
         ("committed frames/s", lambda r: f"{r.committed / r.seconds:.2f}"),
-        ("whole frames committed, frames/s", lambda r: f"{r.committed_ok / r.seconds:.2f}"),
-        ("flagged UNREADABLE (incomplete/timeout)", lambda r: f"{r.flagged}"),
+        ("whole frames committed/s", lambda r: f"{r.committed_ok / r.seconds:.2f}"),
+        ("flagged UNREADABLE (stored blank)", lambda r: f"{r.flagged}"),
         ("dropped by the full queue", lambda r: f"{r.queue_drops}"),
         ("served but never committed", lambda r: f"{r.lost}"),
         ("committed twice", lambda r: f"{r.duplicates}"),
-        ("exposure → commit latency median, ms", lambda r: q(r.latency_ms, 0.5)),
-        ("exposure → commit latency p95, ms", lambda r: q(r.latency_ms, 0.95)),
-        ("exposure → host arrival median, ms", lambda r: q(r.arrival_ms, 0.5)),
-        ("CPU ingest process, % of one core", lambda r: f"{r.cpu_ingest:.0f}"),
-        ("CPU emulator process, % of one core", lambda r: f"{r.cpu_emulator:.0f}"),
+        ("exposure → commit, median ms", lambda r: fmt_q(r.latency_ms, 0.5)),
+        ("exposure → commit, p95 ms", lambda r: fmt_q(r.latency_ms, 0.95)),
+        ("frame time − exposure, median |ms|", lambda r: fmt_q(r.time_error_ms, -0.5, 2)),
+        ("frame time − exposure, p95 |ms|", lambda r: fmt_q(r.time_error_ms, -0.95, 2)),
+        ("camera clock rate error fitted, ppm (true +20)", lambda r: f"{r.clock_ppm:.0f}"),
+        ("CPU, % of one core", lambda r: ", ".join(f"{k} {v:.0f}" for k, v in r.cpu.items())),
         ("peak RSS ingest, MiB", lambda r: f"{r.rss_peak_mib:.0f}"),
         ("RSS growth 2nd half vs 1st, MiB", lambda r: f"{r.rss_growth_mib:+.0f}"),
         ("bytes per frame on disk", lambda r: f"{r.bytes_per_frame / 1e6:.2f} MB "
-                                              f"({args.width * args.height / max(r.bytes_per_frame, 1):.2f}:1)"),
-        ("fitted camera clock drift, ppm (true 20)", lambda r: f"{r.clock.get('drift_ppm', float('nan')):.1f}"),
-        ("mapped camera time − exposure, median |ms|", lambda r: f"{r.clock.get('median_ms', float('nan')):.2f}"),
-        ("mapped camera time − exposure, p95 |ms|", lambda r: f"{r.clock.get('p95_ms', float('nan')):.2f}"),
-        ("faults counted by the plugin", lambda r: ", ".join(f"{k} {v}" for k, v in r.faults.items()) or "none"),
+                                              f"({pixels / max(r.bytes_per_frame, 1):.2f}:1)"),
+        ("tilt samples/s stored", lambda r: f"{r.tilt_hz:.1f}"),
+        ("tilt time − sent, median |ms|", lambda r: fmt_q(r.tilt_lag_ms, -0.5, 2)),
+        ("LVDT samples/s stored", lambda r: f"{r.lvdt_hz:.1f}"),
+        ("camera faults counted", lambda r: ", ".join(f"{k} {v}" for k, v in r.faults.items())
+         or "none"),
     ]
     lines = ["| measure | " + " | ".join(f"run {i + 1}" for i in range(len(runs))) + " |",
              "| --- |" + " --- |" * len(runs)]
@@ -278,10 +390,11 @@ def table(runs: list[Run], args) -> str:
 
 def parse_args(argv):
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--quick", action="store_true", help="10 s per run")
+    parser.add_argument("--quick", action="store_true", help="10 s per run, 4 distinct renders")
     parser.add_argument("--seconds", type=float, default=60.0)
     parser.add_argument("--fps", type=float, default=22.0)
     parser.add_argument("--lost-ratio", type=float, nargs="+", default=[0.0, 0.001])
+    parser.add_argument("--mode", nargs="+", choices=("engine", "direct"), default=["engine"])
     parser.add_argument("--scenario", default="table4-x")
     parser.add_argument("--width", type=int, default=2592)
     parser.add_argument("--height", type=int, default=2048)
@@ -289,7 +402,8 @@ def parse_args(argv):
     parser.add_argument("--packet-size", type=int, default=8192)
     parser.add_argument("--buffers", type=int, default=16, help="Aravis stream buffers")
     parser.add_argument("--queue", type=int, default=32, help="grab → writer queue, frames")
-    parser.add_argument("--batch", type=int, default=8, help="frames per store commit at most")
+    parser.add_argument("--burst", type=int, default=44, help="engine mode: frames per burst")
+    parser.add_argument("--batch", type=int, default=8, help="direct mode: frames per append")
     parser.add_argument("--codec", default="zstd-1", help="store frame codec")
     parser.add_argument("--workdir", type=Path, default=None, help="keep stores and logs here")
     args = parser.parse_args(argv)
@@ -301,14 +415,17 @@ def parse_args(argv):
 
 def main(argv=None) -> int:
     args = parse_args(argv)
+    runners = {"engine": run_engine, "direct": run_direct}
     with tempfile.TemporaryDirectory(prefix="hivbdm-ingest-") as tmp:
         workdir = args.workdir or Path(tmp)
         workdir.mkdir(parents=True, exist_ok=True)
-        runs = [run_once(args, ratio, workdir) for ratio in args.lost_ratio]
-    print(f"GigE ingest: {args.width}x{args.height} Mono8 at {args.fps:g} fps, scenario "
-          f"{args.scenario} ({args.ring} distinct renders), packet {args.packet_size} B, "
-          f"{args.buffers} stream buffers, queue {args.queue}, commits of ≤ {args.batch} frames, "
-          f"{os.cpu_count()} cores; camera → store without the acquisition engine")
+        runs = [runners[mode](args, ratio, workdir) for mode in args.mode
+                for ratio in args.lost_ratio]
+    print(f"GigE ingest: {args.width}x{args.height} Mono8 at {args.fps:g} fps from the emulated "
+          f"camera, scenario {args.scenario} ({args.ring} distinct renders), packets of "
+          f"{args.packet_size} B, {args.buffers} stream buffers, queue {args.queue} frames, "
+          f"engine bursts of {args.burst}, direct appends of ≤ {args.batch}, codec {args.codec}, "
+          f"{os.cpu_count()} cores, load average {os.getloadavg()[0]:.1f}")
     print(table(runs, args))
     return 0
 

@@ -11,7 +11,8 @@ importing this module never needs Aravis.
 from __future__ import annotations
 
 import time
-from typing import ClassVar, Iterator, Literal
+from collections.abc import Iterator
+from typing import ClassVar, Literal
 
 import numpy as np
 from pydantic import Field, field_validator
@@ -300,18 +301,22 @@ class GigECamera(CameraPlugin):
         if self._camera is None or not self._streaming:
             return
         self._streaming = False
+        from gi.repository import GLib
+
         try:
             self._camera.stop_acquisition()
-        except Exception as exc:  # a camera gone from the network cannot be stopped
+        except GLib.Error as exc:  # a camera gone from the network cannot be stopped
             self.context.report("stop", f"stop_acquisition failed: {exc}")
 
     def link_alive(self) -> bool:
         """Whether the camera answers GVCP and still has a controller (a rebooted one has none)."""
+        from gi.repository import GLib
+
         try:
-            ok, privilege = self._camera.get_device().read_register(GVCP_CCP)
-        except Exception:
+            privilege = self._camera.get_device().read_register(GVCP_CCP)
+        except GLib.Error:
             return False
-        return bool(ok) and bool(privilege & CCP_HELD)
+        return bool(privilege & CCP_HELD)
 
     def _check_link(self, fps: float) -> None:
         """After a timeout: if the camera is gone, reconnect and resume streaming."""

@@ -39,7 +39,7 @@ class Emulator:
                      "--height", str(HEIGHT), "--truth", str(truth), *extra]
         self.proc: subprocess.Popen | None = None
 
-    def start(self) -> "Emulator":
+    def start(self) -> Emulator:
         deadline = time.monotonic() + READY_TIMEOUT_S
         while True:
             self.proc = subprocess.Popen(self.args, cwd=REPO, stdout=subprocess.PIPE,

@@ -103,7 +103,7 @@ class CameraClock:
     drift_ppm: float = 0.0
 
     def camera_ns(self, host_ns: int) -> int:
-        return int(round((host_ns - self.boot_ns) * (1.0 + self.drift_ppm * 1e-6)))
+        return round((host_ns - self.boot_ns) * (1.0 + self.drift_ppm * 1e-6))
 
 
 def render_ring(scenario: str, width: int, height: int, captures: int, frames: int,
@@ -193,7 +193,7 @@ class EmulatedCamera:
         self.fake = self.gv.get_fake_camera()
         for reg, value in ((REG_SENSOR_WIDTH, width), (REG_SENSOR_HEIGHT, height),
                            (REG_WIDTH, width), (REG_HEIGHT, height),
-                           (REG_FRAME_PERIOD_US, int(round(1e6 / fps)))):
+                           (REG_FRAME_PERIOD_US, round(1e6 / fps))):
             self.fake.write_register(reg, value)
         self.served = 0
         self.callback_errors = 0
@@ -201,7 +201,7 @@ class EmulatedCamera:
         self._frame_in_burst = 0
         self._converted: dict[tuple[int, int], np.ndarray] = {}
         self._setting: tuple | None = None
-        self._truth = open(truth, "a", buffering=1) if truth else None
+        self._truth = open(truth, "a", buffering=1) if truth else None  # noqa: SIM115 - closed in close()
         self._callback = FillPattern(self._fill)       # kept alive as long as the camera
         self.lib.arv_fake_camera_set_fill_pattern(hash(self.fake), self._callback, None)
         self.log({"event": "start", "width": width, "height": height, "fps": fps,
@@ -234,7 +234,7 @@ class EmulatedCamera:
         """Fake camera thread: copy the next scenario frame into ``buffer`` and log its truth."""
         try:
             self._fill_buffer(buffer, int(exposure_us), int(gain), int(pixel_format))
-        except Exception as exc:  # an exception must not unwind into C
+        except Exception as exc:  # noqa: BLE001 - an exception must not unwind into C
             self.callback_errors += 1
             print(f"gige emulator: fill callback failed: {exc!r}", file=sys.stderr)
 
