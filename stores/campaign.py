@@ -503,8 +503,9 @@ class CampaignStore:
     def write_results(self, method: str, ds) -> None:
         """Replace ``results/<method>`` with ``ds`` (dimension ``capture``), adding provenance.
 
-        Every numeric variable must carry ``units`` and ``long_name``; datetime64 variables
-        are written as int64 µs so they decode exactly. Readers see the group only once
+        Every numeric variable must carry ``units`` and ``long_name`` (an integer index
+        coordinate without units gets ``"1"``); datetime64 variables are written as int64 µs
+        so they decode exactly. Readers see the group only once
         its ``committed`` attribute is set, after the data.
         """
         self._writable()
@@ -513,7 +514,9 @@ class CampaignStore:
             var.encoding = {}                    # e.g. chunks of a dataset read from another store
             if var.dtype.kind == "M":
                 var.encoding = {"units": L.TIME_UNITS, "calendar": L.CALENDAR, "dtype": "int64"}
-            elif var.dtype.kind in "fiub" and not {"units", "long_name"} <= set(var.attrs):
+            elif var.dtype.kind in "iu" and name in ds.dims and "units" not in var.attrs:
+                var.attrs["units"] = "1"         # an index (capture number) is dimensionless
+            if var.dtype.kind in "fiub" and not {"units", "long_name"} <= set(var.attrs):
                 raise ValueError(f"results/{method}: variable {name!r} needs 'units' and 'long_name'")
         for key, value in L.provenance(self.campaign_yaml()).items():
             ds.attrs.setdefault(key, value)

@@ -241,7 +241,7 @@ def results_dataset(n: int) -> xr.Dataset:
     attrs = {"units": "mm", "long_name": "displacement"}
     return xr.Dataset(
         {"dx_mm": ("capture", np.linspace(0, 1, n), attrs), "sx_mm": ("capture", np.full(n, np.nan), attrs)},
-        coords={"capture": ("capture", np.arange(n), {"units": "1", "long_name": "capture index"}),
+        coords={"capture": ("capture", np.arange(n), {"long_name": "capture index"}),
                 "time": ("capture", times, {"long_name": "capture time"})})
 
 
@@ -256,7 +256,7 @@ def test_results_replace_whole_and_carry_provenance(store):
     np.testing.assert_array_equal(ds.time.values.astype("datetime64[us]"),
                                   results_dataset(2).time.values)
     direct = xr.open_zarr(store.path, group="results/graph", consolidated=False)
-    assert direct.dx_mm.attrs["units"] == "mm"
+    assert direct.dx_mm.attrs["units"] == "mm" and direct.capture.attrs["units"] == "1"
     assert store.read_results("tilt") is None
     edited = store.read_results("graph")
     edited["dx_mm"] = edited.dx_mm + 1.0
