@@ -285,19 +285,29 @@ def read_image(path: Path) -> tuple[np.ndarray | None, str]:
 
 
 def _frame_format(plan: ArchivePlan, store) -> tuple[tuple[int, int], np.dtype]:
-    """Frame shape and dtype: the store's if it has frames, else the first readable image."""
+    """Frame shape and dtype: the store's if it has frames, else the first readable image.
+
+    A first image whose size disagrees with campaign.yaml's camera width/height is an error:
+    the intrinsics would describe another sensor.
+    """
     if len(store.frame_index("camera")["time_us"]):
         frame = store.read_frame("camera", 0)
         return frame.shape, frame.dtype
-    for file in plan.frames.columns["file"]:
-        image, _ = read_image(plan.root / file)
-        if image is not None:
-            return image.shape, image.dtype
     import yaml
 
     camera = (yaml.safe_load(plan.campaign_yaml) or {}).get("camera") or {}
-    if "width" in camera and "height" in camera:
-        return (int(camera["height"]), int(camera["width"])), np.dtype(np.uint8)
+    size = (int(camera["height"]), int(camera["width"])) if {"width", "height"} <= camera.keys() else None
+    for i, file in enumerate(plan.frames.columns["file"]):
+        image, _ = read_image(plan.root / file)
+        if image is None:
+            continue
+        if size is not None and image.shape != size:
+            raise ArchiveError(f"{plan.frames.file}:{plan.frames.lines[i]}: {file} is "
+                               f"{image.shape[1]}x{image.shape[0]} but campaign.yaml camera is "
+                               f"{size[1]}x{size[0]}")
+        return image.shape, image.dtype
+    if size is not None:
+        return size, np.dtype(np.uint8)
     raise ArchiveError(f"{plan.frames.file}: no readable frame and no camera width/height")
 
 

@@ -185,6 +185,14 @@ def test_missing_archive_files_are_errors(tmp_path, store, missing):
     assert store.sections() == []
 
 
+def test_frames_of_another_size_than_the_campaign_camera_are_an_error(tmp_path, store):
+    archive = write_archive(tmp_path / "A")
+    (archive / "campaign.yaml").write_text(CAMPAIGN.replace("width: 64", "width: 640"))
+    with pytest.raises(ArchiveError, match=r"frames\.csv:2: frames/0000\.png is 64x48 but .* 640x48"):
+        import_archive(archive, store)
+    assert store.sections() == []
+
+
 def test_lvdt_is_optional(tmp_path, store):
     report = import_archive(write_archive(tmp_path / "A", lvdt=False), store)
     assert report.lvdt_added == 0 and "lvdt" not in store.sections()
