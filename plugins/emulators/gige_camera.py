@@ -11,7 +11,8 @@ copied into each outgoing buffer by a fill callback registered through ctypes (P
 a Python callback passed to ``set_fill_pattern`` and crashes on the first frame).
 
 Like a real camera, timestamps count from the camera's power-up on its own oscillator
-(``--drift-ppm``), not the host's clock. Every served frame is written to the ``--truth`` log
+(``--drift-ppm``), not the host's clock. A frame is stamped when its pixels are in the buffer,
+just before it is sent; ``--readout-us`` models a real camera's exposure-to-send latency. Every served frame is written to the ``--truth`` log
 (JSON lines): camera and host timestamps, which scenario capture and frame it was, the ROI,
 pixel format, exposure and gain the camera was set to. A capture advances at every
 AcquisitionStart, so each burst of the acquisition engine gets the next scenario capture.
@@ -172,7 +173,8 @@ class EmulatedCamera:
 
     def __init__(self, ring: dict[tuple[int, int], np.ndarray], *, interface: str = "lo",
                  serial: str = "HIVBDM-EMU", fps: float = 22.0, lost_ratio: float = 0.0,
-                 drift_ppm: float = 20.0, truth: Path | None = None, meta: dict | None = None):
+                 drift_ppm: float = 20.0, readout_us: float = 0.0, truth: Path | None = None,
+                 meta: dict | None = None):
         import gi
 
         gi.require_version("Aravis", "0.8")
@@ -195,6 +197,7 @@ class EmulatedCamera:
                            (REG_WIDTH, width), (REG_HEIGHT, height),
                            (REG_FRAME_PERIOD_US, round(1e6 / fps))):
             self.fake.write_register(reg, value)
+        self.readout_ns = round(readout_us * 1e3)
         self.served = 0
         self.callback_errors = 0
         self._burst = -1
@@ -205,7 +208,8 @@ class EmulatedCamera:
         self._callback = FillPattern(self._fill)       # kept alive as long as the camera
         self.lib.arv_fake_camera_set_fill_pattern(hash(self.fake), self._callback, None)
         self.log({"event": "start", "width": width, "height": height, "fps": fps,
-                  "lost_ratio": lost_ratio, "drift_ppm": drift_ppm, "captures": self.captures,
+                  "lost_ratio": lost_ratio, "drift_ppm": drift_ppm, "readout_us": readout_us,
+                  "captures": self.captures,
                   "frames_per_capture": self.frames, "boot_ns": self.clock.boot_ns,
                   "running": bool(self.gv.is_running()), **(meta or {})})
 
@@ -251,12 +255,14 @@ class EmulatedCamera:
         height = lib.arv_buffer_get_image_height(buffer)
         x, y = self._register(REG_OFFSET_X), self._register(REG_OFFSET_Y)
         name = PIXEL_FORMAT_NAMES.get(pixel_format)
-        host_ns = lib.arv_buffer_get_timestamp(buffer)   # the fake camera stamps host time
-        camera_ns = self.clock.camera_ns(host_ns)
-        lib.arv_buffer_set_timestamp(buffer, camera_ns)
         if name is not None:
             roi = self._image(capture, frame, name, (x, y, width, height))
             ctypes.memmove(lib.arv_buffer_get_data(buffer, None), roi.ctypes.data, roi.nbytes)
+        # Stamp once the pixels are in place: the copy is the emulator's overhead, not the
+        # camera's; a real camera's exposure-to-leader latency is modelled by readout_us.
+        host_ns = time.time_ns() - self.readout_ns
+        camera_ns = self.clock.camera_ns(host_ns)
+        lib.arv_buffer_set_timestamp(buffer, camera_ns)
         self.served += 1
         self.log({"frame_id": lib.arv_buffer_get_frame_id(buffer), "camera_time_ns": camera_ns,
                   "host_time_ns": host_ns, "burst": self._burst, "capture": capture,
@@ -287,6 +293,8 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     parser.add_argument("--lost-ratio", type=float, default=0.0, help="fraction of GVSP packets dropped")
     parser.add_argument("--drift-ppm", type=float, default=20.0,
                         help="camera oscillator error: camera time runs fast by this many ppm")
+    parser.add_argument("--readout-us", type=float, default=0.0,
+                        help="modelled exposure-to-send latency: stamps are this much earlier")
     parser.add_argument("--captures", type=int, default=1, help="scenario captures in the ring")
     parser.add_argument("--frames-per-capture", type=int, default=10)
     parser.add_argument("--seed", type=int, default=0)
@@ -308,7 +316,8 @@ def main(argv: list[str] | None = None) -> int:
                        args.frames_per_capture, args.seed, args.noise, args.cache)
     render_s = time.monotonic() - started
     camera = EmulatedCamera(ring, interface=args.interface, serial=args.serial, fps=args.fps,
-                            lost_ratio=args.lost_ratio, drift_ppm=args.drift_ppm, truth=args.truth,
+                            lost_ratio=args.lost_ratio, drift_ppm=args.drift_ppm,
+                            readout_us=args.readout_us, truth=args.truth,
                             meta={"scenario": args.scenario, "render_s": round(render_s, 3)})
     stop = threading.Event()
     for sig in (signal.SIGTERM, signal.SIGINT):
