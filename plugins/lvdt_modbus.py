@@ -2,7 +2,8 @@
 
 Polls one value at ``rate_hz``: ``register`` (0-based) of the ``function`` table, decoded as
 ``datatype`` with pymodbus's ``convert_from_registers``, then ``mm = raw × scale + offset``.
-Each sample is stamped at the midpoint of its request and reply on the host clock. Timeouts
+Each sample is stamped on the host clock when the module received the request (send time plus,
+on RTU, the request's transmission time): the reply's return trip is the uncertain part. Timeouts
 and Modbus exception replies are counted (context.report), retried, and never become values.
 """
 
@@ -17,6 +18,7 @@ import numpy as np
 
 from plugins.base import PluginConfig, Samples, SensorFault, SeriesPlugin
 
+LATE_REPLY_WAIT_S = 0.05      # after an RTU timeout: how long a late reply may still trickle in
 REGISTER_COUNT = {"uint16": 1, "int16": 1, "float32": 2}
 EXCEPTION_NAMES = {
     1: "ILLEGAL_FUNCTION", 2: "ILLEGAL_ADDRESS", 3: "ILLEGAL_VALUE", 4: "DEVICE_FAILURE",
@@ -65,6 +67,8 @@ class ModbusLvdt(SeriesPlugin):
         super().__init__(config, context)
         self._client = None
         self._next_poll = 0.0
+        # the module reads its input when the request has arrived: 8 bytes × 11 bits on RTU
+        self._request_us = round(8 * 11 / config.baudrate * 1e6) if config.transport == "rtu" else 0
         self.polls = 0
         self.missed_polls = 0
 
@@ -90,6 +94,23 @@ class ModbusLvdt(SeriesPlugin):
         client, self._client = self._client, None
         if client is not None:
             client.close()
+
+    def _drain_late_reply(self) -> None:
+        """RTU has no transaction id: a reply arriving after the timeout would be taken as the
+        answer to the next request, so wait out the line and discard what came in."""
+        if self.config.transport == "rtu":
+            time.sleep(LATE_REPLY_WAIT_S)
+            self._flush_rtu_input()
+
+    def _flush_rtu_input(self) -> None:
+        """Discard bytes waiting on an RTU line: nothing received before a request answers it."""
+        port = getattr(self._client, "socket", None) if self.config.transport == "rtu" else None
+        if port is None:
+            return
+        try:
+            port.reset_input_buffer()
+        except Exception:   # noqa: BLE001 - a vanished port is reported by the next request
+            self._client.close()
 
     def _where(self) -> str:
         c = self.config
@@ -134,12 +155,13 @@ class ModbusLvdt(SeriesPlugin):
         return None
 
     def _request(self) -> tuple[int, float] | None:
-        """One Modbus read → (time_us at the round trip's midpoint, mm), or None on a fault."""
+        """One Modbus read → (time_us when the module got the request, mm), or None on a fault."""
         from pymodbus.exceptions import ConnectionException, ModbusIOException
 
         c = self.config
         read = (self._client.read_holding_registers if c.function == "holding"
                 else self._client.read_input_registers)
+        self._flush_rtu_input()
         t0_us = self.context.clock_us()
         try:
             reply = read(c.register, count=REGISTER_COUNT[c.datatype], device_id=c.device_id)
@@ -149,8 +171,8 @@ class ModbusLvdt(SeriesPlugin):
             return None
         except ModbusIOException as exc:
             self.context.report("timeout", f"{self._where()}: {exc}")
+            self._drain_late_reply()
             return None
-        t1_us = self.context.clock_us()
         if reply.isError():
             code = getattr(reply, "exception_code", -1)
             self.context.report(
@@ -161,4 +183,4 @@ class ModbusLvdt(SeriesPlugin):
         datatype = getattr(self._client.DATATYPE, c.datatype.upper())
         raw = self._client.convert_from_registers(reply.registers, datatype,
                                                   word_order=c.word_order)
-        return (t0_us + t1_us) // 2, to_mm(float(raw), c.scale, c.offset)
+        return t0_us + self._request_us, to_mm(float(raw), c.scale, c.offset)

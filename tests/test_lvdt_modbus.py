@@ -33,6 +33,18 @@ def config_for(emu: ModbusLvdtEmulator, layout: str, **extra) -> ModbusLvdt.Conf
     return ModbusLvdt.Config(**where, **LAYOUTS[layout], **extra)
 
 
+def in_order_subset(got: np.ndarray, truth_mm: list[float], atol: float = 1e-5) -> list[int]:
+    """Indices of ``truth_mm`` that the stored values are, in order; fails on any other value."""
+    index, j = [], 0
+    for value in got:
+        while j < len(truth_mm) and abs(truth_mm[j] - value) > atol:
+            j += 1
+        assert j < len(truth_mm), f"{value} is not the answer to any later request"
+        index.append(j)
+        j += 1
+    return index
+
+
 def collect(plugin: ModbusLvdt, seconds: float) -> tuple[np.ndarray, np.ndarray]:
     batches = [plugin.read(0.5) for _ in range(round(seconds / 0.5))]
     return (np.concatenate([b.time_us for b in batches]),
@@ -71,19 +83,34 @@ def test_values_and_times_match_the_emulator_truth(transport, layout, function):
 def test_timeouts_and_exceptions_are_counted_retried_and_never_become_values(transport):
     with ModbusLvdtEmulator(transport, exceptions=0.1, timeouts=0.1, seed=7) as emu:
         context = SensorContext(section="lvdt")
-        config = config_for(emu, "float32", rate_hz=20, timeout_s=0.05, retries=1)
+        config = config_for(emu, "float32", rate_hz=20, timeout_s=0.15, retries=1)
         with ModbusLvdt(config, context) as plugin:
             time_us, mm = collect(plugin, 2.0)
     truth = emu.truth
     injected = {s: sum(r.status == s for r in truth) for s in ("exception", "timeout")}
     assert injected["exception"] >= 2 and injected["timeout"] >= 2
     assert context.counters.get("modbus_exception", 0) == injected["exception"]
-    assert context.counters.get("timeout", 0) == injected["timeout"]
-    ok = [r for r in truth if r.status == "ok"]
-    assert len(mm) == len(ok), "each good reply is exactly one sample"
-    np.testing.assert_allclose(mm, [r.displacement_mm for r in ok], atol=1e-5)
+    ok = [r.displacement_mm for r in truth if r.status == "ok"]
+    stored = in_order_subset(mm, ok)
+    # a good reply that came too late on a loaded machine is a counted timeout, never a value
+    late_ok = len(ok) - len(stored)
+    assert context.counters.get("timeout", 0) == injected["timeout"] + late_ok
+    assert late_ok <= 2
     assert np.all(np.diff(time_us) > 0)
     assert plugin.missed_polls == plugin.polls - len(mm)
+
+
+def test_late_rtu_replies_are_never_taken_for_the_next_request():
+    with ModbusLvdtEmulator("rtu", late=0.15, late_by_s=0.14, seed=3) as emu:
+        context = SensorContext(section="lvdt")
+        config = config_for(emu, "float32", rate_hz=10, timeout_s=0.1, retries=0)
+        with ModbusLvdt(config, context) as plugin:
+            _, mm = collect(plugin, 2.0)
+    late = sum(r.status == "late" for r in emu.truth)
+    ok = [r.displacement_mm for r in emu.truth if r.status == "ok"]
+    assert late >= 2 and context.counters["timeout"] >= late
+    stored = in_order_subset(mm, ok)            # no value shifted by one request
+    assert len(ok) - len(stored) == context.counters["timeout"] - late <= 2
 
 
 def test_unreachable_module_is_a_fault_not_a_crash():

@@ -258,15 +258,16 @@ class CX1Emulator:
                                     v["temperature_c"], status))
 
 
-def write_truth(path: str, truth: list[TruthLine]) -> None:
-    """The emulator's truth as CSV (time_us, values, status)."""
+def write_truth(path: str, truth: list[TruthLine], disconnects_us: list[int] = ()) -> None:
+    """The emulator's truth as CSV (time_us, values, status); unplug instants as `disconnect`."""
+    rows = [(t.time_us, t.sample_us, f"{t.tilt_x_deg:+.4f}", f"{t.tilt_y_deg:+.4f}",
+             f"{t.temperature_c:.2f}", t.status) for t in truth]      # as printed in the line
+    rows += [(d, d, "", "", "", "disconnect") for d in disconnects_us]
     with open(path, "w", newline="") as fh:
         out = csv.writer(fh)
         out.writerow(["time_us", "sample_us", "tilt_x_deg", "tilt_y_deg", "temperature_c",
                       "status"])
-        for t in truth:
-            out.writerow([t.time_us, t.sample_us, f"{t.tilt_x_deg:.6f}", f"{t.tilt_y_deg:.6f}",
-                          f"{t.temperature_c:.4f}", t.status])
+        out.writerows(sorted(rows))
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -302,7 +303,7 @@ def main(argv: list[str] | None = None) -> int:
     stop.wait()
     emulator.stop()
     if args.truth:
-        write_truth(args.truth, emulator.truth)
+        write_truth(args.truth, emulator.truth, emulator.disconnects_us)
     counts = {s: sum(t.status == s for t in emulator.truth) for s in
               ("ok", "garbage", "bad_checksum", "dropped", "unsent")}
     print(" ".join(f"{k}={v}" for k, v in counts.items()), file=sys.stderr)

@@ -1,7 +1,7 @@
 """An LVDT behind a Modbus analog-input module, on TCP or RTU over a pty pair.
 
     python -m plugins.emulators.modbus_lvdt --tcp PORT | --rtu-pty [--link PATH]
-        [--range 0 50] [--device-id 1] [--exceptions 0.02] [--timeouts 0.02]
+        [--range 0 50] [--device-id 1] [--exceptions 0.02] [--timeouts 0.02] [--late 0.02]
         [--scenario NAME] [--truth FILE.csv] [--seed N]
 
 Register layout (holding and input registers share one block, as many modules do):
@@ -9,7 +9,8 @@ Register layout (holding and input registers share one block, as many modules do
   1     int16    mm × 100 (0.01 mm per count, signed)
   2–3   float32  mm, big-endian word order
 Each read recomputes the registers from the simulator's LVDT value at that instant.
-``--exceptions`` answers a read with SERVER_DEVICE_FAILURE; ``--timeouts`` swallows the reply.
+``--exceptions`` answers a read with SERVER_DEVICE_FAILURE; ``--timeouts`` swallows the reply;
+``--late`` answers after ``--late-by`` seconds (after the client gave up).
 It prints the port to connect to (TCP port number or the client-side tty path) and runs until
 SIGINT/SIGTERM. ``truth`` keeps every request with its host time, value and fate.
 """
@@ -45,7 +46,7 @@ class Request:
     address: int
     count: int
     displacement_mm: float
-    status: str          # ok | exception | timeout
+    status: str          # ok | exception | timeout (no reply) | late (reply after late_by_s)
 
 
 def module_registers(mm: float, low_mm: float, high_mm: float) -> list[int]:
@@ -109,13 +110,15 @@ class ModbusLvdtEmulator:
 
     def __init__(self, transport: str = "tcp", *, port: int = 0, device_id: int = 1,
                  range_mm: tuple[float, float] = (0.0, 50.0), exceptions: float = 0.0,
-                 timeouts: float = 0.0, scenario: str | None = None, seed: int = 0,
-                 baudrate: int = 115200, link: str | None = None):
+                 timeouts: float = 0.0, late: float = 0.0, late_by_s: float = 0.08,
+                 scenario: str | None = None, seed: int = 0, baudrate: int = 115200,
+                 link: str | None = None):
         self.transport = transport
         self.device_id = device_id
         self.range_mm = range_mm
         self.p_exception = exceptions
         self.p_timeout = timeouts
+        self.p_late, self.late_by_s = late, late_by_s
         self.baudrate = baudrate
         self.rng = random.Random(seed)
         self.source = SeriesSource(scenario_series(scenario, "lvdt"), host_time_us(), "lvdt")
@@ -174,7 +177,11 @@ class ModbusLvdtEmulator:
             status = "exception"
         elif r < self.p_exception + self.p_timeout:
             status, self._swallow = "timeout", True
+        elif r < self.p_exception + self.p_timeout + self.p_late:
+            status = "late"
         self.truth.append(Request(t_us, function_code, address, count, mm, status))
+        if status == "late":                 # answer, but after the client gave up
+            await asyncio.sleep(self.late_by_s)
         return ExcCodes.DEVICE_FAILURE if status == "exception" else None
 
     def _trace_packet(self, sending: bool, data: bytes) -> bytes:
@@ -239,6 +246,8 @@ def main(argv: list[str] | None = None) -> int:
                         metavar=("LOW_MM", "HIGH_MM"))
     parser.add_argument("--exceptions", type=float, default=0.0, help="P(exception reply)")
     parser.add_argument("--timeouts", type=float, default=0.0, help="P(no reply)")
+    parser.add_argument("--late", type=float, default=0.0, help="P(reply after --late-by)")
+    parser.add_argument("--late-by", type=float, default=0.08, metavar="S")
     parser.add_argument("--scenario", help="pipeline.scenarios name to play")
     parser.add_argument("--truth", help="write every request as CSV on exit")
     parser.add_argument("--seed", type=int, default=0)
@@ -249,7 +258,7 @@ def main(argv: list[str] | None = None) -> int:
     emulator = ModbusLvdtEmulator(
         "rtu" if args.rtu_pty else "tcp", port=args.tcp or 0, device_id=args.device_id,
         range_mm=tuple(args.range), exceptions=args.exceptions, timeouts=args.timeouts,
-        scenario=args.scenario, seed=args.seed, baudrate=args.baudrate, link=link,
+        late=args.late, late_by_s=args.late_by, scenario=args.scenario, seed=args.seed, baudrate=args.baudrate, link=link,
     )
     stop = threading.Event()
     signal.signal(signal.SIGTERM, lambda *_: stop.set())
@@ -260,8 +269,8 @@ def main(argv: list[str] | None = None) -> int:
     emulator.stop()
     if args.truth:
         write_truth(args.truth, emulator.truth)
-    counts = {s: sum(r.status == s for r in emulator.truth) for s in ("ok", "exception",
-                                                                       "timeout")}
+    counts = {s: sum(r.status == s for r in emulator.truth)
+              for s in ("ok", "exception", "timeout", "late")}
     print(" ".join(f"{k}={v}" for k, v in counts.items()), file=sys.stderr)
     return 0
 

@@ -1,0 +1,265 @@
+"""Series sensors through the acquisition engine, against the emulators' truth.
+
+    python benchmarks/series_ingest.py [--quick] [--seconds S] [--camera]
+
+Part 1: the CX-1 (pty and TCP, 100 Hz) and the Modbus LVDT (TCP and RTU over a pty pair,
+10 Hz) run through ``pipeline.acquire.Acquisition`` into a campaign store for S seconds
+(20; ``--quick`` 5), clean and with faults injected. Reported per run: samples/s stored,
+good lines/replies the device sent while connected but that were not stored (lost), stored
+twice (duplicated), faults injected vs counted in the store's event log, and the time error
+of stored stamps against the emulator's send/handling time (median, p95, max).
+
+Part 2 (``--camera``, and always without ``--quick``): the whole engine with the emulated
+GigE camera (2592×2048 Mono8, bursts of 22 frames at 22 fps back to back) beside the CX-1 and
+the LVDT with faults: frames/s committed, dropped, flagged, peak RSS, and the error of the
+mapped camera times against the camera emulator's exposure truth.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import signal
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+from types import SimpleNamespace
+
+import numpy as np
+import psutil
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+
+from pipeline.acquire import Acquisition
+from plugins.base import SensorContext
+from plugins.cx1 import CX1Tilt
+from plugins.emulators.cx1 import CX1Emulator, Faults, PtyTransport
+from plugins.emulators.modbus_lvdt import ModbusLvdtEmulator
+from plugins.lvdt_modbus import ModbusLvdt
+from stores.campaign import CampaignStore
+
+
+def quantiles_us(error_us: np.ndarray) -> str:
+    """median / p95 / max of |error| in µs."""
+    if len(error_us) == 0:
+        return "-"
+    e = np.abs(error_us)
+    return f"{np.median(e):.0f} / {np.quantile(e, 0.95):.0f} / {e.max():.0f}"
+
+
+def match_lines(stored: dict, truth: list) -> list:
+    """The truth line of each stored tilt sample (equal printed values, nearest in time)."""
+    by_value: dict[tuple, list] = {}
+    for t in truth:
+        by_value.setdefault((round(t.tilt_x_deg, 4), round(t.tilt_y_deg, 4)), []).append(t)
+    return [min(by_value.get((round(float(x), 4), round(float(y), 4)), [None]),
+                key=lambda t, s=s: abs(t.time_us - s) if t else 0)
+            for x, y, s in zip(stored["tilt_x_deg"], stored["tilt_y_deg"], stored["time_us"])]
+
+
+def run_engine(series: dict, store, seconds: float) -> None:
+    """The engine with series sensors only, stopped after ``seconds``."""
+    stop = threading.Event()
+    threading.Timer(seconds, stop.set).start()
+    Acquisition(None, series, store, burst_frames=1, burst_fps=1, every_s=1, captures=None,
+                stop_event=stop).run()
+
+
+def spawn(module: str, *args: str) -> tuple[subprocess.Popen, str]:
+    """An emulator in its own process (as a real device is); returns it and its address."""
+    proc = subprocess.Popen([sys.executable, "-m", module, *args], cwd=REPO,
+                            stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
+    return proc, proc.stdout.readline().strip()
+
+
+def finish(proc: subprocess.Popen) -> None:
+    proc.send_signal(signal.SIGTERM)
+    proc.wait(timeout=30)
+
+
+def read_truth(path: Path) -> list[SimpleNamespace]:
+    """An emulator's truth CSV as records with float fields."""
+    with open(path, newline="") as fh:
+        return [SimpleNamespace(**{k: (v if k == "status" else float(v) if v else np.nan)
+                                   for k, v in row.items()}) for row in csv.DictReader(fh)]
+
+
+def cx1_run(transport: str, faulty: bool, seconds: float, workdir: Path) -> dict:
+    truth_path = workdir / f"cx1-{transport}-{faulty}.csv"
+    where = ["--pty", "--link", str(workdir / "ttyCX1")] if transport == "pty" else ["--tcp", "0"]
+    faults = (["--garbage", "0.01", "--drop", "0.01", "--bad-checksum", "0.005",
+               "--disconnect-every", f"{seconds / 2.5:g}"] if faulty else [])
+    proc, url = spawn("plugins.emulators.cx1", *where, "--rate", "100", *faults, "--seed", "11",
+                      "--truth", str(truth_path))
+    store = CampaignStore.create(workdir / f"cx1-{transport}-{faulty}.zarr")
+    try:
+        plugin = CX1Tilt(CX1Tilt.Config(port=url), SensorContext("tilt"))
+        run_engine({"tilt": plugin}, store, seconds)
+    finally:
+        finish(proc)
+    truth = read_truth(truth_path)
+    disconnects = [t.time_us for t in truth if t.status == "disconnect"]
+    lines = [t for t in truth if t.status != "disconnect"]
+    stored = store.read_series("tilt")
+    matched = match_lines(stored, [t for t in lines if t.status == "ok"])
+    known = [t for t in matched if t is not None]
+    lo, hi = known[0].time_us, known[-1].time_us
+    window = [t for t in lines if lo <= t.time_us <= hi]
+    got = {t.time_us for t in known}
+    lost = [t for t in window if t.status == "ok" and t.time_us not in got]
+    near_cut = sum(1 for t in lost if any(0 <= t.time_us - d < 1e6 for d in disconnects))
+    counts = store.event_counts().get("tilt", {})
+    injected = sum(t.status in ("garbage", "bad_checksum") for t in window)
+    counted = counts.get("garbled", 0) + counts.get("checksum", 0)
+    error = np.array([s - t.time_us for s, t in zip(stored["time_us"], matched) if t])
+    return {
+        "run": f"cx1 {transport} {'faults' if faulty else 'clean'}",
+        "rate": len(stored["time_us"]) / seconds,
+        "lost": f"{len(lost)} ({near_cut} within 1 s of an unplug)",
+        "dup": len(known) - len(got) + (len(matched) - len(known)),
+        "faults": f"{injected} / {counted} (+{counts.get('disconnect', 0)} disconnects of "
+                  f"{len(disconnects)})",
+        "error": quantiles_us(error),
+    }
+
+
+def lvdt_run(transport: str, faulty: bool, seconds: float, workdir: Path) -> dict:
+    truth_path = workdir / f"lvdt-{transport}-{faulty}.csv"
+    where = ["--tcp", "0"] if transport == "tcp" else ["--rtu-pty", "--baudrate", "115200"]
+    faults = ["--exceptions", "0.02", "--timeouts", "0.02"] if faulty else []
+    proc, port = spawn("plugins.emulators.modbus_lvdt", *where, *faults, "--seed", "11",
+                       "--truth", str(truth_path))
+    store = CampaignStore.create(workdir / f"lvdt-{transport}-{faulty}.zarr")
+    try:
+        conn = ({"port": int(port)} if transport == "tcp" else
+                {"transport": "rtu", "port": port, "baudrate": 115200})
+        plugin = ModbusLvdt(ModbusLvdt.Config(**conn, register=2, datatype="float32",
+                                              rate_hz=10, timeout_s=0.1), SensorContext("lvdt"))
+        run_engine({"lvdt": plugin}, store, seconds)
+    finally:
+        finish(proc)
+    truth = read_truth(truth_path)
+    stored = store.read_series("lvdt")
+    good = [r for r in truth if r.status == "ok"]
+    counts = store.event_counts().get("lvdt", {})
+    injected = sum(r.status != "ok" for r in truth)
+    counted = counts.get("timeout", 0) + counts.get("modbus_exception", 0)
+    n = min(len(good), len(stored["time_us"]))
+    value_ok = np.allclose(stored["displacement_mm"][:n], [r.displacement_mm for r in good[:n]],
+                           atol=1e-5)
+    error = stored["time_us"][:n] - np.array([r.time_us for r in good[:n]])
+    return {
+        "run": f"lvdt {transport} {'faults' if faulty else 'clean'}",
+        "rate": len(stored["time_us"]) / seconds,
+        "lost": f"{len(good) - len(stored['time_us'])}" + ("" if value_ok else " (VALUES DIFFER)"),
+        "dup": len(stored["time_us"]) - len(np.unique(stored["time_us"])),
+        "faults": f"{injected} / {counted}",
+        "error": quantiles_us(error),
+    }
+
+
+def series_table(seconds: float, workdir: Path) -> str:
+    rows = [cx1_run(t, f, seconds, workdir) for t in ("pty", "tcp") for f in (False, True)]
+    rows += [lvdt_run(t, f, seconds, workdir) for t in ("tcp", "rtu") for f in (False, True)]
+    head = ("| run | stored samples/s | good not stored | duplicated | faults injected / "
+            "counted | stamp − truth µs: median / p95 / max |\n|---|---|---|---|---|---|")
+    body = "\n".join(f"| {r['run']} | {r['rate']:.1f} | {r['lost']} | {r['dup']} | "
+                     f"{r['faults']} | {r['error']} |" for r in rows)
+    return f"{head}\n{body}"
+
+
+def start_camera(workdir: Path) -> tuple[subprocess.Popen, Path]:
+    truth = workdir / "camera-truth.jsonl"
+    proc = subprocess.Popen([sys.executable, "-m", "plugins.emulators.gige_camera",
+                             "--scenario", "pattern", "--fps", "22", "--truth", str(truth)],
+                            cwd=REPO, stdout=subprocess.PIPE, text=True)
+    deadline = time.monotonic() + 300
+    while time.monotonic() < deadline:
+        line = proc.stdout.readline()
+        if not line:
+            raise RuntimeError(f"camera emulator exited with {proc.wait()}")
+        if line.startswith("{") and json.loads(line).get("event") == "ready":
+            return proc, truth
+    proc.kill()
+    raise RuntimeError("camera emulator not ready")
+
+
+def camera_table(seconds: float, workdir: Path) -> str:
+    from plugins.gige import GigECamera, GigEConfig
+
+    proc, truth_path = start_camera(workdir)
+    rss: list[int] = []
+    try:
+        with CX1Emulator(PtyTransport(), rate_hz=100, faults=Faults(garbage=0.01)) as cx1, \
+                ModbusLvdtEmulator("tcp", timeouts=0.02) as lvdt:
+            camera = GigECamera(GigEConfig(device="127.0.0.1", packet_size=8192),
+                                SensorContext("camera"))
+            series = {"tilt": CX1Tilt(CX1Tilt.Config(port=cx1.url), SensorContext("tilt")),
+                      "lvdt": ModbusLvdt(ModbusLvdt.Config(port=lvdt.port, timeout_s=0.1),
+                                         SensorContext("lvdt"))}
+            store = CampaignStore.create(workdir / "full.zarr")
+            stop = threading.Event()
+            me = psutil.Process()
+            sampler = threading.Thread(target=lambda: [
+                (rss.append(me.memory_info().rss), time.sleep(0.5)) for _ in iter(stop.is_set, True)])
+            sampler.start()
+            threading.Timer(seconds, stop.set).start()
+            t0 = time.monotonic()
+            report = Acquisition(camera, series, store, burst_frames=22, burst_fps=22,
+                                 every_s=0.0, captures=None, back_to_back=True,
+                                 frame_shape=(2048, 2592), stop_event=stop).run()
+            wall = time.monotonic() - t0
+            stop.set()
+            sampler.join()
+    finally:
+        proc.kill()
+        proc.wait()
+    served = {}
+    for line in truth_path.read_text().splitlines():
+        record = json.loads(line)
+        if "frame_id" in record:
+            served[record["camera_time_ns"] // 1000] = record["host_time_ns"] / 1000
+    index = store.frame_index("camera")
+    ok = index["status"] == 0
+    error = np.array([t - served[c] for t, c in zip(index["time_us"][ok],
+                                                     index["camera_time_us"][ok]) if c in served])
+    half = len(rss) // 2
+    rows = [
+        ("seconds", f"{wall:.1f}"),
+        ("frames committed / s", f"{report.frames_stored / wall:.2f}"),
+        ("dropped (queue full) / flagged", f"{report.frames_dropped} / {report.frames_flagged}"),
+        ("peak RSS MiB (growth over 2nd half)",
+         f"{max(rss) / 2**20:.0f} ({(max(rss[half:]) - max(rss[:half])) / 2**20:+.0f})"),
+        ("camera time mapped − exposure truth µs: median / p95 / max", quantiles_us(error)),
+        ("clock fit", f"drift {report.clock.drift_ppm:+.1f} ppm over {report.clock.n_pairs} "
+                      f"pairs" if report.clock else "-"),
+    ]
+    rows += [(f"{n}: samples/s, faults", f"{s.rate_hz:.1f}, {s.faults}")
+             for n, s in report.series.items()]
+    return "| full engine (GigE 2592×2048 + CX-1 + LVDT) | |\n|---|---|\n" + "\n".join(
+        f"| {k} | {v} |" for k, v in rows)
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--quick", action="store_true")
+    parser.add_argument("--seconds", type=float)
+    parser.add_argument("--camera", action="store_true", help="also run the full engine part")
+    args = parser.parse_args(argv)
+    seconds = args.seconds or (5.0 if args.quick else 20.0)
+    with tempfile.TemporaryDirectory(prefix="series-bench-") as tmp:
+        print(f"series sensors through the engine, {seconds:g} s per run\n")
+        print(series_table(seconds, Path(tmp)), flush=True)
+        if args.camera or not args.quick:
+            print()
+            print(camera_table(max(seconds, 20.0) if not args.quick else seconds, Path(tmp)))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
