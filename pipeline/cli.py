@@ -175,6 +175,7 @@ def _progress(label: str):
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="hivbdm", description=__doc__.splitlines()[0])
     p.add_argument("--debug", action="store_true", help="show tracebacks for internal errors")
+    p.add_argument("-v", "--verbose", action="store_true", help="show Prefect flow and task logs")
     sub = p.add_subparsers(dest="command", required=True)
 
     s = sub.add_parser("demo", help="simulated lab campaign through emulated devices, end to end")
@@ -243,6 +244,7 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     os.environ.setdefault("PREFECT_SERVER_ANALYTICS_ENABLED", "false")
     args = build_parser().parse_args(argv)
+    os.environ.setdefault("PREFECT_LOGGING_LEVEL", "INFO" if args.verbose or args.debug else "WARNING")
     logging.basicConfig(level=logging.DEBUG if args.debug else logging.WARNING,
                         format="%(levelname)s %(name)s: %(message)s")
     try:

@@ -225,13 +225,12 @@ def assemble(store, campaign: Campaign, reference: int | None = None) -> Assembl
 
 def solve_method(method: str, assembled: Assembled, campaign: Campaign):
     """Run one method (pure solver) on assembled captures."""
+    from dataclasses import replace
+
     from pipeline.estimate import SolveOptions, solve
 
-    options = SolveOptions()
-    if campaign.processing.corner_sigma_px is not None and hasattr(options, "corner_sigma_px"):
-        options = type(options)(**{**options.__dict__, "corner_sigma_px": campaign.processing.corner_sigma_px})
-    if hasattr(options, "pier_rotation"):
-        options = type(options)(**{**options.__dict__, "pier_rotation": campaign.processing.pier_rotation})
+    options = replace(SolveOptions(), corner_sigma_px=campaign.processing.corner_sigma_px,
+                      pier_rotation=campaign.processing.pier_rotation)
     return solve(method, assembled.data, options)
 
 
