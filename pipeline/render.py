@@ -238,8 +238,12 @@ def expose(reflectance: np.ndarray, light: np.ndarray, profile: NoiseProfile,
 
 def render_frame(views: Sequence[BoardInView], intr: Intrinsics, background: np.ndarray,
                  light: np.ndarray, profile: NoiseProfile, rng: np.random.Generator,
-                 bit_depth: int = 8) -> np.ndarray:
-    """One frame (H, W) of the boards over the background, with shimmer, blur and noise."""
+                 bit_depth: int = 8, capture_rng: np.random.Generator | None = None) -> np.ndarray:
+    """One frame (H, W) of the boards over the background, with shimmer, blur and noise.
+
+    ``rng`` draws this frame's noise and shimmer; ``capture_rng``, made afresh from the same
+    seed for every frame of a capture, draws the slow shimmer common to the whole burst.
+    """
     height, width = background.shape
     reflectance = background.copy()
     blur = profile.blur_sigma_px
@@ -249,10 +253,13 @@ def render_frame(views: Sequence[BoardInView], intr: Intrinsics, background: np.
         x0, y0, x1, y1 = box
         if x1 <= x0 or y1 <= y0:
             continue
-        shimmer = None
-        if profile.shimmer_px > 0:
-            shimmer = shimmer_field(np.arange(x0, x1, dtype=float), np.arange(y0, y1, dtype=float),
-                                    rng, profile.shimmer_px, profile.shimmer_wavelength_px)
+        xs, ys = np.arange(x0, x1, dtype=float), np.arange(y0, y1, dtype=float)
+        du, dv = shimmer_field(xs, ys, rng, profile.shimmer_px, profile.shimmer_wavelength_px)
+        if capture_rng is not None and profile.shimmer_capture_px > 0:
+            cu, cv = shimmer_field(xs, ys, capture_rng, profile.shimmer_capture_px,
+                                   profile.shimmer_wavelength_px)
+            du, dv = du + cu, dv + cv
+        shimmer = (du, dv) if np.any(du) or np.any(dv) else None
         patch = render_board_patch(view, intr, box, reflectance, profile.supersample, shimmer)
         if blur > 0:
             patch = cv2.GaussianBlur(patch, (0, 0), blur, borderType=cv2.BORDER_REPLICATE)

@@ -211,8 +211,9 @@ class Scenario:
         rng = np.random.default_rng([self.seed, capture, frame, 1])
         flicker = 1.0 + self.noise.light_frame_flicker * rng.normal()
         light = vignette * np.float32(self.light[capture] * flicker)
+        capture_rng = np.random.default_rng([self.seed, capture, 2])
         return render_frame(self.views(capture), self.intrinsics_true, background, light,
-                            self.noise, rng, bit_depth)
+                            self.noise, rng, bit_depth, capture_rng)
 
     def true_tilt_deg(self, capture: int) -> tuple[float, float]:
         """Noise-free CX-1 reading at ``capture`` (no noise, offset or drift)."""

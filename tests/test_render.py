@@ -164,3 +164,14 @@ def test_profiles_are_named_and_clean_has_no_randomness():
     assert clean.tilt_noise_deg == 0 and clean.fx_error_rel == 0
     with pytest.raises(ValueError, match="default"):
         get_profile("nope")
+
+
+def test_capture_shimmer_is_common_to_the_frames_of_a_burst():
+    scn = make_scenario("table2-x", noise="clean", captures=2, frames_per_capture=2)
+    clean = [detect_in_roi(scn.render(c, 0), scn.rois["moving"]) for c in (0, 1)]
+    scn.noise = dataclasses.replace(scn.noise, shimmer_capture_px=0.05)
+    assert np.array_equal(scn.render(0, 0), scn.render(0, 1))     # same warp in the whole burst
+    warped = [detect_in_roi(scn.render(c, 0), scn.rois["moving"]) for c in (0, 1)]
+    shift = [w - c for w, c in zip(warped, clean)]                  # SB keeps its order
+    assert 0.01 < np.linalg.norm(shift[0], axis=1).mean() < 0.25
+    assert np.abs(shift[0] - shift[1]).max() > 1e-3                 # a new warp per capture
