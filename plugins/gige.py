@@ -141,6 +141,7 @@ class GigECamera(CameraPlugin):
         self._stream = None
         self._last_block_id: int | None = None
         self._streaming = False
+        self._started_ns = 0
         self.reconnects = 0
         self.region: tuple[int, int, int, int] | None = None
 
@@ -182,6 +183,9 @@ class GigECamera(CameraPlugin):
         """Pop one buffer as a Frame; a timeout or an incomplete buffer gives an UNREADABLE one."""
         Aravis = self._aravis
         buffer = self._stream.timeout_pop_buffer(timeout_us)
+        while buffer is not None and buffer.get_system_timestamp() < self._started_ns:
+            self._stream.push_buffer(buffer)        # in flight when the last burst stopped
+            buffer = self._stream.timeout_pop_buffer(timeout_us)
         now_us = self.context.clock_us()
         if buffer is None:
             self.context.report("timeout", f"no frame within {timeout_us / 1e3:.0f} ms")
@@ -291,9 +295,28 @@ class GigECamera(CameraPlugin):
         return stream
 
     def _start_acquisition(self, fps: float) -> None:
+        """Set the frame rate, drop frames left from the last burst, start; reconnect if gone."""
+        from gi.repository import GLib
+
+        try:
+            self._start_stream(fps)
+        except GLib.Error as exc:
+            self.context.report("disconnect", f"{self.config.device}: cannot start: {exc.message}")
+            self._reconnect("the camera did not answer at the start of a burst")
+            self._start_stream(fps)
+
+    def _start_stream(self, fps: float) -> None:
         camera = self._camera
         if camera.is_frame_rate_available():
             camera.set_frame_rate(fps)
+            actual = camera.get_frame_rate()
+            if abs(actual - fps) > 0.01 * fps:
+                self.context.report("frame_rate", f"asked {fps:g} fps, the camera runs at "
+                                                  f"{actual:.3g} fps")
+        while (stale := self._stream.try_pop_buffer()) is not None:
+            self._stream.push_buffer(stale)
+        self._last_block_id = None
+        self._started_ns = time.time_ns()
         camera.start_acquisition()
         self._streaming = True
 
@@ -325,7 +348,7 @@ class GigECamera(CameraPlugin):
         self.context.report("disconnect", f"{self.config.device}: camera stopped answering")
         self._streaming = False
         self._reconnect("camera stopped answering")
-        self._start_acquisition(fps)
+        self._start_stream(fps)
 
     def _reconnect(self, why: str) -> None:
         """Reopen the camera with backoff for up to ``reconnect_timeout_s``; else SensorFault."""

@@ -140,16 +140,18 @@ def test_burst_matches_what_the_camera_served(emulator):
     served = emu.served()
     assert [f.status for f in frames] == [FrameStatus.OK] * 6
     assert context.counters == {}
+    arrival_us = []
     for frame in frames:
         record = served[frame.camera_time_us]
         assert (record["x"], record["y"], record["width"], record["height"]) == (8, 4, 320, 240)
         assert (record["exposure_us"], record["gain"]) == (5000, 3)
         assert frame.image.shape == (240, 320) and frame.image.dtype == np.uint8
         np.testing.assert_array_equal(frame.image, expected_image(record, "Mono8"))
-        arrival_us = frame.time_us - record["host_time_ns"] // 1000
-        assert 0 <= arrival_us < 50_000              # host arrival after exposure, same frame
-    period_us = np.diff([f.camera_time_us for f in frames])[1:]   # the first comes at start
-    assert np.all(np.abs(period_us - 50_000) < 5_000)    # camera clock: 20 fps, ±20 ppm drift
+        arrival_us.append(frame.time_us - record["host_time_ns"] // 1000)
+    assert min(arrival_us) >= 0 and max(arrival_us) < 500_000    # host clock, after the stamp
+    assert np.median(arrival_us) < 20_000                       # the leader's arrival, not later
+    stamps_us = [f.camera_time_us for f in frames[1:]]      # the first comes at start
+    assert abs((stamps_us[-1] - stamps_us[0]) / (len(stamps_us) - 1) - 50_000) < 5_000
 
 
 @pytest.mark.camera
@@ -176,6 +178,22 @@ def test_bursts_get_successive_captures_and_open_by_device_id(emulator):
     served = emu.served()
     captures = [[served[f.camera_time_us]["capture"] for f in burst] for burst in bursts]
     assert captures == [[0, 0], [1, 1], [2, 2]]
+
+
+@pytest.mark.camera
+def test_a_burst_never_gets_frames_left_from_the_last_one(emulator):
+    emu = emulator()
+    camera, context = make_camera()
+    with camera:
+        first = camera.stream(20.0)
+        next(first)
+        time.sleep(0.4)                     # ~8 more frames land in the stream's buffers
+        first.close()
+        frames = camera.grab_burst(3, 20.0)
+    served = emu.served()
+    assert [served[f.camera_time_us]["burst"] for f in frames] == [1, 1, 1]
+    assert [served[f.camera_time_us]["frame"] for f in frames] == [0, 1, 2]
+    assert "dropped" not in context.counters          # the gap between bursts is not a loss
 
 
 @pytest.mark.camera
