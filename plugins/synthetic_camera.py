@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import functools
 import time
-from typing import ClassVar
+from typing import ClassVar, Literal
 
 from plugins.base import CameraPlugin, Frame, PluginConfig, SensorFault
 
@@ -23,8 +23,8 @@ class SyntheticConfig(PluginConfig):
 
 
 class SyntheticCameraConfig(SyntheticConfig):
-    pace: bool = True          # wait 1/fps between frames like a real camera
-    bit_depth: int = 8         # 8 (Mono8) or 16 (Mono16)
+    pace: bool = True               # wait 1/fps between frames like a real camera
+    bit_depth: Literal[8, 16] = 8   # Mono8 or Mono16
 
 
 class Stage:

@@ -9,6 +9,7 @@ from __future__ import annotations
 from typing import ClassVar
 
 import numpy as np
+from pydantic import Field
 
 from plugins.base import PluginConfig, Samples, SeriesPlugin
 from plugins.synthetic_camera import open_stage
@@ -16,7 +17,7 @@ from plugins.synthetic_tilt import SeriesClock, SyntheticSeriesConfig
 
 
 class SyntheticLvdtConfig(SyntheticSeriesConfig):
-    rate_hz: float = 10.0
+    rate_hz: float = Field(10.0, gt=0)
 
 
 class SyntheticLvdt(SeriesPlugin):

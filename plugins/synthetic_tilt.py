@@ -10,13 +10,14 @@ import time
 from typing import ClassVar
 
 import numpy as np
+from pydantic import Field
 
 from plugins.base import PluginConfig, Samples, SeriesPlugin
 from plugins.synthetic_camera import SyntheticConfig, open_stage
 
 
 class SyntheticSeriesConfig(SyntheticConfig):
-    rate_hz: float = 20.0
+    rate_hz: float = Field(20.0, gt=0)
 
 
 class SeriesClock:

@@ -175,3 +175,15 @@ def test_capture_shimmer_is_common_to_the_frames_of_a_burst():
     shift = [w - c for w, c in zip(warped, clean)]                  # SB keeps its order
     assert 0.01 < np.linalg.norm(shift[0], axis=1).mean() < 0.25
     assert np.abs(shift[0] - shift[1]).max() > 1e-3                 # a new warp per capture
+
+
+def test_rendered_frames_carry_the_profile_noise():
+    """Two frames of one capture differ only by noise (and flicker) away from the boards."""
+    scn = make_scenario("table2-x", noise="default", captures=1, frames_per_capture=2)
+    a, b = (scn.render(0, f)[100:400, 100:400].astype(float) for f in (0, 1))
+    diff = (a - b) - (a - b).mean()
+    prof = scn.noise
+    g = prof.white_dn / prof.signal_e
+    mean = (a + b) / 2
+    expected = 2 * (g * (mean - prof.black_dn) + (g * prof.read_noise_e) ** 2 + 1 / 12)
+    assert np.var(diff) == pytest.approx(expected.mean(), rel=0.1)

@@ -50,6 +50,10 @@ def test_configs_forbid_unknown_keys():
         SyntheticCamera.Config(scenario="table2-x", colour="red")
     with pytest.raises(ValidationError):
         SyntheticTilt.Config(rate="fast")
+    with pytest.raises(ValidationError):
+        SyntheticTilt.Config(rate_hz=0)
+    with pytest.raises(ValidationError):
+        SyntheticCamera.Config(bit_depth=12)
     assert SyntheticLvdt.Config().rate_hz == 10.0
 
 
