@@ -12,125 +12,20 @@ flow writes detections and both log events; recovery never cuts a live writer's 
 
 from __future__ import annotations
 
-import asyncio
 import os
 
 import numpy as np
 import zarr
-import zarr.errors
-from zarr.core.sync import sync as zarr_sync
-from zarr.storage import FsspecStore, LocalStore
+from zarr.storage import LocalStore
 
 from pipeline.quality import FrameStatus, flag_attrs
 from stores import _layout as L
+from stores import _protocol as P
 from stores._locks import GroupLocks
 
 
 class StoreError(ValueError):
     """A path that is not a usable campaign store (a user error: one line, exit 2)."""
-
-
-APPENDABLE_ROW_DIMS = {"camera": "frame", "series": "time", "detections": "frame", "events": "event"}
-
-
-def _make_store(path: str, read_only: bool):
-    """A LocalStore for a plain path or ``file://`` URL, an FsspecStore for other URLs."""
-    path = path.removeprefix("file://")
-    if "://" in path:
-        return FsspecStore.from_url(path, read_only=read_only)
-    return LocalStore(path, read_only=read_only)
-
-
-def _open_group(store, path: str = "", mode: str = "r"):
-    """The group at ``path``, or None when it does not exist."""
-    try:
-        return zarr.open_group(store=store, path=path, mode=mode, zarr_format=3)
-    except (FileNotFoundError, zarr.errors.NodeNotFoundError, KeyError):
-        return None
-
-
-def _strings(values) -> np.ndarray:
-    """A fixed-width str array from zarr's variable-length strings (numpy StringDType)."""
-    return np.array(list(values), dtype=str) if len(values) else np.zeros(0, str)
-
-
-def _committed(group) -> int:
-    return int(group.attrs.get("committed", 0))
-
-
-def _row_arrays(group):
-    """The arrays of an appendable group that grow along its row dimension."""
-    row_dim = group.attrs.get("row_dim")
-    for name, arr in group.arrays():
-        if arr.metadata.dimension_names and arr.metadata.dimension_names[0] == row_dim:
-            yield name, arr
-
-
-def _truncate(group) -> int:
-    """Cut every row array of ``group`` back to its committed length; return rows dropped.
-
-    An array shorter than ``committed`` cannot come from the protocol; it is grown with its
-    fill value rather than cutting the other arrays' committed rows.
-    """
-    committed = _committed(group)
-    dropped = 0
-    for _, arr in _row_arrays(group):
-        if arr.shape[0] != committed:
-            dropped = max(dropped, arr.shape[0] - committed)
-            arr.resize((committed,) + arr.shape[1:])
-    return dropped
-
-
-def _append_rows(group, rows: dict[str, np.ndarray], attrs: dict | None = None) -> int:
-    """Write ``rows`` after the committed rows of ``group``, then commit; return the first row.
-
-    All arrays are resized and written concurrently in one trip to zarr's event loop;
-    the commit (one attribute write) follows only once every write has finished. Resizing to
-    ``committed + n`` also cuts or overwrites any uncommitted tail.
-    """
-    start = _committed(group)
-    n = len(next(iter(rows.values())))
-
-    async def grow_and_write(name: str, data: np.ndarray) -> None:
-        arr = await group._async_group.getitem(name)
-        await arr.resize((start + n,) + arr.shape[1:])
-        await arr.setitem(slice(start, start + n), data)
-
-    async def write_all() -> None:
-        await asyncio.gather(*(grow_and_write(k, v) for k, v in rows.items()))
-
-    zarr_sync(write_all())
-    group.update_attributes({"committed": start + n, **(attrs or {})})
-    return start
-
-
-def _read_rows(group, names, rows) -> dict[str, np.ndarray]:
-    """``array[rows]`` of each named array of ``group``, read concurrently in one trip."""
-
-    async def read(name: str):
-        arr = await group._async_group.getitem(name)
-        return await arr.getitem(rows)
-
-    async def read_all():
-        return await asyncio.gather(*(read(k) for k in names))
-
-    return dict(zip(names, zarr_sync(read_all())))
-
-
-def _require_kind(group, gpath: str, kind: str) -> None:
-    """Frames go to camera sections and samples to series sections, never the other way."""
-    if group.attrs.get("kind") != kind:
-        raise ValueError(f"{gpath} is a {group.attrs.get('kind')} section, not {kind}")
-
-
-def _create(group, name, shape, dtype, attrs, dims, chunks=None, fill_value=0, compressors="auto"):
-    """One array of the layout: ``dimension_names``, CF attributes, explicit chunks and fill."""
-    if np.dtype(dtype).kind == "U" or dtype is str:
-        return group.create_array(name, shape=shape, dtype=str, chunks=chunks or (L.ROW_CHUNK,),
-                                  attributes=attrs, dimension_names=dims)
-    return group.create_array(name, shape=shape, dtype=dtype, attributes=attrs, dimension_names=dims,
-                              chunks=chunks or (L.ROW_CHUNK,) + tuple(shape[1:]),
-                              fill_value=fill_value, compressors=compressors)
 
 
 class CampaignStore:
@@ -152,8 +47,8 @@ class CampaignStore:
         path = os.fspath(path)
         if codec not in L.CODECS:
             raise ValueError(f"unknown codec {codec!r}; known: {', '.join(L.CODECS)}")
-        store = _make_store(path, read_only=False)
-        if _open_group(store) is not None:
+        store = P.make_store(path, read_only=False)
+        if P.open_group(store) is not None:
             if not exist_ok:
                 raise FileExistsError(f"campaign store already exists: {path}")
             self = cls.open(path, mode="a")
@@ -174,8 +69,8 @@ class CampaignStore:
         path = os.fspath(path)
         if mode not in ("r", "a"):
             raise ValueError(f"mode must be 'r' or 'a', got {mode!r}")
-        store = _make_store(path, read_only=(mode == "r"))
-        root = _open_group(store)
+        store = P.make_store(path, read_only=(mode == "r"))
+        root = P.open_group(store)
         if root is None:
             raise FileNotFoundError(f"{path}: no campaign store there")
         if root.attrs.get("hivbdm", {}).get("format") != L.FORMAT:
@@ -192,7 +87,7 @@ class CampaignStore:
         for gpath in self._appendable_paths():
             with self._locks.hold(gpath, blocking=False) as idle:
                 if idle:                     # a busy lock is a live writer: its tail is in flight
-                    dropped[gpath] = _truncate(_open_group(self._store, gpath, "r+"))
+                    dropped[gpath] = P.truncate(P.open_group(self._store, gpath, "r+"))
         dropped = {g: n for g, n in dropped.items() if n}
         for gpath, n in dropped.items():
             self.log_event(gpath.removeprefix("raw/"), "truncated",
@@ -201,7 +96,7 @@ class CampaignStore:
 
     def _appendable_paths(self) -> list[str]:
         paths = [f"raw/{s}" for s in self.sections()]
-        return paths + [p for p in ("detections", "events") if _open_group(self._store, p) is not None]
+        return paths + [p for p in ("detections", "events") if P.open_group(self._store, p) is not None]
 
     def _writable(self) -> None:
         if self.mode != "a":
@@ -213,17 +108,17 @@ class CampaignStore:
         A group left without ``committed`` by a crash during its creation holds no rows;
         writers recreate it. Other groups (``raw``, ``results``) are returned as they are.
         """
-        group = _open_group(self._store, gpath, "r+" if write else "r")
+        group = P.open_group(self._store, gpath, "r+" if write else "r")
         if group is not None and "row_dim" in group.attrs and "committed" not in group.attrs:
             return None
         return group
 
     def _root_meta(self) -> dict:
-        return dict(_open_group(self._store).attrs["hivbdm"])
+        return dict(P.open_group(self._store).attrs["hivbdm"])
 
     def _new_group(self, gpath: str, kind: str, attrs: dict | None = None):
         """A fresh appendable group; its creator sets ``committed`` once its arrays exist."""
-        meta = {"row_dim": APPENDABLE_ROW_DIMS[kind], "kind": kind,
+        meta = {"row_dim": P.APPENDABLE_ROW_DIMS[kind], "kind": kind,
                 **L.provenance(self.campaign_yaml()), **(attrs or {})}
         return zarr.open_group(store=self._store, path=gpath, mode="w", zarr_format=3,
                                attributes=meta)
@@ -241,7 +136,7 @@ class CampaignStore:
         """Replace the stored campaign YAML (and its hash); logged as an event when it changes."""
         self._writable()
         with self._locks.hold(""):
-            root = _open_group(self._store, "", "r+")
+            root = P.open_group(self._store, "", "r+")
             meta = dict(root.attrs["hivbdm"])
             changed = meta.get("campaign_yaml") not in (None, text)
             meta.update(campaign_yaml=text, config_hash=L.config_hash(text))
@@ -284,12 +179,12 @@ class CampaignStore:
         gpath = f"raw/{section}"
         with self._locks.hold(gpath):
             group = self._group(gpath, write=True) or self._create_camera(gpath, frames)
-            _require_kind(group, gpath, "camera")
+            P.require_kind(group, gpath, "camera")
             stored = group["frames"]
             shape, dtype = stored.shape[1:], stored.dtype
             if frames.shape[1:] != shape or frames.dtype != dtype:
                 raise ValueError(f"{gpath}: frames are {shape} {dtype}, got {frames.shape[1:]} {frames.dtype}")
-            start = _append_rows(group, rows)
+            start = P.append_rows(group, rows)
         return range(start, start + n)
 
     def _create_camera(self, gpath: str, frames: np.ndarray):
@@ -297,17 +192,17 @@ class CampaignStore:
         height, width = frames.shape[1:]
         codec = self.codec()
         group = self._new_group(gpath, "camera", {"codec": codec})
-        _create(group, "frames", (0, height, width), frames.dtype,
+        P.create(group, "frames", (0, height, width), frames.dtype,
                 {"units": "1", "long_name": "pixel intensity (digital number)"},
                 ["frame", "y", "x"], chunks=(1, height, width), compressors=L.CODECS[codec]())
-        _create(group, "time", (0,), np.int64, L.time_attrs("host time of the frame"), ["frame"])
-        _create(group, "capture", (0,), np.int64, {"units": "1", "long_name": "capture (burst) index"},
+        P.create(group, "time", (0,), np.int64, L.time_attrs("host time of the frame"), ["frame"])
+        P.create(group, "capture", (0,), np.int64, {"units": "1", "long_name": "capture (burst) index"},
                 ["frame"])
-        _create(group, "status", (0,), np.int8, flag_attrs(FrameStatus, "frame status"), ["frame"])
-        _create(group, "camera_time", (0,), np.int64,
+        P.create(group, "status", (0,), np.int8, flag_attrs(FrameStatus, "frame status"), ["frame"])
+        P.create(group, "camera_time", (0,), np.int64,
                 {**L.time_attrs("camera timestamp of the frame"), "_FillValue": -1}, ["frame"],
                 fill_value=-1)
-        _create(group, "source", (0,), str,
+        P.create(group, "source", (0,), str,
                 {"units": "1", "long_name": "file the frame was imported from ('' when acquired)"},
                 ["frame"])
         group.update_attributes({"committed": 0})
@@ -320,10 +215,10 @@ class CampaignStore:
             empty = np.zeros(0, np.int64)
             return {"time_us": empty, "capture": empty, "status": np.zeros(0, np.int8),
                     "camera_time_us": empty, "source": np.zeros(0, str)}
-        cols = _read_rows(group, ("time", "capture", "status", "camera_time", "source"),
-                          slice(0, _committed(group)))
+        cols = P.read_rows(group, ("time", "capture", "status", "camera_time", "source"),
+                          slice(0, P.committed_rows(group)))
         return {"time_us": cols["time"], "capture": cols["capture"], "status": cols["status"],
-                "camera_time_us": cols["camera_time"], "source": _strings(cols["source"])}
+                "camera_time_us": cols["camera_time"], "source": P.strings(cols["source"])}
 
     def read_frame(self, section: str, index: int) -> np.ndarray:
         """One committed frame (H, W); IndexError past the committed rows."""
@@ -334,7 +229,7 @@ class CampaignStore:
         group = self._group(f"raw/{section}")
         if group is None:
             raise KeyError(f"no camera section raw/{section}")
-        n = _committed(group)
+        n = P.committed_rows(group)
         idx = np.atleast_1d(np.asarray(indices, dtype=np.int64))
         if idx.size and (idx.min() < 0 or idx.max() >= n):
             raise IndexError(f"frame index out of range 0..{n - 1}: {idx.tolist()}")
@@ -359,15 +254,15 @@ class CampaignStore:
         with self._locks.hold(gpath):
             group = self._group(gpath, write=True)
             if group is not None:
-                _require_kind(group, gpath, "series")
+                P.require_kind(group, gpath, "series")
             arrays = {k: a for k, a in group.arrays() if k != "time"} if group is not None else {}
             new_attrs = {k: L.variable_attrs(k, variables) for k in values if k not in arrays}
             if group is None:
                 group = self._new_group(gpath, "series", {"monotonic": True})
-                _create(group, "time", (0,), np.int64, L.time_attrs("sample time"), ["time"],
+                P.create(group, "time", (0,), np.int64, L.time_attrs("sample time"), ["time"],
                         chunks=(L.SERIES_CHUNK,))
             rows = {"time": t}
-            committed = _committed(group)
+            committed = P.committed_rows(group)
             for name in sorted(arrays.keys() | values.keys()):
                 if name not in arrays:
                     arrays[name] = self._add_series_variable(group, name, np.asarray(values[name]),
@@ -382,7 +277,7 @@ class CampaignStore:
             last = group.attrs.get("last_time_us")
             monotonic = (bool(group.attrs.get("monotonic", True)) and bool(np.all(np.diff(t) >= 0))
                          and (last is None or committed == 0 or int(last) <= int(t[0])))
-            _append_rows(group, rows, {"monotonic": monotonic, "last_time_us": int(t[-1])})
+            P.append_rows(group, rows, {"monotonic": monotonic, "last_time_us": int(t[-1])})
         return n
 
     @staticmethod
@@ -392,7 +287,7 @@ class CampaignStore:
         if sample.dtype.kind in "iub" and committed:
             dtype = np.dtype(np.float64)       # earlier rows need NaN
         fill = np.nan if dtype.kind == "f" else 0
-        return _create(group, name, (committed,), dtype, attrs, ["time"],
+        return P.create(group, name, (committed,), dtype, attrs, ["time"],
                        chunks=(L.SERIES_CHUNK,), fill_value=fill)
 
     def read_series(self, section: str, t0_us: int | None = None,
@@ -401,8 +296,8 @@ class CampaignStore:
         group = self._group(f"raw/{section}")
         if group is None:
             raise KeyError(f"no series section raw/{section}")
-        n = _committed(group)
-        t = _read_rows(group, ("time",), slice(0, n))["time"]
+        n = P.committed_rows(group)
+        t = P.read_rows(group, ("time",), slice(0, n))["time"]
         if group.attrs.get("monotonic", False):
             lo = 0 if t0_us is None else int(np.searchsorted(t, t0_us, "left"))
             hi = n if t1_us is None else int(np.searchsorted(t, t1_us, "left"))
@@ -416,7 +311,7 @@ class CampaignStore:
             keep = np.flatnonzero(mask)
         lo, hi = (int(keep[0]), int(keep[-1]) + 1) if len(keep) else (0, 0)
         names = [k for k in group.array_keys() if k != "time"]
-        cols = _read_rows(group, names, slice(lo, hi))
+        cols = P.read_rows(group, names, slice(lo, hi))
         return {"time_us": t[keep], **{k: v[keep - lo] for k, v in cols.items()}}
 
     def series_variables(self, section: str) -> dict[str, tuple[str, str]]:
@@ -453,24 +348,24 @@ class CampaignStore:
             if stored != list(targets) or group["corners_px"].shape[2] != corners.shape[2]:
                 raise ValueError(f"detections hold targets {stored} with {group['corners_px'].shape[2]}"
                                  f" corners; got {list(targets)} with {corners.shape[2]}")
-            _append_rows(group, rows)
+            P.append_rows(group, rows)
 
     def _create_detections(self, targets: list[str], n_corners: int, camera_section: str):
         group = self._new_group("detections", "detections",
                                 {"targets": targets, "camera_section": camera_section})
         n_t = len(targets)
-        _create(group, "frame", (0,), np.int64,
+        P.create(group, "frame", (0,), np.int64,
                 {"units": "1", "long_name": f"frame index into raw/{camera_section}"}, ["frame"])
-        _create(group, "time", (0,), np.int64, L.time_attrs("host time of the frame"), ["frame"])
-        _create(group, "capture", (0,), np.int64, {"units": "1", "long_name": "capture (burst) index"},
+        P.create(group, "time", (0,), np.int64, L.time_attrs("host time of the frame"), ["frame"])
+        P.create(group, "capture", (0,), np.int64, {"units": "1", "long_name": "capture (burst) index"},
                 ["frame"])
-        _create(group, "corners_px", (0, n_t, n_corners, 2), np.float32,
+        P.create(group, "corners_px", (0, n_t, n_corners, 2), np.float32,
                 {"units": "pixel", "long_name": "checkerboard corners in canonical order (x, y)"},
                 ["frame", "target", "corner", "xy"], chunks=(L.DETECTION_CHUNK, n_t, n_corners, 2),
                 fill_value=np.nan)
-        _create(group, "status", (0, n_t), np.int8, flag_attrs(FrameStatus, "detection status"),
+        P.create(group, "status", (0, n_t), np.int8, flag_attrs(FrameStatus, "detection status"),
                 ["frame", "target"], chunks=(L.ROW_CHUNK, n_t))
-        _create(group, "residual_px", (0, n_t), np.float32,
+        P.create(group, "residual_px", (0, n_t), np.float32,
                 {"units": "pixel", "long_name": "RMS reprojection residual of the board fit"},
                 ["frame", "target"], chunks=(L.ROW_CHUNK, n_t), fill_value=np.nan)
         names = group.create_array("target", shape=(n_t,), dtype=str, dimension_names=["target"],
@@ -484,8 +379,8 @@ class CampaignStore:
         group = self._group("detections")
         if group is None:
             return None
-        out = _read_rows(group, ("frame", "capture", "corners_px", "status", "residual_px", "time"),
-                         slice(0, _committed(group)))
+        out = P.read_rows(group, ("frame", "capture", "corners_px", "status", "residual_px", "time"),
+                         slice(0, P.committed_rows(group)))
         out["time_us"] = out.pop("time")
         out["targets"] = list(group.attrs["targets"])
         return out
@@ -494,7 +389,7 @@ class CampaignStore:
         """Delete all detections (before reprocessing with ``--force``)."""
         self._writable()
         with self._locks.hold("detections"):
-            root = _open_group(self._store, "", "r+")
+            root = P.open_group(self._store, "", "r+")
             if "detections" in root:
                 del root["detections"]
 
@@ -523,12 +418,12 @@ class CampaignStore:
         ds.attrs["method"] = method
         gpath = f"results/{method}"
         with self._locks.hold(gpath):
-            root = _open_group(self._store, "", "r+")
+            root = P.open_group(self._store, "", "r+")
             if gpath in root:
                 del root[gpath]
             ds.to_zarr(self._store, group=gpath, mode="w", zarr_format=3, consolidated=False)
             rows = int(ds.sizes.get("capture", 0))
-            _open_group(self._store, gpath, "r+").update_attributes({"committed": rows})
+            P.open_group(self._store, gpath, "r+").update_attributes({"committed": rows})
 
     def read_results(self, method: str):
         """``results/<method>`` loaded into memory, or None if absent or not fully written."""
@@ -561,14 +456,14 @@ class CampaignStore:
             rows = {"time": L.as_time_us(host_time_us() if time_us is None else time_us, 1),
                     "section": np.array([section]), "kind": np.array([kind]),
                     "message": np.array([message])}
-            _append_rows(group, rows, {"counts": counts})
+            P.append_rows(group, rows, {"counts": counts})
 
     def _create_events(self):
         group = self._new_group("events", "events", {"counts": {}})
-        _create(group, "time", (0,), np.int64, L.time_attrs("time of the event"), ["event"])
+        P.create(group, "time", (0,), np.int64, L.time_attrs("time of the event"), ["event"])
         for name, long_name in (("section", "section the event concerns"),
                                 ("kind", "kind of event"), ("message", "what happened")):
-            _create(group, name, (0,), str, {"units": "1", "long_name": long_name}, ["event"])
+            P.create(group, name, (0,), str, {"units": "1", "long_name": long_name}, ["event"])
         group.update_attributes({"committed": 0})
         return group
 
@@ -577,9 +472,9 @@ class CampaignStore:
         group = self._group("events")
         if group is None:
             return []
-        n = _committed(group)
-        cols = _read_rows(group, ("time", "section", "kind", "message"), slice(0, n))
-        cols.update({k: _strings(cols[k]) for k in ("section", "kind", "message")})
+        n = P.committed_rows(group)
+        cols = P.read_rows(group, ("time", "section", "kind", "message"), slice(0, n))
+        cols.update({k: P.strings(cols[k]) for k in ("section", "kind", "message")})
         return [{"time_us": int(cols["time"][i]), "section": str(cols["section"][i]),
                  "kind": str(cols["kind"][i]), "message": str(cols["message"][i])} for i in range(n)]
 

@@ -240,6 +240,8 @@ def test_sigkilled_import_resumes_to_the_same_store(tmp_path):
         proc.wait(timeout=10)
     finally:
         proc.kill()
+        proc.wait()
+        proc.stdout.close()
     store = CampaignStore.open(path, "a")
     n = len(store.frame_index("camera")["time_us"])
     assert 12 <= n < 40

@@ -204,6 +204,8 @@ def test_sigkilled_writer_leaves_only_whole_committed_frames(tmp_path, delay_s):
         proc.wait(timeout=10)
     finally:
         proc.kill()
+        proc.wait()
+        proc.stdout.close()
     store = CampaignStore.open(path, "a")
     index = store.frame_index()
     n = len(index["time_us"])
@@ -347,6 +349,7 @@ def test_recovery_spares_a_group_whose_writer_is_alive(store):
     finally:
         holder.kill()
         holder.wait()
+        holder.stdout.close()
     CampaignStore.open(store.path, "a")              # the writer died: now its tail goes
     assert zarr.open_group(store.path, mode="r")["raw/camera/time"].shape == (2,)
 
