@@ -60,6 +60,7 @@ class Run:
 
     mode: str
     lost_ratio: float
+    outage_s: float = 0.0
     seconds: float = 0.0
     served: int = 0
     committed: int = 0
@@ -123,11 +124,24 @@ def camera_ready(line: str) -> bool:
     return line.startswith("{") and json.loads(line).get("event") == "ready"
 
 
-def start_camera(args, lost_ratio: float, truth: Path, cache: Path) -> subprocess.Popen:
+def start_camera(args, lost_ratio: float, truth: Path, cache: Path,
+                 *extra: str) -> subprocess.Popen:
     return spawn(["plugins.emulators.gige_camera", "--scenario", args.scenario,
                   "--width", str(args.width), "--height", str(args.height), "--fps", str(args.fps),
                   "--frames-per-capture", str(args.ring), "--lost-ratio", str(lost_ratio),
-                  "--cache", str(cache), "--truth", str(truth)], camera_ready)
+                  "--cache", str(cache), "--truth", str(truth), *extra], camera_ready)
+
+
+def camera_outage(procs: list, restart, at_s: float, for_s: float, truth: Path,
+                  done: threading.Event) -> None:
+    """Take the camera off the network at ``at_s`` for ``for_s``; it keeps its clock."""
+    if done.wait(at_s):
+        return
+    procs[0].kill()
+    procs[0].wait()
+    done.wait(for_s)
+    start = json.loads(truth.read_text().splitlines()[0])
+    procs[0] = restart("--boot-ns", str(start["boot_ns"]))
 
 
 def stop(proc: subprocess.Popen) -> None:
@@ -170,8 +184,12 @@ class Monitor:
 
     def __exit__(self, *exc):
         self.wall_s = time.monotonic() - self._t0
-        self.cpu = {n: 100 * (sum(p.cpu_times()[:2]) - self._cpu0[n]) / self.wall_s
-                    for n, p in self.procs.items()}
+        self.cpu = {}
+        for name, proc in self.procs.items():
+            try:
+                self.cpu[name] = 100 * (sum(proc.cpu_times()[:2]) - self._cpu0[name]) / self.wall_s
+            except psutil.NoSuchProcess:             # the camera taken off by an outage
+                self.cpu[name] = float("nan")
         self._stop.set()
         self._thread.join()
 
@@ -241,10 +259,14 @@ def run_direct(args, lost_ratio: float, workdir: Path) -> Run:
 
 def run_engine(args, lost_ratio: float, workdir: Path) -> Run:
     """The acquisition engine with camera, CX-1 at 100 Hz and LVDT at 10 Hz, for ``--seconds``."""
-    run = Run("engine", lost_ratio)
+    run = Run("engine", lost_ratio, outage_s=args.outage)
     truth = workdir / f"truth-engine-{lost_ratio}.jsonl"
     tilt_truth, lvdt_truth = workdir / "cx1-truth.csv", workdir / "lvdt-truth.csv"
     procs = [start_camera(args, lost_ratio, truth, workdir / "renders")]
+    done = threading.Event()
+    outage = threading.Thread(target=camera_outage, args=(
+        procs, lambda *extra: start_camera(args, lost_ratio, truth, workdir / "renders", *extra),
+        args.seconds / 3, args.outage, truth, done))
     try:
         procs.append(spawn(["plugins.emulators.cx1", "--tcp", "0", "--rate", "100",
                             "--truth", str(tilt_truth)], lambda line: "://" in line))
@@ -267,8 +289,13 @@ def run_engine(args, lost_ratio: float, workdir: Path) -> Run:
         names = {"ingest": os.getpid(), "camera emulator": procs[0].pid,
                  "cx1 emulator": procs[1].pid, "lvdt emulator": procs[2].pid}
         with Monitor(names) as mon:
+            if args.outage > 0:
+                outage.start()
             report = engine.run()
     finally:
+        done.set()
+        if outage.is_alive():
+            outage.join()
         for proc in procs:
             stop(proc)
     run.queue_drops = report.frames_dropped
@@ -357,6 +384,7 @@ def table(runs: list[Run], args) -> str:
     rows = [
         ("mode", lambda r: r.mode),
         ("injected packet loss", lambda r: f"{100 * r.lost_ratio:g} %"),
+        ("camera off the network, s", lambda r: f"{r.outage_s:g}"),
         ("seconds", lambda r: f"{r.seconds:.1f}"),
         ("frames served by the camera", lambda r: f"{r.served}"),
         ("frames committed (all statuses)", lambda r: f"{r.committed}"),
@@ -404,6 +432,9 @@ def parse_args(argv):
     parser.add_argument("--queue", type=int, default=32, help="grab → writer queue, frames")
     parser.add_argument("--burst", type=int, default=44, help="engine mode: frames per burst")
     parser.add_argument("--batch", type=int, default=8, help="direct mode: frames per append")
+    parser.add_argument("--outage", type=float, default=0.0, metavar="S",
+                        help="engine mode: take the camera off the network for S seconds "
+                             "at a third of each run")
     parser.add_argument("--codec", default="zstd-1", help="store frame codec")
     parser.add_argument("--workdir", type=Path, default=None, help="keep stores and logs here")
     args = parser.parse_args(argv)

@@ -173,8 +173,8 @@ class EmulatedCamera:
 
     def __init__(self, ring: dict[tuple[int, int], np.ndarray], *, interface: str = "lo",
                  serial: str = "HIVBDM-EMU", fps: float = 22.0, lost_ratio: float = 0.0,
-                 drift_ppm: float = 20.0, readout_us: float = 0.0, truth: Path | None = None,
-                 meta: dict | None = None):
+                 drift_ppm: float = 20.0, readout_us: float = 0.0, boot_ns: int | None = None,
+                 truth: Path | None = None, meta: dict | None = None):
         import gi
 
         gi.require_version("Aravis", "0.8")
@@ -184,7 +184,7 @@ class EmulatedCamera:
         self.captures = 1 + max(c for c, _ in ring)
         self.frames = 1 + max(f for _, f in ring)
         height, width = next(iter(ring.values())).shape
-        self.clock = CameraClock(time.time_ns(), drift_ppm)
+        self.clock = CameraClock(time.time_ns() if boot_ns is None else boot_ns, drift_ppm)
         self.lib = load_libaravis()
         self._xml_dir = tempfile.TemporaryDirectory(prefix="hivbdm-gige-")
         xml_path = Path(self._xml_dir.name) / "hivbdm-fake-camera.xml"
@@ -295,6 +295,9 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
                         help="camera oscillator error: camera time runs fast by this many ppm")
     parser.add_argument("--readout-us", type=float, default=0.0,
                         help="modelled exposure-to-send latency: stamps are this much earlier")
+    parser.add_argument("--boot-ns", type=int, default=None,
+                        help="host time (ns) the camera clock counts from: give the first run's "
+                             "to resume after a network outage (default: now, a power-up)")
     parser.add_argument("--captures", type=int, default=1, help="scenario captures in the ring")
     parser.add_argument("--frames-per-capture", type=int, default=10)
     parser.add_argument("--seed", type=int, default=0)
@@ -317,7 +320,7 @@ def main(argv: list[str] | None = None) -> int:
     render_s = time.monotonic() - started
     camera = EmulatedCamera(ring, interface=args.interface, serial=args.serial, fps=args.fps,
                             lost_ratio=args.lost_ratio, drift_ppm=args.drift_ppm,
-                            readout_us=args.readout_us, truth=args.truth,
+                            readout_us=args.readout_us, boot_ns=args.boot_ns, truth=args.truth,
                             meta={"scenario": args.scenario, "render_s": round(render_s, 3)})
     stop = threading.Event()
     for sig in (signal.SIGTERM, signal.SIGINT):
