@@ -43,6 +43,8 @@ from plugins.emulators.modbus_lvdt import ModbusLvdtEmulator
 from plugins.lvdt_modbus import ModbusLvdt
 from stores.campaign import CampaignStore
 
+IN_FLIGHT_US = 100_000        # a line sent this shortly before an unplug may die with the port
+
 
 def quantiles_us(error_us: np.ndarray) -> str:
     """median / p95 / max of |error| in µs."""
@@ -60,6 +62,12 @@ def match_lines(stored: dict, truth: list) -> list:
     return [min(by_value.get((round(float(x), 4), round(float(y), 4)), [None]),
                 key=lambda t, s=s: abs(t.time_us - s) if t else 0)
             for x, y, s in zip(stored["tilt_x_deg"], stored["tilt_y_deg"], stored["time_us"])]
+
+
+def rate_hz(time_us: np.ndarray) -> float:
+    """Samples per second over the stored span."""
+    span_s = (time_us[-1] - time_us[0]) / 1e6 if len(time_us) > 1 else 0.0
+    return (len(time_us) - 1) / span_s if span_s > 0 else 0.0
 
 
 def run_engine(series: dict, store, seconds: float) -> None:
@@ -112,15 +120,26 @@ def cx1_run(transport: str, faulty: bool, seconds: float, workdir: Path) -> dict
     window = [t for t in lines if lo <= t.time_us <= hi]
     got = {t.time_us for t in known}
     lost = [t for t in window if t.status == "ok" and t.time_us not in got]
-    near_cut = sum(1 for t in lost if any(0 <= t.time_us - d < 1e6 for d in disconnects))
+    stored_t = np.sort(np.array(list(got)))
+
+    def in_reconnect(t) -> bool:
+        """Sent after an unplug and before the first line stored after it."""
+        before = [d for d in disconnects if d <= t.time_us]
+        if not before:
+            return False
+        first_after = stored_t[np.searchsorted(stored_t, before[-1])]
+        return t.time_us < first_after
+
+    near_cut = sum(1 for t in lost if in_reconnect(t))
+    in_flight = sum(1 for t in lost if any(0 < d - t.time_us <= IN_FLIGHT_US for d in disconnects))
     counts = store.event_counts().get("tilt", {})
     injected = sum(t.status in ("garbage", "bad_checksum") for t in window)
     counted = counts.get("garbled", 0) + counts.get("checksum", 0)
     error = np.array([s - t.time_us for s, t in zip(stored["time_us"], matched) if t])
     return {
         "run": f"cx1 {transport} {'faults' if faulty else 'clean'}",
-        "rate": len(stored["time_us"]) / seconds,
-        "lost": f"{len(lost)} ({near_cut} within 1 s of an unplug)",
+        "rate": rate_hz(stored["time_us"]),
+        "lost": f"{len(lost)} ({near_cut} while reconnecting, {in_flight} in flight at an unplug)",
         "dup": len(known) - len(got) + (len(matched) - len(known)),
         "faults": f"{injected} / {counted} (+{counts.get('disconnect', 0)} disconnects of "
                   f"{len(disconnects)})",
@@ -149,14 +168,20 @@ def lvdt_run(transport: str, faulty: bool, seconds: float, workdir: Path) -> dic
     counts = store.event_counts().get("lvdt", {})
     injected = sum(r.status != "ok" for r in truth)
     counted = counts.get("timeout", 0) + counts.get("modbus_exception", 0)
-    n = min(len(good), len(stored["time_us"]))
-    value_ok = np.allclose(stored["displacement_mm"][:n], [r.displacement_mm for r in good[:n]],
-                           atol=1e-5)
-    error = stored["time_us"][:n] - np.array([r.time_us for r in good[:n]])
+    index, j = [], 0
+    for value in stored["displacement_mm"]:       # each stored value answers a later request
+        while j < len(good) and abs(good[j].displacement_mm - value) > 1e-5:
+            j += 1
+        index.append(j)
+        j += 1
+    alien = sum(i >= len(good) for i in index)
+    error = np.array([t - good[i].time_us for t, i in zip(stored["time_us"], index)
+                      if i < len(good)])
     return {
         "run": f"lvdt {transport} {'faults' if faulty else 'clean'}",
-        "rate": len(stored["time_us"]) / seconds,
-        "lost": f"{len(good) - len(stored['time_us'])}" + ("" if value_ok else " (VALUES DIFFER)"),
+        "rate": rate_hz(stored["time_us"]),
+        "lost": f"{len(good) - len(stored['time_us']) + alien}"
+                + (f" ({alien} VALUES NOT SENT)" if alien else ""),
         "dup": len(stored["time_us"]) - len(np.unique(stored["time_us"])),
         "faults": f"{injected} / {counted}",
         "error": quantiles_us(error),
@@ -205,8 +230,11 @@ def camera_table(seconds: float, workdir: Path) -> str:
             store = CampaignStore.create(workdir / "full.zarr")
             stop = threading.Event()
             me = psutil.Process()
-            sampler = threading.Thread(target=lambda: [
-                (rss.append(me.memory_info().rss), time.sleep(0.5)) for _ in iter(stop.is_set, True)])
+            def sample_rss() -> None:
+                while not stop.wait(0.5):
+                    rss.append(me.memory_info().rss)
+
+            sampler = threading.Thread(target=sample_rss)
             sampler.start()
             threading.Timer(seconds, stop.set).start()
             t0 = time.monotonic()

@@ -173,7 +173,8 @@ class AcquisitionReport:
                        f" over {c.n_pairs} frames, drift {c.drift_ppm:+.2f} ppm, "
                        f"jitter {c.rms_us / 1e3:.2f} ms")
         for name, s in self.series.items():
-            out.append(f"{name}: {s.samples} samples at {s.rate_hz:.1f} Hz" + _faults_text(s.faults))
+            out.append(f"{name}: {s.samples} samples at {s.rate_hz:.1f} Hz"
+                       + _faults_text(s.faults))
         return out
 
 
@@ -182,7 +183,11 @@ def _faults_text(faults: dict[str, int]) -> str:
 
 
 class _SeriesThread(threading.Thread):
-    """Reads one series plugin until stopped, appending to the store in committed batches."""
+    """Reads one series plugin until stopped, appending to the store in committed batches.
+
+    Faults the thread itself sees (a raised SensorFault, an open error) are counted in
+    ``stats`` and passed to ``log``, which only stores them.
+    """
 
     def __init__(self, section: str, plugin: SeriesPlugin, store, stop: threading.Event,
                  log: Callable[[str, str, str], None], stats: SeriesStats,
@@ -247,9 +252,15 @@ class _SeriesThread(threading.Thread):
         if not pending:
             return
         t = np.concatenate([b.time_us for b in pending]).astype(np.int64)
-        names = list(pending[0].values)
-        values = {v: np.concatenate([b.values[v] for b in pending]) for v in names}
-        self.store.append_series(self.section, t, values, variables=dict(self.plugin.variables))
+        names = sorted(set().union(*(b.values for b in pending)))
+        values = {v: np.concatenate([b.values.get(v, np.full(len(b), np.nan)) for b in pending])
+                  for v in names}
+        try:
+            self.store.append_series(self.section, t, values,
+                                     variables=dict(self.plugin.variables))
+        except Exception as exc:         # noqa: BLE001 - a full disk must not stop the sensor
+            self._fault("write_failed", f"{len(t)} samples lost: {type(exc).__name__}: {exc}")
+            return
         self.stats.samples += len(t)
         self.stats.batches += 1
         if self.stats.first_us < 0:
@@ -258,7 +269,7 @@ class _SeriesThread(threading.Thread):
 
 
 class Acquisition:
-    """The core loop over already-built plugins (``run_acquisition`` builds them from a campaign)."""
+    """The core loop over already-built plugins (``run_acquisition`` builds them)."""
 
     def __init__(self, camera: CameraPlugin | None, series: dict[str, SeriesPlugin], store, *,
                  burst_frames: int, burst_fps: float, every_s: float,
@@ -266,7 +277,8 @@ class Acquisition:
                  camera_section: str = "camera", frame_shape: tuple[int, int] | None = None,
                  queue_frames: int = 24, stop_event: threading.Event | None = None,
                  progress: Callable[[dict], None] | None = None,
-                 clock_us: Callable[[], int] = host_time_us, series_flush_s: float = SERIES_FLUSH_S):
+                 clock_us: Callable[[], int] = host_time_us,
+                 series_flush_s: float = SERIES_FLUSH_S):
         self.camera, self.series, self.store = camera, dict(series), store
         self.burst_frames, self.burst_fps, self.every_s = burst_frames, burst_fps, every_s
         self.captures = captures
@@ -305,6 +317,10 @@ class Acquisition:
             # plugin-reported faults (context.report) land here; thread-level ones in _fault
             stats = self.report.series[section]
             stats.faults[kind] = stats.faults.get(kind, 0) + 1
+        self._store_event(section, kind, message)
+
+    def _store_event(self, section: str, kind: str, message: str) -> None:
+        """Append to the store's event log; a failure there is printed, never raised."""
         with self._log_lock:
             try:
                 self.store.log_event(section, kind, message[:500])
@@ -315,7 +331,7 @@ class Acquisition:
         """Acquire until ``captures`` bursts are done or a stop; commit what arrived."""
         start = time.monotonic()
         threads = [
-            _SeriesThread(name, plugin, self.store, self.stop, self._series_log(name),
+            _SeriesThread(name, plugin, self.store, self.stop, self._store_event,
                           self.report.series[name], self.series_flush_s)
             for name, plugin in self.series.items()
         ]
@@ -344,16 +360,6 @@ class Acquisition:
             self.report.duration_s = time.monotonic() - start
             self._notify()
         return self.report
-
-    def _series_log(self, section: str):
-        """Thread-level faults (SensorFault, open errors): counted by the thread, logged here."""
-        def log(s: str, kind: str, message: str) -> None:
-            with self._log_lock:
-                try:
-                    self.store.log_event(s, kind, message[:500])
-                except Exception as exc:     # noqa: BLE001
-                    print(f"hivbdm acquire: cannot log event {s}/{kind}: {exc}", file=sys.stderr)
-        return log
 
     # ---- camera side -----------------------------------------------------------------------
 
@@ -384,7 +390,8 @@ class Acquisition:
             due += self.every_s
             if not self.back_to_back and due < time.monotonic():
                 late_s = time.monotonic() - due
-                self.log(self.camera_section, "schedule", f"burst overran its slot by {late_s:.1f} s")
+                self.log(self.camera_section, "schedule",
+                         f"burst overran its slot by {late_s:.1f} s")
                 due = time.monotonic()
 
     def _next_capture(self) -> int:
@@ -532,10 +539,12 @@ def run_acquisition(campaign, store, *, captures: int | None, stop_event=None, p
 
 def print_progress(snapshot: dict) -> None:
     """One status line per burst on stderr."""
-    series = ", ".join(
-        f"{n} {s['samples']} ({s['rate_hz']:.0f} Hz{', ' + str(sum(s['faults'].values())) + ' faults' if s['faults'] else ''})"
-        for n, s in snapshot["series"].items()
-    )
+    parts = []
+    for name, s in snapshot["series"].items():
+        faults = sum(s["faults"].values())
+        parts.append(f"{name} {s['samples']} ({s['rate_hz']:.0f} Hz"
+                     + (f", {faults} faults)" if faults else ")"))
+    series = ", ".join(parts)
     print(f"capture {snapshot['captures']}: {snapshot['frames_stored']} frames "
           f"({snapshot['frames_dropped']} dropped, {snapshot['frames_flagged']} flagged); {series}",
           file=sys.stderr, flush=True)

@@ -258,7 +258,8 @@ def main(argv: list[str] | None = None) -> int:
     emulator = ModbusLvdtEmulator(
         "rtu" if args.rtu_pty else "tcp", port=args.tcp or 0, device_id=args.device_id,
         range_mm=tuple(args.range), exceptions=args.exceptions, timeouts=args.timeouts,
-        late=args.late, late_by_s=args.late_by, scenario=args.scenario, seed=args.seed, baudrate=args.baudrate, link=link,
+        late=args.late, late_by_s=args.late_by, scenario=args.scenario, seed=args.seed,
+        baudrate=args.baudrate, link=link,
     )
     stop = threading.Event()
     signal.signal(signal.SIGTERM, lambda *_: stop.set())
