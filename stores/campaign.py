@@ -467,16 +467,28 @@ class CampaignStore:
         group.update_attributes({"committed": 0})
         return group
 
-    def events(self) -> list[dict]:
-        """Committed events, oldest first: ``time_us, section, kind, message``."""
+    def events(self, section: str | None = None, kind: str | None = None,
+               last: int | None = None) -> list[dict]:
+        """Committed events, oldest first: ``time_us, section, kind, message``.
+
+        ``section`` and ``kind`` filter; ``last`` keeps the most recent N (read from the tail
+        only when unfiltered, so a long campaign's status stays cheap).
+        """
         group = self._group("events")
         if group is None:
             return []
         n = P.committed_rows(group)
-        cols = P.read_rows(group, ("time", "section", "kind", "message"), slice(0, n))
+        start = max(0, n - last) if last is not None and section is None and kind is None else 0
+        cols = P.read_rows(group, ("time", "section", "kind", "message"), slice(start, n))
         cols.update({k: P.strings(cols[k]) for k in ("section", "kind", "message")})
+        keep = np.ones(n - start, bool)
+        if section is not None:
+            keep &= cols["section"] == section
+        if kind is not None:
+            keep &= cols["kind"] == kind
+        rows = np.flatnonzero(keep)[-last:] if last else np.flatnonzero(keep)
         return [{"time_us": int(cols["time"][i]), "section": str(cols["section"][i]),
-                 "kind": str(cols["kind"][i]), "message": str(cols["message"][i])} for i in range(n)]
+                 "kind": str(cols["kind"][i]), "message": str(cols["message"][i])} for i in rows]
 
     def event_counts(self) -> dict[str, dict[str, int]]:
         """Number of events per section and kind."""

@@ -279,6 +279,17 @@ def test_events_counted_per_section_and_kind(store):
     events = store.events()
     assert [e["kind"] for e in events] == ["timeout", "timeout", "unreadable"]
     assert events[0]["time_us"] == T0_US and events[2]["message"] == "frames/3.png"
+    assert [e["message"] for e in store.events(section="tilt")] == ["no line", "no line again"]
+    assert [e["message"] for e in store.events(last=1)] == ["frames/3.png"]
+    assert [e["message"] for e in store.events(kind="timeout", last=1)] == ["no line again"]
+    assert store.events(section="lvdt") == []
+
+
+def test_store_import_does_not_pull_heavy_optional_libraries():
+    code = ("import sys, stores.campaign, pipeline.archive; "
+            "print(sorted(m for m in ('xarray', 'cv2', 'prefect', 'gtsam', 'gi') if m in sys.modules))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "[]"
 
 
 def test_campaign_yaml_provenance_and_reopen(tmp_path):
