@@ -264,12 +264,12 @@ def place_subgrid(sub: np.ndarray, predicted_px: np.ndarray, cols: int, rows: in
 
 def detect_target(
     image: np.ndarray, spec: TargetSpec, window: Window, mask_boxes=(), *,
-    predicted_px: np.ndarray | None = None, refine: bool = True,
+    predicted_px: np.ndarray | None = None, refine: bool = True, retry: bool = False,
 ) -> TargetDetection:
     """Find ``spec``'s board inside ``window`` (other boards masked): a TargetDetection.
 
     The full pattern first: fast SB then :func:`refine_grid` (or, with ``refine=False``, SB with
-    CALIB_CB_ACCURACY), retried with EXHAUSTIVE and NORMALIZE if the window has contrast;
+    CALIB_CB_ACCURACY), with ``retry`` again with EXHAUSTIVE and NORMALIZE (slow on failure);
     corners off the board's homography are dropped (PARTIAL). If the full pattern is not found
     and ``predicted_px`` (K, 2) gives the expected corners, the largest visible sub-grid is
     placed at the indices the prediction names (PARTIAL); otherwise MISSING.
@@ -279,7 +279,7 @@ def detect_target(
     pattern = (spec.cols, spec.rows)
     first = SB_LOCATE_FLAGS if refine else SB_FLAGS
     grid = find_grid(gray, window, pattern, mask_boxes, flags=first)
-    if grid is None and has_contrast(gray[window[1]:window[3], window[0]:window[2]]):
+    if grid is None and retry:
         grid = find_grid(gray, window, pattern, mask_boxes, flags=SB_RETRY_FLAGS)
     if grid is not None:
         grid = canonical_grid(grid, allow_transpose=False)

@@ -63,7 +63,7 @@ def pose_homography(
 
 def render_radiance(
     shape: tuple[int, int], boards: list[SynthBoard], *, black: float = 0.08, white: float = 0.85,
-    background: float = 0.45, ss: int = 4, ss_edge: int = 32,
+    background: float = 0.45, ss: int = 4, ss_edge: int = 24,
 ) -> np.ndarray:
     """Float32 image in [0, 1]: a flat background with the boards.
 
@@ -83,10 +83,13 @@ def render_radiance(
         coarse = val.mean(1).reshape(y1 - y0, x1 - x0)
         kernel = np.ones((3, 3), np.uint8)
         edge = (cv2.dilate(coarse, kernel) != cv2.erode(coarse, kernel)).ravel()  # near any change
-        fine, _ = _box_samples(b, xs.ravel()[edge], ys.ravel()[edge], ss_edge, black, white,
-                               background)
         patch = val.mean(1)
-        patch[edge] = fine.mean(1)
+        ex, ey = xs.ravel()[edge], ys.ravel()[edge]
+        fine = np.empty(len(ex), dtype=np.float32)
+        for i in range(0, len(ex), 2048):                  # bounded memory: 2048 px at a time
+            v, _ = _box_samples(b, ex[i:i + 2048], ey[i:i + 2048], ss_edge, black, white, background)
+            fine[i:i + 2048] = v.mean(1)
+        patch[edge] = fine
         patch = patch.reshape(y1 - y0, x1 - x0)
         inside = inside.reshape(y1 - y0, x1 - x0)
         img[y0:y1, x0:x1] = np.where(inside, patch, img[y0:y1, x0:x1])
@@ -98,17 +101,21 @@ def _box_samples(
     background: float,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Radiance at ss×ss samples over each pixel (N, ss*ss), and whether the pixel touches the board."""
-    offs = (np.arange(ss) + 0.5) / ss - 0.5
+    offs = ((np.arange(ss) + 0.5) / ss - 0.5).astype(np.float32)
     ox, oy = np.meshgrid(offs, offs)
-    sx = (xs[:, None] + ox.ravel()[None]).ravel()
-    sy = (ys[:, None] + oy.ravel()[None]).ravel()
-    u, v = apply_homography(np.linalg.inv(b.H_px_sq), np.stack([sx, sy], 1)).T
+    sx = xs.astype(np.float32)[:, None] + ox.ravel()[None]
+    sy = ys.astype(np.float32)[:, None] + oy.ravel()[None]
+    Hi = np.linalg.inv(b.H_px_sq).astype(np.float32)
+    wgt = Hi[2, 0] * sx + Hi[2, 1] * sy + Hi[2, 2]
+    u = (Hi[0, 0] * sx + Hi[0, 1] * sy + Hi[0, 2]) / wgt
+    v = (Hi[1, 0] * sx + Hi[1, 1] * sy + Hi[1, 2]) / wgt
     m = b.margin_sq
     on_board = (u > -1 - m) & (u < b.cols + m) & (v > -1 - m) & (v < b.rows + m)
     on_squares = (u > -1) & (u < b.cols) & (v > -1) & (v < b.rows)
-    dark = ((np.floor(u) + np.floor(v)) % 2 == 0) & on_squares
-    val = np.where(on_board, np.where(dark, black, white), background).astype(np.float32)
-    return val.reshape(len(xs), ss * ss), on_board.reshape(len(xs), ss * ss).any(1)
+    dark = (((np.floor(u) + np.floor(v)).astype(np.int32) & 1) == 0) & on_squares
+    val = np.where(on_board, np.where(dark, np.float32(black), np.float32(white)),
+                   np.float32(background))
+    return val, on_board.any(1)
 
 
 def to_uint8(

@@ -1,11 +1,18 @@
 """Two-target tracking over frames: predicted windows, widening search, identity by ROI and continuity.
 
 The :class:`Tracker` is the only stateful piece of detection: it remembers where each target
-was last seen and how big its squares are. Each frame, every target is searched in a window
-around its predicted position (its ROI at first), shifted by the motion already measured on
-the other targets in this frame; a lost target is searched in a wider window, then over the
-full frame (downscaled SB to locate, full-resolution SB in a window to measure), and only then
-reported MISSING with NaN corners. Boards already found in the frame are masked.
+was last seen and how big its squares are. Each frame, in four passes, stopping for a target
+as soon as it is found (boards already found in the frame are masked):
+
+1. a tight window around the predicted corners (the ROI before the first sighting), shifted by
+   the motion already measured on the other targets in this frame;
+2. a wide window, searched with fast SB on a 2×-downscaled copy, then measured at full
+   resolution in a tight window around what was found;
+3. the full frame, the same way (skipped for the remaining targets once it finds nothing);
+4. where the target is expected to within a fraction of a square, SB's slow modes and the
+   largest visible sub-grid, placed at the indices the prediction names (PARTIAL).
+
+Only then is a target reported MISSING, with NaN corners (never its last position).
 """
 
 from __future__ import annotations
@@ -37,7 +44,7 @@ class Tracker:
     """Detects every configured target in each frame; tells identical boards apart by ROI + continuity.
 
     ``pad_px`` is the camera motion allowed between consecutive frames around the last position,
-    ``wide_pad_px`` the retry when a target is not found there.
+    ``wide_pad_px`` the second, wider search when a target is not found there.
     """
 
     def __init__(self, specs: list[TargetSpec], image_shape: tuple[int, ...], *,
@@ -67,16 +74,19 @@ class Tracker:
         if gray.shape[:2] != self.image_shape:
             return {s.name: missing(s, (0, 0, 0, 0), FrameStatus.UNREADABLE) for s in self.specs}
         found: dict[str, TargetDetection] = {}
-        for pad in (self.pad_px, self.wide_pad_px):
-            for spec in self.specs:
-                if spec.name not in found:
-                    self._search_window(gray, spec, pad, found)
-        for spec in self.specs:
-            if spec.name not in found and not self._search_full_frame(gray, spec, found):
-                break                                   # no further board anywhere in the frame
-        for spec in self.specs:
+        for spec in self.specs:                          # 1. tight window, full resolution
+            if spec.name not in found:
+                self._search_window(gray, spec, found)
+        for spec in self.specs:                          # 2. wide window, located downscaled
+            if spec.name not in found:
+                self._locate(gray, spec, self._window(spec, self.wide_pad_px, found), found)
+        for spec in self.specs:                          # 3. full frame, located downscaled
+            if spec.name not in found:
+                if not self._locate(gray, spec, (0, 0, gray.shape[1], gray.shape[0]), found):
+                    break                                # no further board anywhere in the frame
+        for spec in self.specs:                          # 4. hard cases where it is expected
             if spec.name not in found and self._prediction_trusted(spec, found):
-                self._search_window(gray, spec, self.wide_pad_px, found, partial=True)
+                self._search_window(gray, spec, found, hard=True)
         out = {}
         for spec in self.specs:
             det = found.get(spec.name) or missing(spec, self._window(spec, self.wide_pad_px, found))
@@ -86,14 +96,13 @@ class Tracker:
 
     # --- search ------------------------------------------------------------------------------
 
-    def _search_window(self, gray, spec: TargetSpec, pad: float, found: dict, *,
-                       partial: bool = False) -> None:
-        """Full pattern in the predicted window; with ``partial``, also a placed sub-grid."""
-        window = self._window(spec, pad, found)
-        det = detect_target(gray, spec, window, self._masks(found),
-                            predicted_px=self._predicted(spec, found) if partial else None)
-        if det.usable and self._owner(spec, det, found) == spec.name:
-            found[spec.name] = det
+    def _search_window(self, gray, spec: TargetSpec, found: dict, *, hard: bool = False) -> None:
+        """Full pattern in the tight predicted window; ``hard``: SB's slow modes and sub-grids too."""
+        window = self._window(spec, self.pad_px, found)
+        det = detect_target(gray, spec, window, self._masks(found), retry=hard,
+                            predicted_px=self._predicted(spec, found) if hard else None)
+        if det.usable:
+            self._claim(gray, spec, det, found, tight=True)
 
     def _prediction_trusted(self, spec: TargetSpec, found: dict) -> bool:
         """Sub-grid indices may come from the prediction only if it is good to a fraction of a
@@ -104,27 +113,30 @@ class Tracker:
             return False
         return st.misses == 0 or any(self._state[n].last_px is not None for n in found)
 
-    def _search_full_frame(self, gray, spec: TargetSpec, found: dict) -> bool:
-        """Locate a board over the whole frame (others masked), then measure it in a window.
+    def _locate(self, gray, spec: TargetSpec, region: Window, found: dict) -> bool:
+        """Find a board in ``region`` with fast SB, downscaled 2× when its squares allow, then
+        measure it at full resolution in a tight window around it.
 
-        Returns whether any board was seen (False: searching the frame again is pointless)."""
-        sq = self._state[spec.name].square_px or self._roi_square_px(spec)
-        scale = 0.5 if sq >= FULL_FRAME_MIN_SQ_PX else 1.0
-        small = gray if scale == 1.0 else cv2.resize(gray, None, fx=scale, fy=scale,
-                                                     interpolation=cv2.INTER_AREA)
-        if not has_contrast(small):
+        Returns whether any board was seen (False: searching the region again is pointless)."""
+        scale = 0.5 if self._sq(spec) >= FULL_FRAME_MIN_SQ_PX else 1.0
+        x0, y0, x1, y1 = region
+        crop = gray[y0:y1, x0:x1]
+        if scale != 1.0:
+            crop = cv2.resize(crop, None, fx=scale, fy=scale, interpolation=cv2.INTER_AREA)
+        if not has_contrast(crop):
             return False
-        masks = [tuple(int(v * scale) for v in b) for b in self._masks(found)]
-        h, w = small.shape
-        grid = find_grid(small, (0, 0, w, h), (spec.cols, spec.rows), masks, flags=0)
+        masks = [tuple(int(round((v - o) * scale)) for v, o in zip(b, (x0, y0, x0, y0)))
+                 for b in self._masks(found)]
+        h, w = crop.shape
+        grid = find_grid(crop, (0, 0, w, h), (spec.cols, spec.rows), masks, flags=0)
         if grid is None:
             return False
-        coarse = grid.reshape(-1, 2) / scale
+        coarse = grid.reshape(-1, 2) / scale + [x0, y0]
         window = box_around(coarse, BORDER_SQ * square_size_px(coarse, spec.cols, spec.rows)
                             + self.pad_px, gray.shape)
         det = detect_target(gray, spec, window, self._masks(found))
-        if det.usable and self._owner(spec, det, found) == spec.name:
-            found[spec.name] = det
+        if det.usable:
+            self._claim(gray, spec, det, found, tight=False)
         return True
 
     # --- prediction ----------------------------------------------------------------------------
@@ -144,6 +156,7 @@ class Tracker:
         return None if last is None else last + self._shift_px(found)
 
     def _window(self, spec: TargetSpec, pad: float, found: dict) -> Window:
+        """Around the predicted corners (the ROI, grown by the wide pad, before any sighting)."""
         pred = self._predicted(spec, found)
         if pred is None:
             if spec.roi is None:
@@ -166,20 +179,54 @@ class Tracker:
             return np.array([(x0 + x1) / 2, (y0 + y1) / 2])
         return None
 
-    def _owner(self, spec: TargetSpec, det: TargetDetection, found: dict) -> str:
-        """The target of the same pattern whose expected position is closest to this board."""
-        c = np.nanmean(det.corners_px, axis=0)
-        best, best_d = spec.name, np.inf
-        for other in self.specs:
-            if (other.cols, other.rows) != (spec.cols, spec.rows):
-                continue
-            if other.name != spec.name and other.name in found:
-                continue
-            e = self._centre(other, found)
-            d = np.inf if e is None else float(np.linalg.norm(c - e))
-            if d < best_d:
-                best, best_d = other.name, d
-        return best
+    def _claim(self, gray, spec: TargetSpec, det: TargetDetection, found: dict, *, tight: bool) -> None:
+        """Give a board found while searching for ``spec`` to the target it belongs to.
+
+        Identical boards are told apart by continuity: each hypothesis "this board is target X"
+        implies a camera motion, under which the other identical targets must appear at their
+        last positions shifted alike; the hypothesis that other boards confirm wins (then the
+        smaller motion). Without any history, the nearest ROI centre decides.
+        """
+        rivals = [o for o in self.specs if o.name != spec.name and o.name not in found
+                  and (o.cols, o.rows) == (spec.cols, spec.rows)]
+        if not rivals or tight:
+            found[spec.name] = det
+            return
+        centre = np.nanmean(det.corners_px, axis=0)
+        candidates = [spec] + rivals
+        if any(self._state[o.name].last_px is None for o in candidates):
+            found[self._nearest(candidates, centre, found).name] = det
+            return
+        best = None
+        for owner in candidates:
+            shift = centre - self._state[owner.name].last_px.mean(axis=0)
+            confirmed = {}
+            masks = self._masks(found) + [box_around(det.corners_px, MASK_SQ * self._sq(owner),
+                                                     self.image_shape)]
+            for other in candidates:
+                if other is owner:
+                    continue
+                pred = self._state[other.name].last_px + shift
+                window = box_around(pred, BORDER_SQ * self._sq(other) + self.pad_px, self.image_shape)
+                d = detect_target(gray, other, window, masks)
+                if d.usable:
+                    confirmed[other.name] = d
+            key = (len(confirmed), -float(np.linalg.norm(shift)))
+            if best is None or key > best[0]:
+                best = (key, owner, confirmed)
+        _, owner, confirmed = best
+        found[owner.name] = det
+        found.update(confirmed)
+
+    def _nearest(self, candidates: list[TargetSpec], centre: np.ndarray, found: dict) -> TargetSpec:
+        """The candidate whose expected position (prediction or ROI centre) is closest."""
+        def distance(o):
+            e = self._centre(o, found)
+            return np.inf if e is None else float(np.linalg.norm(centre - e))
+        return min(candidates, key=distance)
+
+    def _sq(self, spec: TargetSpec) -> float:
+        return self._state[spec.name].square_px or self._roi_square_px(spec)
 
     def _masks(self, found: dict) -> list[Window]:
         boxes = []
