@@ -56,6 +56,7 @@ class GigEConfig(PluginConfig):
     frame_retention_ms: int | None = Field(None, gt=0)    # Aravis default 100 ms
     packet_resend: bool = True
     reconnect_timeout_s: float = Field(30.0, ge=0)
+    connect_attempts: int = Field(3, ge=1)         # at open: a GVCP reply lost under load
 
     @field_validator("roi")
     @classmethod
@@ -148,7 +149,14 @@ class GigECamera(CameraPlugin):
     def open(self) -> None:
         """Connect and configure the camera; raises AravisMissing, GigEConfigError or SensorFault."""
         self._aravis = import_aravis()
-        self._connect()
+        for attempt in range(self.config.connect_attempts):
+            try:
+                self._connect()
+                return
+            except SensorFault:
+                if attempt + 1 == self.config.connect_attempts:
+                    raise
+                time.sleep(RECONNECT_BACKOFF_S[min(attempt, len(RECONNECT_BACKOFF_S) - 1)])
 
     def close(self) -> None:
         """Stop acquisition and release camera and stream; safe to call twice."""

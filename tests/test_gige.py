@@ -197,6 +197,22 @@ def test_a_burst_never_gets_frames_left_from_the_last_one(emulator):
 
 
 @pytest.mark.camera
+def test_frames_are_the_simulators_renders(emulator):
+    from pipeline.scenarios import make_scenario
+
+    scene = make_scenario("table4-x", captures=2, frames_per_capture=1, seed=3)
+    emu = emulator("--scenario", "table4-x", "--captures", "2", "--frames-per-capture", "1",
+                   "--seed", "3", "--width", str(scene.width), "--height", str(scene.height))
+    camera, _ = make_camera()
+    with camera:
+        bursts = [camera.grab_burst(1, 10.0)[0] for _ in range(2)]
+    served = emu.served()
+    for capture, frame in enumerate(bursts):
+        assert served[frame.camera_time_us]["capture"] == capture
+        np.testing.assert_array_equal(frame.image, scene.render(capture, 0))
+
+
+@pytest.mark.camera
 def test_region_off_the_sensor_is_a_config_error(emulator):
     emulator()
     camera, _ = make_camera(roi=(0, 0, WIDTH + 64, HEIGHT))
@@ -243,7 +259,7 @@ def test_reconnects_after_the_camera_drops_off(emulator):
 
 
 def test_no_camera_is_a_sensor_fault():
-    camera, _ = make_camera(device="127.0.0.2")
+    camera, _ = make_camera(device="127.0.0.2", connect_attempts=1)
     with pytest.raises(SensorFault) as err:
         camera.open()
     assert err.value.kind == "connect"
