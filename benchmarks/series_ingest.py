@@ -1,36 +1,32 @@
 """Series sensors through the acquisition engine, against the emulators' truth.
 
-    python benchmarks/series_ingest.py [--quick] [--seconds S] [--camera]
+    python benchmarks/series_ingest.py [--quick] [--seconds S]
 
-Part 1: the CX-1 (pty and TCP, 100 Hz) and the Modbus LVDT (TCP and RTU over a pty pair,
+The CX-1 (pty and TCP, 100 Hz) and the Modbus LVDT (TCP and RTU over a pty pair,
 10 Hz) run through ``pipeline.acquire.Acquisition`` into a campaign store for S seconds
 (20; ``--quick`` 5), clean and with faults injected. Reported per run: samples/s stored,
 good lines/replies the device sent while connected but that were not stored (lost), stored
 twice (duplicated), faults injected vs counted in the store's event log, and the time error
 of stored stamps against the emulator's send/handling time (median, p95, max).
 
-Part 2 (``--camera``, and always without ``--quick``): the whole engine with the emulated
-GigE camera (2592×2048 Mono8, bursts of 22 frames at 22 fps back to back) beside the CX-1 and
-the LVDT with faults: frames/s committed, dropped, flagged, peak RSS, and the error of the
-mapped camera times against the camera emulator's exposure truth.
+Each emulator runs in its own process, as a device would; the engine, the plugins and the
+store share this one. The camera beside these sensors is measured by benchmarks/ingest.py
+(its engine run).
 """
 
 from __future__ import annotations
 
 import argparse
 import csv
-import json
 import signal
 import subprocess
 import sys
 import tempfile
 import threading
-import time
 from pathlib import Path
 from types import SimpleNamespace
 
 import numpy as np
-import psutil
 
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
@@ -38,8 +34,6 @@ sys.path.insert(0, str(REPO))
 from pipeline.acquire import Acquisition
 from plugins.base import SensorContext
 from plugins.cx1 import CX1Tilt
-from plugins.emulators.cx1 import CX1Emulator, Faults, PtyTransport
-from plugins.emulators.modbus_lvdt import ModbusLvdtEmulator
 from plugins.lvdt_modbus import ModbusLvdt
 from stores.campaign import CampaignStore
 
@@ -198,94 +192,15 @@ def series_table(seconds: float, workdir: Path) -> str:
     return f"{head}\n{body}"
 
 
-def start_camera(workdir: Path) -> tuple[subprocess.Popen, Path]:
-    truth = workdir / "camera-truth.jsonl"
-    proc = subprocess.Popen([sys.executable, "-m", "plugins.emulators.gige_camera",
-                             "--scenario", "pattern", "--fps", "22", "--truth", str(truth)],
-                            cwd=REPO, stdout=subprocess.PIPE, text=True)
-    deadline = time.monotonic() + 300
-    while time.monotonic() < deadline:
-        line = proc.stdout.readline()
-        if not line:
-            raise RuntimeError(f"camera emulator exited with {proc.wait()}")
-        if line.startswith("{") and json.loads(line).get("event") == "ready":
-            return proc, truth
-    proc.kill()
-    raise RuntimeError("camera emulator not ready")
-
-
-def camera_table(seconds: float, workdir: Path) -> str:
-    from plugins.gige import GigECamera, GigEConfig
-
-    proc, truth_path = start_camera(workdir)
-    rss: list[int] = []
-    try:
-        with CX1Emulator(PtyTransport(), rate_hz=100, faults=Faults(garbage=0.01)) as cx1, \
-                ModbusLvdtEmulator("tcp", timeouts=0.02) as lvdt:
-            camera = GigECamera(GigEConfig(device="127.0.0.1", packet_size=8192),
-                                SensorContext("camera"))
-            series = {"tilt": CX1Tilt(CX1Tilt.Config(port=cx1.url), SensorContext("tilt")),
-                      "lvdt": ModbusLvdt(ModbusLvdt.Config(port=lvdt.port, timeout_s=0.1),
-                                         SensorContext("lvdt"))}
-            store = CampaignStore.create(workdir / "full.zarr")
-            stop = threading.Event()
-            me = psutil.Process()
-            def sample_rss() -> None:
-                while not stop.wait(0.5):
-                    rss.append(me.memory_info().rss)
-
-            sampler = threading.Thread(target=sample_rss)
-            sampler.start()
-            threading.Timer(seconds, stop.set).start()
-            t0 = time.monotonic()
-            report = Acquisition(camera, series, store, burst_frames=22, burst_fps=22,
-                                 every_s=0.0, captures=None, back_to_back=True,
-                                 frame_shape=(2048, 2592), stop_event=stop).run()
-            wall = time.monotonic() - t0
-            stop.set()
-            sampler.join()
-    finally:
-        proc.kill()
-        proc.wait()
-    served = {}
-    for line in truth_path.read_text().splitlines():
-        record = json.loads(line)
-        if "frame_id" in record:
-            served[record["camera_time_ns"] // 1000] = record["host_time_ns"] / 1000
-    index = store.frame_index("camera")
-    ok = index["status"] == 0
-    error = np.array([t - served[c] for t, c in zip(index["time_us"][ok],
-                                                     index["camera_time_us"][ok]) if c in served])
-    half = len(rss) // 2
-    rows = [
-        ("seconds", f"{wall:.1f}"),
-        ("frames committed / s", f"{report.frames_stored / wall:.2f}"),
-        ("dropped (queue full) / flagged", f"{report.frames_dropped} / {report.frames_flagged}"),
-        ("peak RSS MiB (growth over 2nd half)",
-         f"{max(rss) / 2**20:.0f} ({(max(rss[half:]) - max(rss[:half])) / 2**20:+.0f})"),
-        ("camera time mapped − exposure truth µs: median / p95 / max", quantiles_us(error)),
-        ("clock fit", f"drift {report.clock.drift_ppm:+.1f} ppm over {report.clock.n_pairs} "
-                      f"pairs" if report.clock else "-"),
-    ]
-    rows += [(f"{n}: samples/s, faults", f"{s.rate_hz:.1f}, {s.faults}")
-             for n, s in report.series.items()]
-    return "| full engine (GigE 2592×2048 + CX-1 + LVDT) | |\n|---|---|\n" + "\n".join(
-        f"| {k} | {v} |" for k, v in rows)
-
-
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--quick", action="store_true")
     parser.add_argument("--seconds", type=float)
-    parser.add_argument("--camera", action="store_true", help="also run the full engine part")
     args = parser.parse_args(argv)
     seconds = args.seconds or (5.0 if args.quick else 20.0)
     with tempfile.TemporaryDirectory(prefix="series-bench-") as tmp:
         print(f"series sensors through the engine, {seconds:g} s per run\n")
         print(series_table(seconds, Path(tmp)), flush=True)
-        if args.camera or not args.quick:
-            print()
-            print(camera_table(max(seconds, 20.0) if not args.quick else seconds, Path(tmp)))
     return 0
 
 

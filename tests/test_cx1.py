@@ -166,3 +166,18 @@ def test_command_line_emulator_serves_until_sigterm(tmp_path):
 def test_module_import_stays_light():
     code = "import sys, plugins.cx1; sys.exit('serial' in sys.modules)"
     assert subprocess.run([sys.executable, "-c", code], check=False).returncode == 0
+
+
+def test_scenario_playback_follows_one_capture_per_period():
+    from pipeline.scenarios import make_scenario
+
+    scenario = make_scenario("table4-y")
+    tilt_y = [scenario.true_tilt_deg(k)[1] for k in range(3)]
+    assert abs(tilt_y[1] - tilt_y[0]) > 0.1              # the captures differ: a real check
+    with CX1Emulator(TcpTransport(), scenario="table4-y", capture_period_s=0.6) as emu, \
+            CX1Tilt(CX1Tilt.Config(port=emu.url), SensorContext(section="tilt")) as plugin:
+        got = collect(plugin, 1.75)
+    slot = (got["time_us"] - emu.source.start_us) // 600_000
+    for k in (1, 2):
+        mean_y = got["tilt_y_deg"][slot == k].mean()
+        assert mean_y == pytest.approx(tilt_y[k], abs=0.03), f"capture {k}"

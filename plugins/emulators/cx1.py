@@ -2,7 +2,7 @@
 
     python -m plugins.emulators.cx1 --pty [--link PATH] | --tcp PORT  --rate 100
         [--garbage 0.01 --drop 0.01 --bad-checksum 0 --disconnect-every S]
-        [--scenario NAME] [--truth FILE.csv] [--seed N]
+        [--scenario NAME [--capture-period S] [--start-us T]] [--truth FILE.csv] [--seed N]
 
 It prints the port to connect to (a device path or ``socket://127.0.0.1:PORT``) on its first
 line and runs until SIGINT/SIGTERM. Every line it emits (or withholds) is kept in ``truth``
@@ -26,7 +26,7 @@ from dataclasses import dataclass
 
 from plugins.base import host_time_us
 from plugins.cx1 import nmea_checksum
-from plugins.emulators.source import SeriesSource, scenario_series
+from plugins.emulators.source import SeriesSource, scenario_playback
 
 
 @dataclass(frozen=True)
@@ -180,13 +180,15 @@ class CX1Emulator:
     """Streams sentences at ``rate_hz`` (or answers ``polled`` requests) with injected faults."""
 
     def __init__(self, transport, *, rate_hz: float = 100.0, faults: Faults = Faults(),
-                 scenario: str | None = None, seed: int = 0, polled: bytes | None = None):
+                 scenario: str | None = None, capture_period_s: float | None = None,
+                 start_us: int | None = None, seed: int = 0, polled: bytes | None = None):
         self.transport = transport
         self.rate_hz = rate_hz
         self.faults = faults
         self.polled = polled
         self.rng = random.Random(seed)
-        self.source = SeriesSource(scenario_series(scenario, "tilt"), host_time_us(), "tilt")
+        self.source = SeriesSource(scenario_playback(scenario, "tilt", seed), start_us or
+                                   host_time_us(), "tilt", capture_period_s)
         self.truth: list[TruthLine] = []
         self.disconnects_us: list[int] = []
         self._stop = threading.Event()
@@ -285,6 +287,9 @@ def main(argv: list[str] | None = None) -> int:
                         help="unplug the port every S seconds")
     parser.add_argument("--polled", help="answer one line per request string instead of streaming")
     parser.add_argument("--scenario", help="pipeline.scenarios name to play (default: test signal)")
+    parser.add_argument("--capture-period", type=float, metavar="S",
+                        help="play scenario capture k in [start + k·S, start + (k+1)·S)")
+    parser.add_argument("--start-us", type=int, help="host µs the playback starts (default: now)")
     parser.add_argument("--truth", help="write what was sent as CSV on exit")
     parser.add_argument("--seed", type=int, default=0)
     args = parser.parse_args(argv)
@@ -294,6 +299,7 @@ def main(argv: list[str] | None = None) -> int:
     polled = args.polled.encode().decode("unicode_escape").encode("latin-1") if args.polled \
         else None
     emulator = CX1Emulator(transport, rate_hz=args.rate, faults=faults, scenario=args.scenario,
+                           capture_period_s=args.capture_period, start_us=args.start_us,
                            seed=args.seed, polled=polled)
     stop = threading.Event()
     signal.signal(signal.SIGTERM, lambda *_: stop.set())

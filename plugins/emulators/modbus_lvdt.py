@@ -2,7 +2,7 @@
 
     python -m plugins.emulators.modbus_lvdt --tcp PORT | --rtu-pty [--link PATH]
         [--range 0 50] [--device-id 1] [--exceptions 0.02] [--timeouts 0.02] [--late 0.02]
-        [--scenario NAME] [--truth FILE.csv] [--seed N]
+        [--scenario NAME [--capture-period S] [--start-us T]] [--truth FILE.csv] [--seed N]
 
 Register layout (holding and input registers share one block, as many modules do):
   0     uint16   raw 0–65535 over the range (e.g. 0–50 mm): mm = raw × span/65535 + low
@@ -31,7 +31,7 @@ import tty
 from dataclasses import dataclass
 
 from plugins.base import host_time_us
-from plugins.emulators.source import SeriesSource, scenario_series
+from plugins.emulators.source import SeriesSource, scenario_playback
 
 RAW_FULL_SCALE = 65535
 INT16_COUNTS_PER_MM = 100
@@ -111,7 +111,8 @@ class ModbusLvdtEmulator:
     def __init__(self, transport: str = "tcp", *, port: int = 0, device_id: int = 1,
                  range_mm: tuple[float, float] = (0.0, 50.0), exceptions: float = 0.0,
                  timeouts: float = 0.0, late: float = 0.0, late_by_s: float = 0.08,
-                 scenario: str | None = None, seed: int = 0, baudrate: int = 115200,
+                 scenario: str | None = None, capture_period_s: float | None = None,
+                 start_us: int | None = None, seed: int = 0, baudrate: int = 115200,
                  link: str | None = None):
         self.transport = transport
         self.device_id = device_id
@@ -121,7 +122,8 @@ class ModbusLvdtEmulator:
         self.p_late, self.late_by_s = late, late_by_s
         self.baudrate = baudrate
         self.rng = random.Random(seed)
-        self.source = SeriesSource(scenario_series(scenario, "lvdt"), host_time_us(), "lvdt")
+        self.source = SeriesSource(scenario_playback(scenario, "lvdt", seed), start_us or
+                                   host_time_us(), "lvdt", capture_period_s)
         self.truth: list[Request] = []
         self._tcp_port = port
         self._link = link
@@ -248,7 +250,10 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--timeouts", type=float, default=0.0, help="P(no reply)")
     parser.add_argument("--late", type=float, default=0.0, help="P(reply after --late-by)")
     parser.add_argument("--late-by", type=float, default=0.08, metavar="S")
-    parser.add_argument("--scenario", help="pipeline.scenarios name to play")
+    parser.add_argument("--scenario", help="pipeline.scenarios name to play (default: test signal)")
+    parser.add_argument("--capture-period", type=float, metavar="S",
+                        help="play scenario capture k in [start + k·S, start + (k+1)·S)")
+    parser.add_argument("--start-us", type=int, help="host µs the playback starts (default: now)")
     parser.add_argument("--truth", help="write every request as CSV on exit")
     parser.add_argument("--seed", type=int, default=0)
     args = parser.parse_args(argv)
@@ -258,7 +263,8 @@ def main(argv: list[str] | None = None) -> int:
     emulator = ModbusLvdtEmulator(
         "rtu" if args.rtu_pty else "tcp", port=args.tcp or 0, device_id=args.device_id,
         range_mm=tuple(args.range), exceptions=args.exceptions, timeouts=args.timeouts,
-        late=args.late, late_by_s=args.late_by, scenario=args.scenario, seed=args.seed,
+        late=args.late, late_by_s=args.late_by, scenario=args.scenario,
+        capture_period_s=args.capture_period, start_us=args.start_us, seed=args.seed,
         baudrate=args.baudrate, link=link,
     )
     stop = threading.Event()
