@@ -1,7 +1,7 @@
 """Ingest benchmark: the emulated GigE camera (and CX-1, LVDT) → plugins → campaign store.
 
     python benchmarks/ingest.py [--quick] [--seconds S] [--fps F] [--lost-ratio R ...]
-                                [--mode engine|direct ...]
+                                [--mode engine|direct|grab ...] [--outage S]
 
 Streams 2592×2048 Mono8 frames (the simulator's renders of ``--scenario``) over GigE Vision on
 loopback for ``--seconds`` (60; ``--quick`` 10) per packet-loss ratio (0 and 0.001) and mode:
@@ -10,7 +10,10 @@ loopback for ``--seconds`` (60; ``--quick`` 10) per packet-loss ratio (0 and 0.0
   bursts of ``--burst`` frames, with the CX-1 emulator streaming tilt at 100 Hz over TCP and
   the Modbus LVDT emulator polled at 10 Hz, each emulator in its own process;
 - ``direct``: the gige plugin's continuous stream into a bounded queue and a writer thread that
-  commits up to ``--batch`` frames per append (camera → store alone).
+  commits up to ``--batch`` frames per append (camera → store alone);
+- ``grab``: the same stream with the frames discarded (what the camera side costs).
+
+``--outage S`` takes the camera off the network for S seconds a third into each engine run.
 
 Measured against the emulators' truth logs: frames/s committed, frames lost (served but never
 committed) and flagged, latency from exposure to commit (median, p95), CPU of the ingest and
@@ -230,15 +233,23 @@ def write(store, frames_q: queue.Queue, batch: int, shape: tuple[int, int]) -> N
                 camera_time_us=[f.camera_time_us for f in items])
 
 
-def run_direct(args, lost_ratio: float, workdir: Path) -> Run:
-    """Camera → bounded queue → batched appends, for ``--seconds``."""
-    run = Run("direct", lost_ratio)
-    truth = workdir / f"truth-direct-{lost_ratio}.jsonl"
+class NoStore:
+    """Grab mode's sink: takes frames and keeps nothing (the camera side alone)."""
+
+    def append_frames(self, section, frames, *args, **kw) -> range:
+        return range(len(frames))
+
+
+def run_direct(args, lost_ratio: float, workdir: Path, *, keep: bool = True) -> Run:
+    """Camera → bounded queue → batched appends (or nothing), for ``--seconds``."""
+    mode = "direct" if keep else "grab"
+    run = Run(mode, lost_ratio)
+    truth = workdir / f"truth-{mode}-{lost_ratio}.jsonl"
     emulator = start_camera(args, lost_ratio, truth, workdir / "renders")
     try:
         camera, context = make_camera(args)
-        store = CommitTimes(CampaignStore.create(workdir / f"direct-{lost_ratio}.zarr",
-                                                 codec=args.codec))
+        path = workdir / f"{mode}-{lost_ratio}.zarr"
+        store = CommitTimes(CampaignStore.create(path, codec=args.codec) if keep else NoStore())
         frames_q: queue.Queue = queue.Queue(maxsize=args.queue)
         with camera, Monitor({"ingest": os.getpid(), "camera emulator": emulator.pid}) as mon:
             threads = [threading.Thread(target=grab, args=(camera, args.fps, args.seconds,
@@ -253,7 +264,7 @@ def run_direct(args, lost_ratio: float, workdir: Path) -> Run:
     finally:
         emulator.kill()
         emulator.wait()
-    finish(run, mon, store, truth, workdir / f"direct-{lost_ratio}.zarr", mapped=False)
+    finish(run, mon, store, truth, path, mapped=False)
     return run
 
 
@@ -369,7 +380,8 @@ def finish(run: Run, mon: Monitor, store: CommitTimes, truth: Path, path: Path, 
         half = len(rss) // 2
         run.rss_growth_mib = float(rss[half:].max() - rss[:max(half, 1)].max())
     frames_dir = path / "raw" / "camera" / "frames"
-    disk = sum(f.stat().st_size for f in frames_dir.rglob("*") if f.is_file())
+    disk = sum(f.stat().st_size for f in frames_dir.rglob("*") if f.is_file()) \
+        if frames_dir.exists() else float("nan")
     run.bytes_per_frame = disk / max(run.committed, 1)
 
 
@@ -422,7 +434,8 @@ def parse_args(argv):
     parser.add_argument("--seconds", type=float, default=60.0)
     parser.add_argument("--fps", type=float, default=22.0)
     parser.add_argument("--lost-ratio", type=float, nargs="+", default=[0.0, 0.001])
-    parser.add_argument("--mode", nargs="+", choices=("engine", "direct"), default=["engine"])
+    parser.add_argument("--mode", nargs="+", choices=("engine", "direct", "grab"),
+                        default=["engine"], help="grab: the camera side alone, frames discarded")
     parser.add_argument("--scenario", default="table4-x")
     parser.add_argument("--width", type=int, default=2592)
     parser.add_argument("--height", type=int, default=2048)
@@ -446,7 +459,8 @@ def parse_args(argv):
 
 def main(argv=None) -> int:
     args = parse_args(argv)
-    runners = {"engine": run_engine, "direct": run_direct}
+    runners = {"engine": run_engine, "direct": run_direct,
+               "grab": lambda *a: run_direct(*a, keep=False)}
     with tempfile.TemporaryDirectory(prefix="hivbdm-ingest-") as tmp:
         workdir = args.workdir or Path(tmp)
         workdir.mkdir(parents=True, exist_ok=True)
