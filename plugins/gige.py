@@ -252,12 +252,18 @@ class GigECamera(CameraPlugin):
 
     def _configure(self, camera) -> None:
         """Pixel format, region, exposure, gain and packet size, each read back and checked."""
+        from gi.repository import GLib
+
         cfg = self.config
         available = camera.dup_available_pixel_formats_as_strings()
         if cfg.pixel_format not in available:
             raise GigEConfigError(f"pixel_format {cfg.pixel_format!r} not offered by the camera "
                                   f"(it offers {', '.join(available)})")
         camera.set_acquisition_mode(self._aravis.AcquisitionMode.CONTINUOUS)
+        try:                             # free-run: a trigger left on by another tool stalls us
+            camera.clear_triggers()
+        except GLib.Error as exc:
+            self.context.report("config", f"cannot switch triggers off: {exc.message}")
         camera.set_pixel_format_from_string(cfg.pixel_format)
         sensor = camera.get_sensor_size()
         campaign = getattr(getattr(self.context.campaign, "camera", None), "width", None)
