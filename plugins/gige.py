@@ -27,6 +27,7 @@ INSTALL_HINT = (
     "libcairo2-dev pkg-config`)"
 )
 DTYPES = {"Mono8": np.dtype(np.uint8), "Mono12": np.dtype("<u2"), "Mono16": np.dtype("<u2")}
+PFNC = {"Mono8": 0x01080001, "Mono12": 0x01100005, "Mono16": 0x01100007}   # GenICam codes
 GVCP_CCP = 0x0A00                   # bootstrap Control Channel Privilege register
 CCP_HELD = 0x3                      # exclusive or control access: some controller holds it
 BLOCK_ID_MAX = 0xFFFF               # GVSP 1.x block ids are 16 bits and skip 0 when they wrap
@@ -223,6 +224,8 @@ class GigECamera(CameraPlugin):
     def _image(self, buffer) -> np.ndarray | None:
         """A copy of the buffer's pixels as (height, width), or None if it does not fit."""
         dtype = DTYPES[self.config.pixel_format]
+        if buffer.get_image_pixel_format() != PFNC[self.config.pixel_format]:
+            return None
         width, height = buffer.get_image_width(), buffer.get_image_height()
         data = buffer.get_data()                  # bytes: already a copy out of the ring
         if len(data) < width * height * dtype.itemsize:
@@ -251,7 +254,11 @@ class GigECamera(CameraPlugin):
         self._last_block_id = None
 
     def _configure(self, camera) -> None:
-        """Pixel format, region, exposure, gain and packet size, each read back and checked."""
+        """Free-run, pixel format, region, exposure, gain, packet size; read back where it matters.
+
+        A region or pixel format the camera will not take is a GigEConfigError; exposure or gain
+        quantized by the camera is reported as a ``config`` fault and acquisition goes on.
+        """
         from gi.repository import GLib
 
         cfg = self.config
@@ -266,10 +273,8 @@ class GigECamera(CameraPlugin):
             self.context.report("config", f"cannot switch triggers off: {exc.message}")
         camera.set_pixel_format_from_string(cfg.pixel_format)
         sensor = camera.get_sensor_size()
-        campaign = getattr(getattr(self.context.campaign, "camera", None), "width", None)
-        size = None
-        if campaign is not None:
-            size = (self.context.campaign.camera.width, self.context.campaign.camera.height)
+        section = getattr(self.context.campaign, "camera", None)
+        size = (section.width, section.height) if getattr(section, "width", None) else None
         region = region_from(cfg.roi, size, (sensor.width, sensor.height))
         camera.set_region(*region)
         got = camera.get_region()
@@ -281,10 +286,16 @@ class GigECamera(CameraPlugin):
             if camera.is_exposure_auto_available():
                 camera.set_exposure_time_auto(self._aravis.Auto.OFF)
             camera.set_exposure_time(cfg.exposure_us)
+            got_us = camera.get_exposure_time()
+            if abs(got_us - cfg.exposure_us) > 0.01 * cfg.exposure_us:
+                self.context.report("config", f"exposure {cfg.exposure_us:g} µs set as {got_us:g}")
         if cfg.gain_db is not None:
             if camera.is_gain_auto_available():
                 camera.set_gain_auto(self._aravis.Auto.OFF)
             camera.set_gain(cfg.gain_db)
+            got_db = camera.get_gain()
+            if abs(got_db - cfg.gain_db) > 0.1:
+                self.context.report("config", f"gain {cfg.gain_db:g} dB set as {got_db:g}")
         if camera.is_gv_device():
             if cfg.packet_size is not None:
                 camera.gv_set_packet_size(cfg.packet_size)
