@@ -6,6 +6,7 @@ Table 1: render time per frame (median, p95) by noise profile and supersampling.
 Table 2: write_archive frames per second (render + PNG + CSV).
 Table 3: findChessboardCornersSB (ACCURACY) in the ROI vs the true corners, single frames and
 burst means: what the detection stage can hope for on each profile.
+Table 4: cv2.calibrateCamera on the simulator's calibration views vs the true intrinsics.
 """
 
 from __future__ import annotations
@@ -61,6 +62,28 @@ def corner_errors(profile: str, frames: int, captures: int) -> tuple[np.ndarray,
     return np.concatenate(single), np.concatenate(burst)
 
 
+def calibration_errors(profile: str, views: int) -> dict[str, float]:
+    """Intrinsics from ``views`` calibration images (SB corners) minus the true ones."""
+    scn = make_scenario("table2-x", noise=profile, captures=1, frames_per_capture=1)
+    board = scn.boards["moving"]
+    obj, img = [], []
+    t0 = time.perf_counter()
+    for k in range(views):
+        truth = scn.calibration_corners_px(k)
+        ok, pts = cv2.findChessboardCornersSB(scn.render_calibration(k), (board.cols, board.rows),
+                                              flags=cv2.CALIB_CB_ACCURACY)
+        if ok:
+            pts = pts.reshape(-1, 2)
+            pts = pts[np.linalg.norm(truth[:, None] - pts[None], axis=2).argmin(axis=1)]
+            obj.append(board.points_mm.astype(np.float32))
+            img.append(pts.astype(np.float32))
+    seconds = (time.perf_counter() - t0) / views
+    rms, K, dist, _, _ = cv2.calibrateCamera(obj, img, (scn.width, scn.height), None, None)
+    true = scn.intrinsics_true
+    return {"found": len(obj), "s_per_view": seconds, "rms": rms, "fx": K[0, 0] - true.fx,
+            "cx": K[0, 2] - true.cx, "cy": K[1, 2] - true.cy, "k1": dist.ravel()[0] - true.dist[0]}
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--quick", action="store_true", help="fewer frames (under ~2 minutes)")
@@ -92,6 +115,16 @@ def main() -> None:
         single, burst = corner_errors(profile, frames, captures)
         print(f"{profile:<9}{len(single):>8}{single.mean():>12.3f}{np.percentile(single, 95):>11.3f}"
               f"{burst.mean():>11.3f}{np.percentile(burst, 95):>10.3f}")
+
+
+    views = 6 if args.quick else 12
+    print(f"\ncalibrateCamera on {views} simulated calibration views (SB corners) minus truth")
+    print(f"{'profile':<9}{'found':>6}{'s/view':>8}{'rms px':>8}{'dfx px':>8}{'dcx px':>8}"
+          f"{'dcy px':>8}{'dk1':>9}")
+    for profile in ("clean", "default"):
+        e = calibration_errors(profile, views)
+        print(f"{profile:<9}{e['found']:>6}{e['s_per_view']:>8.1f}{e['rms']:>8.3f}{e['fx']:>8.1f}"
+              f"{e['cx']:>8.1f}{e['cy']:>8.1f}{e['k1']:>9.4f}")
 
 
 if __name__ == "__main__":

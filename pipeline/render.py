@@ -22,6 +22,7 @@ from pipeline.noise_profiles import NoiseProfile
 BLACK = 0.05        # reflectance of a black square
 WHITE = 0.90        # reflectance of a white square and of the printed margin
 SHIMMER_MODES = 8   # plane waves per axis in the shimmer field
+GRID_STEP_PX = 8    # node spacing of the interpolated undistortion map
 
 
 @dataclass(frozen=True)
@@ -111,8 +112,13 @@ def shimmer_field(xs_px: np.ndarray, ys_px: np.ndarray, rng: np.random.Generator
 
 
 def _ramp(d_mm: np.ndarray, half_width_mm: float) -> np.ndarray:
-    """Box-filtered step: fraction of a sample footprint of half width ``half_width_mm`` past an edge."""
-    return np.clip(0.5 + d_mm / (2 * half_width_mm), 0.0, 1.0)
+    """Box-filtered step: fraction of a sample footprint of half width ``half_width_mm`` past an edge.
+
+    Modifies ``d_mm`` in place (callers pass temporaries).
+    """
+    d_mm *= 1.0 / (2 * half_width_mm)
+    d_mm += 0.5
+    return np.clip(d_mm, 0.0, 1.0, out=d_mm)
 
 
 def _square_wave(t: np.ndarray, square_mm: float, half_width_mm: float, lines: int) -> np.ndarray:
@@ -120,25 +126,59 @@ def _square_wave(t: np.ndarray, square_mm: float, half_width_mm: float, lines: i
 
     Beyond the outer lines the edge squares extend (the sheet's edge is handled by the caller).
     """
-    k = np.clip(np.rint(t), 0, lines - 1)
+    k = np.clip(np.rint(t), 0.0, float(lines - 1))
     sign = 1 - 2 * (k.astype(np.int32) & 1)
-    return sign * np.clip((t - k) * (square_mm / half_width_mm), -1.0, 1.0)
+    ramp = t - k
+    ramp *= square_mm / half_width_mm
+    return sign * np.clip(ramp, -1.0, 1.0, out=ramp)
 
 
 def _sheet_reflectance(bx: np.ndarray, by: np.ndarray, board: Board, margin_mm: float,
                        hw_x: float, hw_y: float, background: np.ndarray) -> np.ndarray:
-    """Reflectance of board points (mm): checker squares, white margin, background outside."""
+    """Reflectance of board points (mm): checker squares, white margin, background outside.
+
+    Inside/outside along an axis uses the distance to the nearer edge: the two edges of a
+    square region are never both within one sample footprint.
+    """
     s = board.square_mm
     sx = _square_wave(bx / s, s, hw_x, board.cols)
     sy = _square_wave(by / s, s, hw_y, board.rows)
-    x_lo, x_hi, y_lo, y_hi = -s, board.cols * s, -s, board.rows * s
-    in_squares = (_ramp(bx - x_lo, hw_x) * _ramp(x_hi - bx, hw_x)
-                  * _ramp(by - y_lo, hw_y) * _ramp(y_hi - by, hw_y))
-    m = margin_mm
-    in_sheet = (_ramp(bx - x_lo + m, hw_x) * _ramp(x_hi + m - bx, hw_x)
-                * _ramp(by - y_lo + m, hw_y) * _ramp(y_hi + m - by, hw_y))
+    dx = np.minimum(bx + s, board.cols * s - bx)      # distance inside the squares' region
+    dy = np.minimum(by + s, board.rows * s - by)
+    in_squares = _ramp(dx.copy(), hw_x) * _ramp(dy.copy(), hw_y)
+    dx += margin_mm
+    dy += margin_mm
+    in_sheet = _ramp(dx, hw_x) * _ramp(dy, hw_y)
     black = in_squares * 0.5 * (1.0 + sx * sy)
     return background * (1.0 - in_sheet) + in_sheet * (WHITE - (WHITE - BLACK) * black)
+
+
+def undistortion_grid(box: tuple[int, int, int, int], intr: Intrinsics, step_px: int = GRID_STEP_PX
+                      ) -> tuple[np.ndarray, ...]:
+    """Undistorted ray (nx, ny) and d(normalized)/d(pixel) at every pixel centre of ``box``.
+
+    Computed exactly on nodes every ``step_px`` pixels and interpolated bilinearly: the map is
+    so smooth (mild distortion) that the interpolation error is ~1e-5 px at 8 px spacing.
+    Returns (nx, ny, dnx_du, dny_du, dnx_dv, dny_dv), each (h, w).
+    """
+    x0, y0, x1, y1 = box
+    w, h = x1 - x0, y1 - y0
+    gx = x0 + step_px * np.arange((w - 1) // step_px + 2, dtype=float)
+    gy = y0 + step_px * np.arange((h - 1) // step_px + 2, dtype=float)
+    GU, GV = np.meshgrid(gx, gy)
+    n = undistort_normalized(np.stack([GU.ravel(), GV.ravel()], axis=1), intr)
+    J_inv = _inv2x2(distortion_jacobian_px(n, intr))
+    nodes = [n[:, 0], n[:, 1], J_inv[:, 0, 0], J_inv[:, 1, 0], J_inv[:, 0, 1], J_inv[:, 1, 1]]
+    return tuple(_bilinear(v.reshape(len(gy), len(gx)), step_px, h, w) for v in nodes)
+
+
+def _bilinear(nodes: np.ndarray, step_px: int, h: int, w: int) -> np.ndarray:
+    """Separable linear interpolation of node values (every ``step_px``) to an (h, w) pixel grid."""
+    ix, fx = np.divmod(np.arange(w), step_px)
+    iy, fy = np.divmod(np.arange(h), step_px)
+    fx, fy = fx / step_px, (fy / step_px)[:, None]
+    rows = nodes[:, ix] * (1 - fx) + nodes[:, ix + 1] * fx
+    return rows[iy] * (1 - fy) + rows[iy + 1] * fy
 
 
 def render_board_patch(view: BoardInView, intr: Intrinsics, box: tuple[int, int, int, int],
@@ -151,30 +191,27 @@ def render_board_patch(view: BoardInView, intr: Intrinsics, box: tuple[int, int,
     intersected with the board plane through the inverse homography [r1 r2 t]^-1.
     """
     x0, y0, x1, y1 = box
-    xs, ys = np.arange(x0, x1, dtype=float), np.arange(y0, y1, dtype=float)
-    U, V = np.meshgrid(xs, ys)
+    nx, ny, nx_du, ny_du, nx_dv, ny_dv = undistortion_grid(box, intr)
     if shimmer_px is not None:
-        U, V = U + shimmer_px[0], V + shimmer_px[1]
-    uv = np.stack([U.ravel(), V.ravel()], axis=1)
-    n = undistort_normalized(uv, intr)
-    J_inv = _inv2x2(distortion_jacobian_px(n, intr))            # d(normalized)/d(pixel)
-    H_inv = np.linalg.inv(np.column_stack([view.R_cb[:, 0], view.R_cb[:, 1], view.t_cb_mm]))
-    q0 = n @ H_inv[:, :2].T + H_inv[:, 2]                          # (N,3) homogeneous board
-    q_du = J_inv[:, :, 0] @ H_inv[:, :2].T                         # d q / d u
-    q_dv = J_inv[:, :, 1] @ H_inv[:, :2].T                         # d q / d v
-    centre = (len(ys) // 2) * len(xs) + len(xs) // 2
-    bx_du, bx_dv = _board_derivatives(q0[centre], q_du[centre], q_dv[centre])
+        du, dv = shimmer_px
+        nx, ny = nx + nx_du * du + nx_dv * dv, ny + ny_du * du + ny_dv * dv
+    H = np.linalg.inv(np.column_stack([view.R_cb[:, 0], view.R_cb[:, 1], view.t_cb_mm]))
+    q0 = [H[k, 0] * nx + H[k, 1] * ny + H[k, 2] for k in range(3)]     # homogeneous board
+    q_du = [H[k, 0] * nx_du + H[k, 1] * ny_du for k in range(3)]        # d q / d u
+    q_dv = [H[k, 0] * nx_dv + H[k, 1] * ny_dv for k in range(3)]        # d q / d v
+    cy, cx = (y1 - y0) // 2, (x1 - x0) // 2
+    bx_du, bx_dv = _board_derivatives(*(np.array([q[k][cy, cx] for k in range(3)])
+                                        for q in (q0, q_du, q_dv)))
     hw_x = (abs(bx_du[0]) + abs(bx_dv[0])) / (2 * supersample)
     hw_y = (abs(bx_du[1]) + abs(bx_dv[1])) / (2 * supersample)
-    bg = background[y0:y1, x0:x1].ravel().astype(float)
+    bg = background[y0:y1, x0:x1].astype(float)
     offsets = (np.arange(supersample) + 0.5) / supersample - 0.5
-    acc = np.zeros(len(q0))
+    acc = np.zeros_like(bg)
     for a in offsets:
         for b in offsets:
-            q = q0 + a * q_du + b * q_dv
-            acc += _sheet_reflectance(q[:, 0] / q[:, 2], q[:, 1] / q[:, 2], view.board,
-                                      view.margin_mm, hw_x, hw_y, bg)
-    return (acc / supersample**2).reshape(len(ys), len(xs)).astype(np.float32)
+            qx, qy, qw = (q0[k] + a * q_du[k] + b * q_dv[k] for k in range(3))
+            acc += _sheet_reflectance(qx / qw, qy / qw, view.board, view.margin_mm, hw_x, hw_y, bg)
+    return (acc / supersample**2).astype(np.float32)
 
 
 def _inv2x2(J: np.ndarray) -> np.ndarray:

@@ -10,7 +10,7 @@ A :class:`Scenario` holds all truth and no I/O; ``pipeline/simulate.py`` writes 
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -196,7 +196,28 @@ class Scenario:
         return project_points(self.boards[name].points_mm, R_cb, t_cb, self.intrinsics_true)
 
     def views(self, capture: int) -> list[BoardInView]:
+        """The boards as the camera sees them at ``capture`` (what render() ray casts)."""
         return [BoardInView(b, *self.board_pose(capture, n), MARGIN_MM) for n, b in self.boards.items()]
+
+    def calibration_pose(self, view: int) -> tuple[np.ndarray, np.ndarray]:
+        """True (R_cb, t_cb_mm) of the target board held close for calibration image ``view``."""
+        return calibration_pose(self.boards["moving"], self.intrinsics_true, self.width,
+                                self.height, _rng(self.seed, 5000 + view), view)
+
+    def calibration_corners_px(self, view: int) -> np.ndarray:
+        """(K, 2) true corners of calibration image ``view``, canonical order."""
+        R_cb, t_cb = self.calibration_pose(view)
+        return project_points(self.boards["moving"].points_mm, R_cb, t_cb, self.intrinsics_true)
+
+    def render_calibration(self, view: int, bit_depth: int = 8) -> np.ndarray:
+        """Calibration image ``view``: the target board at 1-1.6 m in varied poses, same camera."""
+        background, vignette = self._static_maps()
+        rng = np.random.default_rng([self.seed, view, 3])
+        board_view = BoardInView(self.boards["moving"], *self.calibration_pose(view), MARGIN_MM)
+        profile = replace(self.noise, supersample=min(self.noise.supersample, 2), shimmer_px=0.0,
+                          shimmer_capture_px=0.0)
+        return render_frame([board_view], self.intrinsics_true, background, vignette, profile,
+                            rng, bit_depth)
 
     def _static_maps(self) -> tuple[np.ndarray, np.ndarray]:
         if "background" not in self._cache:
@@ -288,6 +309,33 @@ def _board_world_poses(R_wc_rest: np.ndarray, board: Board) -> tuple[dict, dict]
         R_wb[name] = R_wc_rest @ R_cb
         t_wb[name] = R_wc_rest @ t_cb
     return R_wb, t_wb
+
+
+def calibration_pose(board: Board, intr: Intrinsics, width: int, height: int,
+                     rng: np.random.Generator, view: int) -> tuple[np.ndarray, np.ndarray]:
+    """A close, tilted pose of ``board`` whose sheet lies inside the frame (a calibration view).
+
+    Views sweep a 3 x 3 grid of image positions with alternating tilts of 15-35 degrees.
+    """
+    cells = [(-1, -1), (0, -1), (1, -1), (-1, 0), (0, 0), (1, 0), (-1, 1), (0, 1), (1, 1)]
+    gx, gy = cells[view % len(cells)]
+    sign = 1.0 if (view // len(cells)) % 2 == 0 else -1.0
+    centre_b = np.array([(board.cols - 1) / 2, (board.rows - 1) / 2, 0.0]) * board.square_mm
+    for attempt in range(60):
+        shrink = 1.0 - attempt / 60.0
+        tilt = np.radians(rng.uniform(15.0, 35.0)) * sign
+        R_cb = (rot_x(-gy * tilt * 0.8 + np.radians(rng.normal(0, 5)))
+                @ rot_y(gx * tilt + np.radians(rng.normal(0, 5))) @ rot_z(np.radians(rng.normal(0, 8))))
+        z_mm = rng.uniform(1000.0, 1600.0)
+        u = width / 2 + gx * shrink * width * 0.28
+        v = height / 2 + gy * shrink * height * 0.28
+        centre_cam = np.array([(u - intr.cx) / intr.fx, (v - intr.cy) / intr.fy, 1.0]) * z_mm
+        t_cb = centre_cam - R_cb @ centre_b
+        x0, y0, x1, y1 = board_box_px(BoardInView(board, R_cb, t_cb, MARGIN_MM), intr, 10**6, 10**6, 0)
+        inside = (x0 > 10 and y0 > 10 and x1 < width - 10 and y1 < height - 10)
+        if inside and R_cb[2, 2] > 0.5:
+            return R_cb, t_cb
+    raise RuntimeError(f"no calibration pose inside the frame for view {view}")
 
 
 def _config_intrinsics(true: Intrinsics, profile: NoiseProfile, rng: np.random.Generator) -> Intrinsics:

@@ -35,19 +35,27 @@ def _write_series(path: Path, header: list[str], columns: list[np.ndarray], fmt:
 
 
 def write_archive(scenario: Scenario, out_dir, *, image_format: str = "png", bit_depth: int = 8,
-                  progress: Callable[[int, int], None] | None = None) -> Path:
+                  progress: Callable[[int, int], None] | None = None, calibration_views: int = 0,
+                  with_intrinsics: bool = True) -> Path:
     """Write campaign.yaml, frames.csv, frames/, tilt.csv, lvdt.csv and truth.csv; return the folder.
 
     Frames are rendered and written one at a time; ``progress(done, total)`` is called after each.
+    ``calibration_views`` > 0 adds calibration/view_NNN images of the target board held close;
+    ``with_intrinsics=False`` leaves camera.intrinsics out of campaign.yaml (calibrate from them).
     """
     if image_format not in IMAGE_FORMATS:
         raise ValueError(f"image_format must be one of {', '.join(IMAGE_FORMATS)}")
     if bit_depth not in (8, 16):
         raise ValueError("bit_depth must be 8 or 16")
+    if not with_intrinsics and calibration_views < 1:
+        raise ValueError("an archive without intrinsics needs calibration_views")
     out = Path(out_dir)
     (out / "frames").mkdir(parents=True, exist_ok=True)
+    campaign = scenario.campaign_dict()
+    if not with_intrinsics:
+        del campaign["camera"]["intrinsics"]
     with open(out / "campaign.yaml", "w") as f:
-        yaml.safe_dump(scenario.campaign_dict(), f, sort_keys=False, default_flow_style=None)
+        yaml.safe_dump(campaign, f, sort_keys=False, default_flow_style=None)
 
     tilt = scenario.tilt_series()
     _write_series(out / "tilt.csv", ["time", "tilt_x_deg", "tilt_y_deg", "temperature_c"],
@@ -61,6 +69,12 @@ def write_archive(scenario: Scenario, out_dir, *, image_format: str = "png", bit
                   [np.arange(len(d)), d[:, 0], d[:, 1], d[:, 2]], ["%d", "%.6f", "%.6f", "%.6f"])
 
     params = [cv2.IMWRITE_PNG_COMPRESSION, 1] if image_format == "png" else []
+    if calibration_views:
+        (out / "calibration").mkdir(exist_ok=True)
+    for k in range(calibration_views):
+        path = out / "calibration" / f"view_{k:03d}{IMAGE_FORMATS[image_format]}"
+        if not cv2.imwrite(str(path), scenario.render_calibration(k, bit_depth), params):
+            raise OSError(f"could not write {path}")
     total = scenario.frame_time_us.size
     times = iso_utc(scenario.frame_time_us.ravel()).reshape(scenario.frame_time_us.shape)
     with open(out / "frames.csv", "w", newline="") as f:

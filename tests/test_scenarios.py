@@ -231,3 +231,24 @@ def test_longterm_light_follows_the_day_and_the_thermometer_the_temperature():
     tilt = scn.tilt_series()
     at = np.searchsorted(tilt["time_us"], scn.capture_time_us)
     assert np.abs(tilt["temperature_c"][at] - scn.temperature_c).max() < 0.3
+
+
+def test_calibration_view_corners_and_archive_without_intrinsics(tmp_path):
+    from pipeline.config import parse_campaign
+
+    scn = make_scenario("table2-y", noise="clean", captures=1, frames_per_capture=1)
+    out = write_archive(scn, tmp_path / "a", calibration_views=1, with_intrinsics=False)
+    image = cv2.imread(str(out / "calibration" / "view_000.png"), cv2.IMREAD_UNCHANGED)
+    assert image.shape == (2048, 2592)
+    truth = scn.calibration_corners_px(0)
+    assert np.ptp(truth[:, 0]) > 600                          # close: fills much of the frame
+    x0, y0 = (truth.min(axis=0) - 150).astype(int)
+    x1, y1 = (truth.max(axis=0) + 150).astype(int)
+    ok, found = cv2.findChessboardCornersSB(image[y0:y1, x0:x1], (5, 4), flags=cv2.CALIB_CB_ACCURACY)
+    assert ok
+    found = found.reshape(-1, 2) + [x0, y0]
+    err = np.linalg.norm(found[:, None] - truth[None], axis=2).min(axis=0)
+    assert err.max() < 0.05
+    text = (out / "campaign.yaml").read_text()
+    assert "intrinsics" not in yaml.safe_load(text)["camera"]
+    parse_campaign(text, str(out / "campaign.yaml"), base_dir=out, validate_plugins=False)
