@@ -7,7 +7,8 @@ The CX-1 (pty and TCP, 100 Hz) and the Modbus LVDT (TCP and RTU over a pty pair,
 (20; ``--quick`` 5), clean and with faults injected. Reported per run: samples/s stored,
 good lines/replies the device sent while connected but that were not stored (lost), stored
 twice (duplicated), faults injected vs counted in the store's event log, and the time error
-of stored stamps against the emulator's send/handling time (median, p95, max).
+of stored stamps against the truth (median, p95, max of |error|): the instant the CX-1
+emulator sampled the line's value, the instant the Modbus emulator handled the request.
 
 Each emulator runs in its own process, as a device would; the engine, the plugins and the
 store share this one. The camera beside these sensors is measured by benchmarks/ingest.py
@@ -129,7 +130,7 @@ def cx1_run(transport: str, faulty: bool, seconds: float, workdir: Path) -> dict
     counts = store.event_counts().get("tilt", {})
     injected = sum(t.status in ("garbage", "bad_checksum") for t in window)
     counted = counts.get("garbled", 0) + counts.get("checksum", 0)
-    error = np.array([s - t.time_us for s, t in zip(stored["time_us"], matched) if t])
+    error = np.array([s - t.sample_us for s, t in zip(stored["time_us"], matched) if t])
     return {
         "run": f"cx1 {transport} {'faults' if faulty else 'clean'}",
         "rate": rate_hz(stored["time_us"]),

@@ -142,6 +142,7 @@ class CX1Tilt(SeriesPlugin):
         self._backoff_s = 0.1
         self._next_attempt = 0.0
         self._next_poll = 0.0
+        self._last_stamp_us = 0
         self.lines_ok = 0
 
     def open(self) -> None:
@@ -190,7 +191,10 @@ class CX1Tilt(SeriesPlugin):
         self._next_attempt = time.monotonic() + self._backoff_s
 
     def read(self, timeout_s: float = 1.0) -> Samples:
-        """Lines that arrived within ``timeout_s``, stamped at arrival (or by their `time`)."""
+        """Lines that arrived within ``timeout_s``, stamped at arrival (or by their `time`).
+
+        Several lines in one read are back-dated one ``rate_hz`` period apart from the last.
+        """
         import serial
 
         deadline = time.monotonic() + timeout_s
@@ -229,7 +233,8 @@ class CX1Tilt(SeriesPlugin):
         if len(self._buffer) > MAX_LINE_BYTES:
             self.context.report("garbled", f"{len(self._buffer)} bytes without a line end")
             self._buffer = b""
-        for raw in lines:
+        period_us = 1e6 / self.config.rate_hz
+        for j, raw in enumerate(lines):
             first, self._synced = not self._synced, True
             text = raw.rstrip(b"\r").decode("ascii", errors="replace")
             if not text.strip():
@@ -244,7 +249,12 @@ class CX1Tilt(SeriesPlugin):
                 if not first:                   # a cut-off first line is not a sensor fault
                     self.context.report(exc.kind, str(exc))
                 continue
-            stamps.append(arrival_us if line_time_us is None else line_time_us)
+            if line_time_us is None:
+                # lines that came in one read left the sensor one period apart, the last now
+                line_time_us = arrival_us - round((len(lines) - 1 - j) * period_us)
+                line_time_us = max(line_time_us, self._last_stamp_us + 1)
+            self._last_stamp_us = line_time_us
+            stamps.append(line_time_us)
             rows.append(values)
             self.lines_ok += 1
 

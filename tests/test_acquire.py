@@ -16,7 +16,7 @@ import xarray as xr
 
 from pipeline.acquire import Acquisition, fit_camera_clock, run_acquisition
 from pipeline.quality import FrameStatus
-from plugins.base import CameraPlugin, Frame, SensorContext, host_time_us
+from plugins.base import CameraPlugin, Frame, SensorContext, SensorFault, host_time_us
 from plugins.cx1 import CX1Tilt
 from plugins.emulators.cx1 import CX1Emulator, Faults, PtyTransport
 from plugins.emulators.modbus_lvdt import ModbusLvdtEmulator
@@ -62,6 +62,24 @@ class ClockedCamera(CameraPlugin):
                 out.append(Frame(image, arrival_us, camera_us, int(FrameStatus.OK)))
             self.served += 1
         return out
+
+
+class FlakyCamera(ClockedCamera):
+    """Drops off the network for bursts ``down`` (grab raises SensorFault), then comes back."""
+
+    def __init__(self, down=(1, 2), **kwargs):
+        super().__init__(**kwargs)
+        self.down, self.bursts, self.opens = set(down), 0, 0
+
+    def open(self) -> None:
+        self.opens += 1
+
+    def grab_burst(self, frames: int, fps: float) -> list[Frame]:
+        self.bursts += 1
+        if self.bursts - 1 in self.down:
+            time.sleep(0.1)
+            raise SensorFault("disconnect", "camera not answering on 127.0.0.1")
+        return super().grab_burst(frames, fps)
 
 
 class SlowStore(CampaignStore):
@@ -155,7 +173,7 @@ def test_bursts_series_faults_and_time_alignment_into_the_store(tmp_path, device
     assert len({t.time_us for t in matched}) == len(matched) == report.series["tilt"].samples
     sent = [t for t in cx1.truth if matched[0].time_us <= t.time_us <= matched[-1].time_us]
     assert len(matched) == sum(t.status == "ok" for t in sent), "a good line was lost"
-    lag_us = tilt["time_us"] - np.array([t.time_us for t in matched])
+    lag_us = tilt["time_us"] - np.array([t.sample_us for t in matched])
     assert np.median(lag_us) <= 1000
     # lvdt: one sample per good reply; the injected faults are all in the event log
     lvdt_store = store.read_series("lvdt")
@@ -206,6 +224,56 @@ def test_stop_event_ends_an_open_ended_run_and_commits_what_arrived(tmp_path, de
     assert snapshots[-1]["series"]["tilt"]["rate_hz"] == pytest.approx(100, rel=0.15)
 
 
+def test_camera_dropping_off_is_logged_and_acquisition_goes_on(tmp_path, devices):
+    cx1, lvdt = devices
+    store = CampaignStore.create(tmp_path / "flaky.zarr")
+    camera = FlakyCamera(down=(1, 2))
+    report = Acquisition(camera, series_plugins(cx1, lvdt), store, burst_frames=3, burst_fps=20,
+                         every_s=0.4, captures=5).run()
+    index = store.frame_index("camera")
+    assert report.captures == 5 and report.frames_stored == 9       # 3 good bursts of 3
+    assert list(np.unique(index["capture"])) == [0, 3, 4]          # numbers are not reused
+    counts = store.event_counts()["camera"]
+    assert counts["disconnect"] == 2 and counts["short_burst"] == 2
+    assert camera.opens == 3                                        # reopened after each loss
+    tilt = store.read_series("tilt")["time_us"]
+    assert np.all(np.diff(tilt) > 0) and len(tilt) > 150          # tilt went on meanwhile
+
+
+def test_a_killed_acquisition_keeps_every_committed_row(tmp_path):
+    path = tmp_path / "killed.zarr"
+    script = textwrap.dedent(f"""
+        import sys
+        sys.path.insert(0, {str(tmp_path.parent.parent)!r})
+        from tests.test_acquire import ClockedCamera
+        from pipeline.acquire import Acquisition
+        from plugins.base import SensorContext
+        from plugins.emulators.cx1 import CX1Emulator, TcpTransport
+        from plugins.cx1 import CX1Tilt
+        from stores.campaign import CampaignStore
+        store = CampaignStore.create({str(path)!r})
+        emu = CX1Emulator(TcpTransport(), rate_hz=200).start()
+        tilt = CX1Tilt(CX1Tilt.Config(port=emu.url), SensorContext(section="tilt"))
+        print("started", flush=True)
+        Acquisition(ClockedCamera(), {{"tilt": tilt}}, store, burst_frames=5, burst_fps=25,
+                    every_s=0.0, captures=None, series_flush_s=0.2).run()
+    """)
+    proc = subprocess.Popen([sys.executable, "-c", script], stdout=subprocess.PIPE, text=True)
+    assert proc.stdout.readline().strip() == "started"
+    time.sleep(2.5)
+    proc.kill()
+    proc.wait(timeout=10)
+    proc.stdout.close()
+    store = CampaignStore.open(path, mode="a")          # recovery truncates uncommitted tails
+    index = store.frame_index("camera")
+    n = len(index["time_us"])
+    assert n >= 5 and np.all(index["time_us"] > 1_700_000_000_000_000)
+    assert [int(store.read_frame("camera", i)[0, 0]) for i in range(n)] == list(range(n))
+    tilt = store.read_series("tilt")
+    assert len(tilt["time_us"]) > 100 and np.all(np.isfinite(tilt["tilt_x_deg"]))
+    assert np.all(np.diff(tilt["time_us"]) > 0)
+
+
 def test_schedule_spaces_bursts_unless_back_to_back(tmp_path):
     store = CampaignStore.create(tmp_path / "sched.zarr")
     camera = ClockedCamera()
@@ -227,13 +295,15 @@ def test_ctrl_c_is_a_clean_stop(tmp_path):
         from pipeline.acquire import Acquisition
         from stores.campaign import CampaignStore
         store = CampaignStore.create({str(tmp_path / 'int.zarr')!r})
+        print("started", flush=True)
         report = Acquisition(ClockedCamera(), {{}}, store, burst_frames=4, burst_fps=20,
                              every_s=0.3, captures=None).run()
         print("interrupted", report.interrupted, report.frames_stored, flush=True)
     """)
     proc = subprocess.Popen([sys.executable, "-c", script], stdout=subprocess.PIPE,
                             stderr=subprocess.PIPE, text=True)
-    time.sleep(2.5)
+    assert proc.stdout.readline().strip() == "started"
+    time.sleep(1.5)
     proc.send_signal(signal.SIGINT)
     out, err = proc.communicate(timeout=20)
     assert proc.returncode == 0, err

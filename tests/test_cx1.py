@@ -99,9 +99,12 @@ def test_stream_with_garbage_and_drops_loses_nothing_and_counts_every_fault(tran
     assert list(index) == expected, "a good line in the window was lost or reordered"
     assert context.counters.get("garbled", 0) == sum(t.status == "garbage" for t in window)
     assert context.counters.get("checksum", 0) == sum(t.status == "bad_checksum" for t in window)
-    error_us = got["time_us"] - np.array([truth[i].time_us for i in index])
-    assert np.all(error_us >= 0), "stamped before the line was sent"
-    assert np.median(error_us) <= 1000, f"median arrival lag {np.median(error_us)} µs"
+    # against the instant the emulator sampled the value (lines bunched by a busy host are
+    # back-dated one period apart, so a stamp may precede its send, not its sample)
+    error_us = got["time_us"] - np.array([truth[i].sample_us for i in index])
+    assert np.all(error_us >= -1000), "stamped before the value was measured"
+    assert np.median(error_us) <= 1000, f"median error {np.median(error_us)} µs"
+    assert np.all(np.diff(got["time_us"]) > 0)
     np.testing.assert_allclose(got["temperature_c"],
                                [truth[i].temperature_c for i in index], atol=0.006)
 
