@@ -149,6 +149,7 @@ class CX1Tilt(SeriesPlugin):
         """Open the port; a failure here is a SensorFault (the engine retries through read)."""
         if self.config.port is None:
             raise SensorFault("config", "tilt.port: required to acquire (device path or URL)")
+        self.close()
         if not self._connect():
             raise SensorFault("connect", f"cannot open {self.config.port}")
 

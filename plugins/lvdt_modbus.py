@@ -15,9 +15,11 @@ import warnings
 from typing import ClassVar, Literal
 
 import numpy as np
+from pydantic import model_validator
 
 from plugins.base import PluginConfig, Samples, SensorFault, SeriesPlugin
 
+RECONNECT_BACKOFF_S = (0.5, 10.0)   # a refused connection is retried after 0.5 s, doubling
 LATE_REPLY_WAIT_S = 0.05      # after an RTU timeout: how long a late reply may still trickle in
 REGISTER_COUNT = {"uint16": 1, "int16": 1, "float32": 2}
 EXCEPTION_NAMES = {
@@ -63,12 +65,22 @@ class ModbusLvdt(SeriesPlugin):
             timeout_s: float = 0.3
             retries: int = 1                           # immediate retries of a failed poll
 
+            @model_validator(mode="after")
+            def _port_fits_transport(self):
+                if self.transport == "rtu" and isinstance(self.port, int):
+                    raise ValueError("port: rtu needs a serial device (e.g. /dev/ttyUSB0)")
+                if self.transport == "tcp" and not str(self.port).isdigit():
+                    raise ValueError("port: tcp needs a TCP port number (e.g. 502)")
+                return self
+
     def __init__(self, config, context):
         super().__init__(config, context)
         self._client = None
         self._next_poll = 0.0
         # the module reads its input when the request has arrived: 8 bytes × 11 bits on RTU
         self._request_us = round(8 * 11 / config.baudrate * 1e6) if config.transport == "rtu" else 0
+        self._down_until = 0.0                   # no requests before this (monotonic s)
+        self._backoff_s = RECONNECT_BACKOFF_S[0]
         self.polls = 0
         self.missed_polls = 0
 
@@ -76,6 +88,7 @@ class ModbusLvdt(SeriesPlugin):
         """Create the client and connect; a refused connection is a SensorFault."""
         from pymodbus.client import ModbusSerialClient, ModbusTcpClient
 
+        self.close()
         # faults are counted and logged through the engine; pymodbus's own dumps would repeat them
         logging.getLogger("pymodbus").setLevel(logging.CRITICAL)
         c = self.config
@@ -147,10 +160,14 @@ class ModbusLvdt(SeriesPlugin):
     def _poll(self) -> tuple[int, float] | None:
         """One value with up to ``retries`` immediate retries; faults are counted."""
         self.polls += 1
-        for _ in range(1 + self.config.retries):
-            sample = self._request()
-            if sample is not None:
-                return sample
+        if time.monotonic() >= self._down_until:
+            for _ in range(1 + self.config.retries):
+                sample = self._request()
+                if sample is not None:
+                    self._backoff_s = RECONNECT_BACKOFF_S[0]
+                    return sample
+                if time.monotonic() < self._down_until:
+                    break
         self.missed_polls += 1
         return None
 
@@ -166,8 +183,11 @@ class ModbusLvdt(SeriesPlugin):
         try:
             reply = read(c.register, count=REGISTER_COUNT[c.datatype], device_id=c.device_id)
         except ConnectionException as exc:
-            self.context.report("connect", f"{self._where()}: {exc}")
+            self.context.report("connect", f"{self._where()}: {exc} (next try in "
+                                f"{self._backoff_s:.1f} s)")
             self._client.close()
+            self._down_until = time.monotonic() + self._backoff_s
+            self._backoff_s = min(2 * self._backoff_s, RECONNECT_BACKOFF_S[1])
             return None
         except ModbusIOException as exc:
             self.context.report("timeout", f"{self._where()}: {exc}")

@@ -113,14 +113,18 @@ def test_late_rtu_replies_are_never_taken_for_the_next_request():
     assert len(ok) - len(stored) == context.counters["timeout"] - late <= 2
 
 
-def test_unreachable_module_is_a_fault_not_a_crash():
+def test_unreachable_module_is_a_fault_retried_with_backoff_not_a_flood():
     with ModbusLvdtEmulator("tcp") as emu:
         port = emu.port
     context = SensorContext(section="lvdt")
-    plugin = ModbusLvdt(ModbusLvdt.Config(port=port, timeout_s=0.1), context)
-    assert len(plugin.read(0.3)) == 0
-    assert context.counters["connect"] >= 1
+    plugin = ModbusLvdt(ModbusLvdt.Config(port=port, timeout_s=0.1, rate_hz=20), context)
+    assert len(plugin.read(0.3)) == 0                    # the first connect fails
+    assert len(plugin.read(1.6)) == 0                    # 32 polls, but tries at 0.5, 1.5 s
+    assert 2 <= context.counters["connect"] <= 4
     plugin.close()
+    with ModbusLvdtEmulator("tcp", port=port) as emu:    # the module comes back
+        _, mm = collect(plugin, 1.5)
+    assert len(mm) >= 5
 
 
 def test_config_is_strict():
@@ -128,6 +132,10 @@ def test_config_is_strict():
         ModbusLvdt.Config(datatype="float64")
     with pytest.raises(pydantic.ValidationError):
         ModbusLvdt.Config(slave=1)
+    with pytest.raises(pydantic.ValidationError, match="serial device"):
+        ModbusLvdt.Config(transport="rtu", port=502)
+    with pytest.raises(pydantic.ValidationError, match="TCP port"):
+        ModbusLvdt.Config(transport="tcp", port="/dev/ttyUSB0")
 
 
 @pytest.mark.parametrize("args", [["--tcp", "0"], ["--rtu-pty"]])
