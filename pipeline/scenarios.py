@@ -315,7 +315,8 @@ def calibration_pose(board: Board, intr: Intrinsics, width: int, height: int,
                      rng: np.random.Generator, view: int) -> tuple[np.ndarray, np.ndarray]:
     """A close, tilted pose of ``board`` whose sheet lies inside the frame (a calibration view).
 
-    Views sweep a 3 x 3 grid of image positions with alternating tilts of 15-35 degrees.
+    Views sweep a 3 x 3 grid of image positions, tilted 15-35 degrees about an axis set by the cell
+    (the centre view about a diagonal), the tilt sign alternating every nine views.
     """
     cells = [(-1, -1), (0, -1), (1, -1), (-1, 0), (0, 0), (1, 0), (-1, 1), (0, 1), (1, 1)]
     gx, gy = cells[view % len(cells)]
@@ -324,8 +325,9 @@ def calibration_pose(board: Board, intr: Intrinsics, width: int, height: int,
     for attempt in range(60):
         shrink = 1.0 - attempt / 60.0
         tilt = np.radians(rng.uniform(15.0, 35.0)) * sign
-        R_cb = (rot_x(-gy * tilt * 0.8 + np.radians(rng.normal(0, 5)))
-                @ rot_y(gx * tilt + np.radians(rng.normal(0, 5))) @ rot_z(np.radians(rng.normal(0, 8))))
+        ax, ay = (-gy * 0.8, gx) if (gx, gy) != (0, 0) else (0.7, 0.7)   # centre: diagonal tilt
+        R_cb = (rot_x(ax * tilt + np.radians(rng.normal(0, 5)))
+                @ rot_y(ay * tilt + np.radians(rng.normal(0, 5))) @ rot_z(np.radians(rng.normal(0, 8))))
         z_mm = rng.uniform(1000.0, 1600.0)
         u = width / 2 + gx * shrink * width * 0.28
         v = height / 2 + gy * shrink * height * 0.28

@@ -182,18 +182,21 @@ def _rows(path):
 
 
 def test_write_archive_files_and_headers(tmp_path):
-    scn = make_scenario("table4-x", captures=2, frames_per_capture=2, seed=1)
+    from pipeline.config import parse_campaign
+
+    scn = make_scenario("table4-x", captures=2, frames_per_capture=1, seed=1)
     calls = []
-    out = write_archive(scn, tmp_path / "arch", progress=lambda d, t: calls.append((d, t)))
-    assert calls[-1] == (4, 4)
+    out = write_archive(scn, tmp_path / "arch", progress=lambda d, t: calls.append((d, t)),
+                        calibration_views=1, with_intrinsics=False)
+    assert calls[-1] == (2, 2)
     frames = _rows(out / "frames.csv")
-    assert frames[0] == ["time", "capture", "file"] and len(frames) == 5
-    assert [r[1] for r in frames[1:]] == ["0", "0", "1", "1"]
+    assert frames[0] == ["time", "capture", "file"] and len(frames) == 3
+    assert [r[1] for r in frames[1:]] == ["0", "1"]
     for time_s, _, file in frames[1:]:
         assert ISO_Z.match(time_s)
         image = cv2.imread(str(out / file), cv2.IMREAD_UNCHANGED)
         assert image.dtype == np.uint8 and image.shape == (2048, 2592)
-    assert np.array_equal(cv2.imread(str(out / frames[3][2]), cv2.IMREAD_UNCHANGED), scn.render(1, 0))
+    assert np.array_equal(image, scn.render(1, 0))
     tilt = _rows(out / "tilt.csv")
     assert tilt[0] == ["time", "tilt_x_deg", "tilt_y_deg", "temperature_c"]
     assert all(ISO_Z.match(r[0]) for r in tilt[1:]) and len(tilt) > 40
@@ -202,10 +205,36 @@ def test_write_archive_files_and_headers(tmp_path):
     truth = _rows(out / "truth.csv")
     assert truth[0] == ["capture", "dx_mm", "dy_mm", "dz_mm"]
     assert np.allclose(np.array(truth[1:], dtype=float)[:, 1:], scn.truth_displacement_mm)
-    campaign = yaml.safe_load((out / "campaign.yaml").read_text())
-    assert campaign["camera"]["intrinsics"]["fx"] == pytest.approx(scn.intrinsics_config.fx)
     frame_us = np.array([np.datetime64(r[0][:-1], "us").astype(np.int64) for r in frames[1:]])
     assert np.array_equal(frame_us, scn.frame_time_us.ravel())
+    calib = cv2.imread(str(out / "calibration" / "view_000.png"), cv2.IMREAD_UNCHANGED)
+    assert calib.shape == (2048, 2592)
+    text = (out / "campaign.yaml").read_text()
+    assert "intrinsics" not in yaml.safe_load(text)["camera"]
+    parse_campaign(text, str(out / "campaign.yaml"), base_dir=out, validate_plugins=False)
+
+
+def test_archive_yaml_carries_the_configured_intrinsics(tmp_path):
+    scn = make_scenario("table2-x", captures=1, frames_per_capture=1, noise="paper")
+    out = write_archive(scn, tmp_path / "a")
+    campaign = yaml.safe_load((out / "campaign.yaml").read_text())
+    assert campaign["camera"]["intrinsics"]["fx"] == pytest.approx(scn.intrinsics_config.fx)
+    assert campaign["camera"]["intrinsics"]["fx"] != pytest.approx(scn.intrinsics_true.fx, abs=1e-3)
+
+
+def test_calibration_views_are_close_varied_and_exact():
+    scn = make_scenario("table2-y", noise="clean", captures=1, frames_per_capture=1)
+    truth = scn.calibration_corners_px(0)
+    assert np.ptp(truth[:, 0]) > 600                          # close: fills much of the frame
+    normals = [scn.calibration_pose(k)[0][:, 2] for k in range(9)]
+    assert min(np.degrees(np.arccos(n[2])) for n in normals) > 10.0   # tilted, not frontal
+    image = scn.render_calibration(0)
+    x0, y0 = (truth.min(axis=0) - 150).astype(int)
+    x1, y1 = (truth.max(axis=0) + 150).astype(int)
+    ok, found = cv2.findChessboardCornersSB(image[y0:y1, x0:x1], (5, 4), flags=cv2.CALIB_CB_ACCURACY)
+    assert ok
+    found = found.reshape(-1, 2) + [x0, y0]
+    assert np.linalg.norm(found[:, None] - truth[None], axis=2).min(axis=0).max() < 0.05
 
 
 def test_fewer_captures_keep_the_same_world():
@@ -231,24 +260,3 @@ def test_longterm_light_follows_the_day_and_the_thermometer_the_temperature():
     tilt = scn.tilt_series()
     at = np.searchsorted(tilt["time_us"], scn.capture_time_us)
     assert np.abs(tilt["temperature_c"][at] - scn.temperature_c).max() < 0.3
-
-
-def test_calibration_view_corners_and_archive_without_intrinsics(tmp_path):
-    from pipeline.config import parse_campaign
-
-    scn = make_scenario("table2-y", noise="clean", captures=1, frames_per_capture=1)
-    out = write_archive(scn, tmp_path / "a", calibration_views=1, with_intrinsics=False)
-    image = cv2.imread(str(out / "calibration" / "view_000.png"), cv2.IMREAD_UNCHANGED)
-    assert image.shape == (2048, 2592)
-    truth = scn.calibration_corners_px(0)
-    assert np.ptp(truth[:, 0]) > 600                          # close: fills much of the frame
-    x0, y0 = (truth.min(axis=0) - 150).astype(int)
-    x1, y1 = (truth.max(axis=0) + 150).astype(int)
-    ok, found = cv2.findChessboardCornersSB(image[y0:y1, x0:x1], (5, 4), flags=cv2.CALIB_CB_ACCURACY)
-    assert ok
-    found = found.reshape(-1, 2) + [x0, y0]
-    err = np.linalg.norm(found[:, None] - truth[None], axis=2).min(axis=0)
-    assert err.max() < 0.05
-    text = (out / "campaign.yaml").read_text()
-    assert "intrinsics" not in yaml.safe_load(text)["camera"]
-    parse_campaign(text, str(out / "campaign.yaml"), base_dir=out, validate_plugins=False)
