@@ -20,7 +20,7 @@ from pydantic import model_validator
 from plugins.base import PluginConfig, Samples, SensorFault, SeriesPlugin
 
 RECONNECT_BACKOFF_S = (0.5, 10.0)   # a refused connection is retried after 0.5 s, doubling
-LATE_REPLY_WAIT_S = 0.05      # after an RTU timeout: how long a late reply may still trickle in
+LATE_REPLY_WAIT_S = 0.05           # after an RTU timeout, at least this long to discard a late reply
 REGISTER_COUNT = {"uint16": 1, "int16": 1, "float32": 2}
 EXCEPTION_NAMES = {
     1: "ILLEGAL_FUNCTION", 2: "ILLEGAL_ADDRESS", 3: "ILLEGAL_VALUE", 4: "DEVICE_FAILURE",
@@ -112,7 +112,7 @@ class ModbusLvdt(SeriesPlugin):
         """RTU has no transaction id: a reply arriving after the timeout would be taken as the
         answer to the next request, so wait out the line and discard what came in."""
         if self.config.transport == "rtu":
-            time.sleep(LATE_REPLY_WAIT_S)
+            time.sleep(max(LATE_REPLY_WAIT_S, self.config.timeout_s))
             self._flush_rtu_input()
 
     def _flush_rtu_input(self) -> None:

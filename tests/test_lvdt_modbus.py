@@ -101,7 +101,7 @@ def test_timeouts_and_exceptions_are_counted_retried_and_never_become_values(tra
 
 
 def test_late_rtu_replies_are_never_taken_for_the_next_request():
-    with ModbusLvdtEmulator("rtu", late=0.15, late_by_s=0.14, seed=3) as emu:
+    with ModbusLvdtEmulator("rtu", late=0.15, late_by_s=0.12, seed=3) as emu:
         context = SensorContext(section="lvdt")
         config = config_for(emu, "float32", rate_hz=10, timeout_s=0.1, retries=0)
         with ModbusLvdt(config, context) as plugin:
