@@ -81,6 +81,47 @@ def _plot_displacements(results, truth, out: Path) -> Path:
     return path
 
 
+def _plot_error_series(results, truth, out: Path) -> Path:
+    """Estimate minus truth per capture and axis, with ±2σ bands: what a reviewer checks first."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(3, 1, figsize=(11, 8.5), sharex=True, constrained_layout=True)
+    off_scale = []
+    for k, (ax, a) in enumerate(zip(axes, AXES)):
+        spans = []
+        for method, ds in results.items():
+            caps = ds["capture"].values
+            d = ds[f"d{a}_mm"].values
+            s = ds[f"s{a}_mm"].values
+            d, s = (d[:, 0], s[:, 0]) if d.ndim == 2 else (d, s)
+            err = d - np.array([truth.get(int(c), np.full(3, np.nan))[k] for c in caps])
+            color = METHOD_COLORS.get(method)
+            ax.plot(caps, err, "o-", ms=3, lw=1, color=color, label=method)
+            if np.isfinite(s).any():
+                ax.fill_between(caps, -2 * s, 2 * s, color=color, alpha=0.15, lw=0)
+            if method != "stationary" or len(results) == 1:
+                spans.append(np.nanmax(np.abs(np.concatenate([err, 2 * np.nan_to_num(s)]))))
+        if spans and np.isfinite(max(spans)):
+            lim = 1.15 * max(max(spans), 1e-3)
+            ax.set_ylim(-lim, lim)
+            if "stationary" in results and len(results) > 1:
+                off_scale.append(a)
+        ax.axhline(0, color="black", lw=0.8)
+        ax.set_ylabel(f"error d{a} (mm)")
+        ax.grid(alpha=0.3)
+    axes[-1].set_xlabel("capture")
+    axes[0].legend(loc="upper left", fontsize=8, ncol=4)
+    note = " (y range set by the other methods; 'stationary' may run off scale)" if off_scale else ""
+    axes[0].set_title("Error against truth per capture (shaded: ±2σ around zero)" + note, fontsize=10)
+    path = out / "error_series.png"
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
 def _plot_errors(table, paper: dict | None, out: Path) -> Path:
     import matplotlib
 
@@ -166,6 +207,7 @@ def write_report(store_path: str, out_dir: str, truth: str | None = None,
     if truth_map:
         table = rmse_table(results, truth_map)
         paper = _paper_figures(paper_case)
+        images.append(_plot_error_series(results, truth_map, out))
         images.append(_plot_errors(table, paper, out))
         for m, r in table.items():
             rows.append((m, r["n"], r["total"], *r["rmse"], *r["mean_sigma"]))
