@@ -29,7 +29,7 @@ METHODS = ("stationary", "target", "tilt", "graph")
 CORNER_SIGMA_PX = 0.05          # default one-sigma of a burst-averaged corner coordinate
 MIN_CORNERS = 6                 # fewest corners of one board for a pose
 MAX_RMS_PX = 2.0                # a closed-form pose with a worse reprojection RMS is rejected
-HUBER_K = 1.345                 # Huber threshold in sigmas (95% efficiency on Gaussian data)
+HUBER_K = 3.0                   # Huber threshold in sigmas: 1.345 cost 9% RMSE in depth here (measured)
 PRINCIPAL_POINT_SIGMA_PX = 5.0  # calibration prior when the campaign gives no sigmas
 FOCAL_SIGMA_REL = 0.002
 K1_SIGMA, K2_SIGMA, P_SIGMA = 0.02, 0.2, 2e-4
@@ -237,13 +237,15 @@ def level_basis(R_cm: np.ndarray, down_cam: np.ndarray) -> np.ndarray:
 
 def tilt_outliers(tilt_deg: np.ndarray, gate_deg: float = TILT_GATE_DEG,
                   window: int = TILT_GATE_WINDOW) -> np.ndarray:
-    """Captures whose reading is ``gate_deg`` from the median of its neighbours (spikes)."""
+    """Captures whose reading is ``gate_deg`` from the median of its 2·window nearest
+    neighbours (spikes); the median ignores one spike among them."""
     C = len(tilt_deg)
     out = np.zeros(C, dtype=bool)
+    finite = np.isfinite(tilt_deg).all(axis=1)
     for i in range(C):
-        nb = np.r_[tilt_deg[max(0, i - window):i], tilt_deg[i + 1:i + 1 + window]]
-        nb = nb[np.isfinite(nb).all(axis=1)]
-        if len(nb) >= 2 and np.isfinite(tilt_deg[i]).all():
+        others = np.flatnonzero(finite & (np.arange(C) != i))
+        nb = tilt_deg[others[np.argsort(np.abs(others - i), kind="stable")][:2 * window]]
+        if len(nb) >= 2 and finite[i]:
             out[i] = np.abs(tilt_deg[i] - np.median(nb, axis=0)).max() > gate_deg
     return out
 

@@ -46,10 +46,10 @@ from pipeline.measurements import CaptureData, MethodResult
 from pipeline.quality import Quality
 
 MM = 1e-3                       # metres per millimetre
-POINT_SIGMA_M = 1e-7            # board points: known geometry, held by tight priors
-GAUGE_SIGMA = 1e-7              # gauge of the level frame (origin, and yaw about gravity)
+POINT_SIGMA_M = 1e-6            # board points: known geometry, held by tight priors
+GAUGE_SIGMA = 1e-6              # gauge of the level frame (origin, and yaw about gravity)
 GAUGE_LOOSE_RAD = 1.0           # the board's tilt w.r.t. gravity: left to the attitude factors
-RIGID_ROTATION_SIGMA_RAD = 1e-6  # the moving board translates only
+RIGID_ROTATION_SIGMA_RAD = 1e-5  # the moving board translates only
 FREE_TRANSLATION_M = 10.0       # displacement left free by the rigid-rotation factor
 SKEW_SIGMA = 1e-6
 RELINEARIZE_THRESHOLD = 1e-4  # iSAM2: tangent-space change (m, rad) that triggers relinearization
@@ -236,7 +236,8 @@ def initial_values(prep: Prepared, poses: dict[str, tuple[np.ndarray, np.ndarray
             if not prep.options.pier_rotation:
                 M_i = gtsam.Pose3(M_ref.rotation(), M_i.translation())
             v.insert(mov_key(j, i), M_i.inverse())
-    v.insert(cal_key(), _cal3ds2(data.intrinsics))
+    if prep.options.refine_intrinsics:
+        v.insert(cal_key(), _cal3ds2(data.intrinsics))
     for b, n in enumerate(prep.boards):
         for k, p in enumerate(data.boards[n].points_mm):
             v.insert(point_key(b, k), p * MM)
@@ -261,8 +262,6 @@ def _cal_sigmas(data: CaptureData, options: SolveOptions) -> np.ndarray:
                "cx": PRINCIPAL_POINT_SIGMA_PX, "cy": PRINCIPAL_POINT_SIGMA_PX,
                "k1": K1_SIGMA, "k2": K2_SIGMA, "p1": P_SIGMA, "p2": P_SIGMA}
     s = {k: float(given.get(k, d)) for k, d in default.items()}
-    if not options.refine_intrinsics:
-        s = {k: 1e-9 for k in s}
     return np.array([s["fx"], s["fy"], SKEW_SIGMA, s["cx"], s["cy"], s["k1"], s["k2"],
                      s["p1"], s["p2"]])
 
@@ -278,6 +277,7 @@ class NoiseModels:
     tilt: object
     yaw: object | None
     drift: object | None
+    cal: object | None = None    # fixed Cal3DS2 when the intrinsics are not refined
 
 
 def noise_models(prep: Prepared, values, robust: bool) -> NoiseModels:
@@ -304,7 +304,8 @@ def noise_models(prep: Prepared, values, robust: bool) -> NoiseModels:
     yaw = _yaw_model(values, data.reference, opts) if prep.use_tilt else None
     drift = (noise.Diagonal.Sigmas(np.array([1.0] * 3 + [opts.drift_sigma_mm * MM] * 3))
              if opts.drift_sigma_mm else None)
-    return NoiseModels(pixel, rigid, tilt, yaw, drift)
+    cal = None if opts.refine_intrinsics else _cal3ds2(data.intrinsics)
+    return NoiseModels(pixel, rigid, tilt, yaw, drift, cal)
 
 
 def build_graph(prep: Prepared, values, robust: bool):
@@ -313,8 +314,9 @@ def build_graph(prep: Prepared, values, robust: bool):
     data, ref = prep.data, prep.data.reference
     noise = gtsam.noiseModel
     g = gtsam.NonlinearFactorGraph()
-    g.add(gtsam.PriorFactorCal3DS2(cal_key(), _cal3ds2(data.intrinsics),
-                                   noise.Diagonal.Sigmas(_cal_sigmas(data, prep.options))))
+    if prep.options.refine_intrinsics:
+        g.add(gtsam.PriorFactorCal3DS2(cal_key(), _cal3ds2(data.intrinsics),
+                                       noise.Diagonal.Sigmas(_cal_sigmas(data, prep.options))))
     point_model = noise.Isotropic.Sigma(3, POINT_SIGMA_M)
     for b, n in enumerate(prep.boards):
         for k, p in enumerate(data.boards[n].points_mm):
@@ -360,8 +362,12 @@ def add_capture_factors(g, prep: Prepared, values, i: int, models: NoiseModels,
             continue
         model = models.pixel(prep.sigma_px[n][i])
         for k in np.flatnonzero(prep.masks[n][i]):
-            g.add(gtsam_u.ProjectionFactorPPPCCal3DS2(
-                prep.corners[n][i, k], model, pose_key, W, point_key(b, k), cal_key()))
+            if models.cal is None:
+                g.add(gtsam_u.ProjectionFactorPPPCCal3DS2(
+                    prep.corners[n][i, k], model, pose_key, W, point_key(b, k), cal_key()))
+            else:
+                g.add(gtsam_u.ProjectionFactorPPPCal3DS2(
+                    prep.corners[n][i, k], model, pose_key, W, point_key(b, k), models.cal))
         if b >= n_stat and i != ref and values.exists(mov_key(b - n_stat, ref)):
             g.add(gtsam.BetweenFactorPose3(mov_key(b - n_stat, ref), pose_key, gtsam.Pose3(),
                                            models.rigid))
@@ -376,13 +382,21 @@ def add_capture_factors(g, prep: Prepared, values, i: int, models: NoiseModels,
 # --- solve and read out ----------------------------------------------------------------------
 
 def optimize(graph, values):
-    """Batch Levenberg–Marquardt."""
+    """Batch Powell's dogleg: LM crawled (40-80 iterations) along the weak common mode of the
+    camera's yaw about the boards coupled with the intrinsics; dogleg needs ~15 (measured).
+    Dogleg does not damp: on a nearly singular system it throws, and damped LM takes over."""
     gtsam = _g()[0]
-    params = gtsam.LevenbergMarquardtParams()
-    params.setDiagonalDamping(True)   # scale-free damping: pixels, metres and radians mix here
+    params = gtsam.DoglegParams()
     params.setMaxIterations(100)
     params.setRelativeErrorTol(1e-6)
-    return gtsam.LevenbergMarquardtOptimizer(graph, values, params).optimize()
+    try:
+        return gtsam.DoglegOptimizer(graph, values, params).optimize()
+    except RuntimeError:
+        lm = gtsam.LevenbergMarquardtParams()
+        lm.setDiagonalDamping(True)
+        lm.setMaxIterations(200)
+        lm.setRelativeErrorTol(1e-6)
+        return gtsam.LevenbergMarquardtOptimizer(graph, values, lm).optimize()
 
 
 def displacement_jacobian(N_ref, N_i) -> tuple[np.ndarray, np.ndarray]:
@@ -533,7 +547,7 @@ def reprojection_rms(prep: Prepared, values) -> np.ndarray:
     from pipeline.geometry import project_points
 
     data = prep.data
-    cal = values.atCal3DS2(cal_key())
+    cal = values.atCal3DS2(cal_key()) if values.exists(cal_key()) else _cal3ds2(data.intrinsics)
     k = cal.k()
     intr = Intrinsics(cal.fx(), cal.fy(), cal.px(), cal.py(), (k[0], k[1], k[2], k[3], 0.0))
     n_stat = len(data.stationary)

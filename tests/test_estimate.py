@@ -143,3 +143,13 @@ def test_reference_without_target_gives_all_nan_without_exception(table4_x):
     res = solve("target", replace(data, corners_px=corners))
     assert np.isnan(res.displacement_mm["moving"]).all()
     assert any("reference" in n for n in res.notes)
+
+
+def test_tilt_spike_gate_flags_only_the_spike():
+    from pipeline.estimate import tilt_outliers
+
+    tilt = np.zeros((8, 2))
+    tilt[1:] = [0.2, -0.23]                  # the weight step is not a spike
+    tilt[6] += 2.0
+    tilt[3] = np.nan
+    assert np.flatnonzero(tilt_outliers(tilt)).tolist() == [6]

@@ -1,0 +1,235 @@
+"""Accuracy of the four methods on the simulator's presets, beside the paper and the Cramér–Rao bound.
+
+Corner-level Monte Carlo: each preset's true poses (pipeline/scenarios.py) are projected through
+the true camera; Gaussian noise of the burst-averaged corner sigma *measured on rendered frames*
+of the same noise profile (pipeline/detect.py on pipeline/render.py output, table 0) is added;
+the CX-1 readings are the simulator's (offset, temperature drift, noise, quantum), averaged over
+each burst; the intrinsics are the profile's imperfect calibration. Rendering every frame of
+every preset would take hours on this machine, hence the corner-level draw. Table 2 prints RMSE
+per axis (mm, reference capture excluded), the paper's figure for the same preset and method,
+the CRB implied by the simulated noise (graph linearized at the truth), RMSE / mean reported
+sigma and the 95% interval coverage, pooled over Monte-Carlo repeats. Table 3 times the
+864-capture batch solve and iSAM2 appends.
+
+    python benchmarks/accuracy.py [--quick] [--profile paper] [--sigma-px S]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import resource
+import time
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+
+from pipeline.crb import Truth, crb_sigma_mm
+from pipeline.estimate import solve
+from pipeline.measurements import CaptureData
+from pipeline.scenarios import make_scenario
+
+PAPER = Path(__file__).resolve().parents[1] / "pipeline" / "paper_results.json"
+METHODS = ("stationary", "target", "tilt", "graph")
+TABLES = ("table2-x", "table2-y", "table2-z", "table4-x", "table4-y", "table4-z")
+
+
+def paper_figures() -> dict:
+    """(preset, method) -> (rmse_x, rmse_y, rmse_z) from the paper (shared/reference copy)."""
+    path = PAPER if PAPER.exists() else Path("/work/shared/reference/paper_results.json")
+    ref = json.loads(path.read_text())
+    out = {}
+    for axis in "xyz":
+        key = f"{axis}_moves"
+        out[(f"table2-{axis}", "stationary")] = ref["table2_stationary_camera_with_averaging"][key]
+        out[(f"table4-{axis}", "target")] = ref["table4_moving_camera_stationary_target_only"][key]
+        out[(f"table4-{axis}", "tilt")] = ref["table4_moving_camera_stationary_target_plus_tilt"][key]
+    lt = ref["long_term_6_days_every_10_min_target_fixed"]
+    out[("longterm-6d", "target")] = lt["target_only"]
+    out[("longterm-6d", "tilt")] = lt["target_plus_tilt"]
+    return {k: np.array([v["rmse_x"], v["rmse_y"], v["rmse_z"]]) for k, v in out.items()}
+
+
+def scenario_truth(scn) -> Truth:
+    """The scenario's exact board poses as a pipeline.crb.Truth."""
+    C = scn.n_captures
+    poses = {}
+    for name in scn.boards:
+        pairs = [scn.board_pose(c, name) for c in range(C)]
+        poses[name] = (np.stack([p[0] for p in pairs]), np.stack([p[1] for p in pairs]))
+    return Truth(poses, scn.R_wc, scn.truth_displacement_mm, dict(scn.boards), dict(scn.roles),
+                 scn.intrinsics_true)
+
+
+def burst_tilt(scn) -> tuple[np.ndarray, np.ndarray]:
+    """CX-1 readings (simulated, with its errors) averaged over each burst's time span."""
+    series = scn.tilt_series()
+    t = series["time_us"]
+    tilt = np.stack([series["tilt_x_deg"], series["tilt_y_deg"]], axis=1)
+    out = np.full((scn.n_captures, 2), np.nan)
+    temp = np.full(scn.n_captures, np.nan)
+    for c, ft in enumerate(scn.frame_time_us):
+        sel = (t >= ft[0]) & (t <= ft[-1])
+        out[c] = tilt[sel].mean(axis=0)
+        temp[c] = series["temperature_c"][sel].mean()
+    return out, temp
+
+
+def draw(scn, truth: Truth, tilt, temp, sigma_px: float, rng) -> CaptureData:
+    """One corner-level Monte-Carlo draw of a scenario's CaptureData."""
+    corners = {}
+    for name in scn.boards:
+        clean = np.stack([scn.true_corners_px(c, name) for c in range(scn.n_captures)])
+        corners[name] = clean + rng.normal(0.0, sigma_px, clean.shape)
+    return CaptureData(
+        time_us=scn.capture_time_us, corners_px=corners, boards=dict(scn.boards),
+        roles=dict(scn.roles), intrinsics=scn.intrinsics_config,
+        corner_sigma_px={n: np.full(scn.n_captures, sigma_px) for n in corners},
+        tilt_deg=tilt, tilt_sigma_deg=tilt_sigma_deg(scn), temperature_c=temp,
+        R_cs=scn.mounting_config,
+    )
+
+
+def tilt_sigma_deg(scn) -> float:
+    """One-sigma of a burst-mean CX-1 reading: white noise over ~20 samples, quantum, and the
+    temperature drift the graph does not model (0.1 °C of a burst-to-burst change)."""
+    p = scn.noise
+    n = 20
+    drift = 0.1 * max(abs(d) for d in p.tilt_drift_deg_per_c)
+    return float(np.sqrt(p.tilt_noise_deg**2 / n + p.tilt_resolution_deg**2 / 12 + drift**2 + 1e-8))
+
+
+def measured_corner_sigma(profile: str, captures: int, frames: int) -> tuple[float, int]:
+    """Burst-mean corner error (px, per coordinate) of the product's detector on renders."""
+    from pipeline.detect import TargetSpec, average_burst, detect_target
+
+    scn = make_scenario("table4-x", noise=profile, captures=captures, frames_per_capture=frames)
+    errs = []
+    for c in range(captures):
+        images = [scn.render(c, f) for f in range(frames)]
+        for name, board in scn.boards.items():
+            spec = TargetSpec(name, board.cols, board.rows, board.square_mm, scn.rois[name])
+            others = [scn.rois[o] for o in scn.boards if o != name]
+            dets = [detect_target(im, spec, scn.rois[name], others) for im in images]
+            burst = average_burst(np.stack([d.corners_px for d in dets]),
+                                  np.array([int(d.status) for d in dets]))
+            errs.append((burst.mean - scn.true_corners_px(c, name)).ravel())
+    e = np.concatenate(errs)
+    e = e[np.isfinite(e)]
+    return float(np.sqrt(np.mean(e**2))), len(e) // 2
+
+
+def run_preset(name: str, profile: str, sigma_px: float, repeats: int, captures: int | None):
+    """Errors, sigmas and CRB per method, pooled over repeats (reference capture excluded)."""
+    out = {m: {"err": [], "sig": []} for m in METHODS}
+    crb = []
+    for seed in range(repeats):
+        scn = make_scenario(name, noise=profile, seed=seed, captures=captures, frames_per_capture=1)
+        truth = scenario_truth(scn)
+        tilt, temp = burst_tilt(scn)
+        data = draw(scn, truth, tilt, temp, sigma_px, np.random.default_rng([seed, 99]))
+        for m in METHODS:
+            res = solve(m, data)
+            out[m]["err"].append((res.displacement_mm["moving"] - truth.displacement_mm)[1:])
+            out[m]["sig"].append(res.sigma_mm["moving"][1:])
+        crb.append(crb_sigma_mm(data, truth)["moving"][1:])
+    for m in METHODS:
+        out[m] = {k: np.concatenate(v) for k, v in out[m].items()}
+    return out, np.concatenate(crb)
+
+
+def fmt3(v) -> str:
+    return " ".join(f"{x:7.3f}" if np.isfinite(x) else "      -" for x in v)
+
+
+def accuracy_table(profile: str, sigma_px: float, repeats: int, longterm_captures: int) -> dict:
+    paper = paper_figures()
+    print(f"\nTable 2 — RMSE per axis (mm), profile '{profile}', corner sigma {sigma_px:.4f} px "
+          f"(measured on renders), {repeats} repeats per table preset")
+    print(f"{'preset':<12}{'method':<11}{'RMSE x, y, z':>24}{'paper x, y, z':>24}"
+          f"{'CRB x, y, z':>24}{'RMSE/σ x, y, z':>24}{'cov95':>7}{'n':>6}")
+    summary = {}
+    for name in (*TABLES, "longterm-6d"):
+        lt = name == "longterm-6d"
+        out, crb = run_preset(name, profile, sigma_px, 1 if lt else repeats,
+                              longterm_captures if lt else None)
+        for m in METHODS:
+            e, s = out[m]["err"], out[m]["sig"]
+            rmse = np.sqrt(np.nanmean(e**2, axis=0))
+            has_sig = np.isfinite(s).all()
+            ratio = rmse / np.nanmean(s, axis=0) if has_sig else np.full(3, np.nan)
+            cov = np.mean(np.abs(e) < 1.96 * s) if has_sig else np.nan
+            ref = paper.get((name, m), np.full(3, np.nan))
+            bound = np.sqrt(np.mean(crb**2, axis=0)) if m == "graph" else np.full(3, np.nan)
+            cov_txt = f"{100 * cov:6.1f}%" if np.isfinite(cov) else "      -"
+            print(f"{name:<12}{m:<11}{fmt3(rmse):>24}{fmt3(ref):>24}{fmt3(bound):>24}"
+                  f"{fmt3(ratio):>24}{cov_txt:>7}{len(e):>6}")
+            summary[(name, m)] = rmse
+    headline(summary, paper)
+    return summary
+
+
+def headline(summary: dict, paper: dict) -> None:
+    """The paper's headline: mean RMSE over x/y-move presets (in-plane) and z-moves (out)."""
+    print("\nheadline (paper's definition: mean of the three axes' RMSE over the x- and y-move "
+          "presets = in-plane, over the z-move preset = out-of-plane), table4, mm")
+    print(f"{'method':<11}{'in-plane':>10}{'out-of-plane':>14}{'paper in':>10}{'paper out':>11}")
+    for m in ("target", "tilt", "graph"):
+        ours_in = np.mean([summary[(f"table4-{a}", m)] for a in "xy"])
+        ours_out = np.mean(summary[("table4-z", m)])
+        p = m if m != "graph" else "tilt"
+        p_in = np.mean([paper[(f"table4-{a}", p)] for a in "xy"])
+        p_out = np.mean(paper[("table4-z", p)])
+        tag = "" if m != "graph" else "  (paper: its HIVBDM)"
+        print(f"{m:<11}{ours_in:>10.3f}{ours_out:>14.3f}{p_in:>10.3f}{p_out:>11.3f}{tag}")
+
+
+def speed_table(profile: str, sigma_px: float, captures: int, appends: int) -> None:
+    from pipeline.graph import IncrementalGraph
+
+    scn = make_scenario("longterm-6d", noise=profile, captures=captures + appends, frames_per_capture=1)
+    truth = scenario_truth(scn)
+    tilt, temp = burst_tilt(scn)
+    data = draw(scn, truth, tilt, temp, sigma_px, np.random.default_rng(5))
+    t0 = time.perf_counter()
+    solve("graph", data)
+    batch_s = time.perf_counter() - t0
+    head = replace(data, time_us=data.time_us[:captures], tilt_deg=data.tilt_deg[:captures],
+                   temperature_c=data.temperature_c[:captures],
+                   corners_px={n: c[:captures] for n, c in data.corners_px.items()},
+                   corner_sigma_px={n: c[:captures] for n, c in data.corner_sigma_px.items()})
+    inc = IncrementalGraph(head)
+    ms = []
+    for i in range(captures, captures + appends):
+        t0 = time.perf_counter()
+        inc.append({n: c[i] for n, c in data.corners_px.items()}, data.tilt_deg[i])
+        ms.append(1e3 * (time.perf_counter() - t0))
+    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    print(f"\nTable 3 — graph speed (longterm-6d, {captures + appends} captures, two boards × 20 corners)")
+    print(f"{'captures':>9}{'batch LM+Huber+marginals s':>28}{'iSAM2 append median ms':>24}"
+          f"{'p90 ms':>8}{'peak RSS MiB':>14}")
+    print(f"{captures + appends:>9}{batch_s:>28.2f}{np.median(ms):>24.1f}"
+          f"{np.percentile(ms, 90):>8.1f}{peak:>14.0f}")
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--quick", action="store_true", help="fewer repeats (under ~2 minutes)")
+    parser.add_argument("--profile", default="paper", help="simulator noise profile")
+    parser.add_argument("--sigma-px", type=float, default=None,
+                        help="corner sigma instead of measuring it on renders")
+    args = parser.parse_args()
+    repeats = 12 if args.quick else 40
+    long_c = 288 if args.quick else 864
+    sigma = args.sigma_px
+    if sigma is None:
+        sigma, n = measured_corner_sigma(args.profile, 1 if args.quick else 3, 10)
+        print(f"Table 0 — burst-mean (10 frames) corner error on renders, profile '{args.profile}':"
+              f" {sigma:.4f} px RMS per coordinate over {n} corners")
+    accuracy_table(args.profile, sigma, repeats, long_c)
+    speed_table(args.profile, sigma, 844 if not args.quick else 268, 20)
+
+
+if __name__ == "__main__":
+    main()
