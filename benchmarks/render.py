@@ -63,17 +63,19 @@ def corner_errors(profile: str, frames: int, captures: int) -> tuple[np.ndarray,
 
 
 def calibration_errors(profile: str, views: int) -> dict[str, float]:
-    """Intrinsics from ``views`` calibration images (SB corners) minus the true ones."""
+    """Intrinsics from ``views`` calibration images (SB corners near the board) minus the true ones."""
     scn = make_scenario("table2-x", noise=profile, captures=1, frames_per_capture=1)
     board = scn.boards["moving"]
     obj, img = [], []
     t0 = time.perf_counter()
     for k in range(views):
         truth = scn.calibration_corners_px(k)
-        ok, pts = cv2.findChessboardCornersSB(scn.render_calibration(k), (board.cols, board.rows),
-                                              flags=cv2.CALIB_CB_ACCURACY)
+        x0, y0 = np.maximum(truth.min(axis=0) - 200, 0).astype(int)     # search near the board
+        x1, y1 = (truth.max(axis=0) + 200).astype(int)
+        ok, pts = cv2.findChessboardCornersSB(scn.render_calibration(k)[y0:y1, x0:x1],
+                                              (board.cols, board.rows), flags=cv2.CALIB_CB_ACCURACY)
         if ok:
-            pts = pts.reshape(-1, 2)
+            pts = pts.reshape(-1, 2) + [x0, y0]
             pts = pts[np.linalg.norm(truth[:, None] - pts[None], axis=2).argmin(axis=1)]
             obj.append(board.points_mm.astype(np.float32))
             img.append(pts.astype(np.float32))
@@ -117,11 +119,11 @@ def main() -> None:
               f"{burst.mean():>11.3f}{np.percentile(burst, 95):>10.3f}")
 
 
-    views = 6 if args.quick else 12
+    views = 5 if args.quick else 12
     print(f"\ncalibrateCamera on {views} simulated calibration views (SB corners) minus truth")
     print(f"{'profile':<9}{'found':>6}{'s/view':>8}{'rms px':>8}{'dfx px':>8}{'dcx px':>8}"
           f"{'dcy px':>8}{'dk1':>9}")
-    for profile in ("clean", "default"):
+    for profile in ("default",) if args.quick else ("clean", "default"):
         e = calibration_errors(profile, views)
         print(f"{profile:<9}{e['found']:>6}{e['s_per_view']:>8.1f}{e['rms']:>8.3f}{e['fx']:>8.1f}"
               f"{e['cx']:>8.1f}{e['cy']:>8.1f}{e['k1']:>9.4f}")
