@@ -79,7 +79,7 @@ def compose_results(
                                   flag_attrs(Quality, "quality of the capture's result"))
 
     coords = {
-        "capture": ("capture", np.asarray(capture, dtype=np.int64), {"long_name": "capture number"}),
+        "capture": ("capture", np.asarray(capture, dtype=np.int64), {"long_name": "capture number", "units": "1"}),
         "time": ("capture", np.asarray(time_us, dtype="datetime64[us]"),
                  {"long_name": "capture time (mean of its frames), UTC"}),
     }
