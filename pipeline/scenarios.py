@@ -23,6 +23,7 @@ from pipeline.geometry import (
     rot_y,
     rot_z,
     rotation_matrix,
+    rotation_vector,
     tilt_from_R_wc,
 )
 from pipeline.measurements import DEFAULT_MOUNTING
@@ -235,6 +236,17 @@ class Scenario:
         capture_rng = np.random.default_rng([self.seed, capture, 2])
         return render_frame(self.views(capture), self.intrinsics_true, background, light,
                             self.noise, rng, bit_depth, capture_rng)
+
+    def camera_motion_truth(self, reference: int = 0) -> tuple[np.ndarray, np.ndarray]:
+        """True camera motion as results report it: (camera_t_mm (C,3), camera_r_deg (C,3)).
+
+        Centre displacement since ``reference`` in the reference camera frame, and the rotation
+        vector (deg) of the capture's camera axes in the reference camera frame (R_c0_ci).
+        """
+        R0, t0 = self.R_wc[reference], self.t_wc_mm[reference]
+        t_mm = (self.t_wc_mm - t0) @ R0
+        r_deg = np.degrees([rotation_vector(R0.T @ R) for R in self.R_wc])
+        return t_mm, r_deg
 
     def true_tilt_deg(self, capture: int) -> tuple[float, float]:
         """Noise-free CX-1 reading at ``capture`` (no noise, offset or drift)."""

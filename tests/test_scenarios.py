@@ -260,3 +260,14 @@ def test_longterm_light_follows_the_day_and_the_thermometer_the_temperature():
     tilt = scn.tilt_series()
     at = np.searchsorted(tilt["time_us"], scn.capture_time_us)
     assert np.abs(tilt["temperature_c"][at] - scn.temperature_c).max() < 0.3
+
+
+def test_camera_motion_truth_in_the_reference_camera_frame():
+    scn = make_scenario("table4-x", seed=3)
+    t_mm, r_deg = scn.camera_motion_truth()
+    assert np.allclose(t_mm[0], 0.0) and np.allclose(r_deg[0], 0.0)
+    theta_deg = np.degrees(pitch_since_rest(scn, 2)[0])
+    assert r_deg[2, 0] == pytest.approx(theta_deg) and abs(r_deg[2, 0]) > 0.2
+    drop = scn.t_wc_mm[2, 1] - scn.t_wc_mm[0, 1]
+    assert t_mm[2, 1] == pytest.approx(drop, rel=1e-4)        # camera y is nearly down
+    assert abs(t_mm[2, 0]) < 0.01 and abs(t_mm[2, 2]) < 0.01   # a drop, not a shift
