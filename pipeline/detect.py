@@ -23,10 +23,14 @@ SB_FLAGS = cv2.CALIB_CB_ACCURACY   # SB's own sub-pixel mode (2× upsampling): u
 SB_LOCATE_FLAGS = 0                # fast SB, then refine_grid (more accurate than ACCURACY)
 SB_RETRY_FLAGS = cv2.CALIB_CB_ACCURACY | cv2.CALIB_CB_EXHAUSTIVE | cv2.CALIB_CB_NORMALIZE_IMAGE
 MIN_RANGE_DN = 16.0     # a window whose 1st–99th percentile spread is below this holds no board
-OUTLIER_PX = 0.35       # a corner farther than this from the board's homography is dropped
+OUTLIER_PX = 0.35       # RANSAC's second, tighter inlier threshold for the homography fit
+DROP_MIN_PX = 0.1       # a corner is dropped beyond max(this, DROP_K_MAD robust sigmas) ...
+DROP_K_MAD = 5.0        # ... of the board's homography residuals (SB extrapolates hidden corners)
 MIN_PARTIAL_CORNERS = 6  # fewer trustworthy corners than this: the target is missing
 PLACE_MAX_SQ = 0.35     # a sub-grid is placed only if it lies within this many squares of the prediction
 PLACE_MARGIN_SQ = 0.3   # ... and every other placement is worse by at least this many squares
+
+MAD_TO_SIGMA = 1.4826
 
 Window = tuple[int, int, int, int]  # (x0, y0, x1, y1) pixels, end exclusive
 
@@ -221,15 +225,40 @@ def fill_grid(corners_px: np.ndarray, cols: int, rows: int) -> np.ndarray | None
     return None if H is None else _apply(H, grid_indices(cols, rows))
 
 
+def drop_threshold_px(residual_px: np.ndarray) -> float:
+    """Residual beyond which a corner is not trusted: robust to the board's own noise level."""
+    r = residual_px[np.isfinite(residual_px)]
+    med = float(np.median(r)) if r.size else 0.0
+    return max(DROP_MIN_PX, DROP_K_MAD * MAD_TO_SIGMA * med)
+
+
 def validated(corners_px: np.ndarray, spec: TargetSpec, window: Window) -> TargetDetection:
-    """Drop corners off the board's homography; OK if none dropped, PARTIAL if enough remain."""
-    H, res = fit_homography(corners_px, spec.cols, spec.rows)
+    """Drop corners off the board's homography; OK if none dropped, PARTIAL if enough remain.
+
+    The worst corner is tested against a homography fitted without it (so that it cannot pull
+    the fit towards itself), repeatedly while it fails. The residuals' median stands for their
+    scale (a half-normal's median is 0.67 σ, so 5 × 1.48 × median is about 5 σ).
+    """
+    out = np.asarray(corners_px, dtype=float).copy()
+    H, res = fit_homography(out, spec.cols, spec.rows)
+    while H is not None and np.isfinite(res).sum() > MIN_PARTIAL_CORNERS:
+        worst = int(np.nanargmax(res))
+        without = out.copy()
+        without[worst] = np.nan
+        H_wo, res_wo = fit_homography(without, spec.cols, spec.rows)
+        if H_wo is None:
+            break
+        loo = float(np.linalg.norm(_apply(H_wo, grid_indices(spec.cols, spec.rows)[[worst]])
+                                   - out[worst]))
+        if loo <= drop_threshold_px(res_wo):
+            break
+        out, H, res = without, H_wo, res_wo
     if H is None:
         return missing(spec, window)
-    keep = res <= OUTLIER_PX
+    keep = res <= drop_threshold_px(res)
     if keep.sum() < MIN_PARTIAL_CORNERS:
         return missing(spec, window)
-    out = np.where(keep[:, None], corners_px, np.nan)
+    out[~keep] = np.nan
     status = FrameStatus.OK if keep.all() else FrameStatus.PARTIAL
     return TargetDetection(out, status, float(np.sqrt(np.mean(res[keep] ** 2))), window, H)
 
@@ -292,6 +321,9 @@ def detect_target(
     if sub is None:
         return missing(spec, window)
     sub = canonical_grid(sub, allow_transpose=True)
+    expected_sq = square_size_px(predicted_px, spec.cols, spec.rows)
+    if not abs(square_size_px(sub.reshape(-1, 2), sub.shape[1], sub.shape[0]) / expected_sq - 1) < 0.25:
+        return missing(spec, window)                     # not this board's squares
     placed = place_subgrid(refine_grid(gray, sub) if refine else sub, predicted_px,
                            spec.cols, spec.rows)
     return missing(spec, window) if placed is None else validated(placed, spec, window)

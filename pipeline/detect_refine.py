@@ -16,6 +16,7 @@ import numpy as np
 
 BAND_PX = 3.5          # half-width of the band around an edge line
 ALONG = (0.2, 0.8)     # part of each square side used, as a fraction from the corner
+MAX_SIDE_PX = 200.0    # larger squares are not refined (bounded work and memory)
 
 
 def gradient(gray: np.ndarray, window: tuple[int, int, int, int]) -> tuple[np.ndarray, np.ndarray]:
@@ -38,8 +39,10 @@ def refine_grid(gray: np.ndarray, grid: np.ndarray) -> np.ndarray:
     p0 = grid.reshape(-1, 2).astype(np.float64)
     d_row = np.stack([ext[1:-1, :-2] - grid, ext[1:-1, 2:] - grid], 0).reshape(2, -1, 2)
     d_col = np.stack([ext[:-2, 1:-1] - grid, ext[2:, 1:-1] - grid], 0).reshape(2, -1, 2)
-    reach = max(np.linalg.norm(d_row, axis=2).max(), np.linalg.norm(d_col, axis=2).max())
-    R = int(np.ceil(reach * ALONG[1] + BAND_PX + 1))
+    sides = np.concatenate([np.linalg.norm(d_row, axis=2).ravel(), np.linalg.norm(d_col, axis=2).ravel()])
+    if not np.isfinite(sides).all() or sides.max() > 2.0 * np.median(sides) or sides.max() > MAX_SIDE_PX:
+        return grid.astype(np.float64)                     # not a plausible checkerboard grid
+    R = int(np.ceil(sides.max() * ALONG[1] + BAND_PX + 1))
     h, w = gray.shape[:2]
     lo, hi = np.floor(p0.min(0)) - R - 2, np.ceil(p0.max(0)) + R + 3
     window = (int(max(lo[0], 0)), int(max(lo[1], 0)), int(min(hi[0], w)), int(min(hi[1], h)))

@@ -30,7 +30,8 @@ from pipeline.quality import FrameStatus
 
 BORDER_SQ = 1.3          # outer squares + white margin around the inner corners, in squares
 MASK_SQ = 1.8            # painted-out box around a found board, in squares
-FULL_FRAME_MIN_SQ_PX = 24.0  # downscale the full-frame search 2× only if squares stay ≥ 12 px
+LOCATE_SQ_PX = 12.0      # wide and full-frame searches run downscaled to squares of about this
+LOCATE_MIN_SCALE = 0.25
 
 
 @dataclass
@@ -114,11 +115,12 @@ class Tracker:
         return st.misses == 0 or any(self._state[n].last_px is not None for n in found)
 
     def _locate(self, gray, spec: TargetSpec, region: Window, found: dict) -> bool:
-        """Find a board in ``region`` with fast SB, downscaled 2× when its squares allow, then
-        measure it at full resolution in a tight window around it.
+        """Find a board in ``region`` with fast SB, downscaled to squares of ~12 px (SB still
+        finds them; a 2592×2048 frame costs ~0.15 s instead of ~0.5 s), then measure it at full
+        resolution in a tight window around it.
 
         Returns whether any board was seen (False: searching the region again is pointless)."""
-        scale = 0.5 if self._sq(spec) >= FULL_FRAME_MIN_SQ_PX else 1.0
+        scale = float(np.clip(LOCATE_SQ_PX / self._sq(spec), LOCATE_MIN_SCALE, 1.0))
         x0, y0, x1, y1 = region
         crop = gray[y0:y1, x0:x1]
         if scale != 1.0:
@@ -240,7 +242,7 @@ class Tracker:
 
     def _roi_square_px(self, spec: TargetSpec) -> float:
         if spec.roi is None:
-            return FULL_FRAME_MIN_SQ_PX
+            return 3 * LOCATE_SQ_PX
         x0, y0, x1, y1 = spec.roi
         return min((x1 - x0) / (spec.cols + 1 + 2 * BORDER_SQ), (y1 - y0) / (spec.rows + 1 + 2 * BORDER_SQ))
 
