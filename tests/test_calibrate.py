@@ -1,0 +1,45 @@
+"""Zhang calibration on OpenCV's real left*.jpg photographs vs the reference in shared/data/README.md."""
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from pipeline.calibrate import calibrate_corners, calibrate_images
+from pipeline.geometry import Intrinsics, board_points_mm, project_points, rot_x, rot_y
+
+DATA = Path("/work/shared/data/opencv-left")
+# README reference (OpenCV 5.1, classic detector + cornerSubPix 11x11, default flags)
+REF = {"rms": 0.409, "fx": 536.07, "fy": 536.02, "cx": 342.37, "cy": 235.54,
+       "dist": (-0.2651, -0.0467, 0.0018, -0.0003, 0.2523)}
+
+
+@pytest.mark.skipif(not DATA.exists(), reason="shared calibration photographs not present")
+def test_calibrates_the_opencv_left_images_like_the_reference():
+    cal = calibrate_images(DATA, 9, 6)
+    assert len(cal.used) == 13 and not cal.rejected
+    intr = cal.intrinsics
+    # Same detector and model as the reference, so the figures should agree to rounding;
+    # 2 px allows another OpenCV build's sub-pixel refinement, still 10x below what a wrong
+    # pattern size, a transposed board or swapped axes would give (tens of pixels).
+    for key in ("fx", "fy", "cx", "cy"):
+        assert getattr(intr, key) == pytest.approx(REF[key], abs=2.0), key
+    assert cal.rms_px <= REF["rms"] + 0.01
+    np.testing.assert_allclose(intr.dist[:2], REF["dist"][:2], atol=0.02)
+    # the standard deviations are real and small next to the values (13 views)
+    assert 0 < cal.sigma["fx"] < 5 and 0 < cal.sigma["cx"] < 5
+
+
+def test_recovers_known_intrinsics_from_synthetic_views():
+    true = Intrinsics(1200.0, 1195.0, 640.0, 470.0, (-0.12, 0.05, 0.001, -0.0005, 0.0))
+    pts = board_points_mm(9, 6, 25.0) - [100.0, 62.5, 0.0]
+    rng = np.random.default_rng(0)
+    views = []
+    for k in range(12):
+        R = rot_x(np.radians(rng.uniform(-30, 30))) @ rot_y(np.radians(rng.uniform(-30, 30)))
+        t = np.array([rng.uniform(-60, 60), rng.uniform(-40, 40), rng.uniform(450, 650)])
+        views.append(project_points(pts, R, t, true) + rng.normal(0, 0.05, (len(pts), 2)))
+    intr, sigma, rms = calibrate_corners(views, 9, 6, 25.0, (1280, 960))
+    assert rms < 0.1
+    for key in ("fx", "fy", "cx", "cy"):
+        assert abs(getattr(intr, key) - getattr(true, key)) < 5 * sigma[key] + 0.5, key
