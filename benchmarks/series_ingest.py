@@ -50,13 +50,24 @@ def quantiles_us(error_us: np.ndarray) -> str:
 
 
 def match_lines(stored: dict, truth: list) -> list:
-    """The truth line of each stored tilt sample (equal printed values, nearest in time)."""
-    by_value: dict[tuple, list] = {}
-    for t in truth:
-        by_value.setdefault((round(t.tilt_x_deg, 4), round(t.tilt_y_deg, 4)), []).append(t)
-    return [min(by_value.get((round(float(x), 4), round(float(y), 4)), [None]),
-                key=lambda t, s=s: abs(t.time_us - s) if t else 0)
-            for x, y, s in zip(stored["tilt_x_deg"], stored["tilt_y_deg"], stored["time_us"])]
+    """The truth line of each stored tilt sample: the next one in order with equal printed values.
+
+    Matching in order (not by nearest time) keeps a slowly varying signal, whose printed
+    values repeat for a few lines, from pairing two samples with one line.
+    """
+    key = [(round(t.tilt_x_deg, 4), round(t.tilt_y_deg, 4)) for t in truth]
+    out, j = [], 0
+    for x, y in zip(stored["tilt_x_deg"], stored["tilt_y_deg"]):
+        want = (round(float(x), 4), round(float(y), 4))
+        k = j
+        while k < len(truth) and key[k] != want:
+            k += 1
+        if k == len(truth):
+            out.append(None)            # a value the emulator never sent
+            continue
+        out.append(truth[k])
+        j = k + 1
+    return out
 
 
 def rate_hz(time_us: np.ndarray) -> float:

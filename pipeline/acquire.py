@@ -38,6 +38,7 @@ SERIES_WARMUP_S = 3.0          # longest wait for the series sensors to open bef
 SERIES_TAIL_S = 0.5            # series keep logging this long after the last burst
 SERIES_READ_S = 0.25
 REOPEN_BACKOFF_S = (0.2, 5.0)
+EVENT_QUEUE = 10_000           # events waiting for the disk; beyond this they are counted only
 
 
 # ---- camera clock: pure functions ------------------------------------------------------------
@@ -161,6 +162,7 @@ class AcquisitionReport:
     clock: ClockMap | None = None
     duration_s: float = 0.0
     interrupted: bool = False
+    events_dropped: int = 0
 
     def lines(self) -> list[str]:
         """A human summary, one line per sensor."""
@@ -294,7 +296,8 @@ class Acquisition:
         self.report = AcquisitionReport(series={name: SeriesStats() for name in self.series})
         self._frames: queue.Queue = queue.Queue(maxsize=queue_frames)
         self._pairs: collections.deque = collections.deque(maxlen=CLOCK_PAIRS_KEPT)
-        self._log_lock = threading.Lock()
+        self._events: queue.Queue = queue.Queue(maxsize=EVENT_QUEUE)
+        self._event_thread: threading.Thread | None = None
         self._dtype = None
         for name, plugin in self.series.items():
             self._wire(name, plugin)
@@ -320,12 +323,27 @@ class Acquisition:
         self._store_event(section, kind, message)
 
     def _store_event(self, section: str, kind: str, message: str) -> None:
+        """Queue an event for the event thread (a sensor thread never waits on the disk)."""
+        event = (section, kind, message[:500], self.clock_us())
+        if self._event_thread is None:
+            self._write_event(*event)
+            return
+        try:
+            self._events.put_nowait(event)
+        except queue.Full:
+            self.report.events_dropped += 1
+
+    def _write_event(self, section: str, kind: str, message: str, time_us: int) -> None:
         """Append to the store's event log; a failure there is printed, never raised."""
-        with self._log_lock:
-            try:
-                self.store.log_event(section, kind, message[:500])
-            except Exception as exc:     # noqa: BLE001 - logging must not kill acquisition
-                print(f"hivbdm acquire: cannot log event {section}/{kind}: {exc}", file=sys.stderr)
+        try:
+            self.store.log_event(section, kind, message, time_us=time_us)
+        except Exception as exc:         # noqa: BLE001 - logging must not kill acquisition
+            print(f"hivbdm acquire: cannot log event {section}/{kind}: {exc}", file=sys.stderr)
+
+    def _event_writer(self) -> None:
+        """Event thread: write queued events until the None sentinel."""
+        while (event := self._events.get()) is not None:
+            self._write_event(*event)
 
     def run(self) -> AcquisitionReport:
         """Acquire until ``captures`` bursts are done or a stop; commit what arrived."""
@@ -336,6 +354,9 @@ class Acquisition:
             for name, plugin in self.series.items()
         ]
         writer = threading.Thread(target=self._write_frames, name="frame-writer", daemon=True)
+        self._event_thread = threading.Thread(target=self._event_writer, name="event-writer",
+                                              daemon=True)
+        self._event_thread.start()
         for t in threads:
             t.start()
         writer.start()
@@ -357,6 +378,13 @@ class Acquisition:
             if self.camera is not None:
                 self.camera.close()
             self._store_clock()
+            self._events.put(None)
+            self._event_thread.join(timeout=60)
+            self._event_thread = None
+            if self.report.events_dropped:
+                self._write_event(self.camera_section if self.camera else "acquire",
+                                  "events_dropped", f"{self.report.events_dropped} events not "
+                                  "logged (event queue full)", self.clock_us())
             self.report.duration_s = time.monotonic() - start
             self._notify()
         return self.report

@@ -27,7 +27,7 @@ DEFAULT_FORMAT = (
 )
 MRAD_TO_DEG = 180.0 / (1000.0 * math.pi)
 MAX_LINE_BYTES = 512          # a longer run without a newline is noise, not a sentence
-READ_SLICE_S = 0.05           # longest single blocking read, so stop requests are seen fast
+READ_SLICE_S = 0.05           # longest blocking read; read() may overrun its timeout by this
 VARIABLES = ("tilt_x_deg", "tilt_y_deg", "temperature_c")
 
 
@@ -212,7 +212,7 @@ class CX1Tilt(SeriesPlugin):
                     continue
             try:
                 self._poll(now)
-                self._port.timeout = max(0.001, min(READ_SLICE_S, deadline - now))
+                # the port's timeout stays READ_SLICE_S: setting it reconfigures a real port
                 chunk = self._port.read(max(1, self._port.in_waiting))
             except (serial.SerialException, OSError) as exc:
                 self._lost(exc)
