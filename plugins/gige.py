@@ -202,11 +202,12 @@ class GigECamera(CameraPlugin):
         try:
             arrival_delay_us = max(0, (time.time_ns() - buffer.get_system_timestamp()) // 1000)
             time_us = now_us - arrival_delay_us
-            camera_time_us = buffer.get_timestamp() // 1000
+            stamp_ns = buffer.get_timestamp()          # 0 when the leader packet was lost
+            camera_time_us = stamp_ns // 1000 if stamp_ns > 0 else -1
             block_id = buffer.get_frame_id()
             skipped = frames_skipped(self._last_block_id, block_id)
             if skipped:
-                self.context.report("dropped", f"{skipped} frames never arrived before "
+                self.context.report("skipped", f"{skipped} frames never arrived before "
                                                f"block {block_id} (buffers or network)")
             self._last_block_id = block_id
             status = buffer.get_status()

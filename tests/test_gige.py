@@ -41,13 +41,16 @@ class Emulator:
 
     def start(self) -> Emulator:
         deadline = time.monotonic() + READY_TIMEOUT_S
+        log = self.truth.with_suffix(".stderr")
         while True:
-            self.proc = subprocess.Popen(self.args, cwd=REPO, stdout=subprocess.PIPE,
-                                         stderr=subprocess.PIPE, text=True)
+            with open(log, "w") as err_file:           # a file: a full pipe would block it
+                self.proc = subprocess.Popen(self.args, cwd=REPO, stdout=subprocess.PIPE,
+                                             stderr=err_file, text=True)
             line = self.proc.stdout.readline()
             if line.startswith("{") and json.loads(line).get("event") == "ready":
                 return self
-            err = self.proc.communicate(timeout=5)[1]
+            self.proc.wait(timeout=10)
+            err = log.read_text()
             if "in use" not in err or time.monotonic() > deadline:   # a previous one still exiting
                 raise RuntimeError(f"emulator did not start: {err}")
             time.sleep(0.2)
@@ -193,7 +196,7 @@ def test_a_burst_never_gets_frames_left_from_the_last_one(emulator):
     served = emu.served()
     assert [served[f.camera_time_us]["burst"] for f in frames] == [1, 1, 1]
     assert [served[f.camera_time_us]["frame"] for f in frames] == [0, 1, 2]
-    assert "dropped" not in context.counters          # the gap between bursts is not a loss
+    assert "skipped" not in context.counters          # the gap between bursts is not a loss
 
 
 @pytest.mark.camera
