@@ -266,3 +266,12 @@ def test_no_camera_is_a_sensor_fault():
     with pytest.raises(SensorFault) as err:
         camera.open()
     assert err.value.kind == "connect"
+
+
+@pytest.mark.camera
+def test_a_second_emulator_on_the_same_address_refuses_to_start(emulator):
+    emulator()
+    second = subprocess.run([sys.executable, "-m", "plugins.emulators.gige_camera", "--width",
+                             "64", "--height", "64"], cwd=REPO, capture_output=True, text=True,
+                            timeout=60)
+    assert second.returncode != 0 and "127.0.0.1:3956 is in use" in second.stderr
