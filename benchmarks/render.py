@@ -1,4 +1,4 @@
-"""Simulator benchmark: ms per full 2592x2048 frame, archive write rate, corner fidelity per profile.
+"""Simulator benchmark: ms per 2592x2048 frame, archive write rate, corner fidelity per profile.
 
     python benchmarks/render.py [--quick]
 
@@ -63,7 +63,7 @@ def corner_errors(profile: str, frames: int, captures: int) -> tuple[np.ndarray,
 
 
 def calibration_errors(profile: str, views: int) -> dict[str, float]:
-    """Intrinsics from ``views`` calibration images (SB corners near the board) minus the true ones."""
+    """Intrinsics from ``views`` calibration images (SB corners near the board) minus the truth."""
     scn = make_scenario("table2-x", noise=profile, captures=1, frames_per_capture=1)
     board = scn.boards["moving"]
     obj, img = [], []
@@ -115,7 +115,8 @@ def main() -> None:
     frames, captures = (4, 1) if args.quick else (10, 2)
     for profile in ("clean", "default", "paper"):
         single, burst = corner_errors(profile, frames, captures)
-        print(f"{profile:<9}{len(single):>8}{single.mean():>12.3f}{np.percentile(single, 95):>11.3f}"
+        print(f"{profile:<9}{len(single):>8}{single.mean():>12.3f}"
+              f"{np.percentile(single, 95):>11.3f}"
               f"{burst.mean():>11.3f}{np.percentile(burst, 95):>10.3f}")
 
 

@@ -106,13 +106,14 @@ def shimmer_field(xs_px: np.ndarray, ys_px: np.ndarray, rng: np.random.Generator
             ang, phase = rng.uniform(0, 2 * np.pi, size=2)
             kx, ky = 2 * np.pi / lam * np.cos(ang), 2 * np.pi / lam * np.sin(ang)
             ax, ay = kx * xs_px + phase, ky * ys_px
-            field += amplitude * (np.outer(np.cos(ay), np.sin(ax)) + np.outer(np.sin(ay), np.cos(ax)))
+            field += amplitude * (np.outer(np.cos(ay), np.sin(ax))
+                                  + np.outer(np.sin(ay), np.cos(ax)))
         fields.append(field)
     return fields[0], fields[1]
 
 
 def _ramp(d_mm: np.ndarray, half_width_mm: float) -> np.ndarray:
-    """Box-filtered step: fraction of a sample footprint of half width ``half_width_mm`` past an edge.
+    """Box-filtered step: the fraction of a sample footprint (half width given) past an edge.
 
     Modifies ``d_mm`` in place (callers pass temporaries).
     """
@@ -261,7 +262,8 @@ def expose(reflectance: np.ndarray, light: np.ndarray, profile: NoiseProfile,
         var = np.maximum(electrons, 0.0) if profile.shot_noise else np.zeros_like(electrons)
         var += np.float32(profile.read_noise_e**2)
         sigma = cv2.sqrt(var)
-        cv2.accumulateProduct(sigma, rng.standard_normal(electrons.shape, dtype=np.float32), electrons)
+        unit = rng.standard_normal(electrons.shape, dtype=np.float32)
+        cv2.accumulateProduct(sigma, unit, electrons)
     depth = 257.0 if bit_depth == 16 else 1.0
     scale = profile.white_dn / profile.signal_e * depth
     offset = profile.black_dn * depth

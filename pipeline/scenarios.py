@@ -1,4 +1,4 @@
-"""Scenario presets of the simulator: the paper's lab geometry, camera motion and sensors, with truth.
+"""Scenario presets of the simulator: the paper's lab geometry, camera motion, sensors and truth.
 
 World frame W (simulator only): level, y down along gravity, z forward horizontal; the camera
 centre at rest is its origin. Boards only translate (the paper's static target moves); the
@@ -94,7 +94,7 @@ class CameraMotion:
 
 def camera_pose(R_wc_rest: np.ndarray, pitch: float, yaw: float, roll: float
                 ) -> tuple[np.ndarray, np.ndarray]:
-    """Camera (R_wc, t_wc_mm) on the cantilever: rotated about its rest axes, dropped 2/3 theta L."""
+    """Camera (R_wc, t_wc_mm) on the cantilever: turned about its rest axes, dropped 2/3 theta L."""
     R_wc = R_wc_rest @ rot_x(pitch) @ rot_y(yaw) @ rot_z(roll)
     return R_wc, np.array([0.0, -2.0 / 3.0 * pitch * CANTILEVER_MM, 0.0])
 
@@ -121,7 +121,7 @@ def camera_poses(R_wc_rest: np.ndarray, pitch: np.ndarray, yaw: np.ndarray, roll
 
 
 def tilt_deg_many(R_wc: np.ndarray, R_cs: np.ndarray) -> np.ndarray:
-    """Noise-free CX-1 readings (n, 2) for camera orientations (n, 3, 3); as geometry.tilt_from_R_wc."""
+    """Noise-free CX-1 readings (n, 2) for orientations R_wc (n, 3, 3); as tilt_from_R_wc."""
     up_cam = np.einsum("nji,j->ni", R_wc, UP_WORLD)
     up_s = up_cam @ np.asarray(R_cs)
     return np.degrees(np.arcsin(np.clip(up_s[:, :2], -1.0, 1.0)))
@@ -129,7 +129,7 @@ def tilt_deg_many(R_wc: np.ndarray, R_cs: np.ndarray) -> np.ndarray:
 
 def cx1_reading(tilt_true_deg: np.ndarray, temperature_c: np.ndarray, profile: NoiseProfile,
                 rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
-    """CX-1 model: truth + constant offset + temperature drift + white noise, quantized; and its thermometer."""
+    """CX-1 model: truth + offset + thermal drift + white noise, quantized; and its thermometer."""
     drift = np.outer(temperature_c - TILT_REFERENCE_C, profile.tilt_drift_deg_per_c)
     tilt = tilt_true_deg + np.asarray(profile.tilt_offset_deg) + drift
     tilt = tilt + rng.normal(0.0, 1.0, tilt.shape) * profile.tilt_noise_deg
@@ -139,7 +139,8 @@ def cx1_reading(tilt_true_deg: np.ndarray, temperature_c: np.ndarray, profile: N
     return tilt, np.round(temp, 3)
 
 
-def lvdt_reading(drop_mm: np.ndarray, profile: NoiseProfile, rng: np.random.Generator) -> np.ndarray:
+def lvdt_reading(drop_mm: np.ndarray, profile: NoiseProfile,
+                 rng: np.random.Generator) -> np.ndarray:
     """String-pot model: the camera drop (mm, positive down) with scale error and white noise."""
     noise = rng.normal(0.0, 1.0, drop_mm.shape) * profile.lvdt_noise_mm
     return drop_mm * (1.0 + profile.lvdt_scale_error) + noise
@@ -198,7 +199,8 @@ class Scenario:
 
     def views(self, capture: int) -> list[BoardInView]:
         """The boards as the camera sees them at ``capture`` (what render() ray casts)."""
-        return [BoardInView(b, *self.board_pose(capture, n), MARGIN_MM) for n, b in self.boards.items()]
+        return [BoardInView(b, *self.board_pose(capture, n), MARGIN_MM)
+                for n, b in self.boards.items()]
 
     def calibration_pose(self, view: int) -> tuple[np.ndarray, np.ndarray]:
         """True (R_cb, t_cb_mm) of the target board held close for calibration image ``view``."""
@@ -253,7 +255,8 @@ class Scenario:
         return tilt_from_R_wc(self.R_wc[capture], self.R_cs)
 
     def _sensor_times(self, burst_hz: float, sparse_s: float) -> np.ndarray:
-        dense = [np.arange(t[0] - SENSOR_WINDOW_S * 1e6, t[-1] + SENSOR_WINDOW_S * 1e6, 1e6 / burst_hz)
+        window_us = SENSOR_WINDOW_S * 1e6
+        dense = [np.arange(t[0] - window_us, t[-1] + window_us, 1e6 / burst_hz)
                  for t in self.frame_time_us]
         start = self.frame_time_us[0, 0] - SENSOR_WINDOW_S * 1e6
         stop = self.frame_time_us[-1, -1] + SENSOR_WINDOW_S * 1e6
@@ -267,7 +270,7 @@ class Scenario:
         return R_wc, t_wc, np.asarray(temp, dtype=float)
 
     def tilt_series(self) -> dict[str, np.ndarray]:
-        """CX-1 stream: 20 Hz around each burst, every minute between; noise, offset and drift included."""
+        """CX-1 stream: 20 Hz around each burst, every minute between; noise, offset and drift."""
         time_us = self._sensor_times(TILT_BURST_HZ, TILT_SPARSE_S)
         R_wc, _, temp = self.poses_at(time_us)
         rng = np.random.default_rng([self.seed, 7001])
@@ -313,7 +316,7 @@ class Scenario:
 def _board_world_poses(R_wc_rest: np.ndarray, board: Board) -> tuple[dict, dict]:
     """Board orientations and origins in W from the rest-camera layout."""
     R_wb, t_wb = {}, {}
-    centre_b = np.array([(board.cols - 1) * board.square_mm / 2, (board.rows - 1) * board.square_mm / 2, 0])
+    centre_b = np.array([(board.cols - 1) / 2, (board.rows - 1) / 2, 0.0]) * board.square_mm
     for name, spec in BOARD_LAYOUT.items():
         yaw, pitch, roll = np.radians(spec["ypr_deg"])
         R_cb = rot_y(yaw) @ rot_x(pitch) @ rot_z(roll)
@@ -339,26 +342,31 @@ def calibration_pose(board: Board, intr: Intrinsics, width: int, height: int,
         tilt = np.radians(rng.uniform(15.0, 35.0)) * sign
         ax, ay = (-gy * 0.8, gx) if (gx, gy) != (0, 0) else (0.7, 0.7)   # centre: diagonal tilt
         R_cb = (rot_x(ax * tilt + np.radians(rng.normal(0, 5)))
-                @ rot_y(ay * tilt + np.radians(rng.normal(0, 5))) @ rot_z(np.radians(rng.normal(0, 8))))
+                @ rot_y(ay * tilt + np.radians(rng.normal(0, 5)))
+                @ rot_z(np.radians(rng.normal(0, 8))))
         z_mm = rng.uniform(1000.0, 1600.0)
         u = width / 2 + gx * shrink * width * 0.28
         v = height / 2 + gy * shrink * height * 0.28
         centre_cam = np.array([(u - intr.cx) / intr.fx, (v - intr.cy) / intr.fy, 1.0]) * z_mm
         t_cb = centre_cam - R_cb @ centre_b
-        x0, y0, x1, y1 = board_box_px(BoardInView(board, R_cb, t_cb, MARGIN_MM), intr, 10**6, 10**6, 0)
+        unclipped = 10**6
+        x0, y0, x1, y1 = board_box_px(BoardInView(board, R_cb, t_cb, MARGIN_MM), intr,
+                                      unclipped, unclipped, 0)
         inside = (x0 > 10 and y0 > 10 and x1 < width - 10 and y1 < height - 10)
         if inside and R_cb[2, 2] > 0.5:
             return R_cb, t_cb
     raise RuntimeError(f"no calibration pose inside the frame for view {view}")
 
 
-def _config_intrinsics(true: Intrinsics, profile: NoiseProfile, rng: np.random.Generator) -> Intrinsics:
+def _config_intrinsics(true: Intrinsics, profile: NoiseProfile,
+                       rng: np.random.Generator) -> Intrinsics:
     """The calibrated intrinsics written to campaign.yaml: truth plus calibration error."""
     e = rng.normal(size=5)
     dist = list(true.dist)
     dist[0] += profile.k1_error * e[4]
     return Intrinsics(
-        fx=true.fx * (1 + profile.fx_error_rel * e[0]), fy=true.fy * (1 + profile.fx_error_rel * e[1]),
+        fx=true.fx * (1 + profile.fx_error_rel * e[0]),
+        fy=true.fy * (1 + profile.fx_error_rel * e[1]),
         cx=true.cx + profile.principal_point_error_px * e[2],
         cy=true.cy + profile.principal_point_error_px * e[3], dist=tuple(dist),
     )
@@ -396,11 +404,12 @@ def _table_motion(kind: str, capture_us: np.ndarray, rng: np.random.Generator) -
 
 
 def _longterm_motion(start_us: int, stop_us: int, seed: int) -> CameraMotion:
-    """Six days of a daily temperature cycle; the cantilever follows it with a lag (thermal drift)."""
+    """Six days of a daily temperature cycle; the cantilever follows it with a lag (drift)."""
     knots = np.arange(start_us - 120_000_000, stop_us + 120_000_000, 60_000_000, dtype=np.int64)
     hours = (knots - START_US) / 3.6e9 + 8.0
     temp = (21.0 + 1.8 * np.sin(2 * np.pi * (hours - 9.0) / 24.0)
-            + 0.6 * np.sin(2 * np.pi * hours / 72.0) + _smooth_noise(len(knots), _rng(seed, 21), 0.15, 30))
+            + 0.6 * np.sin(2 * np.pi * hours / 72.0)
+            + _smooth_noise(len(knots), _rng(seed, 21), 0.15, 30))
     lag = np.empty_like(temp)
     alpha = 1.0 - np.exp(-1.0 / 40.0)               # first-order lag, 40 min time constant
     lag[0] = temp[0]
@@ -460,8 +469,10 @@ def make_scenario(name: str, *, captures: int | None = None, frames_per_capture:
     R_wc, t_wc = camera_poses(R_wc_rest, pitch, yaw, roll)
     board = Board(5, 4, SQUARE_MM)
     R_wb, t_wb = _board_world_poses(R_wc_rest, board)
-    true = Intrinsics(fx=FOCAL_PX, fy=FOCAL_PX, cx=1299.4, cy=1021.7, dist=(-0.05, 0.08, 2e-4, -1e-4, 0.0))
-    misalign = rotation_matrix(np.radians(profile.mounting_error_deg) * _rng(seed, 13).normal(size=3))
+    true = Intrinsics(fx=FOCAL_PX, fy=FOCAL_PX, cx=1299.4, cy=1021.7,
+                      dist=(-0.05, 0.08, 2e-4, -1e-4, 0.0))
+    mount_err_rad = np.radians(profile.mounting_error_deg) * _rng(seed, 13).normal(size=3)
+    misalign = rotation_matrix(mount_err_rad)
     hours = (capture_time - START_US) / 3.6e9 + 8.0
     light = (1 + profile.light_day_amplitude * np.cos(2 * np.pi * (hours - 13.0) / 24.0)) * (
         1 + profile.light_capture_jitter * _rng(seed, 14).normal(size=n))

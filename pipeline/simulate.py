@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import csv
 from collections.abc import Callable
+from concurrent.futures import Future, ThreadPoolExecutor
 from pathlib import Path
 
 import cv2
@@ -17,7 +18,8 @@ IMAGE_FORMATS = {"png": ".png", "tiff": ".tiff"}
 
 def iso_utc(time_us: np.ndarray) -> np.ndarray:
     """int64 µs since the epoch -> ISO 8601 UTC strings with microseconds and 'Z'."""
-    stamps = np.datetime_as_string(np.asarray(time_us, dtype=np.int64).astype("datetime64[us]"), unit="us")
+    as_datetime = np.asarray(time_us, dtype=np.int64).astype("datetime64[us]")
+    stamps = np.datetime_as_string(as_datetime, unit="us")
     return np.char.add(stamps, "Z")
 
 
@@ -34,10 +36,25 @@ def _write_series(path: Path, header: list[str], columns: list[np.ndarray], fmt:
             writer.writerow([spec % v if spec else v for spec, v in zip(fmt, row)])
 
 
+def _imwrite(path: Path, image: np.ndarray, params: list[int]) -> None:
+    if not cv2.imwrite(str(path), image, params):
+        raise OSError(f"could not write {path}")
+
+
+def _after(previous: Future | None, current: Future | None) -> Future | None:
+    """Wait for the previous write (re-raising its error) and hand on the current one.
+
+    At most two frames are in memory: the one being encoded and the one just rendered.
+    """
+    if previous is not None:
+        previous.result()
+    return current
+
+
 def write_archive(scenario: Scenario, out_dir, *, image_format: str = "png", bit_depth: int = 8,
                   progress: Callable[[int, int], None] | None = None, calibration_views: int = 0,
                   with_intrinsics: bool = True) -> Path:
-    """Write campaign.yaml, frames.csv, frames/, tilt.csv, lvdt.csv and truth.csv; return the folder.
+    """Write campaign.yaml, frames.csv, frames/, tilt.csv, lvdt.csv, truth.csv; return the folder.
 
     Frames are rendered and written one at a time; ``progress(done, total)`` is called after each.
     ``calibration_views`` > 0 adds calibration/view_NNN images of the target board held close;
@@ -59,7 +76,8 @@ def write_archive(scenario: Scenario, out_dir, *, image_format: str = "png", bit
 
     tilt = scenario.tilt_series()
     _write_series(out / "tilt.csv", ["time", "tilt_x_deg", "tilt_y_deg", "temperature_c"],
-                  [iso_utc(tilt["time_us"]), tilt["tilt_x_deg"], tilt["tilt_y_deg"], tilt["temperature_c"]],
+                  [iso_utc(tilt["time_us"]), tilt["tilt_x_deg"], tilt["tilt_y_deg"],
+                   tilt["temperature_c"]],
                   ["", "%.6f", "%.6f", "%.3f"])
     lvdt = scenario.lvdt_series()
     _write_series(out / "lvdt.csv", ["time", "displacement_mm"],
@@ -71,23 +89,27 @@ def write_archive(scenario: Scenario, out_dir, *, image_format: str = "png", bit
     params = [cv2.IMWRITE_PNG_COMPRESSION, 1] if image_format == "png" else []
     if calibration_views:
         (out / "calibration").mkdir(exist_ok=True)
-    for k in range(calibration_views):
-        path = out / "calibration" / f"view_{k:03d}{IMAGE_FORMATS[image_format]}"
-        if not cv2.imwrite(str(path), scenario.render_calibration(k, bit_depth), params):
-            raise OSError(f"could not write {path}")
-    total = scenario.frame_time_us.size
-    times = iso_utc(scenario.frame_time_us.ravel()).reshape(scenario.frame_time_us.shape)
-    with open(out / "frames.csv", "w", newline="") as f:
-        writer = csv.writer(f)
-        writer.writerow(["time", "capture", "file"])
-        done = 0
-        for c in range(scenario.n_captures):
-            for k in range(scenario.frames_per_capture):
-                name = frame_file(c, k, image_format)
-                if not cv2.imwrite(str(out / name), scenario.render(c, k, bit_depth), params):
-                    raise OSError(f"could not write {out / name}")
-                writer.writerow([times[c, k], c, name])
-                done += 1
-                if progress is not None:
-                    progress(done, total)
+    with ThreadPoolExecutor(max_workers=1) as encoder:      # encode one frame, render the next
+        pending = None
+        for k in range(calibration_views):
+            path = out / "calibration" / f"view_{k:03d}{IMAGE_FORMATS[image_format]}"
+            image = scenario.render_calibration(k, bit_depth)
+            pending = _after(pending, encoder.submit(_imwrite, path, image, params))
+        _after(pending, None)
+        total = scenario.frame_time_us.size
+        times = iso_utc(scenario.frame_time_us.ravel()).reshape(scenario.frame_time_us.shape)
+        with open(out / "frames.csv", "w", newline="") as f:
+            writer = csv.writer(f)
+            writer.writerow(["time", "capture", "file"])
+            pending, done = None, 0
+            for c in range(scenario.n_captures):
+                for k in range(scenario.frames_per_capture):
+                    name = frame_file(c, k, image_format)
+                    image = scenario.render(c, k, bit_depth)
+                    pending = _after(pending, encoder.submit(_imwrite, out / name, image, params))
+                    writer.writerow([times[c, k], c, name])
+                    done += 1
+                    if progress is not None:
+                        progress(done, total)
+            _after(pending, None)
     return out

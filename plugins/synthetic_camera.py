@@ -54,7 +54,7 @@ def open_stage(config: SyntheticConfig) -> Stage:
 
 class SyntheticCamera(CameraPlugin):
     name: ClassVar[str] = "synthetic"
-    description: ClassVar[str] = "renders a simulator scenario (pipeline.scenarios), capture after capture"
+    description: ClassVar[str] = "renders the captures of a simulator scenario in turn"
     Config: ClassVar[type[PluginConfig]] = SyntheticCameraConfig
 
     def open(self) -> None:

@@ -42,7 +42,7 @@ class SeriesClock:
 
 class SyntheticTilt(SeriesPlugin):
     name: ClassVar[str] = "synthetic-tilt"
-    description: ClassVar[str] = "simulated CX-1 inclinometer following the synthetic camera's scenario"
+    description: ClassVar[str] = "simulated CX-1 inclinometer following the synthetic camera"
     Config: ClassVar[type[PluginConfig]] = SyntheticSeriesConfig
     variables: ClassVar[dict[str, tuple[str, str]]] = {
         "tilt_x_deg": ("deg", "tilt of the sensor x axis above horizontal"),

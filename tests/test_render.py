@@ -1,4 +1,4 @@
-"""The renderer: exact corners on the clean profile, image-plane signs, noise statistics, determinism."""
+"""The renderer: exact corners on the clean profile, image signs, noise statistics, determinism."""
 
 from __future__ import annotations
 
@@ -61,7 +61,8 @@ def test_distortion_jacobian_matches_finite_differences():
     for k in range(2):
         step = np.zeros(2)
         step[k] = h
-        numeric = (distort_normalized(xy + step, INTR) - distort_normalized(xy - step, INTR)) / (2 * h)
+        plus, minus = distort_normalized(xy + step, INTR), distort_normalized(xy - step, INTR)
+        numeric = (plus - minus) / (2 * h)
         assert np.allclose(J[:, :, k], numeric, rtol=1e-6, atol=1e-3)
 
 
@@ -79,7 +80,8 @@ def test_plus_x_moves_moving_board_right_in_the_image(clean_x, clean_x_frames):
     expected_px = 50.8 * clean_x.intrinsics_true.fx / 9750.0
     assert after[0] - before[0] == pytest.approx(expected_px, rel=0.05)
     assert abs(after[1] - before[1]) < 0.05 * expected_px
-    still = [detect_in_roi(clean_x_frames[c], clean_x.rois["stationary"]).mean(axis=0) for c in (0, 7)]
+    still = [detect_in_roi(clean_x_frames[c], clean_x.rois["stationary"]).mean(axis=0)
+             for c in (0, 7)]
     assert np.abs(still[1] - still[0]).max() < 0.01
 
 
@@ -118,7 +120,7 @@ def test_sixteen_bit_render_scales_the_eight_bit_one():
 
 
 def test_noise_follows_shot_and_read_model():
-    """Frame differences over a flat patch: variance 2 (g (mean - black) + (g read)^2 + 1/12) DN^2."""
+    """Frame differences on a flat patch: variance 2 (g (mean - black) + (g read)^2 + 1/12) DN^2."""
     profile = get_profile("default")
     rng = np.random.default_rng(3)
     reflectance = np.full((400, 400), 0.5, dtype=np.float32)

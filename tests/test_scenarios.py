@@ -1,4 +1,4 @@
-"""Scenario presets: truth in the contract's frames, cantilever motion, tilt signs, sensors, archive."""
+"""Scenario presets: truth in the contract's frames, cantilever, tilt signs, sensors, archive."""
 
 from __future__ import annotations
 
@@ -90,7 +90,8 @@ def test_clean_tilt_and_lvdt_series_are_the_truth():
     scn = make_scenario("table4-z", noise="clean", captures=3, frames_per_capture=4)
     tilt, lvdt = scn.tilt_series(), scn.lvdt_series()
     for c in range(scn.n_captures):
-        in_burst = (tilt["time_us"] >= scn.frame_time_us[c, 0]) & (tilt["time_us"] <= scn.frame_time_us[c, -1])
+        t = tilt["time_us"]
+        in_burst = (t >= scn.frame_time_us[c, 0]) & (t <= scn.frame_time_us[c, -1])
         assert in_burst.sum() >= 6                            # 20 Hz around each burst
         assert np.allclose(tilt["tilt_x_deg"][in_burst], scn.true_tilt_deg(c)[0], atol=1e-9)
         assert np.allclose(tilt["tilt_y_deg"][in_burst], scn.true_tilt_deg(c)[1], atol=1e-9)
@@ -176,6 +177,15 @@ def test_campaign_dict_passes_the_campaign_schema():
     assert raw["targets"]["moving"]["roi"] == list(scn.rois["moving"])
 
 
+def detect_near(image: np.ndarray, box) -> np.ndarray:
+    """SB corners (full-frame pixels) of the 5 x 4 board inside ``box``."""
+    x0, y0, x1, y1 = box
+    ok, found = cv2.findChessboardCornersSB(image[y0:y1, x0:x1], (5, 4),
+                                            flags=cv2.CALIB_CB_ACCURACY)
+    assert ok
+    return found.reshape(-1, 2) + [x0, y0]
+
+
 def _rows(path):
     with open(path, newline="") as f:
         return list(csv.reader(f))
@@ -231,9 +241,7 @@ def test_calibration_views_are_close_varied_and_exact():
     image = scn.render_calibration(0)
     x0, y0 = (truth.min(axis=0) - 150).astype(int)
     x1, y1 = (truth.max(axis=0) + 150).astype(int)
-    ok, found = cv2.findChessboardCornersSB(image[y0:y1, x0:x1], (5, 4), flags=cv2.CALIB_CB_ACCURACY)
-    assert ok
-    found = found.reshape(-1, 2) + [x0, y0]
+    found = detect_near(image, (x0, y0, x1, y1))
     assert np.linalg.norm(found[:, None] - truth[None], axis=2).min(axis=0).max() < 0.05
 
 

@@ -1,4 +1,4 @@
-"""The synthetic plugins: discovery, config, a coherent camera + tilt + LVDT world, host-clock stamps."""
+"""The synthetic plugins: discovery, config, one coherent camera + tilt + LVDT world, host time."""
 
 from __future__ import annotations
 
