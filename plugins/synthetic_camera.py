@@ -1,8 +1,9 @@
 """The `synthetic` camera: renders a simulator scenario's captures in turn, in process.
 
-The scenario (and which of its captures is in front of the camera) is shared with the
-`synthetic-tilt` and `synthetic-lvdt` plugins of the same (scenario, seed, noise), so that one
-acquisition sees a coherent world: the tilt sensor reports the pose of the capture being shot.
+Which capture is in front of the camera is shared with the `synthetic-tilt` and
+`synthetic-lvdt` plugins of the same (scenario, seed), so that one acquisition sees a coherent
+world: the tilt sensor reports the pose of the capture being shot. Each plugin applies its own
+noise profile (camera poses do not depend on it).
 """
 
 from __future__ import annotations
@@ -28,28 +29,40 @@ class SyntheticCameraConfig(SyntheticConfig):
 
 
 class Stage:
-    """One simulated world: its Scenario and the capture now in front of the camera."""
+    """The capture now in front of the synthetic camera of one (scenario, seed)."""
 
-    def __init__(self, scenario: str, seed: int, noise: str):
-        from pipeline.scenarios import make_scenario
-
-        self.scenario = make_scenario(scenario, seed=seed, noise=noise)
+    def __init__(self):
         self.capture = 0
         self.bursts = 0
 
 
-@functools.lru_cache(maxsize=4)
-def stage(scenario: str, seed: int, noise: str) -> Stage:
-    """The shared world of (scenario, seed, noise); ``stage.cache_clear()`` resets it."""
-    return Stage(scenario, seed, noise)
+@functools.lru_cache(maxsize=8)
+def stage(scenario: str, seed: int) -> Stage:
+    """The shared stage of (scenario, seed); see :func:`reset`."""
+    return Stage()
 
 
-def open_stage(config: SyntheticConfig) -> Stage:
-    """The config's stage, or a SensorFault naming the bad key."""
+@functools.lru_cache(maxsize=8)
+def world(scenario: str, seed: int, noise: str):
+    """The Scenario of (scenario, seed, noise), built once per process."""
+    from pipeline.scenarios import make_scenario
+
+    return make_scenario(scenario, seed=seed, noise=noise)
+
+
+def reset() -> None:
+    """Forget every stage and scenario (tests, or a new acquisition in the same process)."""
+    stage.cache_clear()
+    world.cache_clear()
+
+
+def open_world(config: SyntheticConfig):
+    """(Scenario, Stage) of a plugin config, or a SensorFault naming the bad value."""
     try:
-        return stage(config.scenario, config.seed, config.noise)
+        scenario = world(config.scenario, config.seed, config.noise)
     except ValueError as exc:
         raise SensorFault("config", str(exc)) from None
+    return scenario, stage(config.scenario, config.seed)
 
 
 class SyntheticCamera(CameraPlugin):
@@ -58,7 +71,7 @@ class SyntheticCamera(CameraPlugin):
     Config: ClassVar[type[PluginConfig]] = SyntheticCameraConfig
 
     def open(self) -> None:
-        self._stage = open_stage(self.config)
+        self._scenario, self._stage = open_world(self.config)
         self._boot_us = int(self.context.clock_us())     # the camera's own clock starts here
 
     def grab_burst(self, frames: int, fps: float) -> list[Frame]:
@@ -66,11 +79,10 @@ class SyntheticCamera(CameraPlugin):
 
         Frames carry host time and a camera clock counting µs since ``open()``.
         """
-        stage_ = self._stage
-        scenario = stage_.scenario
-        capture = stage_.bursts % scenario.n_captures
-        stage_.capture = capture
-        stage_.bursts += 1
+        scenario, shared = self._scenario, self._stage
+        capture = shared.bursts % scenario.n_captures
+        shared.capture = capture
+        shared.bursts += 1
         out, period_s = [], 1.0 / fps if fps > 0 else 0.0
         start = time.monotonic()
         for k in range(frames):

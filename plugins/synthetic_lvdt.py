@@ -12,7 +12,7 @@ import numpy as np
 from pydantic import Field
 
 from plugins.base import PluginConfig, Samples, SeriesPlugin
-from plugins.synthetic_camera import open_stage
+from plugins.synthetic_camera import open_world
 from plugins.synthetic_tilt import SeriesClock, SyntheticSeriesConfig
 
 
@@ -29,7 +29,7 @@ class SyntheticLvdt(SeriesPlugin):
     }
 
     def open(self) -> None:
-        self._stage = open_stage(self.config)
+        self._scenario, self._stage = open_world(self.config)
         self._clock = SeriesClock(self.context.clock_us, self.config.rate_hz)
         self._rng = np.random.default_rng([self.config.seed, 7102])
 
@@ -37,6 +37,6 @@ class SyntheticLvdt(SeriesPlugin):
         from pipeline.scenarios import lvdt_reading
 
         times = self._clock.due(timeout_s)
-        scenario, c = self._stage.scenario, self._stage.capture
+        scenario, c = self._scenario, self._stage.capture
         drop = np.full(len(times), scenario.t_wc_mm[c, 1] - scenario.t_wc_mm[0, 1])
         return Samples(times, {"displacement_mm": lvdt_reading(drop, scenario.noise, self._rng)})

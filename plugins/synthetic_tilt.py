@@ -1,7 +1,7 @@
 """The `synthetic-tilt` plugin: a simulated CX-1 streaming the scenario's tilt at ``rate_hz``.
 
-It reads the pose of the capture the `synthetic` camera is shooting (same scenario, seed,
-noise) and applies the CX-1 model of pipeline.scenarios (noise, offset, temperature drift).
+It reads the pose of the capture the `synthetic` camera is shooting (same scenario and
+seed) and applies the CX-1 model of pipeline.scenarios (noise, offset, temperature drift).
 """
 
 from __future__ import annotations
@@ -13,7 +13,7 @@ import numpy as np
 from pydantic import Field
 
 from plugins.base import PluginConfig, Samples, SeriesPlugin
-from plugins.synthetic_camera import SyntheticConfig, open_stage
+from plugins.synthetic_camera import SyntheticConfig, open_world
 
 
 class SyntheticSeriesConfig(SyntheticConfig):
@@ -51,7 +51,7 @@ class SyntheticTilt(SeriesPlugin):
     }
 
     def open(self) -> None:
-        self._stage = open_stage(self.config)
+        self._scenario, self._stage = open_world(self.config)
         self._clock = SeriesClock(self.context.clock_us, self.config.rate_hz)
         self._rng = np.random.default_rng([self.config.seed, 7101])
 
@@ -59,7 +59,7 @@ class SyntheticTilt(SeriesPlugin):
         from pipeline.scenarios import cx1_reading
 
         times = self._clock.due(timeout_s)
-        scenario, c = self._stage.scenario, self._stage.capture
+        scenario, c = self._scenario, self._stage.capture
         n = len(times)
         truth = np.tile(np.asarray(scenario.true_tilt_deg(c)), (n, 1))
         temp = np.full(n, float(scenario.temperature_c[c]))

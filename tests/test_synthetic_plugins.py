@@ -7,7 +7,7 @@ import pytest
 from pydantic import ValidationError
 
 from plugins.base import CameraPlugin, SensorContext, SeriesPlugin
-from plugins.synthetic_camera import SyntheticCamera, stage
+from plugins.synthetic_camera import SyntheticCamera, reset, stage, world
 from plugins.synthetic_lvdt import SyntheticLvdt
 from plugins.synthetic_tilt import SyntheticTilt
 
@@ -24,9 +24,9 @@ class FakeClock:
 
 @pytest.fixture(autouse=True)
 def fresh_stage():
-    stage.cache_clear()
+    reset()
     yield
-    stage.cache_clear()
+    reset()
 
 
 def make(cls, clock, **keys):
@@ -72,7 +72,7 @@ def test_camera_tilt_and_lvdt_follow_the_same_captures():
     tilt = make(SyntheticTilt, clock, rate_hz=20.0, **keys)
     lvdt = make(SyntheticLvdt, clock, **keys)
     with cam, tilt, lvdt:
-        scn = stage("table4-y", 3, "clean").scenario
+        scn = world("table4-y", 3, "clean")
         burst0 = cam.grab_burst(2, fps=10.0)
         assert [f.time_us for f in burst0] == [clock.now, clock.now]
         assert burst0[0].image.dtype == np.uint8 and burst0[0].image.shape == (2048, 2592)
@@ -98,7 +98,7 @@ def test_noisy_tilt_scatters_around_truth():
     clock = FakeClock()
     tilt = make(SyntheticTilt, clock, scenario="table2-x", noise="default", rate_hz=100.0)
     with tilt:
-        scn = stage("table2-x", 0, "default").scenario
+        scn = world("table2-x", 0, "default")
         clock.now += 20_000_000
         s = tilt.read(timeout_s=0.0)
     prof = scn.noise
@@ -114,11 +114,28 @@ def test_camera_cycles_captures_and_paces_frames():
 
     cam = make(SyntheticCamera, lambda: time.time_ns() // 1000, scenario="table2-x", noise="clean")
     with cam:
-        scn = stage("table2-x", 0, "clean").scenario
-        stage("table2-x", 0, "clean").bursts = scn.n_captures - 1    # last capture next
+        scn = world("table2-x", 0, "clean")
+        stage("table2-x", 0).bursts = scn.n_captures - 1    # last capture next
         last = cam.grab_burst(2, fps=20.0)
         first = cam.grab_burst(1, fps=20.0)
     assert last[1].time_us - last[0].time_us >= 45_000               # 1/fps apart
     assert np.array_equal(first[0].image, scn.render(0, 0))
     cam_dt = last[1].camera_time_us - last[0].camera_time_us
     assert cam_dt == last[1].time_us - last[0].time_us and last[0].camera_time_us >= 0
+
+
+def test_tilt_follows_the_camera_whatever_their_noise_profiles():
+    clock = FakeClock()
+    cam = make(SyntheticCamera, clock, scenario="table4-z", noise="clean", pace=False)
+    tilt = make(SyntheticTilt, clock, scenario="table4-z", noise="default", rate_hz=50.0)
+    with cam, tilt:
+        cam.grab_burst(1, fps=10.0)
+        cam.grab_burst(1, fps=10.0)                                   # capture 1 in view
+        clock.now += 2_000_000
+        y = tilt.read(timeout_s=0.0).values["tilt_y_deg"]
+        scn = world("table4-z", 0, "default")
+    prof = scn.noise
+    drift = prof.tilt_drift_deg_per_c[1] * (scn.temperature_c[1] - 20.0)
+    expected = scn.true_tilt_deg(1)[1] + prof.tilt_offset_deg[1] + drift
+    assert y.mean() == pytest.approx(expected, abs=0.002)
+    assert abs(y.mean() - scn.true_tilt_deg(0)[1]) > 0.15          # not the rest pose
