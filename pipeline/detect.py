@@ -84,7 +84,7 @@ def missing(spec: TargetSpec, window: Window, status: FrameStatus = FrameStatus.
 def clip_window(window: Window, image_shape: tuple[int, ...]) -> Window:
     """The window clipped to the image (may become empty)."""
     h, w = image_shape[:2]
-    x0, y0, x1, y1 = (int(round(v)) for v in window)
+    x0, y0, x1, y1 = (int(np.rint(v)) for v in window)
     return max(x0, 0), max(y0, 0), min(max(x1, 0), w), min(max(y1, 0), h)
 
 
@@ -125,11 +125,12 @@ def as_gray8(image: np.ndarray) -> np.ndarray:
 
 def find_grid(
     image: np.ndarray, window: Window, pattern: tuple[int, int], mask_boxes=(), *,
-    flags: int = SB_FLAGS, larger: bool = False,
+    flags: int = SB_FLAGS, larger: bool = False, scale: float = 1.0,
 ) -> np.ndarray | None:
     """SB inside ``window`` with ``mask_boxes`` painted flat: grid (r, c, 2) in image px, or None.
 
-    With ``larger`` the pattern is a minimum and the largest visible grid is returned.
+    With ``larger`` the pattern is a minimum and the largest visible grid is returned; with
+    ``scale`` < 1 SB runs on a downscaled copy (a fraction of the time; corners to ~0.06 px).
     """
     x0, y0, x1, y1 = window
     if x1 - x0 < 16 or y1 - y0 < 16:
@@ -146,6 +147,8 @@ def find_grid(
             if not masked:
                 crop, masked = crop.copy(), True
             crop[ay0:ay1, ax0:ax1] = np.median(crop[::4, ::4])
+    if scale != 1.0:
+        crop = cv2.resize(crop, None, fx=scale, fy=scale, interpolation=cv2.INTER_AREA)
     if larger:
         ok, corners, meta = cv2.findChessboardCornersSBWithMeta(crop, pattern, flags | cv2.CALIB_CB_LARGER)
         shape = meta.shape[:2] if ok else None
@@ -154,7 +157,8 @@ def find_grid(
         shape = (pattern[1], pattern[0])
     if not ok or corners is None or len(corners) != shape[0] * shape[1]:
         return None
-    return corners.reshape(shape[0], shape[1], 2).astype(np.float64) + [x0, y0]
+    grid = corners.reshape(shape[0], shape[1], 2).astype(np.float64)
+    return (grid + 0.5) / scale - 0.5 + [x0, y0]           # pixel centres at integers
 
 
 def canonical_grid(grid: np.ndarray, *, allow_transpose: bool) -> np.ndarray:
@@ -294,6 +298,7 @@ def place_subgrid(sub: np.ndarray, predicted_px: np.ndarray, cols: int, rows: in
 def detect_target(
     image: np.ndarray, spec: TargetSpec, window: Window, mask_boxes=(), *,
     predicted_px: np.ndarray | None = None, refine: bool = True, retry: bool = False,
+    locate_scale: float = 1.0,
 ) -> TargetDetection:
     """Find ``spec``'s board inside ``window`` (other boards masked): a TargetDetection.
 
@@ -301,13 +306,18 @@ def detect_target(
     CALIB_CB_ACCURACY), with ``retry`` again with EXHAUSTIVE and NORMALIZE (slow on failure);
     corners off the board's homography are dropped (PARTIAL). If the full pattern is not found
     and ``predicted_px`` (K, 2) gives the expected corners, the largest visible sub-grid is
-    placed at the indices the prediction names (PARTIAL); otherwise MISSING.
+    placed at the indices the prediction names (PARTIAL); otherwise MISSING. ``locate_scale``
+    < 1 first locates the board on a downscaled copy (the refinement needs only ~0.1 px).
     """
     gray = as_gray8(image)
     window = clip_window(window, gray.shape)
     pattern = (spec.cols, spec.rows)
     first = SB_LOCATE_FLAGS if refine else SB_FLAGS
-    grid = find_grid(gray, window, pattern, mask_boxes, flags=first)
+    grid = None
+    if refine and locate_scale < 1.0:
+        grid = find_grid(gray, window, pattern, mask_boxes, flags=first, scale=locate_scale)
+    if grid is None:
+        grid = find_grid(gray, window, pattern, mask_boxes, flags=first)
     if grid is None and retry:
         grid = find_grid(gray, window, pattern, mask_boxes, flags=SB_RETRY_FLAGS)
     if grid is not None:
@@ -328,10 +338,12 @@ def detect_target(
                            spec.cols, spec.rows)
     return missing(spec, window) if placed is None else validated(placed, spec, window)
 
-from pipeline.detect_burst import BurstAverage, average_burst  # noqa: E402  (public API here)
-from pipeline.detect_track import Tracker  # noqa: E402
+
+# Public API in one place; these modules import the functions above, hence at the end.
+from pipeline.detect_burst import BurstAverage, average_burst
+from pipeline.detect_track import Tracker
 
 __all__ = [
-    "BurstAverage", "TargetDetection", "TargetSpec", "Tracker", "average_burst", "canonical_order",
-    "detect_target", "fit_homography",
+    "BurstAverage", "TargetDetection", "TargetSpec", "Tracker", "average_burst", "box_around",
+    "canonical_order", "detect_target", "fit_homography",
 ]

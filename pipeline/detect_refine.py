@@ -47,14 +47,7 @@ def refine_grid(gray: np.ndarray, grid: np.ndarray) -> np.ndarray:
     lo, hi = np.floor(p0.min(0)) - R - 2, np.ceil(p0.max(0)) + R + 3
     window = (int(max(lo[0], 0)), int(max(lo[1], 0)), int(min(hi[0], w)), int(min(hi[1], h)))
     gx, gy = gradient(gray, window)
-    oy, ox = np.mgrid[-R:R + 1, -R:R + 1]
-    base = np.rint(p0).astype(int)
-    rx = (ox.ravel()[None] + (base[:, :1] - p0[:, :1])).astype(np.float32)   # (N, P) from corner
-    ry = (oy.ravel()[None] + (base[:, 1:] - p0[:, 1:])).astype(np.float32)
-    xi = base[:, :1] + ox.ravel()[None] - window[0]
-    yi = base[:, 1:] + oy.ravel()[None] - window[1]
-    inside = (xi >= 0) & (xi < gx.shape[1]) & (yi >= 0) & (yi < gx.shape[0])
-    fits = [_fit_lines(rx, ry, inside, xi, yi, gx, gy, d) for d in (d_row, d_col)]
+    fits = [_fit_lines(_Patch(p0, d, R, window, gx.shape), gx, gy, d) for d in (d_row, d_col)]
     (na, da, fa), (nb, db, fb) = fits
     det = na[:, 0] * nb[:, 1] - na[:, 1] * nb[:, 0]
     ok = fa & fb & (np.abs(det) > 1e-6)
@@ -64,13 +57,37 @@ def refine_grid(gray: np.ndarray, grid: np.ndarray) -> np.ndarray:
     return (p0 + np.where(ok[:, None], q, 0.0)).reshape(rows, cols, 2)
 
 
-def _fit_lines(rx, ry, inside, xi, yi, gx, gy, dirs):
+class _Patch:
+    """Pixels around every corner that may lie near one family of edge lines (N, P).
+
+    A strip along the family's mean direction, tall enough for the steepest line in it: a
+    fifth of the work of a square patch for a board with little roll.
+    """
+
+    def __init__(self, p0, dirs, R, window, shape):
+        u = dirs[1] - dirs[0]
+        horizontal = abs(u[:, 0]).sum() >= abs(u[:, 1]).sum()
+        a, b = (u[:, 0], u[:, 1]) if horizontal else (u[:, 1], u[:, 0])
+        slope = float(np.max(np.abs(b) / np.maximum(np.abs(a), 1e-9)))
+        S = int(min(R, np.ceil(BAND_PX * np.sqrt(1 + slope**2) + R * slope + 1)))
+        o_long, o_short = np.mgrid[-R:R + 1, -S:S + 1]
+        ox, oy = (o_long, o_short) if horizontal else (o_short, o_long)
+        base = np.rint(p0).astype(int)
+        self.rx = (ox.ravel()[None] + (base[:, :1] - p0[:, :1])).astype(np.float32)
+        self.ry = (oy.ravel()[None] + (base[:, 1:] - p0[:, 1:])).astype(np.float32)
+        self.xi = base[:, :1] + ox.ravel()[None] - window[0]
+        self.yi = base[:, 1:] + oy.ravel()[None] - window[1]
+        self.inside = (self.xi >= 0) & (self.xi < shape[1]) & (self.yi >= 0) & (self.yi < shape[0])
+
+
+def _fit_lines(patch: _Patch, gx, gy, dirs):
     """Weighted total-least-squares edge line at every corner, in coordinates relative to it.
 
     Pixels within BAND_PX of the line along ``dirs`` (2, N, 2) and on the middle part of each
     side are weighted by |gradient · normal|. Returns unit normals (N, 2), offsets (N,) with
     n·p = d, and ok (N,).
     """
+    rx, ry, xi, yi, inside = patch.rx, patch.ry, patch.xi, patch.yi, patch.inside
     N = len(rx)
     u = dirs[1] - dirs[0]
     u = (u / np.linalg.norm(u, axis=1, keepdims=True)).astype(np.float32)

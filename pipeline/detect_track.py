@@ -23,13 +23,23 @@ import cv2
 import numpy as np
 
 from pipeline.detect import (
-    TargetDetection, TargetSpec, Window, as_gray8, box_around, clip_window, detect_target,
-    find_grid, has_contrast, missing, square_size_px,
+    TargetDetection,
+    TargetSpec,
+    Window,
+    as_gray8,
+    box_around,
+    clip_window,
+    detect_target,
+    find_grid,
+    has_contrast,
+    missing,
+    square_size_px,
 )
 from pipeline.quality import FrameStatus
 
 BORDER_SQ = 1.3          # outer squares + white margin around the inner corners, in squares
 MASK_SQ = 1.8            # painted-out box around a found board, in squares
+TIGHT_SQ_PX = 17.0       # tight windows are located at half resolution if squares stay ≥ this
 LOCATE_SQ_PX = 12.0      # wide and full-frame searches run downscaled to squares of about this
 LOCATE_MIN_SCALE = 0.25
 
@@ -45,18 +55,19 @@ class Tracker:
     """Detects every configured target in each frame; tells identical boards apart by ROI + continuity.
 
     ``pad_px`` is the camera motion allowed between consecutive frames around the last position,
-    ``wide_pad_px`` the second, wider search when a target is not found there.
+    ``wide_pad_px`` the second, wider search when a target is not found there; ``refine=False``
+    measures corners with SB's CALIB_CB_ACCURACY instead of :func:`refine_grid` (comparison).
     """
 
     def __init__(self, specs: list[TargetSpec], image_shape: tuple[int, ...], *,
-                 pad_px: float = 16.0, wide_pad_px: float = 160.0):
+                 pad_px: float = 16.0, wide_pad_px: float = 160.0, refine: bool = True):
         patterns = [(s.cols, s.rows) for s in specs]
         for s in specs:
             if s.roi is None and patterns.count((s.cols, s.rows)) > 1:
                 raise ValueError(f"target {s.name!r}: identical boards need a roi each")
         self.specs = list(specs)
         self.image_shape = tuple(image_shape[:2])
-        self.pad_px, self.wide_pad_px = pad_px, wide_pad_px
+        self.pad_px, self.wide_pad_px, self.refine = pad_px, wide_pad_px, refine
         self._state = {s.name: _TargetState() for s in specs}
 
     def reset(self) -> None:
@@ -81,10 +92,10 @@ class Tracker:
         for spec in self.specs:                          # 2. wide window, located downscaled
             if spec.name not in found:
                 self._locate(gray, spec, self._window(spec, self.wide_pad_px, found), found)
+        full = (0, 0, gray.shape[1], gray.shape[0])
         for spec in self.specs:                          # 3. full frame, located downscaled
-            if spec.name not in found:
-                if not self._locate(gray, spec, (0, 0, gray.shape[1], gray.shape[0]), found):
-                    break                                # no further board anywhere in the frame
+            if spec.name not in found and not self._locate(gray, spec, full, found):
+                break                                    # no further board anywhere in the frame
         for spec in self.specs:                          # 4. hard cases where it is expected
             if spec.name not in found and self._prediction_trusted(spec, found):
                 self._search_window(gray, spec, found, hard=True)
@@ -100,8 +111,10 @@ class Tracker:
     def _search_window(self, gray, spec: TargetSpec, found: dict, *, hard: bool = False) -> None:
         """Full pattern in the tight predicted window; ``hard``: SB's slow modes and sub-grids too."""
         window = self._window(spec, self.pad_px, found)
-        det = detect_target(gray, spec, window, self._masks(found), retry=hard,
-                            predicted_px=self._predicted(spec, found) if hard else None)
+        scale = float(np.clip(TIGHT_SQ_PX / self._sq(spec), 0.5, 1.0))
+        det = detect_target(gray, spec, window, self._masks(found), retry=hard, refine=self.refine,
+                            predicted_px=self._predicted(spec, found) if hard else None,
+                            locate_scale=scale)
         if det.usable:
             self._claim(gray, spec, det, found, tight=True)
 
@@ -127,7 +140,7 @@ class Tracker:
             crop = cv2.resize(crop, None, fx=scale, fy=scale, interpolation=cv2.INTER_AREA)
         if not has_contrast(crop):
             return False
-        masks = [tuple(int(round((v - o) * scale)) for v, o in zip(b, (x0, y0, x0, y0)))
+        masks = [tuple(int(np.rint((v - o) * scale)) for v, o in zip(b, (x0, y0, x0, y0)))
                  for b in self._masks(found)]
         h, w = crop.shape
         grid = find_grid(crop, (0, 0, w, h), (spec.cols, spec.rows), masks, flags=0)
@@ -136,7 +149,7 @@ class Tracker:
         coarse = grid.reshape(-1, 2) / scale + [x0, y0]
         window = box_around(coarse, BORDER_SQ * square_size_px(coarse, spec.cols, spec.rows)
                             + self.pad_px, gray.shape)
-        det = detect_target(gray, spec, window, self._masks(found))
+        det = detect_target(gray, spec, window, self._masks(found), refine=self.refine)
         if det.usable:
             self._claim(gray, spec, det, found, tight=False)
         return True
@@ -210,7 +223,7 @@ class Tracker:
                     continue
                 pred = self._state[other.name].last_px + shift
                 window = box_around(pred, BORDER_SQ * self._sq(other) + self.pad_px, self.image_shape)
-                d = detect_target(gray, other, window, masks)
+                d = detect_target(gray, other, window, masks, refine=self.refine)
                 if d.usable:
                     confirmed[other.name] = d
             key = (len(confirmed), -float(np.linalg.norm(shift)))

@@ -7,10 +7,21 @@ import numpy as np
 import pytest
 
 from pipeline.detect import (
-    TargetSpec, Tracker, average_burst, canonical_order, detect_target, fit_homography,
+    TargetSpec,
+    Tracker,
+    average_burst,
+    box_around,
+    canonical_order,
+    detect_target,
+    fit_homography,
 )
-from pipeline.detect import box_around
-from pipeline.detect_synth import SynthBoard, pose_homography, render_radiance, to_uint8, two_board_scene
+from pipeline.detect_synth import (
+    SynthBoard,
+    pose_homography,
+    render_radiance,
+    to_uint8,
+    two_board_scene,
+)
 from pipeline.quality import FrameStatus
 
 SHAPE = (1400, 2000)           # smaller than the camera's frame: fast, same board size

@@ -11,8 +11,7 @@ import cv2
 import numpy as np
 import pytest
 
-from pipeline.detect import TargetSpec, Tracker, detect_target
-from pipeline.detect import box_around
+from pipeline.detect import TargetSpec, Tracker, box_around, detect_target
 from pipeline.detect_synth import SynthBoard, render_radiance, to_uint8, two_board_scene
 from pipeline.quality import FrameStatus
 
@@ -112,7 +111,7 @@ def occluded(radiance, boards, corner: int, radius_sq: float = 0.6):
     """The frame with a grey disk (a bird, a leaf) over one corner of the moving board."""
     rad = radiance.copy()
     c = boards[0].corners_px()[corner]
-    cv2.circle(rad, (int(round(c[0])), int(round(c[1]))), int(radius_sq * 34), 0.5, -1, cv2.LINE_AA)
+    cv2.circle(rad, (int(np.rint(c[0])), int(np.rint(c[1]))), int(radius_sq * 34), 0.5, -1, cv2.LINE_AA)
     return to_uint8(rad, noise_dn=2.0)
 
 
