@@ -51,7 +51,6 @@ TILT_BURST_HZ, TILT_SPARSE_S = 20.0, 60.0   # tilt: 20 Hz around bursts, sparse 
 LVDT_BURST_HZ, LVDT_SPARSE_S = 10.0, 60.0
 SENSOR_WINDOW_S = 1.0                       # dense sampling this long before/after a burst
 TILT_REFERENCE_C = 20.0                     # temperature of zero tilt drift
-DAY_US = 86_400_000_000
 
 SCENARIOS: tuple[str, ...] = (
     "table2-x", "table2-y", "table2-z", "table4-x", "table4-y", "table4-z", "longterm-6d",
