@@ -339,11 +339,19 @@ def detect_target(
     return missing(spec, window) if placed is None else validated(placed, spec, window)
 
 
-# Public API in one place; these modules import the functions above, hence at the end.
+# Public API in one place. detect_track imports this module, so Tracker is resolved lazily.
 from pipeline.detect_burst import BurstAverage, average_burst
-from pipeline.detect_track import Tracker
+
+
+def __getattr__(name: str):
+    if name == "Tracker":
+        from pipeline.detect_track import Tracker
+
+        return Tracker
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 __all__ = [
-    "BurstAverage", "TargetDetection", "TargetSpec", "Tracker", "average_burst", "box_around",
-    "canonical_order", "detect_target", "fit_homography",
+    "BurstAverage", "TargetDetection", "TargetSpec",
+    "Tracker",  # noqa: F822  (resolved by __getattr__)
+    "average_burst", "box_around", "canonical_order", "detect_target", "fit_homography",
 ]
