@@ -111,15 +111,18 @@ def has_contrast(patch: np.ndarray) -> bool:
     if sub.size < 16:
         return False
     lo, hi = np.percentile(sub, (1, 99))
-    return bool(hi - lo >= MIN_RANGE_DN * (256.0 if patch.dtype == np.uint16 else 1.0))
+    return bool(hi - lo >= MIN_RANGE_DN)
 
 
 def as_gray8(image: np.ndarray) -> np.ndarray:
-    """8-bit grayscale view of a uint8 or uint16 frame (SB needs 8 bits)."""
+    """8-bit grayscale of a uint8 frame or a 10-, 12- or 16-bit one in uint16 (SB needs 8 bits).
+
+    A uint16 frame is shifted by its used bits, so Mono12 (0–4095) keeps its contrast."""
     if image.dtype == np.uint8:
         return image
     if image.dtype == np.uint16:
-        return (image >> 8).astype(np.uint8)
+        shift = max(int(image.max()).bit_length() - 8, 0)
+        return (image >> shift).astype(np.uint8)
     return np.clip(image, 0, 255).astype(np.uint8)
 
 
@@ -322,7 +325,8 @@ def detect_target(
         grid = find_grid(gray, window, pattern, mask_boxes, flags=SB_RETRY_FLAGS)
     if grid is not None:
         grid = canonical_grid(grid, allow_transpose=False)
-        det = validated((refine_grid(gray, grid) if refine else grid).reshape(-1, 2), spec, window)
+        fine = refine_grid(image, grid) if refine else grid     # full bit depth for the fit
+        det = validated(fine.reshape(-1, 2), spec, window)
         if det.usable or predicted_px is None:
             return det
     if predicted_px is None or not np.isfinite(predicted_px).all():
@@ -334,7 +338,7 @@ def detect_target(
     expected_sq = square_size_px(predicted_px, spec.cols, spec.rows)
     if not abs(square_size_px(sub.reshape(-1, 2), sub.shape[1], sub.shape[0]) / expected_sq - 1) < 0.25:
         return missing(spec, window)                     # not this board's squares
-    placed = place_subgrid(refine_grid(gray, sub) if refine else sub, predicted_px,
+    placed = place_subgrid(refine_grid(image, sub) if refine else sub, predicted_px,
                            spec.cols, spec.rows)
     return missing(spec, window) if placed is None else validated(placed, spec, window)
 

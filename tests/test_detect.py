@@ -126,11 +126,13 @@ def test_no_board_in_window_is_missing_nan(scene):
     assert det.status == FrameStatus.MISSING and np.isnan(det.corners_px).all()
 
 
-def test_uint16_frames(scene):
+@pytest.mark.parametrize("scale", [16, 256])            # Mono12 and Mono16 in uint16
+def test_uint16_frames(scene, scale):
     (moving, _), img = scene
-    det = detect_target(img.astype(np.uint16) * 256, MOVING, box_around(moving.corners_px(), 80,
-                                                                         img.shape))
+    window = box_around(moving.corners_px(), 80, img.shape)
+    det = detect_target(img.astype(np.uint16) * scale, MOVING, window)
     assert det.status == FrameStatus.OK
+    assert corner_errors(det, moving.corners_px()).max() < 0.05
 
 
 def test_homography_fit_flags_a_displaced_corner():
