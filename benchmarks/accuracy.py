@@ -1,8 +1,9 @@
 """Accuracy of the four methods on the simulator's presets, beside the paper and the Cramér–Rao bound.
 
 Corner-level Monte Carlo: each preset's true poses (pipeline/scenarios.py) are projected through
-the true camera; Gaussian noise of the burst-averaged corner sigma *measured on rendered frames*
-of the same noise profile (pipeline/detect.py on pipeline/render.py output, table 0) is added;
+the true camera and a burst-mean corner error field is added, drawn (random sign) from the
+errors of the product's detector (pipeline/detect.py) on frames rendered with the same noise
+profile (pipeline/render.py), so shimmer's spatial correlation is kept (table 0);
 the CX-1 readings are the simulator's (offset, temperature drift, noise, quantum), averaged over
 each burst; the intrinsics are the profile's imperfect calibration. Rendering every frame of
 every preset would take hours on this machine, hence the corner-level draw. Table 2 prints RMSE
@@ -76,12 +77,16 @@ def burst_tilt(scn) -> tuple[np.ndarray, np.ndarray]:
     return out, temp
 
 
-def draw(scn, truth: Truth, tilt, temp, sigma_px: float, rng) -> CaptureData:
-    """One corner-level Monte-Carlo draw of a scenario's CaptureData."""
+def draw(scn, tilt, temp, pool: np.ndarray, rng) -> CaptureData:
+    """One corner-level Monte-Carlo draw: true corners plus an error field drawn from ``pool``
+    (burst-mean detection errors measured on renders, (P, K, 2)) with a random sign."""
     corners = {}
+    sigma_px = float(np.sqrt(np.nanmean(pool**2)))
     for name in scn.boards:
         clean = np.stack([scn.true_corners_px(c, name) for c in range(scn.n_captures)])
-        corners[name] = clean + rng.normal(0.0, sigma_px, clean.shape)
+        pick = rng.integers(0, len(pool), scn.n_captures)
+        sign = rng.choice([-1.0, 1.0], scn.n_captures)[:, None, None]
+        corners[name] = clean + sign * np.nan_to_num(pool[pick])
     return CaptureData(
         time_us=scn.capture_time_us, corners_px=corners, boards=dict(scn.boards),
         roles=dict(scn.roles), intrinsics=scn.intrinsics_config,
@@ -89,6 +94,11 @@ def draw(scn, truth: Truth, tilt, temp, sigma_px: float, rng) -> CaptureData:
         tilt_deg=tilt, tilt_sigma_deg=tilt_sigma_deg(scn), temperature_c=temp,
         R_cs=scn.mounting_config,
     )
+
+
+def gaussian_pool(sigma_px: float, size: int = 256, seed: int = 0) -> np.ndarray:
+    """A pool of i.i.d. Gaussian error fields (for --sigma-px)."""
+    return np.random.default_rng(seed).normal(0.0, sigma_px, (size, 20, 2))
 
 
 def tilt_sigma_deg(scn) -> float:
@@ -100,12 +110,12 @@ def tilt_sigma_deg(scn) -> float:
     return float(np.sqrt(p.tilt_noise_deg**2 / n + p.tilt_resolution_deg**2 / 12 + drift**2 + 1e-8))
 
 
-def measured_corner_sigma(profile: str, captures: int, frames: int) -> tuple[float, int]:
-    """Burst-mean corner error (px, per coordinate) of the product's detector on renders."""
+def render_error_pool(profile: str, captures: int, frames: int) -> np.ndarray:
+    """Burst-mean corner errors (P, K, 2) px of the product's detector on rendered frames."""
     from pipeline.detect import TargetSpec, average_burst, detect_target
 
     scn = make_scenario("table4-x", noise=profile, captures=captures, frames_per_capture=frames)
-    errs = []
+    fields = []
     for c in range(captures):
         images = [scn.render(c, f) for f in range(frames)]
         for name, board in scn.boards.items():
@@ -114,13 +124,21 @@ def measured_corner_sigma(profile: str, captures: int, frames: int) -> tuple[flo
             dets = [detect_target(im, spec, scn.rois[name], others) for im in images]
             burst = average_burst(np.stack([d.corners_px for d in dets]),
                                   np.array([int(d.status) for d in dets]))
-            errs.append((burst.mean - scn.true_corners_px(c, name)).ravel())
-    e = np.concatenate(errs)
-    e = e[np.isfinite(e)]
-    return float(np.sqrt(np.mean(e**2))), len(e) // 2
+            fields.append(burst.mean - scn.true_corners_px(c, name))
+    return np.stack(fields)
 
 
-def run_preset(name: str, profile: str, sigma_px: float, repeats: int, captures: int | None):
+def scale_error_ppm(pool: np.ndarray, board_px: np.ndarray) -> tuple[float, float]:
+    """RMS of the fields' isotropic scale component (ppm) and what i.i.d. noise of the same RMS
+    would give: the scale of a board's image is its depth, so this drives the z error."""
+    pc = board_px - board_px.mean(axis=0)
+    norm = np.sum(pc**2)
+    s = np.array([np.nansum(pc * f) / norm for f in pool])
+    iid = np.sqrt(np.nanmean(pool**2) / norm)
+    return float(1e6 * np.sqrt(np.mean(s**2))), float(1e6 * iid)
+
+
+def run_preset(name: str, profile: str, pool: np.ndarray, repeats: int, captures: int | None):
     """Errors, sigmas and CRB per method, pooled over repeats (reference capture excluded)."""
     out = {m: {"err": [], "sig": []} for m in METHODS}
     crb = []
@@ -128,7 +146,7 @@ def run_preset(name: str, profile: str, sigma_px: float, repeats: int, captures:
         scn = make_scenario(name, noise=profile, seed=seed, captures=captures, frames_per_capture=1)
         truth = scenario_truth(scn)
         tilt, temp = burst_tilt(scn)
-        data = draw(scn, truth, tilt, temp, sigma_px, np.random.default_rng([seed, 99]))
+        data = draw(scn, tilt, temp, pool, np.random.default_rng([seed, 99]))
         for m in METHODS:
             res = solve(m, data)
             out[m]["err"].append((res.displacement_mm["moving"] - truth.displacement_mm)[1:])
@@ -143,16 +161,17 @@ def fmt3(v) -> str:
     return " ".join(f"{x:7.3f}" if np.isfinite(x) else "      -" for x in v)
 
 
-def accuracy_table(profile: str, sigma_px: float, repeats: int, longterm_captures: int) -> dict:
+def accuracy_table(profile: str, pool: np.ndarray, source: str, repeats: int,
+                   longterm_captures: int) -> dict:
     paper = paper_figures()
-    print(f"\nTable 2 — RMSE per axis (mm), profile '{profile}', corner sigma {sigma_px:.4f} px "
-          f"(measured on renders), {repeats} repeats per table preset")
+    print(f"\nTable 2 — RMSE per axis (mm), profile '{profile}', corner errors: {source}, "
+          f"{repeats} repeats per table preset, longterm-6d {longterm_captures} captures once")
     print(f"{'preset':<12}{'method':<11}{'RMSE x, y, z':>24}{'paper x, y, z':>24}"
           f"{'CRB x, y, z':>24}{'RMSE/σ x, y, z':>24}{'cov95':>7}{'n':>6}")
     summary = {}
     for name in (*TABLES, "longterm-6d"):
         lt = name == "longterm-6d"
-        out, crb = run_preset(name, profile, sigma_px, 1 if lt else repeats,
+        out, crb = run_preset(name, profile, pool, 1 if lt else repeats,
                               longterm_captures if lt else None)
         for m in METHODS:
             e, s = out[m]["err"], out[m]["sig"]
@@ -185,13 +204,12 @@ def headline(summary: dict, paper: dict) -> None:
         print(f"{m:<11}{ours_in:>10.3f}{ours_out:>14.3f}{p_in:>10.3f}{p_out:>11.3f}{tag}")
 
 
-def speed_table(profile: str, sigma_px: float, captures: int, appends: int) -> None:
+def speed_table(profile: str, pool: np.ndarray, captures: int, appends: int) -> None:
     from pipeline.graph import IncrementalGraph
 
     scn = make_scenario("longterm-6d", noise=profile, captures=captures + appends, frames_per_capture=1)
-    truth = scenario_truth(scn)
     tilt, temp = burst_tilt(scn)
-    data = draw(scn, truth, tilt, temp, sigma_px, np.random.default_rng(5))
+    data = draw(scn, tilt, temp, pool, np.random.default_rng(5))
     t0 = time.perf_counter()
     solve("graph", data)
     batch_s = time.perf_counter() - t0
@@ -222,13 +240,21 @@ def main() -> None:
     args = parser.parse_args()
     repeats = 12 if args.quick else 40
     long_c = 288 if args.quick else 864
-    sigma = args.sigma_px
-    if sigma is None:
-        sigma, n = measured_corner_sigma(args.profile, 1 if args.quick else 3, 10)
-        print(f"Table 0 — burst-mean (10 frames) corner error on renders, profile '{args.profile}':"
-              f" {sigma:.4f} px RMS per coordinate over {n} corners")
-    accuracy_table(args.profile, sigma, repeats, long_c)
-    speed_table(args.profile, sigma, 844 if not args.quick else 268, 20)
+    if args.sigma_px is not None:
+        pool, source = gaussian_pool(args.sigma_px), f"i.i.d. Gaussian {args.sigma_px} px"
+    else:
+        pool = render_error_pool(args.profile, 4 if args.quick else 12, 10)
+        rms = float(np.sqrt(np.nanmean(pool**2)))
+        source = (f"burst-mean (10 frames) detection errors on {len(pool)} rendered board views, "
+                  f"resampled with random sign ({rms:.4f} px RMS per coordinate)")
+        scn0 = make_scenario("table4-x", noise=args.profile, captures=1, frames_per_capture=1)
+        ppm, iid = scale_error_ppm(pool, scn0.true_corners_px(0, "moving"))
+        print(f"Table 0 — {source}")
+        print(f"  board-scale part of those fields: {ppm:.0f} ppm RMS = {ppm * 9.75e-3:.2f} mm of "
+              f"apparent depth at 9.75 m; i.i.d. noise of the same RMS would give {iid:.0f} ppm "
+              f"({iid * 9.75e-3:.2f} mm): the errors are spatially correlated (shimmer)")
+    accuracy_table(args.profile, pool, source, repeats, long_c)
+    speed_table(args.profile, pool, 844 if not args.quick else 268, 20)
 
 
 if __name__ == "__main__":

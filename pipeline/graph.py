@@ -28,7 +28,7 @@ import numpy as np
 
 from pipeline.estimate import (
     CORNER_SIGMA_PX,
-    FOCAL_SIGMA_REL,
+    FOCAL_SIGMA_PX,
     K1_SIGMA,
     K2_SIGMA,
     P_SIGMA,
@@ -229,10 +229,10 @@ def initial_values(prep: Prepared, poses: dict[str, tuple[np.ndarray, np.ndarray
         if not prep.masks[m][ref].any():
             continue
         M_ref = W[ref].compose(_pose(R[ref], t[ref])) if j != j0 else N0.inverse()
-        for i in W:
+        for i, W_i in W.items():
             if not prep.masks[m][i].any():
                 continue
-            M_i = W[i].compose(_pose(R[i], t[i])) if i != ref else M_ref
+            M_i = W_i.compose(_pose(R[i], t[i])) if i != ref else M_ref
             if not prep.options.pier_rotation:
                 M_i = gtsam.Pose3(M_ref.rotation(), M_i.translation())
             v.insert(mov_key(j, i), M_i.inverse())
@@ -256,12 +256,15 @@ def _cal3ds2(intr: Intrinsics):
 
 def _cal_sigmas(data: CaptureData, options: SolveOptions) -> np.ndarray:
     """Cal3DS2 prior sigmas (fx, fy, s, u0, v0, k1, k2, p1, p2) from the calibration."""
-    intr = data.intrinsics
     given = {**(data.intrinsics_sigma or {}), **(options.intrinsics_sigma or {})}
-    default = {"fx": FOCAL_SIGMA_REL * intr.fx, "fy": FOCAL_SIGMA_REL * intr.fy,
+    default = {"fx": FOCAL_SIGMA_PX, "fy": FOCAL_SIGMA_PX,
                "cx": PRINCIPAL_POINT_SIGMA_PX, "cy": PRINCIPAL_POINT_SIGMA_PX,
                "k1": K1_SIGMA, "k2": K2_SIGMA, "p1": P_SIGMA, "p2": P_SIGMA}
     s = {k: float(given.get(k, d)) for k, d in default.items()}
+    # The monitoring frames carry no information on focal length (the Hessian's eigenvalue
+    # along f equals the prior's): a calibration sigma of ~20 px only makes the system
+    # singular (condition ~1e15: Cholesky fails, LM crawls). Hold f at its calibrated value.
+    s["fx"], s["fy"] = min(s["fx"], FOCAL_SIGMA_PX), min(s["fy"], FOCAL_SIGMA_PX)
     return np.array([s["fx"], s["fy"], SKEW_SIGMA, s["cx"], s["cy"], s["k1"], s["k2"],
                      s["p1"], s["p2"]])
 
@@ -574,20 +577,36 @@ def reprojection_rms(prep: Prepared, values) -> np.ndarray:
 # --- incremental (iSAM2) -------------------------------------------------------------------
 
 class IncrementalGraph:
-    """iSAM2 over a running campaign: a batch start, then :meth:`append` one capture at a time."""
+    """iSAM2 over a running campaign: a batch start, then :meth:`append` one capture at a time.
+
+    The batch refines the intrinsics; iSAM2 then holds them at that estimate (fixed-K factors):
+    with them free the system is too poorly conditioned for iSAM2's undamped steps. Re-run the
+    batch (``solve_graph``) now and then to refine them again.
+    """
 
     def __init__(self, data: CaptureData, options: SolveOptions | None = None):
+        from dataclasses import replace
+
         gtsam = _g()[0]
-        self.options = options or SolveOptions()
-        self.prep = prepare(data, self.options)
+        options = options or SolveOptions()
+        self.prep = prepare(data, options)
         if gauge_target(self.prep) is None:
             raise ValueError("the reference capture must show the stationary and a moving target")
         values = initial_values(self.prep, self.prep.init)
         values = optimize(build_graph(self.prep, values, robust=False), values)
-        robust = self.options.huber_k is not None
-        graph = build_graph(self.prep, values, robust=robust)
+        robust = options.huber_k is not None
         if robust:
-            values = optimize(graph, values)
+            values = optimize(build_graph(self.prep, values, robust=True), values)
+        if values.exists(cal_key()):
+            cal = values.atCal3DS2(cal_key())
+            k = cal.k()
+            intr = Intrinsics(cal.fx(), cal.fy(), cal.px(), cal.py(),
+                              (k[0], k[1], k[2], k[3], data.intrinsics.dist[4]))
+            values.erase(cal_key())
+            self.prep.data = replace(self.prep.data, intrinsics=intr)
+        self.options = replace(options, refine_intrinsics=False)
+        self.prep.options = self.options
+        graph = build_graph(self.prep, values, robust=robust)
         self.models = noise_models(self.prep, values, robust=robust)
         params = gtsam.ISAM2Params()
         params.relinearizeSkip = 1          # new captures' Huber weights follow their estimate
@@ -628,7 +647,6 @@ class IncrementalGraph:
         both.insert(new)
         add_capture_factors(g, self.prep, both, i, self.models, self.last)
         self.isam.update(g, new)
-        self.isam.update()
         self.values = self.isam.calculateEstimate()
         self.last = i
         disp, sig = {}, {}
