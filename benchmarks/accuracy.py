@@ -33,6 +33,7 @@ from pipeline.scenarios import make_scenario
 
 PAPER = Path(__file__).resolve().parents[1] / "pipeline" / "paper_results.json"
 METHODS = ("stationary", "target", "tilt", "graph")
+GRID_PX = np.stack(np.meshgrid(np.arange(5.0), np.arange(4.0)), axis=-1).reshape(-1, 2) * 33.9
 TABLES = ("table2-x", "table2-y", "table2-z", "table4-x", "table4-y", "table4-z")
 
 
@@ -77,11 +78,19 @@ def burst_tilt(scn) -> tuple[np.ndarray, np.ndarray]:
     return out, temp
 
 
+def effective_sigma_px(pool: np.ndarray) -> float:
+    """The i.i.d. corner sigma with the same effect on a board's depth as the pool's fields:
+    RMS × (measured board-scale error / what i.i.d. noise of that RMS gives). The solvers get
+    this, as a detector would estimate it from the frame-to-frame scatter of board scale."""
+    ppm, iid = scale_error_ppm(pool, GRID_PX)
+    return float(np.sqrt(np.nanmean(pool**2)) * max(ppm / iid, 1.0))
+
+
 def draw(scn, tilt, temp, pool: np.ndarray, rng) -> CaptureData:
     """One corner-level Monte-Carlo draw: true corners plus an error field drawn from ``pool``
     (burst-mean detection errors measured on renders, (P, K, 2)) with a random sign."""
     corners = {}
-    sigma_px = float(np.sqrt(np.nanmean(pool**2)))
+    sigma_px = effective_sigma_px(pool)
     for name in scn.boards:
         clean = np.stack([scn.true_corners_px(c, name) for c in range(scn.n_captures)])
         pick = rng.integers(0, len(pool), scn.n_captures)
@@ -247,12 +256,13 @@ def main() -> None:
         rms = float(np.sqrt(np.nanmean(pool**2)))
         source = (f"burst-mean (10 frames) detection errors on {len(pool)} rendered board views, "
                   f"resampled with random sign ({rms:.4f} px RMS per coordinate)")
-        scn0 = make_scenario("table4-x", noise=args.profile, captures=1, frames_per_capture=1)
-        ppm, iid = scale_error_ppm(pool, scn0.true_corners_px(0, "moving"))
+        ppm, iid = scale_error_ppm(pool, GRID_PX)
         print(f"Table 0 — {source}")
         print(f"  board-scale part of those fields: {ppm:.0f} ppm RMS = {ppm * 9.75e-3:.2f} mm of "
               f"apparent depth at 9.75 m; i.i.d. noise of the same RMS would give {iid:.0f} ppm "
               f"({iid * 9.75e-3:.2f} mm): the errors are spatially correlated (shimmer)")
+        print(f"  corner sigma given to the solvers and the CRB (same depth effect, i.i.d.): "
+              f"{effective_sigma_px(pool):.4f} px")
     accuracy_table(args.profile, pool, source, repeats, long_c)
     speed_table(args.profile, pool, 844 if not args.quick else 268, 20)
 
