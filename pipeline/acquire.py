@@ -34,6 +34,7 @@ ENVELOPE_KEEP_PERCENT = 25.0   # refit the drift on the earliest quarter of arri
 ENVELOPE_ITERATIONS = 2        # ... this many times (the lower envelope is a sharp line)
 BACK_TO_BACK_ABOVE_S = 60.0    # with `captures` given, longer schedules run bursts back to back
 SERIES_FLUSH_S = 1.0
+PROGRESS_EVERY_S = 30.0        # progress between bursts of a long schedule
 SERIES_WARMUP_S = 3.0          # longest wait for the series sensors to open before a burst
 SERIES_TAIL_S = 0.5            # series keep logging this long after the last burst
 SERIES_READ_S = 0.25
@@ -394,15 +395,15 @@ class Acquisition:
     def _bursts(self, start: float) -> None:
         if self.camera is None:
             if self.captures is None:
-                self.stop.wait()
+                self._wait_until(float("inf"))
             else:
-                self.stop.wait(self.captures * max(self.every_s, 0.0))
+                self._wait_until(time.monotonic() + self.captures * max(self.every_s, 0.0))
             return
         capture = self._next_capture()
         opened = self._open_camera()
         done, due = 0, start
         while not self.stop.is_set() and (self.captures is None or done < self.captures):
-            if not self.back_to_back and self.stop.wait(max(0.0, due - time.monotonic())):
+            if not self.back_to_back and self._wait_until(due):
                 break
             if not opened:
                 opened = self._open_camera()
@@ -421,6 +422,15 @@ class Acquisition:
                 self.log(self.camera_section, "schedule",
                          f"burst overran its slot by {late_s:.1f} s")
                 due = time.monotonic()
+
+    def _wait_until(self, t_monotonic: float) -> bool:
+        """Wait for a stop or ``t_monotonic``, reporting progress meanwhile; True if stopped."""
+        while (left := t_monotonic - time.monotonic()) > 0:
+            if self.stop.wait(min(left, PROGRESS_EVERY_S)):
+                return True
+            if left > PROGRESS_EVERY_S:
+                self._notify()
+        return self.stop.is_set()
 
     def _next_capture(self) -> int:
         index = self.store.frame_index(self.camera_section)
