@@ -2,8 +2,8 @@
 
 Every sample is stamped on the host clock (``plugins.base.host_time_us``). Each series sensor
 runs in its own thread and appends to ``raw/<section>`` in batches (each append commits).
-Camera frames go through a bounded queue to a writer thread: when the queue is full a frame
-is dropped and counted, memory never grows. Camera timestamps are mapped to host time by an
+Camera frames go through a bounded queue to a writer thread (frames waiting are appended in one
+commit): when the queue is full a frame is dropped and counted, memory never grows. Camera timestamps are mapped to host time by an
 offset and drift fitted over (camera time, host arrival) pairs (:func:`fit_camera_clock`);
 the mapping is kept in ``raw/<camera>`` attrs. Faults go to the store's event log. A stop
 (``stop_event`` or Ctrl-C) finishes the current burst, flushes what arrived and commits it.
@@ -39,6 +39,7 @@ SERIES_WARMUP_S = 3.0          # longest wait for the series sensors to open bef
 SERIES_TAIL_S = 0.5            # series keep logging this long after the last burst
 SERIES_READ_S = 0.25
 REOPEN_BACKOFF_S = (0.2, 5.0)
+WRITE_BATCH = 8                # frames waiting in the queue appended (and committed) together
 EVENT_QUEUE = 10_000           # events waiting for the disk; beyond this they are counted only
 
 
@@ -485,28 +486,52 @@ class Acquisition:
                          f"capture {capture}: frame queue full (writer behind)")
 
     def _write_frames(self) -> None:
-        """Writer thread: one committed append per frame (frames are one chunk each)."""
-        while True:
-            item = self._frames.get()
-            if item is None:
-                return
-            capture, frame, t_us = item
-            image = frame.image
-            if image is None or frame.status != FrameStatus.OK:
-                image = self._blank(image)
-                if image is None:
-                    continue
-            elif self._dtype is None:
-                self._dtype, self.frame_shape = image.dtype, image.shape
-            try:
-                self.store.append_frames(self.camera_section, image[None], t_us, capture,
-                                         int(frame.status), camera_time_us=frame.camera_time_us)
-            except Exception as exc:     # noqa: BLE001 - a full disk must not hang the engine
-                self.log(self.camera_section, "write_failed", f"{type(exc).__name__}: {exc}")
-                continue
-            self.report.frames_stored += 1
-            if frame.status != FrameStatus.OK:
-                self.report.frames_flagged += 1
+        """Writer thread: frames waiting in the queue are appended together (one commit)."""
+        done = False
+        while not done:
+            batch = [self._frames.get()]
+            while batch[-1] is not None and len(batch) < WRITE_BATCH:
+                try:
+                    batch.append(self._frames.get_nowait())
+                except queue.Empty:
+                    break
+            if batch[-1] is None:
+                batch.pop()
+                done = True
+            rows = [row for row in map(self._row, batch) if row is not None]
+            start = 0
+            for end in range(1, len(rows) + 1):        # runs of one shape and dtype
+                if end == len(rows) or rows[end][0].shape != rows[start][0].shape \
+                        or rows[end][0].dtype != rows[start][0].dtype:
+                    self._append(rows[start:end])
+                    start = end
+
+    def _row(self, item) -> tuple | None:
+        """(pixels, time_us, capture, status, camera_time_us) of a queued frame."""
+        capture, frame, t_us = item
+        image = frame.image
+        if image is None or frame.status != FrameStatus.OK:
+            image = self._blank(image)
+            if image is None:
+                self.log(self.camera_section, "write_failed",
+                         f"capture {capture}: failed frame before any frame gave the size")
+                return None
+        elif self._dtype is None:
+            self._dtype, self.frame_shape = image.dtype, image.shape
+        return image, t_us, capture, int(frame.status), frame.camera_time_us
+
+    def _append(self, rows: list[tuple]) -> None:
+        """One committed append of frames of one shape; a failure is logged, not raised."""
+        images, t_us, capture, status, camera_us = zip(*rows)
+        try:
+            self.store.append_frames(self.camera_section, np.stack(images), list(t_us),
+                                     list(capture), list(status), camera_time_us=list(camera_us))
+        except Exception as exc:         # noqa: BLE001 - a full disk must not hang the engine
+            self.log(self.camera_section, "write_failed",
+                     f"{len(rows)} frames lost: {type(exc).__name__}: {exc}")
+            return
+        self.report.frames_stored += len(rows)
+        self.report.frames_flagged += sum(s != FrameStatus.OK for s in status)
 
     def _blank(self, image) -> np.ndarray | None:
         """Pixels to store beside a flagged frame (never its partial data): zeros."""

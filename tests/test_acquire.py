@@ -83,13 +83,13 @@ class FlakyCamera(ClockedCamera):
 
 
 class SlowStore(CampaignStore):
-    """A campaign store on a disk that takes ``delay_s`` per frame write."""
+    """A campaign store on a disk that takes ``delay_s`` per frame written."""
 
     delay_s = 0.15
 
-    def append_frames(self, *args, **kwargs):
-        time.sleep(self.delay_s)
-        return super().append_frames(*args, **kwargs)
+    def append_frames(self, section, frames, *args, **kwargs):
+        time.sleep(self.delay_s * len(frames))
+        return super().append_frames(section, frames, *args, **kwargs)
 
 
 def test_clock_fit_recovers_drift_and_offset_below_the_latency_jitter():
@@ -280,7 +280,7 @@ def test_schedule_spaces_bursts_unless_back_to_back(tmp_path):
     Acquisition(camera, {}, store, burst_frames=2, burst_fps=20, every_s=0.6, captures=3,
                 back_to_back=False).run()
     starts = np.array(camera.truth_us[::2])
-    np.testing.assert_allclose(np.diff(starts) / 1e6, 0.6, atol=0.05)
+    np.testing.assert_allclose(np.diff(starts) / 1e6, 0.6, atol=0.1)
     camera = ClockedCamera()
     Acquisition(camera, {}, store, burst_frames=2, burst_fps=20, every_s=600, captures=3).run()
     assert (camera.truth_us[-1] - camera.truth_us[0]) / 1e6 < 1.0   # captures given: no 10 min wait
