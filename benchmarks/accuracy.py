@@ -101,8 +101,16 @@ def draw(scn, tilt, temp, pool: np.ndarray, rng) -> CaptureData:
         roles=dict(scn.roles), intrinsics=scn.intrinsics_config,
         corner_sigma_px={n: np.full(scn.n_captures, sigma_px) for n in corners},
         tilt_deg=tilt, tilt_sigma_deg=tilt_sigma_deg(scn), temperature_c=temp,
-        R_cs=scn.mounting_config,
+        R_cs=scn.mounting_config, intrinsics_sigma=calibration_sigma(scn),
     )
+
+
+def calibration_sigma(scn) -> dict[str, float]:
+    """What the campaign's calibration reports: the profile's one-sigma calibration errors."""
+    p = scn.noise
+    return {"fx": p.fx_error_rel * scn.intrinsics_config.fx, "fy": p.fx_error_rel * scn.intrinsics_config.fy,
+            "cx": max(p.principal_point_error_px, 0.1), "cy": max(p.principal_point_error_px, 0.1),
+            "k1": max(p.k1_error, 1e-4)}
 
 
 def gaussian_pool(sigma_px: float, size: int = 256, seed: int = 0) -> np.ndarray:

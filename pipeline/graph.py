@@ -52,7 +52,8 @@ GAUGE_LOOSE_RAD = 1.0           # the board's tilt w.r.t. gravity: left to the a
 RIGID_ROTATION_SIGMA_RAD = 1e-5  # the moving board translates only
 FREE_TRANSLATION_M = 10.0       # displacement left free by the rigid-rotation factor
 SKEW_SIGMA = 1e-6
-RELINEARIZE_THRESHOLD = 1e-4  # iSAM2: tangent-space change (m, rad) that triggers relinearization
+RELINEARIZE_THRESHOLD = 1e-2  # iSAM2: tangent-space change (m, rad) that triggers relinearization
+RELINEARIZE_SKIP = 10
 UP_L = np.array([0.0, -1.0, 0.0])
 
 
@@ -609,7 +610,7 @@ class IncrementalGraph:
         graph = build_graph(self.prep, values, robust=robust)
         self.models = noise_models(self.prep, values, robust=robust)
         params = gtsam.ISAM2Params()
-        params.relinearizeSkip = 1          # new captures' Huber weights follow their estimate
+        params.relinearizeSkip = RELINEARIZE_SKIP
         params.setRelinearizeThreshold(RELINEARIZE_THRESHOLD)
         self.isam = gtsam.ISAM2(params)
         self.isam.update(graph, values)
