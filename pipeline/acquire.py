@@ -14,6 +14,7 @@ from __future__ import annotations
 import collections
 import dataclasses
 import queue
+import signal
 import sys
 import threading
 import time
@@ -615,7 +616,7 @@ def print_progress(snapshot: dict) -> None:
 
 def acquire_command(config_path: str, *, captures: int | None = None,
                     store: str | None = None) -> int:
-    """`hivbdm acquire CONFIG [--captures N] [--store S]`: run until N captures or Ctrl-C."""
+    """`hivbdm acquire CONFIG [--captures N] [--store S]`: until N captures, Ctrl-C or SIGTERM."""
     from pathlib import Path
 
     from pipeline.cli import UserError
@@ -631,9 +632,15 @@ def acquire_command(config_path: str, *, captures: int | None = None,
     print(f"acquiring {campaign.name!r} into {path}: {what}, bursts of "
           f"{campaign.camera.burst.frames} at {campaign.camera.burst.fps:g} fps every "
           f"{campaign.schedule.every_s:g} s", file=sys.stderr)
-    report = run_acquisition(campaign, target, captures=captures, progress=print_progress)
+    stop = threading.Event()
+    previous = signal.signal(signal.SIGTERM, lambda *_: stop.set())   # a service stop is clean too
+    try:
+        report = run_acquisition(campaign, target, captures=captures, stop_event=stop,
+                                 progress=print_progress)
+    finally:
+        signal.signal(signal.SIGTERM, previous)
     for line in report.lines():
         print(line)
-    if report.interrupted:
-        print("stopped by Ctrl-C; everything that arrived is committed")
+    if report.interrupted or stop.is_set():
+        print("stopped; everything that arrived is committed")
     return 0

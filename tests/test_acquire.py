@@ -380,3 +380,22 @@ def test_hivbdm_acquire_checks_the_link_with_one_capture(tmp_path, devices):
     assert len(CampaignStore.open(tmp_path / "cli.zarr").frame_index()["time_us"]) == 2
     bad = run_cli("acquire", str(tmp_path / "missing.yaml"), "--captures", "1")
     assert bad.returncode == 2 and "Traceback" not in bad.stderr
+
+
+def test_hivbdm_acquire_stops_cleanly_on_sigterm(tmp_path, devices):
+    config = write_rehearsal(tmp_path, *devices)
+    store = tmp_path / "term.zarr"
+    proc = subprocess.Popen([sys.executable, "-m", "pipeline.cli", "acquire", str(config),
+                             "--store", str(store)], stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True)
+    deadline = time.monotonic() + 60
+    while time.monotonic() < deadline and not (store / "raw" / "camera").exists():
+        time.sleep(0.2)
+    time.sleep(1.0)                                  # the next burst is 10 min away
+    proc.send_signal(signal.SIGTERM)
+    out, err = proc.communicate(timeout=30)
+    assert proc.returncode == 0, err
+    assert "stopped; everything that arrived is committed" in out
+    reopened = CampaignStore.open(store)
+    assert len(reopened.frame_index()["time_us"]) == 2
+    assert len(reopened.read_series("tilt")["time_us"]) > 50
