@@ -216,6 +216,21 @@ def test_frames_are_the_simulators_renders(emulator):
 
 
 @pytest.mark.camera
+def test_mono12_from_a_16_bit_render_keeps_its_low_bits(emulator):
+    from pipeline.scenarios import make_scenario
+
+    scene = make_scenario("table4-y", captures=1, frames_per_capture=1, seed=4)
+    emulator("--scenario", "table4-y", "--frames-per-capture", "1", "--seed", "4",
+             "--bit-depth", "16", "--width", str(scene.width), "--height", str(scene.height))
+    camera, _ = make_camera(pixel_format="Mono12")
+    with camera:
+        frame = camera.grab_burst(1, 10.0)[0]
+    expected = scene.render(0, 0, bit_depth=16) >> 4
+    np.testing.assert_array_equal(frame.image, expected)
+    assert len(np.unique(frame.image & 0xF)) == 16          # not an 8-bit render shifted up
+
+
+@pytest.mark.camera
 def test_region_off_the_sensor_is_a_config_error(emulator):
     emulator()
     camera, _ = make_camera(roi=(0, 0, WIDTH + 64, HEIGHT))

@@ -8,7 +8,8 @@ Run in its own process (one fake camera per address, UDP 3956)::
 The client side is real: GVCP register access and GVSP streaming through Aravis' fake camera.
 Frames are pre-rendered at start-up into a small ring (rendering takes ~0.3–1 s a frame) and
 copied into each outgoing buffer by a fill callback registered through ctypes (PyGObject frees
-a Python callback passed to ``set_fill_pattern`` and crashes on the first frame).
+a Python callback passed to ``set_fill_pattern`` and crashes on the first frame). Renders are
+8-bit unless ``--bit-depth 16``, which gives Mono12/Mono16 their own low bits.
 
 Like a real camera, timestamps count from the camera's power-up on its own oscillator
 (``--drift-ppm``), not the host's clock. A frame is stamped when its pixels are in the buffer,
@@ -77,15 +78,19 @@ def test_pattern(index: int, height: int, width: int) -> np.ndarray:
     return ((x + 2 * y + 7 * index) % 251).astype(np.uint8)
 
 
-def to_pixel_format(image_u8: np.ndarray, pixel_format: str) -> np.ndarray:
-    """An 8-bit render as the camera sends it: Mono8 as is, Mono12/Mono16 scaled into uint16."""
+def to_pixel_format(image: np.ndarray, pixel_format: str) -> np.ndarray:
+    """An 8- or 16-bit render as the camera sends it: Mono8 uint8, Mono12/Mono16 in uint16."""
+    if pixel_format not in PFNC:
+        raise ValueError(f"unsupported pixel format {pixel_format!r}")
+    if image.dtype == np.uint16:
+        shift = {"Mono8": 8, "Mono12": 4, "Mono16": 0}[pixel_format]
+        out = image >> np.uint16(shift)
+        return out.astype(np.uint8) if pixel_format == "Mono8" else out.astype("<u2")
     if pixel_format == "Mono8":
-        return image_u8
+        return image
     if pixel_format == "Mono12":
-        return (image_u8.astype("<u2") << 4) | (image_u8.astype("<u2") >> 4)
-    if pixel_format == "Mono16":
-        return image_u8.astype("<u2") * np.uint16(257)
-    raise ValueError(f"unsupported pixel format {pixel_format!r}")
+        return (image.astype("<u2") << 4) | (image.astype("<u2") >> 4)
+    return image.astype("<u2") * np.uint16(257)
 
 
 def crop_roi(image: np.ndarray, x: int, y: int, width: int, height: int) -> np.ndarray:
@@ -108,10 +113,13 @@ class CameraClock:
 
 
 def render_ring(scenario: str, width: int, height: int, captures: int, frames: int,
-                seed: int, noise: str | None, cache: Path | None) -> dict[tuple[int, int], np.ndarray]:
-    """Full-sensor uint8 frames keyed by (capture, frame): the scenario's renders or the pattern."""
+                seed: int, noise: str | None, cache: Path | None,
+                bit_depth: int = 8) -> dict[tuple[int, int], np.ndarray]:
+    """Full-sensor frames (uint8, or uint16 at ``bit_depth`` 16) keyed by (capture, frame)."""
     if scenario == "pattern":
-        return {(c, f): test_pattern(c * frames + f, height, width)
+        scale = 257 if bit_depth == 16 else 1
+        dtype = np.uint16 if bit_depth == 16 else np.uint8
+        return {(c, f): (test_pattern(c * frames + f, height, width) * scale).astype(dtype)
                 for c in range(captures) for f in range(frames)}
     from pipeline.scenarios import make_scenario
 
@@ -122,12 +130,13 @@ def render_ring(scenario: str, width: int, height: int, captures: int, frames: i
     ring = {}
     for c in range(captures):
         for f in range(frames):
-            key = f"{scenario}-{noise or 'default'}-s{seed}-n{captures}x{frames}-c{c}-f{f}"
+            key = (f"{scenario}-{noise or 'default'}-s{seed}-n{captures}x{frames}-c{c}-f{f}"
+                   f"-{bit_depth}bit")
             path = cache / f"{key}.npy" if cache else None
             if path is not None and path.exists():
                 image = np.load(path)
             else:
-                image = np.asarray(scene.render(c, f), dtype=np.uint8)
+                image = np.asarray(scene.render(c, f, bit_depth=bit_depth))
                 if path is not None:
                     path.parent.mkdir(parents=True, exist_ok=True)
                     np.save(path, image)
@@ -298,6 +307,8 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     parser.add_argument("--boot-ns", type=int, default=None,
                         help="host time (ns) the camera clock counts from: give the first run's "
                              "to resume after a network outage (default: now, a power-up)")
+    parser.add_argument("--bit-depth", type=int, choices=(8, 16), default=8,
+                        help="render depth: 16 gives Mono12/Mono16 their own low bits")
     parser.add_argument("--captures", type=int, default=1, help="scenario captures in the ring")
     parser.add_argument("--frames-per-capture", type=int, default=10)
     parser.add_argument("--seed", type=int, default=0)
@@ -316,12 +327,14 @@ def main(argv: list[str] | None = None) -> int:
     check_port_free(args.address)
     started = time.monotonic()
     ring = render_ring(args.scenario, args.width, args.height, args.captures,
-                       args.frames_per_capture, args.seed, args.noise, args.cache)
+                       args.frames_per_capture, args.seed, args.noise, args.cache,
+                       args.bit_depth)
     render_s = time.monotonic() - started
     camera = EmulatedCamera(ring, interface=args.interface, serial=args.serial, fps=args.fps,
                             lost_ratio=args.lost_ratio, drift_ppm=args.drift_ppm,
                             readout_us=args.readout_us, boot_ns=args.boot_ns, truth=args.truth,
-                            meta={"scenario": args.scenario, "render_s": round(render_s, 3)})
+                            meta={"scenario": args.scenario, "bit_depth": args.bit_depth,
+                                  "render_s": round(render_s, 3)})
     stop = threading.Event()
     for sig in (signal.SIGTERM, signal.SIGINT):
         signal.signal(sig, lambda *_: stop.set())
