@@ -19,7 +19,8 @@ mean ms), corner RMS error against the renderer's truth per frame and after burs
 on `default`), the worst corner error, corners more than 5 px off (a wrong index), and the
 frames where a target was not found. The `default` profile's shimmer has a per-frame part
 (0.02 px per axis, averages over a burst) and a per-capture part (0.01 px per axis, does not):
-`--atmosphere off` removes both to show the detector's own error.
+`--atmosphere off` removes both to show the detector's own error. A second table times frames
+without boards (wall texture, black, saturated) after a tracked frame.
 
     python benchmarks/detect.py [--quick] [--noise default] [--scenario table4-x]
                                 [--atmosphere off] [--accuracy-baseline]
@@ -115,6 +116,31 @@ def accuracy(corners, truth, index, names, n_frames_per_capture):
     }
 
 
+def empty_frames(scn, specs, shape, first_frame) -> None:
+    """Table 2: frames without any board, after tracking a good frame (the first lost frame runs
+    every pass, later ones skip the hard pass) — the simulator's wall texture, black, saturated."""
+    from pipeline.render import background_texture, expose, vignette_map
+
+    rng = np.random.default_rng(11)
+    wall = expose(background_texture(scn.width, scn.height, rng),
+                  vignette_map(scn.width, scn.height, scn.noise.vignetting), scn.noise, rng)
+    cases = {"wall texture, no board": wall, "black": np.zeros(shape, np.uint8),
+             "saturated": np.full(shape, 255, np.uint8)}
+    print("\n| frame (both targets lost) | first lost frame ms | next lost frames ms (median of 3) "
+          "| status |")
+    print("| --- | ---: | ---: | --- |")
+    for label, img in cases.items():
+        tracker = Tracker(specs, shape)
+        tracker.detect(first_frame)
+        times, out = [], None
+        for _ in range(4):
+            t0 = time.perf_counter()
+            out = tracker.detect(img)
+            times.append((time.perf_counter() - t0) * 1e3)
+        status = ", ".join(sorted({d.status.name.lower() for d in out.values()}))
+        print(f"| {label} | {times[0]:.0f} | {np.median(times[1:]):.0f} | {status} |")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="3 captures × 4 frames")
@@ -165,14 +191,14 @@ def main() -> None:
     for label, run in methods:
         ms, corners = run()
         rows.append((label, ms, accuracy(corners, truth, index, names, per_capture)))
-    base_median = rows[0][1].mean()
+    base_mean_ms = rows[0][1].mean()
     print()
     print("| method | median ms/frame | p95 ms | frames/s | × tracker time (mean) | corner RMS px "
           "| burst-averaged RMS px | max px | wrong index | target misses |")
     print("| --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |")
     for label, ms, acc in rows:
         print(f"| {label} | {np.median(ms):.1f} | {np.percentile(ms, 95):.1f} | "
-              f"{1000 / ms.mean():.1f} | {ms.mean() / base_median:.1f} | {acc['rms']:.4f} | "
+              f"{1000 / ms.mean():.1f} | {ms.mean() / base_mean_ms:.1f} | {acc['rms']:.4f} | "
               f"{acc['burst_rms']:.4f} | {acc['max']:.3f} | {acc['wrong']} | "
               f"{acc['misses']}/{len(frames) * len(names)} |")
     tracker_ms = rows[0][1]
@@ -181,6 +207,7 @@ def main() -> None:
           f"first frame (ROI search) {tracker_ms[0]:.0f} ms, first frames of later captures "
           f"{np.median(tracker_ms[per_capture::per_capture]) if captures > 1 else float('nan'):.0f}"
           f" ms median")
+    empty_frames(scn, specs, shape, frames[0])
 
 
 if __name__ == "__main__":

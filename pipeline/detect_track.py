@@ -42,6 +42,9 @@ MASK_SQ = 1.8            # painted-out box around a found board, in squares
 TIGHT_SQ_PX = 17.0       # tight windows are located at half resolution if squares stay ≥ this
 LOCATE_SQ_PX = 12.0      # wide and full-frame searches run downscaled to squares of about this
 LOCATE_MIN_SCALE = 0.25
+TEMPLATE_SQ = 0.6        # the remembered look of a board: its inner corners' box + this, in squares
+PRESENT_NCC = 0.4        # hard pass only where the remembered look correlates at least this well
+PRESENT_SEARCH_PX = 6
 
 
 @dataclass
@@ -49,6 +52,8 @@ class _TargetState:
     last_px: np.ndarray | None = None   # all K corners where last seen (homography-filled)
     square_px: float | None = None
     misses: int = 0
+    template: np.ndarray | None = None  # the board's pixels at its last sighting ...
+    template_box: Window | None = None  # ... and where they were
 
 
 class Tracker:
@@ -97,12 +102,13 @@ class Tracker:
             if spec.name not in found and not self._locate(gray, spec, full, found):
                 break                                    # no further board anywhere in the frame
         for spec in self.specs:                          # 4. hard cases where it is expected
-            if spec.name not in found and self._prediction_trusted(spec, found):
+            if (spec.name not in found and self._prediction_trusted(spec, found)
+                    and self._looks_present(gray, spec, found)):
                 self._search_window(gray, spec, found, hard=True)
         out = {}
         for spec in self.specs:
             det = found.get(spec.name) or missing(spec, self._window(spec, self.wide_pad_px, found))
-            self._remember(spec, det)
+            self._remember(spec, det, gray)
             out[spec.name] = det
         return out
 
@@ -259,7 +265,7 @@ class Tracker:
         x0, y0, x1, y1 = spec.roi
         return min((x1 - x0) / (spec.cols + 1 + 2 * BORDER_SQ), (y1 - y0) / (spec.rows + 1 + 2 * BORDER_SQ))
 
-    def _remember(self, spec: TargetSpec, det: TargetDetection) -> None:
+    def _remember(self, spec: TargetSpec, det: TargetDetection, gray=None) -> None:
         st = self._state[spec.name]
         if not det.usable:
             st.misses += 1
@@ -269,3 +275,29 @@ class Tracker:
             st.last_px = filled
             st.square_px = square_size_px(filled, spec.cols, spec.rows)
             st.misses = 0
+            st.template, st.template_box = None, None
+            if gray is not None:
+                box = box_around(filled, TEMPLATE_SQ * st.square_px, self.image_shape)
+                st.template = gray[box[1]:box[3], box[0]:box[2]].copy()
+                st.template_box = box
+
+    def _looks_present(self, gray, spec: TargetSpec, found: dict) -> bool:
+        """Whether the board's look at its last sighting is still where it is predicted (cheap
+        normalized cross-correlation): gates the slow hard pass on frames without the board."""
+        st = self._state[spec.name]
+        if st.template is None:
+            return True
+        dx, dy = np.rint(self._shift_px(found)).astype(int)
+        x0, y0, x1, y1 = st.template_box
+        h, w = self.image_shape
+        m = PRESENT_SEARCH_PX
+        vx0, vy0 = max(x0 + dx, m), max(y0 + dy, m)                 # template part in the frame
+        vx1, vy1 = min(x1 + dx, w - m), min(y1 + dy, h - m)
+        if vx1 - vx0 < 16 or vy1 - vy0 < 16:
+            return True
+        part = st.template[vy0 - y0 - dy:vy1 - y0 - dy, vx0 - x0 - dx:vx1 - x0 - dx]
+        region = gray[vy0 - m:vy1 + m, vx0 - m:vx1 + m]
+        if part.std() < 1.0 or region.std() < 1.0:
+            return False
+        ncc = cv2.matchTemplate(region, part, cv2.TM_CCOEFF_NORMED).max()
+        return bool(ncc >= PRESENT_NCC)
