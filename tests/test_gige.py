@@ -288,5 +288,5 @@ def test_a_second_emulator_on_the_same_address_refuses_to_start(emulator):
     emulator()
     second = subprocess.run([sys.executable, "-m", "plugins.emulators.gige_camera", "--width",
                              "64", "--height", "64"], cwd=REPO, capture_output=True, text=True,
-                            timeout=60)
+                            check=False, timeout=60)
     assert second.returncode != 0 and "127.0.0.1:3956 is in use" in second.stderr

@@ -13,9 +13,10 @@ a Python callback passed to ``set_fill_pattern`` and crashes on the first frame)
 
 Like a real camera, timestamps count from the camera's power-up on its own oscillator
 (``--drift-ppm``), not the host's clock. A frame is stamped when its pixels are in the buffer,
-just before it is sent; ``--readout-us`` models a real camera's exposure-to-send latency. Every served frame is written to the ``--truth`` log
-(JSON lines): camera and host timestamps, which scenario capture and frame it was, the ROI,
-pixel format, exposure and gain the camera was set to. A capture advances at every
+just before it is sent; ``--readout-us`` models a real camera's exposure-to-send latency.
+Every served frame is written to the ``--truth`` log (JSON lines): camera and host timestamps,
+which scenario capture and frame it was, the ROI, pixel format, exposure and gain the camera
+was set to. A capture advances at every
 AcquisitionStart, so each burst of the acquisition engine gets the next scenario capture.
 """
 
