@@ -29,6 +29,7 @@ from plugins.base import CameraPlugin, Frame, SensorContext, SensorFault, Series
 MAX_DRIFT = 1e-3               # |slope − 1| above this is not a clock (1000 ppm)
 MAX_CLOCK_RMS_US = 20_000.0    # scatter above this: camera time is not a usable clock
 DRIFT_MIN_SPAN_S = 30.0        # fit the drift only over at least this much camera time
+CLOCK_JUMP_US = 500_000        # a burst this far off the fit means a new camera clock
 CLOCK_PAIRS_KEPT = 4000        # sliding window of the fit (≈ 3 days at 10 frames / 10 min)
 ENVELOPE_QUANTILE = 2.0        # percent: the offset follows the earliest arrivals
 ENVELOPE_KEEP_PERCENT = 25.0   # refit the drift on the earliest quarter of arrivals ...
@@ -420,9 +421,9 @@ class Acquisition:
             self._notify()
             due += self.every_s
             if not self.back_to_back and due < time.monotonic():
-                late_s = time.monotonic() - due
-                self.log(self.camera_section, "schedule",
-                         f"burst overran its slot by {late_s:.1f} s")
+                if self.every_s > 0:
+                    self.log(self.camera_section, "schedule",
+                             f"burst overran its slot by {time.monotonic() - due:.1f} s")
                 due = time.monotonic()
 
     def _wait_until(self, t_monotonic: float) -> bool:
@@ -464,9 +465,18 @@ class Acquisition:
         if len(frames) < self.burst_frames:
             self.log(self.camera_section, "short_burst",
                      f"capture {capture}: {len(frames)} of {self.burst_frames} frames")
-        for f in frames:
-            if f.camera_time_us >= 0 and f.image is not None and f.status == FrameStatus.OK:
-                self._pairs.append((f.camera_time_us, f.time_us))
+        pairs = [(f.camera_time_us, f.time_us) for f in frames
+                 if f.camera_time_us >= 0 and f.image is not None and f.status == FrameStatus.OK]
+        clock = self.report.clock
+        if pairs and clock is not None and clock.valid and self._pairs:
+            cam, host = np.array(pairs, dtype=np.int64).T
+            jump_us = float(np.median(clock.to_host(cam) - host))
+            if abs(jump_us) > CLOCK_JUMP_US:      # the camera rebooted or was replaced
+                self._pairs.clear()
+                self.log(self.camera_section, "clock_reset",
+                         f"capture {capture}: camera clock jumped by {jump_us / 1e6:+.3f} s; "
+                         "refitting from this burst")
+        self._pairs.extend(pairs)
         if self._pairs:
             previous = self.report.clock
             cam, host = np.array(self._pairs, dtype=np.int64).T

@@ -193,6 +193,31 @@ def test_bursts_series_faults_and_time_alignment_into_the_store(tmp_path, device
     assert report.series["lvdt"].faults == counts["lvdt"]
 
 
+class RebootingCamera(ClockedCamera):
+    """Its timestamp counter restarts from zero before burst ``reboot_at`` (a power cycle)."""
+
+    def __init__(self, reboot_at=2, **kwargs):
+        super().__init__(**kwargs)
+        self.reboot_at, self.bursts = reboot_at, 0
+
+    def grab_burst(self, frames: int, fps: float) -> list[Frame]:
+        if self.bursts == self.reboot_at:
+            self.offset_us, self.boot_us = 0, host_time_us()
+        self.bursts += 1
+        return super().grab_burst(frames, fps)
+
+
+def test_a_camera_clock_reset_is_detected_and_refitted(tmp_path):
+    store = CampaignStore.create(tmp_path / "reboot.zarr")
+    camera = RebootingCamera(reboot_at=2)
+    Acquisition(camera, {}, store, burst_frames=4, burst_fps=20, every_s=0.0,
+                captures=4).run()
+    error_us = store.frame_index()["time_us"] - np.array(camera.truth_us)
+    assert np.max(np.abs(error_us)) <= 1000, error_us
+    assert store.event_counts()["camera"]["clock_reset"] == 1
+    assert set(store.event_counts()["camera"]) == {"clock_reset"}  # never fell back to arrival
+
+
 def test_full_queue_drops_and_counts_frames_and_never_grows(tmp_path):
     store = SlowStore.create(tmp_path / "slow.zarr")
     engine = Acquisition(ClockedCamera(latency_us=(0, 1)), {}, store, burst_frames=10,
