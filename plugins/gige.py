@@ -148,7 +148,7 @@ class GigECamera(CameraPlugin):
         self.region: tuple[int, int, int, int] | None = None
 
     def open(self) -> None:
-        """Connect and configure the camera; raises AravisMissing, GigEConfigError or SensorFault."""
+        """Connect and configure the camera (AravisMissing, GigEConfigError or SensorFault)."""
         self._aravis = import_aravis()
         for attempt in range(self.config.connect_attempts):
             try:
@@ -245,12 +245,14 @@ class GigECamera(CameraPlugin):
             raise SensorFault("connect", f"{self.config.device or 'first camera'}: "
                                          f"{exc.message}") from exc
         if camera is None:
-            raise SensorFault("connect", f"no camera found at {self.config.device or 'any address'}")
+            where = self.config.device or "any address"
+            raise SensorFault("connect", f"no camera found at {where}")
         try:
             self._configure(camera)
             self._stream = self._make_stream(camera)
         except GLib.Error as exc:
-            raise SensorFault("connect", f"configuring {self.config.device}: {exc.message}") from exc
+            message = f"configuring {self.config.device}: {exc.message}"
+            raise SensorFault("connect", message) from exc
         self._camera = camera
         self._last_block_id = None
 
@@ -387,8 +389,9 @@ class GigECamera(CameraPlugin):
                 self._connect()
             except SensorFault as exc:
                 if time.monotonic() >= deadline:
-                    raise SensorFault("disconnected", f"{why}; reconnecting failed for "
-                                      f"{self.config.reconnect_timeout_s:.0f} s: {exc.message}") from exc
+                    message = (f"{why}; reconnecting failed for "
+                               f"{self.config.reconnect_timeout_s:.0f} s: {exc.message}")
+                    raise SensorFault("disconnected", message) from exc
                 time.sleep(RECONNECT_BACKOFF_S[min(attempt, len(RECONNECT_BACKOFF_S) - 1)])
                 attempt += 1
                 continue

@@ -214,7 +214,8 @@ class EmulatedCamera:
         self._frame_in_burst = 0
         self._converted: dict[tuple[int, int], np.ndarray] = {}
         self._setting: tuple | None = None
-        self._truth = open(truth, "a", buffering=1) if truth else None  # noqa: SIM115 - closed in close()
+        # kept open for the camera's life, closed in close()
+        self._truth = open(truth, "a", buffering=1) if truth else None  # noqa: SIM115
         self._callback = FillPattern(self._fill)       # kept alive as long as the camera
         self.lib.arv_fake_camera_set_fill_pattern(hash(self.fake), self._callback, None)
         self.log({"event": "start", "width": width, "height": height, "fps": fps,
@@ -299,8 +300,10 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
                         help="simulator scenario (e.g. table4-x), or 'pattern' for a test ramp")
     parser.add_argument("--width", type=int, default=2592)
     parser.add_argument("--height", type=int, default=2048)
-    parser.add_argument("--fps", type=float, default=22.0, help="frame rate until the client sets one")
-    parser.add_argument("--lost-ratio", type=float, default=0.0, help="fraction of GVSP packets dropped")
+    parser.add_argument("--fps", type=float, default=22.0,
+                        help="frame rate until the client sets one")
+    parser.add_argument("--lost-ratio", type=float, default=0.0,
+                        help="fraction of GVSP packets dropped")
     parser.add_argument("--drift-ppm", type=float, default=20.0,
                         help="camera oscillator error: camera time runs fast by this many ppm")
     parser.add_argument("--readout-us", type=float, default=0.0,
