@@ -32,6 +32,7 @@ GVCP_CCP = 0x0A00                   # bootstrap Control Channel Privilege regist
 CCP_HELD = 0x3                      # exclusive or control access: some controller holds it
 BLOCK_ID_MAX = 0xFFFF               # GVSP 1.x block ids are 16 bits and skip 0 when they wrap
 RECONNECT_BACKOFF_S = (0.2, 0.5, 1.0, 2.0)
+FAULT_FLUSH_S = 5.0     # per-frame faults reach the engine at a burst's end or this often
 
 
 class AravisMissing(ImportError):
@@ -144,6 +145,8 @@ class GigECamera(CameraPlugin):
         self._last_block_id: int | None = None
         self._streaming = False
         self._started_ns = 0
+        self._faults: list[tuple[str, str]] = []
+        self._flushed_at = 0.0
         self.reconnects = 0
         self.region: tuple[int, int, int, int] | None = None
 
@@ -178,6 +181,7 @@ class GigECamera(CameraPlugin):
         self._start_acquisition(fps)
         timeout_us = int(1e6 / fps + self.config.frame_timeout_ms * 1e3)
         yielded = 0
+        self._flushed_at = time.monotonic()
         try:
             while frames is None or yielded < frames:
                 frame = self._next_frame(timeout_us)
@@ -185,8 +189,22 @@ class GigECamera(CameraPlugin):
                 yield frame
                 if frame.status == FrameStatus.UNREADABLE and frame.camera_time_us < 0:
                     self._check_link(fps)
+                if time.monotonic() - self._flushed_at > FAULT_FLUSH_S:
+                    self._flush_faults()
         finally:
             self._stop_acquisition()
+            self._flush_faults()
+
+    def _fault(self, kind: str, message: str) -> None:
+        """Hold a per-frame fault: a slow fault sink must not stall the frame loop."""
+        self._faults.append((kind, message))
+
+    def _flush_faults(self) -> None:
+        """Pass the held faults to the engine (counted in ``context.counters``)."""
+        faults, self._faults = self._faults, []
+        for kind, message in faults:
+            self.context.report(kind, message)
+        self._flushed_at = time.monotonic()
 
     def _next_frame(self, timeout_us: int) -> Frame:
         """Pop one buffer as a Frame; a timeout or an incomplete buffer gives an UNREADABLE one."""
@@ -197,7 +215,7 @@ class GigECamera(CameraPlugin):
             buffer = self._stream.timeout_pop_buffer(timeout_us)
         now_us = self.context.clock_us()
         if buffer is None:
-            self.context.report("timeout", f"no frame within {timeout_us / 1e3:.0f} ms")
+            self._fault("timeout", f"no frame within {timeout_us / 1e3:.0f} ms")
             return Frame(image=None, time_us=now_us, status=int(FrameStatus.UNREADABLE))
         try:
             arrival_delay_us = max(0, (time.time_ns() - buffer.get_system_timestamp()) // 1000)
@@ -207,16 +225,16 @@ class GigECamera(CameraPlugin):
             block_id = buffer.get_frame_id()
             skipped = frames_skipped(self._last_block_id, block_id)
             if skipped:
-                self.context.report("skipped", f"{skipped} frames never arrived before "
+                self._fault("skipped", f"{skipped} frames never arrived before "
                                                f"block {block_id} (buffers or network)")
             self._last_block_id = block_id
             status = buffer.get_status()
             if status != Aravis.BufferStatus.SUCCESS:
-                self.context.report("incomplete", f"block {block_id}: {status.value_nick}")
+                self._fault("incomplete", f"block {block_id}: {status.value_nick}")
                 return Frame(None, time_us, camera_time_us, int(FrameStatus.UNREADABLE))
             image = self._image(buffer)
             if image is None:
-                self.context.report("incomplete", f"block {block_id}: unexpected size or format")
+                self._fault("incomplete", f"block {block_id}: unexpected size or format")
                 return Frame(None, time_us, camera_time_us, int(FrameStatus.UNREADABLE))
             return Frame(image, time_us, camera_time_us, int(FrameStatus.OK))
         finally:
@@ -371,6 +389,7 @@ class GigECamera(CameraPlugin):
 
     def _check_link(self, fps: float) -> None:
         """After a timeout: if the camera is gone, reconnect and resume streaming."""
+        self._flush_faults()
         if self.link_alive():
             return
         self.context.report("disconnect", f"{self.config.device}: camera stopped answering")
