@@ -5,8 +5,10 @@ from __future__ import annotations
 import math
 import re
 import signal
+import socket
 import subprocess
 import sys
+import threading
 import time
 
 import numpy as np
@@ -125,6 +127,89 @@ def test_reconnects_after_the_port_disappears(transport):
         if cut < got["time_us"][-1] - 800_000:
             after = got["time_us"][got["time_us"] > cut]
             assert after[0] - cut < 800_000, "reconnect slower than the first backoff steps"
+
+
+class PtyPort:
+    """A pyserial port on a pty that reports idle modem lines (a pty has no TIOCMGET)."""
+
+    cts = dsr = ri = cd = False
+
+    def __init__(self, path: str):
+        import serial
+
+        self._port = serial.Serial(path, timeout=0.05)
+
+    def __getattr__(self, name):
+        return getattr(self._port, name)
+
+
+class Rfc2217Gateway:
+    """A serial-to-Ethernet gateway (pyserial's RFC 2217 PortManager) in front of a device."""
+
+    def __init__(self, device: str):
+        self.server = socket.create_server(("127.0.0.1", 0))
+        self.server.settimeout(5)
+        self.port = self.server.getsockname()[1]
+        self.device = PtyPort(device)
+        self.stop = threading.Event()
+        self.lock = threading.Lock()
+        self.conn = None
+        self.threads = [threading.Thread(target=self._serve, daemon=True)]
+
+    def write(self, data: bytes) -> None:
+        """PortManager's connection: to the network."""
+        with self.lock:
+            self.conn.sendall(data)
+
+    def _serve(self) -> None:
+        from serial.rfc2217 import PortManager
+
+        self.conn, _ = self.server.accept()
+        self.conn.settimeout(0.1)
+        self.manager = PortManager(self.device, self)
+        self.threads.append(threading.Thread(target=self._device_to_net, daemon=True))
+        self.threads[-1].start()
+        while not self.stop.is_set():
+            try:
+                data = self.conn.recv(1024)
+            except TimeoutError:
+                continue
+            if not data:
+                break
+            self.device.write(b"".join(self.manager.filter(data)))
+
+    def _device_to_net(self) -> None:
+        while not self.stop.is_set():
+            data = self.device.read(self.device.in_waiting or 1)
+            if data:
+                try:
+                    self.write(b"".join(self.manager.escape(data)))
+                except OSError:          # the client hung up
+                    return
+
+    def __enter__(self):
+        self.threads[0].start()
+        return self
+
+    def __exit__(self, *exc):
+        self.stop.set()
+        for thread in self.threads:
+            thread.join(timeout=2)
+        for closable in (self.conn, self.server, self.device):
+            if closable is not None:
+                closable.close()
+
+
+@pytest.mark.filterwarnings("ignore::DeprecationWarning:serial.rfc2217")  # pyserial 3.5 (2020)
+def test_rfc2217_url_through_a_serial_to_ethernet_gateway():
+    with CX1Emulator(PtyTransport(), rate_hz=100) as emu, Rfc2217Gateway(emu.url) as gateway:
+        config = CX1Tilt.Config(port=f"rfc2217://127.0.0.1:{gateway.port}", baudrate=115200)
+        context = SensorContext(section="tilt")
+        with CX1Tilt(config, context) as plugin:
+            got = collect(plugin, 1.5)
+    index, _ = match_truth(got, emu.truth)
+    assert len(index) > 100 and len(set(index)) == len(index)
+    assert not context.counters
 
 
 def test_polled_sensor_answers_each_request():
