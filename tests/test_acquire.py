@@ -424,3 +424,12 @@ def test_hivbdm_acquire_stops_cleanly_on_sigterm(tmp_path, devices):
     reopened = CampaignStore.open(store)
     assert len(reopened.frame_index()["time_us"]) == 2
     assert len(reopened.read_series("tilt")["time_us"]) > 50
+
+
+def test_engine_import_stays_light():
+    code = ("import sys, pipeline.acquire, plugins.emulators.cx1, plugins.emulators.modbus_lvdt; "
+            "heavy = {'serial', 'pymodbus', 'zarr', 'gi', 'cv2', 'prefect'} & set(sys.modules); "
+            "print(', '.join(sorted(heavy))); sys.exit(bool(heavy))")
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                          check=False)
+    assert done.returncode == 0, f"imported at module load: {done.stdout.strip()}"
