@@ -2,7 +2,8 @@
 
     python -m plugins.emulators.cx1 --pty [--link PATH] | --tcp PORT  --rate 100
         [--garbage 0.01 --drop 0.01 --bad-checksum 0 --disconnect-every S]
-        [--scenario NAME [--capture-period S] [--start-us T]] [--truth FILE.csv] [--seed N]
+        [--scenario NAME [--capture-period S] [--start-us T] [--noise P]] [--truth FILE.csv]
+        [--seed N]
 
 It prints the port to connect to (a device path or ``socket://127.0.0.1:PORT``) on its first
 line and runs until SIGINT/SIGTERM. Every line it emits (or withholds) is kept in ``truth``
@@ -181,14 +182,16 @@ class CX1Emulator:
 
     def __init__(self, transport, *, rate_hz: float = 100.0, faults: Faults = Faults(),
                  scenario: str | None = None, capture_period_s: float | None = None,
-                 start_us: int | None = None, seed: int = 0, polled: bytes | None = None):
+                 start_us: int | None = None, seed: int = 0, noise: str = "default",
+                 polled: bytes | None = None):
         self.transport = transport
         self.rate_hz = rate_hz
         self.faults = faults
         self.polled = polled
         self.rng = random.Random(seed)
-        self.source = SeriesSource(scenario_playback(scenario, "tilt", seed), start_us or
-                                   host_time_us(), "tilt", capture_period_s)
+        playback = scenario_playback(scenario, "tilt", seed, noise)
+        self.source = SeriesSource(playback, start_us or host_time_us(), "tilt",
+                                   capture_period_s)
         self.truth: list[TruthLine] = []
         self.disconnects_us: list[int] = []
         self._stop = threading.Event()
@@ -248,8 +251,8 @@ class CX1Emulator:
         if r < f.drop:
             status = "dropped"
         elif r < f.drop + f.garbage:
-            noise = bytes(self.rng.randrange(0x80, 0xFF) for _ in range(self.rng.randint(1, 8)))
-            line, status = noise + line, "garbage"
+            junk = bytes(self.rng.randrange(0x80, 0xFF) for _ in range(self.rng.randint(1, 8)))
+            line, status = junk + line, "garbage"
         elif r < f.drop + f.garbage + f.bad_checksum:
             line, status = line[:-4] + (b"00" if line[-4:-2] != b"00" else b"FF") + b"\r\n", \
                 "bad_checksum"
@@ -290,6 +293,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--capture-period", type=float, metavar="S",
                         help="play scenario capture k in [start + k·S, start + (k+1)·S)")
     parser.add_argument("--start-us", type=int, help="host µs the playback starts (default: now)")
+    parser.add_argument("--noise", default="default", help="simulator noise profile")
     parser.add_argument("--truth", help="write what was sent as CSV on exit")
     parser.add_argument("--seed", type=int, default=0)
     args = parser.parse_args(argv)
@@ -300,6 +304,7 @@ def main(argv: list[str] | None = None) -> int:
         else None
     emulator = CX1Emulator(transport, rate_hz=args.rate, faults=faults, scenario=args.scenario,
                            capture_period_s=args.capture_period, start_us=args.start_us,
+                           noise=args.noise,
                            seed=args.seed, polled=polled)
     stop = threading.Event()
     signal.signal(signal.SIGTERM, lambda *_: stop.set())

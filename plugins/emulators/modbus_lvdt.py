@@ -2,7 +2,8 @@
 
     python -m plugins.emulators.modbus_lvdt --tcp PORT | --rtu-pty [--link PATH]
         [--range 0 50] [--device-id 1] [--exceptions 0.02] [--timeouts 0.02] [--late 0.02]
-        [--scenario NAME [--capture-period S] [--start-us T]] [--truth FILE.csv] [--seed N]
+        [--scenario NAME [--capture-period S] [--start-us T] [--noise P]] [--truth FILE.csv]
+        [--seed N]
 
 Register layout (holding and input registers share one block, as many modules do):
   0     uint16   raw 0–65535 over the range (e.g. 0–50 mm): mm = raw × span/65535 + low
@@ -112,8 +113,8 @@ class ModbusLvdtEmulator:
                  range_mm: tuple[float, float] = (0.0, 50.0), exceptions: float = 0.0,
                  timeouts: float = 0.0, late: float = 0.0, late_by_s: float = 0.08,
                  scenario: str | None = None, capture_period_s: float | None = None,
-                 start_us: int | None = None, seed: int = 0, baudrate: int = 115200,
-                 link: str | None = None):
+                 start_us: int | None = None, seed: int = 0, noise: str = "default",
+                 baudrate: int = 115200, link: str | None = None):
         self.transport = transport
         self.device_id = device_id
         self.range_mm = range_mm
@@ -122,8 +123,9 @@ class ModbusLvdtEmulator:
         self.p_late, self.late_by_s = late, late_by_s
         self.baudrate = baudrate
         self.rng = random.Random(seed)
-        self.source = SeriesSource(scenario_playback(scenario, "lvdt", seed), start_us or
-                                   host_time_us(), "lvdt", capture_period_s)
+        playback = scenario_playback(scenario, "lvdt", seed, noise)
+        self.source = SeriesSource(playback, start_us or host_time_us(), "lvdt",
+                                   capture_period_s)
         self.truth: list[Request] = []
         self._tcp_port = port
         self._link = link
@@ -254,6 +256,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--capture-period", type=float, metavar="S",
                         help="play scenario capture k in [start + k·S, start + (k+1)·S)")
     parser.add_argument("--start-us", type=int, help="host µs the playback starts (default: now)")
+    parser.add_argument("--noise", default="default", help="simulator noise profile")
     parser.add_argument("--truth", help="write every request as CSV on exit")
     parser.add_argument("--seed", type=int, default=0)
     args = parser.parse_args(argv)
@@ -264,7 +267,8 @@ def main(argv: list[str] | None = None) -> int:
         "rtu" if args.rtu_pty else "tcp", port=args.tcp or 0, device_id=args.device_id,
         range_mm=tuple(args.range), exceptions=args.exceptions, timeouts=args.timeouts,
         late=args.late, late_by_s=args.late_by, scenario=args.scenario,
-        capture_period_s=args.capture_period, start_us=args.start_us, seed=args.seed,
+        capture_period_s=args.capture_period, start_us=args.start_us, noise=args.noise,
+        seed=args.seed,
         baudrate=args.baudrate, link=link,
     )
     stop = threading.Event()
