@@ -14,7 +14,8 @@ import numpy as np
 import pytest
 import xarray as xr
 
-from pipeline.acquire import Acquisition, fit_camera_clock, run_acquisition
+from pipeline.acquire import Acquisition, run_acquisition
+from pipeline.clock import fit_camera_clock
 from pipeline.quality import FrameStatus
 from plugins.base import CameraPlugin, Frame, SensorContext, SensorFault, host_time_us
 from plugins.cx1 import CX1Tilt
