@@ -52,6 +52,7 @@ GAUGE_LOOSE_RAD = 1.0           # the board's tilt w.r.t. gravity: left to the a
 RIGID_ROTATION_SIGMA_RAD = 1e-5  # the moving board translates only
 FREE_TRANSLATION_M = 10.0       # displacement left free by the rigid-rotation factor
 SKEW_SIGMA = 1e-6
+ASPECT_SIGMA_PX = 20.0          # default calibration sigma of fx, fy (their difference is refined)
 RELINEARIZE_THRESHOLD = 1e-2  # iSAM2: tangent-space change (m, rad) that triggers relinearization
 RELINEARIZE_SKIP = 10
 UP_L = np.array([0.0, -1.0, 0.0])
@@ -255,19 +256,27 @@ def _cal3ds2(intr: Intrinsics):
     return gtsam.Cal3DS2(intr.fx, intr.fy, 0.0, intr.cx, intr.cy, *intr.dist[:4])
 
 
-def _cal_sigmas(data: CaptureData, options: SolveOptions) -> np.ndarray:
-    """Cal3DS2 prior sigmas (fx, fy, s, u0, v0, k1, k2, p1, p2) from the calibration."""
+def cal_prior_information(data: CaptureData, options: SolveOptions) -> np.ndarray:
+    """9×9 information of the Cal3DS2 prior (fx, fy, s, u0, v0, k1, k2, p1, p2).
+
+    The monitoring frames carry no information on the common focal length (the Hessian's
+    eigenvalue along it equals the prior's, and a 20 px sigma made the system singular:
+    condition ~1e15, Cholesky failed, LM crawled), so the mean focal is held at its calibrated
+    value (1 px). The aspect ratio fx − fy is another matter: a 0.4% aspect error makes square
+    squares look foreshortened, i.e. tilts the boards by degrees; the boards' squareness
+    measures it, so it keeps the calibration's sigma.
+    """
     given = {**(data.intrinsics_sigma or {}), **(options.intrinsics_sigma or {})}
-    default = {"fx": FOCAL_SIGMA_PX, "fy": FOCAL_SIGMA_PX,
+    default = {"fx": ASPECT_SIGMA_PX, "fy": ASPECT_SIGMA_PX,
                "cx": PRINCIPAL_POINT_SIGMA_PX, "cy": PRINCIPAL_POINT_SIGMA_PX,
                "k1": K1_SIGMA, "k2": K2_SIGMA, "p1": P_SIGMA, "p2": P_SIGMA}
     s = {k: float(given.get(k, d)) for k, d in default.items()}
-    # The monitoring frames carry no information on focal length (the Hessian's eigenvalue
-    # along f equals the prior's): a calibration sigma of ~20 px only makes the system
-    # singular (condition ~1e15: Cholesky fails, LM crawls). Hold f at its calibrated value.
-    s["fx"], s["fy"] = min(s["fx"], FOCAL_SIGMA_PX), min(s["fy"], FOCAL_SIGMA_PX)
-    return np.array([s["fx"], s["fy"], SKEW_SIGMA, s["cx"], s["cy"], s["k1"], s["k2"],
-                     s["p1"], s["p2"]])
+    sig = np.array([1.0, 1.0, SKEW_SIGMA, s["cx"], s["cy"], s["k1"], s["k2"], s["p1"], s["p2"]])
+    info = np.diag(1.0 / sig**2)
+    J = np.array([[0.5, 0.5], [1.0, -1.0]])                 # (mean focal, fx − fy)
+    sigma_diff = max(np.hypot(s["fx"], s["fy"]), FOCAL_SIGMA_PX)
+    info[:2, :2] = J.T @ np.diag([1.0 / FOCAL_SIGMA_PX**2, 1.0 / sigma_diff**2]) @ J
+    return info
 
 
 # --- factors ---------------------------------------------------------------------------------
@@ -319,8 +328,8 @@ def build_graph(prep: Prepared, values, robust: bool):
     noise = gtsam.noiseModel
     g = gtsam.NonlinearFactorGraph()
     if prep.options.refine_intrinsics:
-        g.add(gtsam.PriorFactorCal3DS2(cal_key(), _cal3ds2(data.intrinsics),
-                                       noise.Diagonal.Sigmas(_cal_sigmas(data, prep.options))))
+        g.add(gtsam.PriorFactorCal3DS2(cal_key(), _cal3ds2(data.intrinsics), noise.Gaussian.Information(
+            cal_prior_information(data, prep.options))))
     point_model = noise.Isotropic.Sigma(3, POINT_SIGMA_M)
     for b, n in enumerate(prep.boards):
         for k, p in enumerate(data.boards[n].points_mm):
