@@ -532,7 +532,7 @@ def acquire_command(config_path: str, *, captures: int | None = None,
     """`hivbdm acquire CONFIG [--captures N] [--store S]`: until N captures, Ctrl-C or SIGTERM."""
     from pathlib import Path
 
-    from pipeline.cli import UserError
+    from pipeline.errors import UserError
     from pipeline.config import load_campaign
     from stores.campaign import CampaignStore
 

@@ -73,7 +73,7 @@ def serve(config_path: str, captures: int | None = None) -> int:
     """Acquire on the schedule and process on the schedule until Ctrl-C (or N captures)."""
     campaign = load_campaign(config_path)
     if not campaign.store:
-        from pipeline.cli import UserError
+        from pipeline.errors import UserError
 
         raise UserError(f"{config_path}: store: required for a campaign")
     from pipeline.acquire import run_acquisition
@@ -188,11 +188,11 @@ def status(config_path: str, store: str | None = None) -> int:
     campaign = load_campaign(config_path, validate_plugins=False)
     path = store or campaign.store
     if not path:
-        from pipeline.cli import UserError
+        from pipeline.errors import UserError
 
         raise UserError(f"{config_path}: store: not set; pass --store")
     if "://" not in str(path) and not Path(path).exists():
-        from pipeline.cli import UserError
+        from pipeline.errors import UserError
 
         raise UserError(f"{path}: no store yet (run `hivbdm campaign serve {config_path}`)")
     for line in status_lines(CampaignStore.open(path, mode="r"), campaign):

@@ -12,11 +12,10 @@ import os
 import sys
 from pathlib import Path
 
+from pipeline.errors import UserError
+
 METHOD_CHOICES = ("stationary", "target", "tilt", "graph", "all")
 
-
-class UserError(Exception):
-    """A problem with what the user gave us: printed as one line, exit code 2."""
 
 
 def _user_error_types() -> tuple[type[BaseException], ...]:

@@ -24,7 +24,7 @@ def load_campaign_for(store, config_path: str | None = None) -> tuple[Campaign, 
     """The campaign of a store: the YAML stored with the data, or an explicit override file."""
     from pathlib import Path
 
-    from pipeline.cli import UserError
+    from pipeline.errors import UserError
 
     if config_path:
         text, name = Path(config_path).read_text(), config_path
@@ -147,7 +147,7 @@ def assemble(store, campaign: Campaign, reference: int | None = None) -> Assembl
 
     det = store.read_detections()
     if det is None or not len(det["frame"]):
-        from pipeline.cli import UserError
+        from pipeline.errors import UserError
 
         raise UserError(f"{store.path}: no detections to solve (no frames imported?)")
     names = list(det["targets"])
@@ -203,12 +203,12 @@ def assemble(store, campaign: Campaign, reference: int | None = None) -> Assembl
     ref = campaign.reference_capture if reference is None else reference
     ref_pos = np.flatnonzero(caps == ref)
     if not len(ref_pos):
-        from pipeline.cli import UserError
+        from pipeline.errors import UserError
 
         raise UserError(f"reference capture {ref} is not in the store (captures {caps.min()}–{caps.max()})")
     cam = campaign.camera
     if cam.intrinsics is None:
-        from pipeline.cli import UserError
+        from pipeline.errors import UserError
 
         raise UserError("camera.intrinsics missing: calibrate first (docs/estimation.md)")
     tilt_kw = {}
@@ -248,7 +248,7 @@ def store_result(store, method: str, result, assembled: Assembled, yaml_text: st
 
 def check_methods(methods: list[str], campaign: Campaign, explicit: bool) -> list[str]:
     """Refuse `tilt` without a tilt section (or drop it from `all`), with a clear message."""
-    from pipeline.cli import UserError
+    from pipeline.errors import UserError
 
     if campaign.tilt is None and "tilt" in methods:
         if explicit:

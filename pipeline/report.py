@@ -196,7 +196,7 @@ def write_report(store_path: str, out_dir: str, truth: str | None = None,
     results = {m: store.read_results(m) for m in ("stationary", "target", "tilt", "graph")
                if m in store.methods()}
     if not results:
-        from pipeline.cli import UserError
+        from pipeline.errors import UserError
 
         raise UserError(f"{store_path}: no results yet; run `hivbdm process --store {store_path}`")
     out = Path(out_dir)
