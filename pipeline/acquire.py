@@ -532,8 +532,8 @@ def acquire_command(config_path: str, *, captures: int | None = None,
     """`hivbdm acquire CONFIG [--captures N] [--store S]`: until N captures, Ctrl-C or SIGTERM."""
     from pathlib import Path
 
-    from pipeline.errors import UserError
     from pipeline.config import load_campaign
+    from pipeline.errors import UserError
     from stores.campaign import CampaignStore
 
     campaign = load_campaign(config_path)
@@ -545,8 +545,13 @@ def acquire_command(config_path: str, *, captures: int | None = None,
     print(f"acquiring {campaign.name!r} into {path}: {what}, bursts of "
           f"{campaign.camera.burst.frames} at {campaign.camera.burst.fps:g} fps every "
           f"{campaign.schedule.every_s:g} s", file=sys.stderr)
-    stop = threading.Event()
-    previous = signal.signal(signal.SIGTERM, lambda *_: stop.set())   # a service stop is clean too
+    stop, terminated = threading.Event(), threading.Event()
+
+    def on_sigterm(*_) -> None:                      # a service stop is as clean as Ctrl-C
+        terminated.set()
+        stop.set()
+
+    previous = signal.signal(signal.SIGTERM, on_sigterm)
     try:
         report = run_acquisition(campaign, target, captures=captures, stop_event=stop,
                                  progress=print_progress)
@@ -554,6 +559,19 @@ def acquire_command(config_path: str, *, captures: int | None = None,
         signal.signal(signal.SIGTERM, previous)
     for line in report.lines():
         print(line)
-    if report.interrupted or stop.is_set():
+    if report.interrupted or terminated.is_set():
         print("stopped; everything that arrived is committed")
+        return 0
+    silent = silent_sensors(report)
+    if silent:
+        print(f"no data from {', '.join(silent)}: check the connection (faults above and in "
+              f"the store's event log)", file=sys.stderr)
+        return 1
     return 0
+
+
+def silent_sensors(report: AcquisitionReport) -> list[str]:
+    """Sensors that delivered nothing in a run (the link check fails on them)."""
+    silent = [] if report.frames_stored - report.frames_flagged > 0 or not report.captures \
+        else ["camera"]
+    return silent + [name for name, s in report.series.items() if s.samples == 0]

@@ -404,8 +404,15 @@ def test_hivbdm_acquire_checks_the_link_with_one_capture(tmp_path, devices):
     assert "camera: 1 captures, 2 frames stored" in done.stdout
     assert "tilt:" in done.stdout and "lvdt:" in done.stdout and "air:" in done.stdout
     assert len(CampaignStore.open(tmp_path / "cli.zarr").frame_index()["time_us"]) == 2
+    assert "stopped" not in done.stdout
     bad = run_cli("acquire", str(tmp_path / "missing.yaml"), "--captures", "1")
     assert bad.returncode == 2 and "Traceback" not in bad.stderr
+    cx1 = devices[0]
+    config.write_text(config.read_text().replace(cx1.url, str(tmp_path / "ttyNOPE")))
+    dead = run_cli("acquire", str(config), "--captures", "1", "--store", str(tmp_path / "d.zarr"),
+                   timeout=120)
+    assert dead.returncode == 1 and "no data from tilt" in dead.stderr
+    assert "tilt: 0 samples" in dead.stdout and "faults connect" in dead.stdout
 
 
 def test_hivbdm_acquire_stops_cleanly_on_sigterm(tmp_path, devices):
