@@ -155,3 +155,16 @@ def test_isam2_append_agrees_with_batch():
     np.testing.assert_allclose(sig["moving"], batch.sigma_mm["moving"][-1], rtol=0.15)
     lost = inc.append({n: np.full_like(c[0], np.nan) for n, c in data.corners_px.items()}, None)
     assert np.isnan(lost[0]["moving"]).all()
+
+
+def test_aspect_ratio_error_is_refined_not_read_as_board_tilt():
+    """fy 0.4% off: squares look foreshortened; the closed forms tilt the board, the graph's
+    Cal3DS2 (mean focal held, fx - fy free within the calibration sigma) mostly corrects it."""
+    truth = table4_truth(2)
+    data = capture_data(truth, corner_sigma_px=0.0, tilt_sigma_deg=0.0)
+    i = data.intrinsics
+    bad = replace(data, intrinsics=Intrinsics(i.fx, i.fy * 1.004, i.cx, i.cy, i.dist),
+                  intrinsics_sigma={"fx": 20.0, "fy": 20.0})
+    tilt = np.abs(err(solve("tilt", bad), truth)).max(axis=0)
+    graph = np.abs(err(solve("graph", bad), truth)).max(axis=0)
+    assert tilt[0] > 1.0 and graph[0] < 0.4 * tilt[0]
