@@ -11,7 +11,7 @@ import sys
 import time
 from pathlib import Path
 
-ORDER = ["render", "store", "detect", "accuracy", "ingest", "memory"]
+ORDER = ["render", "store", "detect", "accuracy", "ingest", "series_ingest", "memory"]
 
 
 def main(argv: list[str]) -> int:
