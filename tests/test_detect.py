@@ -223,3 +223,23 @@ def test_average_burst_partial_frames_and_all_missing():
     assert np.isnan(avg.mean[9]).all() and avg.n_used == 4
     none = average_burst(np.full((3, 20, 2), np.nan), np.full(3, FrameStatus.MISSING))
     assert none.n_used == 0 and np.isnan(none.mean).all() and np.isnan(none.sigma_px)
+
+
+def test_hidden_board_is_nan_while_the_other_keeps_its_identity():
+    moving, stationary = two_board_scene()
+    tracker = Tracker([MOVING, STATIONARY], SHAPE)
+    tracker.detect(frame([moving, stationary]))
+    covered = render_radiance(SHAPE, [moving, stationary])
+    x0, y0, x1, y1 = box_around(moving.corners_px(), 70, SHAPE)
+    covered[y0:y1, x0:x1] = 0.5                              # a tarpaulin over the moving board
+    shifted = two_board_scene((8.0, -5.0))
+    for boards, img in ((None, to_uint8(cv2.GaussianBlur(covered, (0, 0), 0.7))),
+                        (shifted, frame(shifted, seed=4))):
+        out = tracker.detect(img)
+        if boards is None:
+            assert out["moving"].status == FrameStatus.MISSING
+            assert np.isnan(out["moving"].corners_px).all()
+            assert corner_errors(out["stationary"], stationary.corners_px()).max() < 0.05
+        else:
+            for name, board in zip(("moving", "stationary"), boards):
+                assert corner_errors(out[name], board.corners_px()).max() < 0.05, name
