@@ -443,7 +443,9 @@ def parse_args(argv):
     parser.add_argument("--packet-size", type=int, default=8192)
     parser.add_argument("--buffers", type=int, default=16, help="Aravis stream buffers")
     parser.add_argument("--queue", type=int, default=32, help="grab → writer queue, frames")
-    parser.add_argument("--burst", type=int, default=44, help="engine mode: frames per burst")
+    parser.add_argument("--burst", type=int, default=22,
+                        help="engine mode: frames per burst (≤ --queue: the engine queues a "
+                             "burst at once, and drops what does not fit)")
     parser.add_argument("--batch", type=int, default=8, help="direct mode: frames per append")
     parser.add_argument("--outage", type=float, default=0.0, metavar="S",
                         help="engine mode: take the camera off the network for S seconds "
