@@ -27,12 +27,20 @@ from pathlib import Path
 import numpy as np
 
 from pipeline.crb import Truth, crb_sigma_mm
-from pipeline.estimate import solve
+from pipeline.estimate import SolveOptions, solve
 from pipeline.measurements import CaptureData
 from pipeline.scenarios import make_scenario
 
 PAPER = Path(__file__).resolve().parents[1] / "pipeline" / "paper_results.json"
-METHODS = ("stationary", "target", "tilt", "graph")
+METHODS = ("stationary", "target", "tilt", "graph", "graph+drift")
+DRIFT_SIGMA_MM = 1.0   # graph+drift: camera translation between consecutive captures (cantilever)
+
+
+def run_method(m: str, data: CaptureData):
+    """One method; ``graph+drift`` is the graph with the optional camera-drift between-factor."""
+    if m == "graph+drift":
+        return solve("graph", data, SolveOptions(drift_sigma_mm=DRIFT_SIGMA_MM))
+    return solve(m, data)
 GRID_PX = np.stack(np.meshgrid(np.arange(5.0), np.arange(4.0)), axis=-1).reshape(-1, 2) * 33.9
 TABLES = ("table2-x", "table2-y", "table2-z", "table4-x", "table4-y", "table4-z")
 
@@ -158,20 +166,22 @@ def scale_error_ppm(pool: np.ndarray, board_px: np.ndarray) -> tuple[float, floa
 def run_preset(name: str, profile: str, pool: np.ndarray, repeats: int, captures: int | None):
     """Errors, sigmas and CRB per method, pooled over repeats (reference capture excluded)."""
     out = {m: {"err": [], "sig": []} for m in METHODS}
-    crb = []
+    crb = {"graph": [], "graph+drift": []}
     for seed in range(repeats):
         scn = make_scenario(name, noise=profile, seed=seed, captures=captures, frames_per_capture=1)
         truth = scenario_truth(scn)
         tilt, temp = burst_tilt(scn)
         data = draw(scn, tilt, temp, pool, np.random.default_rng([seed, 99]))
         for m in METHODS:
-            res = solve(m, data)
+            res = run_method(m, data)
             out[m]["err"].append((res.displacement_mm["moving"] - truth.displacement_mm)[1:])
             out[m]["sig"].append(res.sigma_mm["moving"][1:])
-        crb.append(crb_sigma_mm(data, truth)["moving"][1:])
+        crb["graph"].append(crb_sigma_mm(data, truth)["moving"][1:])
+        crb["graph+drift"].append(crb_sigma_mm(
+            data, truth, SolveOptions(drift_sigma_mm=DRIFT_SIGMA_MM))["moving"][1:])
     for m in METHODS:
         out[m] = {k: np.concatenate(v) for k, v in out[m].items()}
-    return out, np.concatenate(crb)
+    return out, {k: np.concatenate(v) for k, v in crb.items()}
 
 
 def fmt3(v) -> str:
@@ -183,7 +193,7 @@ def accuracy_table(profile: str, pool: np.ndarray, source: str, repeats: int,
     paper = paper_figures()
     print(f"\nTable 2 — RMSE per axis (mm), profile '{profile}', corner errors: {source}, "
           f"{repeats} repeats per table preset, longterm-6d {longterm_captures} captures once")
-    print(f"{'preset':<12}{'method':<11}{'RMSE x, y, z':>24}{'paper x, y, z':>24}"
+    print(f"{'preset':<12}{'method':<12}{'RMSE x, y, z':>24}{'paper x, y, z':>24}"
           f"{'CRB x, y, z':>24}{'RMSE/σ x, y, z':>24}{'cov95':>7}{'n':>6}")
     summary = {}
     for name in (*TABLES, "longterm-6d"):
@@ -197,9 +207,9 @@ def accuracy_table(profile: str, pool: np.ndarray, source: str, repeats: int,
             ratio = rmse / np.nanmean(s, axis=0) if has_sig else np.full(3, np.nan)
             cov = np.mean(np.abs(e) < 1.96 * s) if has_sig else np.nan
             ref = paper.get((name, m), np.full(3, np.nan))
-            bound = np.sqrt(np.mean(crb**2, axis=0)) if m == "graph" else np.full(3, np.nan)
+            bound = np.sqrt(np.mean(crb[m]**2, axis=0)) if m in crb else np.full(3, np.nan)
             cov_txt = f"{100 * cov:6.1f}%" if np.isfinite(cov) else "      -"
-            print(f"{name:<12}{m:<11}{fmt3(rmse):>24}{fmt3(ref):>24}{fmt3(bound):>24}"
+            print(f"{name:<12}{m:<12}{fmt3(rmse):>24}{fmt3(ref):>24}{fmt3(bound):>24}"
                   f"{fmt3(ratio):>24}{cov_txt:>7}{len(e):>6}")
             summary[(name, m)] = rmse
     headline(summary, paper)
@@ -210,15 +220,15 @@ def headline(summary: dict, paper: dict) -> None:
     """The paper's headline: mean RMSE over x/y-move presets (in-plane) and z-moves (out)."""
     print("\nheadline (paper's definition: mean of the three axes' RMSE over the x- and y-move "
           "presets = in-plane, over the z-move preset = out-of-plane), table4, mm")
-    print(f"{'method':<11}{'in-plane':>10}{'out-of-plane':>14}{'paper in':>10}{'paper out':>11}")
-    for m in ("target", "tilt", "graph"):
+    print(f"{'method':<12}{'in-plane':>10}{'out-of-plane':>14}{'paper in':>10}{'paper out':>11}")
+    for m in ("target", "tilt", "graph", "graph+drift"):
         ours_in = np.mean([summary[(f"table4-{a}", m)] for a in "xy"])
         ours_out = np.mean(summary[("table4-z", m)])
-        p = m if m != "graph" else "tilt"
+        p = m if not m.startswith("graph") else "tilt"
         p_in = np.mean([paper[(f"table4-{a}", p)] for a in "xy"])
         p_out = np.mean(paper[("table4-z", p)])
-        tag = "" if m != "graph" else "  (paper: its HIVBDM)"
-        print(f"{m:<11}{ours_in:>10.3f}{ours_out:>14.3f}{p_in:>10.3f}{p_out:>11.3f}{tag}")
+        tag = "" if not m.startswith("graph") else "  (paper: its HIVBDM)"
+        print(f"{m:<12}{ours_in:>10.3f}{ours_out:>14.3f}{p_in:>10.3f}{p_out:>11.3f}{tag}")
 
 
 def speed_table(profile: str, pool: np.ndarray, captures: int, appends: int) -> None:
