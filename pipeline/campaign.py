@@ -23,7 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
-from pipeline.config import load_campaign
+from pipeline.config import load_campaign, parse_duration_s
 
 PREFECT_HOME = Path(os.environ.get("HIVBDM_HOME", Path.home() / ".hivbdm")) / "prefect"
 
@@ -127,12 +127,13 @@ def status_lines(store, campaign) -> list[str]:
     lines = [f"campaign {campaign.name!r}, store {store.path}"]
     now_us = time.time_ns() // 1000
     index = store.frame_index("camera") if "camera" in store.sections() else None
-    span_days = None
+    span_days, n_captures = None, 0
     if index is not None and len(index["time_us"]):
         t = index["time_us"]
         caps = np.unique(index["capture"])
         bad = int(np.sum(index["status"] != 0))
         span_days = max((t[-1] - t[0]) / 86400e6, 1e-9)
+        n_captures = len(caps)
         lines.append(f"camera: {len(t)} frames in {len(caps)} captures, {bad} flagged; "
                      f"first {_iso(t[0])}, last {_iso(t[-1])}")
     for section in store.sections():
@@ -169,10 +170,22 @@ def status_lines(store, campaign) -> list[str]:
     text = f"disk: store {_fmt_bytes(used)}"
     if free is not None:
         text += f", free {_fmt_bytes(free)}"
-        if span_days and used > 0:
-            text += f", about {free / (used / span_days):.0f} days left at the current rate"
+        per_day = bytes_per_day(used, n_captures, campaign.schedule.every_s)
+        if per_day:
+            text += f", {_fmt_bytes(per_day)}/day at one capture every {campaign.schedule.every_s:g} s: " \
+                    f"{free / per_day:.1f} days left"
+            if campaign.schedule.duration:
+                planned = parse_duration_s(campaign.schedule.duration) / 86400 - (span_days or 0)
+                text += f" (campaign plans {max(planned, 0):.1f} more)"
     lines.append(text)
     return lines
+
+
+def bytes_per_day(store_bytes: int, captures: int, every_s: float) -> float | None:
+    """Disk use per day on the schedule: bytes per capture so far × captures per day."""
+    if not captures or store_bytes <= 0 or every_s <= 0:
+        return None
+    return store_bytes / captures * 86400.0 / every_s
 
 
 def _existing_parent(path) -> Path:
