@@ -54,6 +54,7 @@ from stores.campaign import CampaignStore
 
 READY_TIMEOUT_S = 300.0
 RSS_SAMPLE_S = 0.5
+PORT_RETRY_S = 1.0
 LVDT_REGISTER, LVDT_DATATYPE = 2, "float32"     # the LVDT emulator's float32 mm register
 
 
@@ -108,18 +109,27 @@ class CommitTimes:
 
 
 def spawn(args: list[str], ready) -> subprocess.Popen:
-    """An emulator subprocess, returned with the first stdout line ``ready`` accepts."""
-    proc = subprocess.Popen([sys.executable, "-m", *args], cwd=REPO, stdout=subprocess.PIPE,
-                            text=True)
+    """An emulator subprocess, returned with the first stdout line ``ready`` accepts.
+
+    A camera emulator that finds its address taken (another one still running) is retried.
+    """
     deadline = time.monotonic() + READY_TIMEOUT_S
     while time.monotonic() < deadline:
-        line = proc.stdout.readline()
-        if not line:
-            raise RuntimeError(f"{args[0]} exited with {proc.wait()}")
-        if ready(line.strip()):
-            proc.first_line = line.strip()
-            return proc
-    proc.kill()
+        with tempfile.TemporaryFile("w+") as err:
+            proc = subprocess.Popen([sys.executable, "-m", *args], cwd=REPO,
+                                    stdout=subprocess.PIPE, stderr=err, text=True)
+            line = proc.stdout.readline()
+            while line and not ready(line.strip()):
+                line = proc.stdout.readline()
+            if line:
+                proc.first_line = line.strip()
+                return proc
+            code = proc.wait()
+            err.seek(0)
+            message = err.read()
+        if "in use" not in message:
+            raise RuntimeError(f"{args[0]} exited with {code}: {message.strip()[-500:]}")
+        time.sleep(PORT_RETRY_S)
     raise RuntimeError(f"{args[0]} not ready in time")
 
 
