@@ -32,6 +32,7 @@ GVCP_CCP = 0x0A00                   # bootstrap Control Channel Privilege regist
 CCP_HELD = 0x3                      # exclusive or control access: some controller holds it
 BLOCK_ID_MAX = 0xFFFF               # GVSP 1.x block ids are 16 bits and skip 0 when they wrap
 RECONNECT_BACKOFF_S = (0.2, 0.5, 1.0, 2.0)
+STOP_SETTLE_PERIODS = 1.5   # after a stop, wait this many frame periods for frames in flight
 FAULT_FLUSH_S = 5.0     # per-frame faults reach the engine at a burst's end or this often
 
 
@@ -145,6 +146,7 @@ class GigECamera(CameraPlugin):
         self._last_block_id: int | None = None
         self._streaming = False
         self._started_ns = 0
+        self._fps = 1.0
         self._faults: list[tuple[str, str]] = []
         self._flushed_at = 0.0
         self.reconnects = 0
@@ -363,10 +365,12 @@ class GigECamera(CameraPlugin):
             self._stream.push_buffer(stale)
         self._last_block_id = None
         self._started_ns = time.time_ns()
+        self._fps = fps
         camera.start_acquisition()
         self._streaming = True
 
     def _stop_acquisition(self) -> None:
+        """Stop, then let a frame still in flight land (and recycle it) before the next burst."""
         if self._camera is None or not self._streaming:
             return
         self._streaming = False
@@ -376,6 +380,13 @@ class GigECamera(CameraPlugin):
             self._camera.stop_acquisition()
         except GLib.Error as exc:  # a camera gone from the network cannot be stopped
             self.context.report("stop", f"stop_acquisition failed: {exc}")
+            return
+        settle_us = int(min(max(STOP_SETTLE_PERIODS / self._fps, 0.02), 0.2) * 1e6)
+        for _ in range(self.config.buffers + 2):       # bounded: a camera that keeps sending
+            late = self._stream.timeout_pop_buffer(settle_us)
+            if late is None:
+                break
+            self._stream.push_buffer(late)
 
     def link_alive(self) -> bool:
         """Whether the camera answers GVCP and still has a controller (a rebooted one has none)."""
