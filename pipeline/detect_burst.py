@@ -20,6 +20,8 @@ class BurstAverage:
     ``sigma_px`` is the one-sigma of one averaged corner coordinate, from the scatter of the
     kept frames (NaN with fewer than two); ``rejected`` (F,) marks the outlier frames dropped;
     ``status`` (F,) is the input status with those frames set to REJECTED.
+    ``frame_board_sigma_px`` is the i.i.d. sigma of ONE frame with the same board-scale (affine)
+    error as the scatter shows, with ``board_dof`` degrees of freedom (see board_scale_sigma_px).
     """
 
     mean: np.ndarray
@@ -27,6 +29,42 @@ class BurstAverage:
     n_used: int
     rejected: np.ndarray
     status: np.ndarray
+    frame_board_sigma_px: float = float("nan")
+    board_dof: int = 0
+
+
+AFFINE_DIM = 6
+
+
+def affine_basis(xy_px: np.ndarray) -> np.ndarray:
+    """Orthonormal basis (2K, 6) of the affine displacement fields of K image points (x, y interleaved)."""
+    p = xy_px - xy_px.mean(axis=0)
+    p = p / max(float(np.sqrt(np.mean(p**2))), 1e-9)
+    B = np.zeros((2 * len(p), AFFINE_DIM))
+    B[0::2, 0] = 1.0
+    B[1::2, 1] = 1.0
+    B[0::2, 2], B[0::2, 3] = p[:, 0], p[:, 1]
+    B[1::2, 4], B[1::2, 5] = p[:, 0], p[:, 1]
+    return np.linalg.qr(B)[0]
+
+
+def board_scale_sigma_px(corners_px: np.ndarray, mean_px: np.ndarray) -> tuple[float, int]:
+    """Per-frame i.i.d.-equivalent sigma of the board-scale part of the burst scatter, and its dof.
+
+    Shimmer warps a whole board smoothly, so its per-corner scatter understates what it does to a
+    pose (translation, scale, rotation: the affine part). The energy of each kept frame's
+    deviation from the burst mean in the 6-dim affine subspace, per dimension and corrected for
+    the mean's own share ((F-1)/F), is the sigma i.i.d. noise would need for the same pose error.
+    Only corners found in every frame count; (NaN, 0) with < 2 frames or < 4 such corners.
+    """
+    F = len(corners_px)
+    common = np.isfinite(corners_px[..., 0]).all(axis=0) & np.isfinite(mean_px[:, 0])
+    if F < 2 or common.sum() < 4:
+        return float("nan"), 0
+    Q = affine_basis(mean_px[common])
+    dev = (corners_px[:, common] - mean_px[None, common]).reshape(F, -1)
+    energy = np.sum((dev @ Q) ** 2) / (AFFINE_DIM * (F - 1))
+    return float(np.sqrt(energy)), AFFINE_DIM * (F - 1)
 
 
 def frame_deviation_px(corners_px: np.ndarray, reference_px: np.ndarray) -> np.ndarray:
@@ -77,4 +115,5 @@ def average_burst(
         sigma = float("nan")
     out_status = status.copy()
     out_status[rejected] = FrameStatus.REJECTED
-    return BurstAverage(mean, float(sigma), int(kept.sum()), rejected, out_status)
+    board_sigma, board_dof = board_scale_sigma_px(sel, mean)
+    return BurstAverage(mean, float(sigma), int(kept.sum()), rejected, out_status, board_sigma, board_dof)

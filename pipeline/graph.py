@@ -52,6 +52,11 @@ GAUGE_LOOSE_RAD = 1.0           # the board's tilt w.r.t. gravity: left to the a
 RIGID_ROTATION_SIGMA_RAD = 1e-5  # the moving board translates only
 FREE_TRANSLATION_M = 10.0       # displacement left free by the rigid-rotation factor
 SKEW_SIGMA = 1e-6
+# smallest calibration sigmas the prior accepts: a calibration reporting 0 (a simulator's exact
+# term) must not make the prior's information infinite
+CAL_SIGMA_FLOOR = {"fx": 0.1, "fy": 0.1, "cx": 0.1, "cy": 0.1, "k1": 1e-4, "k2": 1e-3,
+                   "p1": 1e-6, "p2": 1e-6}
+MARGINAL_RETRY_TIGHTEN = (0.3, 0.1)   # calibration-prior sigma factors tried when Marginals fail
 ASPECT_SIGMA_PX = 20.0          # default calibration sigma of fx, fy (their difference is refined)
 RELINEARIZE_THRESHOLD = 1e-2  # iSAM2: tangent-space change (m, rad) that triggers relinearization
 RELINEARIZE_SKIP = 10
@@ -270,7 +275,7 @@ def cal_prior_information(data: CaptureData, options: SolveOptions) -> np.ndarra
     default = {"fx": ASPECT_SIGMA_PX, "fy": ASPECT_SIGMA_PX,
                "cx": PRINCIPAL_POINT_SIGMA_PX, "cy": PRINCIPAL_POINT_SIGMA_PX,
                "k1": K1_SIGMA, "k2": K2_SIGMA, "p1": P_SIGMA, "p2": P_SIGMA}
-    s = {k: float(given.get(k, d)) for k, d in default.items()}
+    s = {k: max(float(given.get(k, d)), CAL_SIGMA_FLOOR[k]) for k, d in default.items()}
     sig = np.array([1.0, 1.0, SKEW_SIGMA, s["cx"], s["cy"], s["k1"], s["k2"], s["p1"], s["p2"]])
     info = np.diag(1.0 / sig**2)
     J = np.array([[0.5, 0.5], [1.0, -1.0]])                 # (mean focal, fx − fy)
@@ -508,11 +513,44 @@ def solve_graph(data: CaptureData, options: SolveOptions | None = None) -> Metho
         return res
     disp, cov = _read_displacements(prep, values)
     if options.marginals:
-        try:
-            disp, cov = displacement_covariances(prep, graph, values)
-        except RuntimeError as exc:
-            res.notes.append(f"graph: marginals failed ({exc}): sigmas NaN")
+        disp, cov = marginals_with_retry(prep, values, graph, res.notes) or (disp, cov)
     return fill_result(res, prep, values, disp, cov)
+
+
+def tightened_calibration(data: CaptureData, options: SolveOptions, factor: float) -> dict:
+    """The calibration sigmas actually used by the prior, times ``factor``."""
+    info = cal_prior_information(data, options)
+    sig = 1.0 / np.sqrt(np.diag(info))
+    names = ("fx", "fy", "s", "cx", "cy", "k1", "k2", "p1", "p2")
+    out = {n: float(v) * factor for n, v in zip(names, sig) if n not in ("fx", "fy", "s")}
+    given = {**(data.intrinsics_sigma or {}), **(options.intrinsics_sigma or {})}
+    out.update({k: given.get(k, ASPECT_SIGMA_PX) * factor for k in ("fx", "fy")})
+    return out
+
+
+def marginals_with_retry(prep: Prepared, values, graph, notes: list[str]):
+    """Marginal displacements and covariances; when Cholesky finds the system indeterminate (a
+    loose calibration prior against very small pixel sigmas: condition ~1e15), retry with the
+    calibration prior tightened and say so; None when every try failed."""
+    from dataclasses import replace
+
+    try:
+        return displacement_covariances(prep, graph, values)
+    except RuntimeError as exc:
+        first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+    for factor in MARGINAL_RETRY_TIGHTEN:
+        opts = replace(prep.options, intrinsics_sigma=tightened_calibration(prep.data, prep.options, factor))
+        prep2 = replace(prep, options=opts)
+        try:
+            out = displacement_covariances(prep2, build_graph(prep2, values, robust=opts.huber_k is not None),
+                                           values)
+        except RuntimeError:
+            continue
+        notes.append(f"graph: marginals indeterminate ({first}); sigmas with the calibration prior "
+                     f"tightened x{factor} (they omit that much calibration uncertainty)")
+        return out
+    notes.append(f"graph: marginals failed ({first}): sigmas NaN")
+    return None
 
 
 def fill_result(res: MethodResult, prep: Prepared, values, disp, cov) -> MethodResult:

@@ -19,6 +19,37 @@ log = logging.getLogger("hivbdm.process")
 
 METHODS = ("stationary", "target", "tilt", "graph")
 
+# The slow part of shimmer (common to a burst's frames, so no burst averages it) relative to the
+# per-frame board-scale scatter: 0.38-0.58 measured on rendered table4 bursts (default and paper
+# profiles, 3 and 10 frames; docs/estimation.md). It is the floor of the effective sigma.
+SLOW_SHIMMER_RATIO = 0.5
+PRIOR_DOF = 24   # weight (dof) of the campaign median in each capture's board-scale sigma
+
+
+def shrunk_sigma_px(sigma_px: np.ndarray, dof: np.ndarray, prior_dof: int = PRIOR_DOF) -> np.ndarray:
+    """Per-capture sigmas pulled toward the campaign median: (dof s² + dof0 s0²) / (dof + dof0).
+
+    A 2- or 3-frame burst has 6-12 dof: its own sigma scatters by 20-30%, and weights that noisy
+    make the sigmas' tails wrong. Captures without a scatter (one frame) get the median."""
+    sigma_px, dof = np.asarray(sigma_px, dtype=float), np.asarray(dof, dtype=float)
+    ok = np.isfinite(sigma_px) & (dof > 0)
+    if not ok.any():
+        return np.full(sigma_px.shape, np.nan)
+    s0 = float(np.median(sigma_px[ok]))
+    d = np.where(ok, dof, 0.0)
+    s2 = np.where(ok, sigma_px, 0.0) ** 2
+    return np.sqrt((d * s2 + prior_dof * s0**2) / (d + prior_dof))
+
+
+def effective_corner_sigma_px(frame_board_sigma_px: np.ndarray, n_frames: np.ndarray,
+                              slow_ratio: float = SLOW_SHIMMER_RATIO) -> np.ndarray:
+    """The i.i.d. corner sigma (C,) the solvers should use for burst-mean corners.
+
+    s √(1/n + ρ²): the board-scale per-frame sigma s averages down over n frames, the slow
+    shimmer (ρ s) does not. The plain per-corner scatter made graph sigmas ~2.2× too small."""
+    n = np.maximum(np.asarray(n_frames, dtype=float), 1.0)
+    return np.asarray(frame_board_sigma_px, dtype=float) * np.sqrt(1.0 / n + slow_ratio**2)
+
 
 def load_campaign_for(store, config_path: str | None = None) -> tuple[Campaign, str]:
     """The campaign of a store: the YAML stored with the data, or an explicit override file."""
@@ -156,7 +187,9 @@ def assemble(store, campaign: Campaign, reference: int | None = None) -> Assembl
     boards = {n: campaign.targets[n].board() for n in names}
     C = len(caps)
     corners = {n: np.full((C, boards[n].n_corners, 2), np.nan) for n in names}
-    sigma = {n: np.full(C, np.nan) for n in names}
+    frame_sigma = {n: np.full(C, np.nan) for n in names}
+    board_dof = {n: np.zeros(C) for n in names}
+    n_used = {n: np.zeros(C) for n in names}
     t_mean = np.zeros(C, dtype=np.int64)
     t0 = np.zeros(C, dtype=np.int64)
     t1 = np.zeros(C, dtype=np.int64)
@@ -177,7 +210,7 @@ def assemble(store, campaign: Campaign, reference: int | None = None) -> Assembl
             k = boards[n].n_corners
             avg = average_burst(det["corners_px"][rows, j, :k].astype(float), det["status"][rows, j])
             corners[n][c] = avg.mean
-            sigma[n][c] = avg.sigma_px
+            frame_sigma[n][c], board_dof[n][c], n_used[n][c] = avg.frame_board_sigma_px, avg.board_dof, avg.n_used
             frame_used |= ~avg.rejected & (det["status"][rows, j] <= FrameStatus.PARTIAL)
             if avg.n_used == 0:
                 quality[c] = max(quality[c], Quality.MISSING_TARGET)
@@ -188,6 +221,8 @@ def assemble(store, campaign: Campaign, reference: int | None = None) -> Assembl
         if (det["status"][rows] == FrameStatus.UNREADABLE).all():
             quality[c] = Quality.UNREADABLE
 
+    sigma = {n: effective_corner_sigma_px(shrunk_sigma_px(frame_sigma[n], board_dof[n]), n_used[n])
+             for n in names}
     synced: dict[str, np.ndarray] = {"frames_used": used, "frames_rejected": rejected}
     tilt = None
     if "tilt" in store.sections():

@@ -298,6 +298,7 @@ class Scenario:
                 "plugin": "replay", "width": self.width, "height": self.height,
                 "intrinsics": {"fx": float(ic.fx), "fy": float(ic.fy), "cx": float(ic.cx),
                                "cy": float(ic.cy), "dist": [float(d) for d in ic.dist]},
+                "intrinsics_sigma": calibration_sigma(self.noise, ic),
                 "burst": {"frames": self.frames_per_capture, "fps": FPS},
             },
             "tilt": {"plugin": "cx1", "mounting": np.asarray(self.mounting_config).tolist()},
@@ -355,6 +356,14 @@ def calibration_pose(board: Board, intr: Intrinsics, width: int, height: int,
         if inside and R_cb[2, 2] > 0.5:
             return R_cb, t_cb
     raise RuntimeError(f"no calibration pose inside the frame for view {view}")
+
+
+def calibration_sigma(profile: NoiseProfile, intr: Intrinsics) -> dict[str, float]:
+    """One-sigma of the calibration written to campaign.yaml: the profile's intrinsics error
+    (``_config_intrinsics`` draws exactly these; the terms it leaves exact get 0)."""
+    return {"fx": float(profile.fx_error_rel * intr.fx), "fy": float(profile.fx_error_rel * intr.fy),
+            "cx": float(profile.principal_point_error_px), "cy": float(profile.principal_point_error_px),
+            "k1": float(profile.k1_error), "k2": 0.0, "p1": 0.0, "p2": 0.0, "k3": 0.0}
 
 
 def _config_intrinsics(true: Intrinsics, profile: NoiseProfile,
