@@ -21,6 +21,30 @@ def run_cli(*args: str, env: dict | None = None, timeout: float = 600) -> subpro
                           text=True, env=full_env, timeout=timeout, cwd=ROOT)
 
 
+@pytest.fixture(scope="session", autouse=True)
+def example_plugin_site(tmp_path_factory) -> Path:
+    """pip-install tests/example_plugin (a thermometer) into a site folder seen by every test.
+
+    Third-party plugins must work without any change to hivbdm: this installs one the way a
+    user would, into a folder on sys.path and PYTHONPATH (so CLI subprocesses see it too).
+    """
+    site = tmp_path_factory.mktemp("site-packages")
+    out = subprocess.run([sys.executable, "-m", "pip", "install", "-q", "--no-deps",
+                          "--no-build-isolation", "--target", str(site),
+                          str(ROOT / "tests" / "example_plugin")], capture_output=True, text=True)
+    assert out.returncode == 0, out.stderr
+    sys.path.insert(0, str(site))
+    os.environ["PYTHONPATH"] = os.pathsep.join(p for p in (str(site), str(ROOT),
+                                                           os.environ.get("PYTHONPATH")) if p)
+    import importlib
+
+    from plugins.registry import refresh_plugins
+
+    importlib.invalidate_caches()
+    refresh_plugins()
+    return site
+
+
 @pytest.fixture(scope="session")
 def prefect_harness():
     """One temporary Prefect server and database for the whole session (≈ 12 s)."""

@@ -41,8 +41,8 @@ def test_unknown_plugin_error_lists_installed(fresh_plugins):
 
 
 @pytest.fixture(scope="module")
-def installed_example(tmp_path_factory) -> Path:
-    """pip-install the example thermometer plugin package and a broken one into a target dir."""
+def installed_example(tmp_path_factory, example_plugin_site) -> Path:
+    """The example thermometer (installed for the session) plus a broken plugin package."""
     target = tmp_path_factory.mktemp("site")
     broken = tmp_path_factory.mktemp("broken_src")
     (broken / "pyproject.toml").write_text(textwrap.dedent("""\
@@ -58,12 +58,11 @@ def installed_example(tmp_path_factory) -> Path:
         py-modules = ["hivbdm_broken"]
         """))
     (broken / "hivbdm_broken.py").write_text("raise ImportError('needs libfoo')\n")
-    for src in (ROOT / "tests" / "example_plugin", broken):
-        out = subprocess.run([sys.executable, "-m", "pip", "install", "-q", "--no-deps",
-                              "--no-build-isolation", "--target", str(target), str(src)],
-                             capture_output=True, text=True)
-        assert out.returncode == 0, out.stderr
-    return target
+    out = subprocess.run([sys.executable, "-m", "pip", "install", "-q", "--no-deps",
+                          "--no-build-isolation", "--target", str(target), str(broken)],
+                         capture_output=True, text=True)
+    assert out.returncode == 0, out.stderr
+    return Path(f"{target}:{example_plugin_site}")
 
 
 def test_third_party_plugin_appears_in_listing(installed_example):
