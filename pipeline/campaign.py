@@ -95,7 +95,8 @@ def serve(config_path: str, captures: int | None = None) -> int:
         from pipeline.flows import process_flow
 
         acq = threading.Thread(target=run_acquisition, name="acquisition", daemon=True,
-                               kwargs=dict(campaign=campaign, store=store, captures=None, stop_event=stop))
+                               kwargs={"campaign": campaign, "store": store, "captures": None,
+                                       "stop_event": stop})
         acq.start()
         deployment = process_flow.to_deployment(
             name=f"{campaign.name}-process", interval=campaign.schedule.process_every_s,
@@ -119,7 +120,7 @@ def _fmt_bytes(n: float) -> str:
 
 
 def _iso(t_us: int) -> str:
-    return dt.datetime.fromtimestamp(t_us / 1e6, dt.timezone.utc).isoformat(timespec="seconds")
+    return dt.datetime.fromtimestamp(t_us / 1e6, dt.UTC).isoformat(timespec="seconds")
 
 
 def status_lines(store, campaign) -> list[str]:

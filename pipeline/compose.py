@@ -89,7 +89,7 @@ def compose_results(
         "title": f"hivbdm displacement results, method {result.method}",
         "method": result.method,
         "hivbdm_version": __version__,
-        "created": dt.datetime.now(dt.timezone.utc).isoformat(timespec="seconds"),
+        "created": dt.datetime.now(dt.UTC).isoformat(timespec="seconds"),
         "frame_convention": "displacement of the moving target's origin since the reference capture, "
                             "in the moving target's frame at the reference capture (x right, y down, "
                             "z away from the camera)",
@@ -149,8 +149,7 @@ def export_csv(ds: xr.Dataset, path: str | Path) -> None:
     Path(path).parent.mkdir(parents=True, exist_ok=True)
     with open(path, "w") as fh:
         fh.write(",".join(header) + "\n")
-        for row in rows:
-            fh.write(",".join(row) + "\n")
+        fh.writelines(",".join(row) + "\n" for row in rows)
 
 
 def export_netcdf(ds: xr.Dataset, path: str | Path) -> None:

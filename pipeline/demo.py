@@ -29,8 +29,9 @@ def paper_rows(case: str = "x_moves") -> dict[str, np.ndarray]:
 
 def format_table(table: dict[str, dict], paper: dict[str, np.ndarray], title: str) -> str:
     """Plain-text RMSE table: our methods beside the paper's figures for the same case."""
-    lines = [title, f"{'method':<12}{'solved':>8}{'RMSE x':>9}{'RMSE y':>9}{'RMSE z':>9}"
-             f"{'mean σx':>9}{'mean σy':>9}{'mean σz':>9}   paper RMSE x/y/z"]
+    header = (f"{'method':<12}{'solved':>8}{'RMSE x':>9}{'RMSE y':>9}{'RMSE z':>9}"
+              f"{'mean σx':>9}{'mean σy':>9}{'mean σz':>9}   paper RMSE x/y/z")
+    lines = [title, header]
     for m, r in table.items():
         p = paper.get(m)
         ptxt = f"   {p[0]:.3f}/{p[1]:.3f}/{p[2]:.3f}" if p is not None else ""

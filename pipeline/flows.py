@@ -10,10 +10,10 @@ import os
 
 os.environ.setdefault("PREFECT_SERVER_ANALYTICS_ENABLED", "false")
 
-import numpy as np  # noqa: E402
-from prefect import flow, get_run_logger, task  # noqa: E402
+import numpy as np
+from prefect import flow, get_run_logger, task
 
-from pipeline import process  # noqa: E402
+from pipeline import process
 
 DETECT_BATCH_FRAMES = 200   # frames per detection task: bounded memory, visible progress
 
@@ -23,7 +23,7 @@ def load_task(store_path: str, config_path: str | None, force: bool) -> dict:
     from stores.campaign import CampaignStore
 
     store = CampaignStore.open(store_path, mode="a")
-    campaign, text = process.load_campaign_for(store, config_path)
+    _, text = process.load_campaign_for(store, config_path)   # validates before any work
     if force:
         store.clear_detections()
     return {"yaml": text, "pending": process.pending_detection(store),
@@ -88,7 +88,7 @@ def _log_run(store_path: str, kind: str, message: str) -> None:
 
     try:
         CampaignStore.open(store_path, mode="a").log_event("process", kind, message)
-    except Exception:  # the store itself may be what failed; the flow's own state still says so
+    except Exception:  # noqa: BLE001 - the store may be what failed; the flow state says so
         get_run_logger().warning("could not record the run in %s", store_path)
 
 

@@ -37,7 +37,7 @@ class CaptureData:
 
     @property
     def n_captures(self) -> int:
-        return int(len(self.time_us))
+        return len(self.time_us)
 
     @property
     def stationary(self) -> list[str]:

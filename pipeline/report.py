@@ -230,9 +230,10 @@ def _html(store, results, rows, images, paper_case) -> str:
     def cell(v):
         return "" if isinstance(v, float) and not np.isfinite(v) else (f"{v:.3f}" if isinstance(v, float) else v)
 
-    parts = [f"<html><head><meta charset='utf-8'><title>hivbdm report</title>"
-             "<style>body{font-family:sans-serif;margin:2em}td,th{padding:4px 10px;text-align:right}"
-             "table{border-collapse:collapse}tr:nth-child(even){background:#f3f3f3}</style></head><body>",
+    head = ("<html><head><meta charset='utf-8'><title>hivbdm report</title>"
+            "<style>body{font-family:sans-serif;margin:2em}td,th{padding:4px 10px;text-align:right}"
+            "table{border-collapse:collapse}tr:nth-child(even){background:#f3f3f3}</style></head><body>")
+    parts = [head,
              f"<h1>hivbdm report</h1><p>store: <code>{html.escape(str(store.path))}</code></p>"]
     if rows:
         parts.append("<h2>Accuracy against truth (mm)</h2><table><tr><th>method</th><th>solved</th>"

@@ -9,8 +9,9 @@ its campaign section that the core does not own. See docs/plugins.md.
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Callable, ClassVar
+from typing import ClassVar
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict
@@ -60,7 +61,7 @@ class Samples:
     values: dict[str, np.ndarray]
 
     def __len__(self) -> int:
-        return int(len(self.time_us))
+        return len(self.time_us)
 
 
 @dataclass

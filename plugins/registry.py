@@ -41,7 +41,7 @@ def available_plugins() -> dict[str, PluginInfo]:
     return dict(sorted(found.items()))
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def get_plugin(name: str):
     """The plugin class registered as ``name``; imported now, on first use."""
     infos = available_plugins()

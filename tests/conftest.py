@@ -18,7 +18,7 @@ def run_cli(*args: str, env: dict | None = None, timeout: float = 600) -> subpro
     """Run `hivbdm ARGS` in a fresh interpreter, as a user would."""
     full_env = {**os.environ, **(env or {})}
     return subprocess.run([sys.executable, "-m", "pipeline.cli", *args], capture_output=True,
-                          text=True, env=full_env, timeout=timeout, cwd=ROOT)
+                          text=True, env=full_env, check=False, timeout=timeout, cwd=ROOT)
 
 
 @pytest.fixture(scope="session", autouse=True)
@@ -31,7 +31,8 @@ def example_plugin_site(tmp_path_factory) -> Path:
     site = tmp_path_factory.mktemp("site-packages")
     out = subprocess.run([sys.executable, "-m", "pip", "install", "-q", "--no-deps",
                           "--no-build-isolation", "--target", str(site),
-                          str(ROOT / "tests" / "example_plugin")], capture_output=True, text=True)
+                          str(ROOT / "tests" / "example_plugin")], capture_output=True, text=True,
+                         check=False)
     assert out.returncode == 0, out.stderr
     sys.path.insert(0, str(site))
     os.environ["PYTHONPATH"] = os.pathsep.join(p for p in (str(site), str(ROOT),

@@ -40,7 +40,7 @@ def _rmse(ds, truth):
 
 
 def test_results_follow_the_contract(processed):
-    _, archive, store, _ = processed
+    _, _, store, _ = processed
     ds = xr.open_zarr(store, group="results/target", consolidated=False)
     for name in ("dx_mm", "dy_mm", "dz_mm", "sx_mm", "sy_mm", "sz_mm", "camera_tx_mm", "camera_rx_deg",
                  "reproj_rms_px", "quality"):
@@ -65,7 +65,7 @@ def test_target_beats_stationary_on_a_moving_camera(processed):
 
 
 def test_x_moves_are_seen_along_x(processed):
-    _, archive, store, _ = processed
+    _, _, store, _ = processed
     ds = xr.open_zarr(store, group="results/graph", consolidated=False)
     dx = ds["dx_mm"].values
     assert np.all(np.diff(dx[1:]) > 0)           # 0 → 50.8 mm increasing, positive = right
@@ -77,7 +77,8 @@ def test_export_csv_matches_contract(processed, tmp_path):
     path = tmp_path / "graph.csv"
     out = run_cli("export", "--store", str(store), "--method", "graph", "--csv", str(path))
     assert out.returncode == 0, out.stderr
-    rows = list(csv.reader(open(path)))
+    with open(path) as fh:
+        rows = list(csv.reader(fh))
     assert rows[0][:8] == ["time", "capture", "dx_mm", "dy_mm", "dz_mm", "sx_mm", "sy_mm", "sz_mm"]
     assert len(rows) == 1 + 8 and rows[1][0].endswith("Z")
     nc = tmp_path / "graph.nc"

@@ -59,9 +59,10 @@ def test_flow_force_redoes_detection(prefect_harness, small_store):
 
 
 def test_failed_run_is_recorded(prefect_harness, small_store):
+    from pipeline.errors import UserError
     from pipeline.flows import process_flow
 
-    with pytest.raises(Exception):
+    with pytest.raises(UserError, match="reference capture 99"):
         process_flow(small_store, ["graph"], reference=99)
     runs = CampaignStore.open(small_store).events(section="process")
     assert runs[-1]["kind"] == "failed" and "reference capture 99" in runs[-1]["message"]

@@ -20,7 +20,8 @@ def test_import_pipeline_stays_light():
             "pipeline.compose, pipeline.process, plugins.registry, plugins.base, stores; "
             "from plugins.registry import available_plugins; available_plugins(); "
             f"print([m for m in {HEAVY!r} if m in sys.modules])")
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT)
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT,
+                         check=False)
     assert out.returncode == 0, out.stderr
     assert out.stdout.strip() == "[]"
 
@@ -60,7 +61,7 @@ def installed_example(tmp_path_factory, example_plugin_site) -> Path:
     (broken / "hivbdm_broken.py").write_text("raise ImportError('needs libfoo')\n")
     out = subprocess.run([sys.executable, "-m", "pip", "install", "-q", "--no-deps",
                           "--no-build-isolation", "--target", str(target), str(broken)],
-                         capture_output=True, text=True)
+                         capture_output=True, text=True, check=False)
     assert out.returncode == 0, out.stderr
     return Path(f"{target}:{example_plugin_site}")
 

@@ -21,8 +21,9 @@ READY_TIMEOUT_S = 600.0
 
 def _spawn(args: list[str], ready, log: Path) -> tuple[subprocess.Popen, str]:
     """Start ``python -m ARGS``; return it with the first stdout line that ``ready`` accepts."""
-    proc = subprocess.Popen([sys.executable, "-m", *args], stdout=subprocess.PIPE,
-                            stderr=open(log, "w"), text=True, start_new_session=True)
+    with open(log, "w") as err:   # the child keeps its own copy of the descriptor
+        proc = subprocess.Popen([sys.executable, "-m", *args], stdout=subprocess.PIPE,
+                                stderr=err, text=True, start_new_session=True)
     deadline = time.monotonic() + READY_TIMEOUT_S
     while time.monotonic() < deadline:
         line = proc.stdout.readline()
@@ -64,7 +65,7 @@ class Rig:
             stop(proc)
         self.procs.clear()
 
-    def __enter__(self) -> "Rig":
+    def __enter__(self):
         return self
 
     def __exit__(self, *exc) -> None:
