@@ -3,7 +3,11 @@
 Every sample is stamped on the host clock (``plugins.base.host_time_us``). Each series sensor
 runs in its own thread and appends to ``raw/<section>`` in batches (each append commits).
 Camera frames go through a bounded queue to a writer thread (frames waiting are appended in
-one commit): when the queue is full a frame is dropped and counted, memory never grows. Camera
+one commit): when the queue is full a frame is dropped and counted, memory never grows. When
+bursts run back to back or the schedule's gap is under ``CONTINUOUS_GAP_S``, a camera with a
+``stream(fps)`` method keeps streaming and the engine cuts the stream into captures, handing
+frames to the writer one by one (no stop/start between bursts); otherwise each burst starts
+and stops the camera (one AcquisitionStart per capture, as the emulator rig expects). Camera
 timestamps are mapped to host time by an offset and drift fitted over (camera time, host
 arrival) pairs (``pipeline.clock.fit_camera_clock``); the mapping is kept in ``raw/<camera>``
 attrs. Faults go to the store's event log. A stop
@@ -36,6 +40,8 @@ SERIES_WARMUP_S = 3.0          # longest wait for the series sensors to open bef
 SERIES_TAIL_S = 0.5            # series keep logging this long after the last burst
 SERIES_READ_S = 0.25
 REOPEN_BACKOFF_S = (0.2, 5.0)
+CONTINUOUS_GAP_S = 1.0        # a schedule gap below this keeps the camera streaming
+CLOCK_JUMP_FRAMES = 3          # continuous mode: this many frames off the fit in a row = new clock
 WRITE_BATCH = 8                # frames waiting in the queue appended (and committed) together
 EVENT_QUEUE = 10_000           # events waiting for the disk; beyond this they are counted only
 
@@ -70,6 +76,8 @@ class AcquisitionReport:
     duration_s: float = 0.0
     interrupted: bool = False
     events_dropped: int = 0
+    continuous: bool = False
+    frames_between: int = 0        # continuous mode: streamed between captures, not stored
 
     def lines(self) -> list[str]:
         """A human summary, one line per sensor."""
@@ -183,7 +191,8 @@ class Acquisition:
     def __init__(self, camera: CameraPlugin | None, series: dict[str, SeriesPlugin], store, *,
                  burst_frames: int, burst_fps: float, every_s: float,
                  captures: int | None = None, back_to_back: bool | None = None,
-                 camera_section: str = "camera", frame_shape: tuple[int, int] | None = None,
+                 continuous: bool | None = None, camera_section: str = "camera",
+                 frame_shape: tuple[int, int] | None = None,
                  queue_frames: int = 24, stop_event: threading.Event | None = None,
                  progress: Callable[[dict], None] | None = None,
                  clock_us: Callable[[], int] = host_time_us,
@@ -191,16 +200,21 @@ class Acquisition:
         self.camera, self.series, self.store = camera, dict(series), store
         self.burst_frames, self.burst_fps, self.every_s = burst_frames, burst_fps, every_s
         self.captures = captures
+        back_to_back_given = bool(back_to_back)
         if back_to_back is None:
             back_to_back = captures is not None and every_s > BACK_TO_BACK_ABOVE_S
         self.back_to_back = back_to_back
+        self.continuous = continuous_mode(camera, continuous, back_to_back_given, burst_frames,
+                                          burst_fps, every_s)
         self.camera_section = camera_section
         self.frame_shape = frame_shape
         self.stop = stop_event or threading.Event()
         self.progress = progress
         self.clock_us = clock_us
         self.series_flush_s = series_flush_s
-        self.report = AcquisitionReport(series={name: SeriesStats() for name in self.series})
+        self.report = AcquisitionReport(series={name: SeriesStats() for name in self.series},
+                                        continuous=self.continuous)
+        self._suspect: list[tuple[int, int]] = []   # continuous: frames off the fit, in a row
         self._frames: queue.Queue = queue.Queue(maxsize=queue_frames)
         self._pairs: collections.deque = collections.deque(maxlen=CLOCK_PAIRS_KEPT)
         self._events: queue.Queue = queue.Queue(maxsize=EVENT_QUEUE)
@@ -299,6 +313,9 @@ class Acquisition:
     # ---- camera side -----------------------------------------------------------------------
 
     def _bursts(self, start: float) -> None:
+        if self.camera is not None and self.continuous:
+            self._stream_captures(start)
+            return
         if self.camera is None:
             if self.captures is None:
                 self._wait_until(float("inf"))
@@ -328,6 +345,140 @@ class Acquisition:
                     self.log(self.camera_section, "schedule",
                              f"burst overran its slot by {time.monotonic() - due:.1f} s")
                 due = time.monotonic()
+
+    def _stream_captures(self, start: float) -> None:
+        """Continuous mode: one camera stream cut into captures of ``burst_frames`` frames."""
+        capture = self._next_capture()
+        opened = self._open_camera()
+        frames = None
+        done, due = 0, start
+        period_s = 1.0 / self.burst_fps
+        try:
+            while not self.stop.is_set() and (self.captures is None or done < self.captures):
+                if not opened:
+                    opened = self._open_camera()
+                got = 0
+                if opened:
+                    if frames is None:
+                        frames = self.camera.stream(self.burst_fps)
+                    got, alive = self._stream_capture(frames, capture, due)
+                    if not alive:
+                        self._release_held()
+                        frames, opened = None, False
+                self._end_capture(capture, got)
+                capture += 1
+                done += 1
+                self.report.captures = done
+                self._notify()
+                due += self.every_s
+                if not self.back_to_back and due < time.monotonic() - period_s:
+                    if self.every_s > 0:
+                        self.log(self.camera_section, "schedule",
+                                 f"capture overran its slot by {time.monotonic() - due:.1f} s")
+                    due = time.monotonic()
+        finally:
+            if frames is not None:
+                frames.close()                      # the plugin stops acquisition
+            self._release_held()
+
+    def _stream_capture(self, frames, capture: int, due: float) -> tuple[int, bool]:
+        """Take one capture's frames off the stream: (frames taken, whether the stream lives)."""
+        got = 0
+        try:
+            for frame in frames:
+                if not self.back_to_back and time.monotonic() < due:
+                    self.report.frames_between += 1     # in the schedule's gap: not a capture
+                    continue
+                self._take(capture, frame, refit=got + 1 == self.burst_frames)
+                got += 1
+                if got == self.burst_frames:
+                    return got, True
+        except SensorFault as exc:
+            self.log(self.camera_section, exc.kind, exc.message)
+        except Exception as exc:         # noqa: BLE001
+            self.log(self.camera_section, "error", f"stream: {type(exc).__name__}: {exc}")
+        self.camera.close()
+        return got, False
+
+    def _release_held(self) -> None:
+        """Queue the frames held for the clock check, stamped by arrival (the stream ended)."""
+        for c, f in self._suspect:
+            self._queue_frame(c, f, f.time_us)
+        self._suspect = []
+
+    def _end_capture(self, capture: int, got: int) -> None:
+        if got < self.burst_frames:
+            self.log(self.camera_section, "short_burst",
+                     f"capture {capture}: {got} of {self.burst_frames} frames")
+
+    def _take(self, capture: int, frame: Frame, *, refit: bool) -> None:
+        """Continuous mode: update the clock with one frame, stamp it, queue it (drop when full)."""
+        clock = self.report.clock
+        if frame.camera_time_us >= 0 and frame.image is not None \
+                and frame.status == FrameStatus.OK:
+            for item in self._clock_frame(capture, frame, refit):
+                self._queue_frame(*item)
+            return
+        t_us = frame.time_us
+        if frame.camera_time_us >= 0 and clock is not None and clock.valid:
+            t_us = int(clock.to_host(frame.camera_time_us))
+        self._queue_frame(capture, frame, t_us)
+
+    def _clock_frame(self, capture: int, frame: Frame, refit: bool) -> list[tuple]:
+        """(capture, frame, host µs) to queue once this whole frame's pair joined the fit.
+
+        The fit is refitted when ``refit`` or while it has fewer pairs than a burst. A frame
+        far off the fit is held back: ``CLOCK_JUMP_FRAMES`` in a row mean the camera clock
+        jumped (a reboot), and the fit restarts from them; a frame back on the fit releases
+        the held ones stamped with their arrival (outliers of the camera clock).
+        """
+        pair = (frame.camera_time_us, frame.time_us)
+        clock = self.report.clock
+        off_fit = clock is not None and clock.valid and bool(self._pairs) \
+            and abs(int(clock.to_host(pair[0])) - pair[1]) > CLOCK_JUMP_US
+        if off_fit:
+            self._suspect.append((capture, frame))
+            if len(self._suspect) < CLOCK_JUMP_FRAMES:
+                return []
+            held, self._suspect = self._suspect, []
+            jump_us = float(np.median([clock.to_host(f.camera_time_us) - f.time_us
+                                       for _, f in held]))
+            self._pairs.clear()
+            self.log(self.camera_section, "clock_reset",
+                     f"capture {capture}: camera clock jumped by {jump_us / 1e6:+.3f} s; "
+                     "refitting from these frames")
+            self._pairs.extend((f.camera_time_us, f.time_us) for _, f in held)
+            self._refit()
+            return [(c, f, self._host_us(f)) for c, f in held]
+        released = [(c, f, f.time_us) for c, f in self._suspect]
+        self._suspect = []
+        self._pairs.append(pair)
+        if refit or len(self._pairs) <= self.burst_frames or clock is None or not clock.valid:
+            self._refit()
+        return released + [(capture, frame, self._host_us(frame))]
+
+    def _host_us(self, frame: Frame) -> int:
+        clock = self.report.clock
+        return int(clock.to_host(frame.camera_time_us)) if clock.valid else frame.time_us
+
+    def _refit(self) -> None:
+        previous = self.report.clock
+        cam, host = np.array(self._pairs, dtype=np.int64).T
+        self.report.clock = fit_camera_clock(cam, host)
+        if not self.report.clock.valid and (previous is None or previous.valid):
+            self.log(self.camera_section, "clock",
+                     f"camera timestamps not used: {self.report.clock.reason}")
+
+    def _queue_frame(self, capture: int, f: Frame, t_us: int) -> None:
+        if f.image is None or f.status != FrameStatus.OK:
+            self.log(self.camera_section, "frame_failed",
+                     f"capture {capture}: frame status {FrameStatus(f.status).name}")
+        try:
+            self._frames.put_nowait((capture, f, int(t_us)))
+        except queue.Full:
+            self.report.frames_dropped += 1
+            self.log(self.camera_section, "dropped",
+                     f"capture {capture}: frame queue full (writer behind)")
 
     def _wait_until(self, t_monotonic: float) -> bool:
         """Wait for a stop or ``t_monotonic``, reporting progress meanwhile; True if stopped."""
@@ -381,23 +532,10 @@ class Acquisition:
                          "refitting from this burst")
         self._pairs.extend(pairs)
         if self._pairs:
-            previous = self.report.clock
-            cam, host = np.array(self._pairs, dtype=np.int64).T
-            self.report.clock = fit_camera_clock(cam, host)
-            if not self.report.clock.valid and (previous is None or previous.valid):
-                self.log(self.camera_section, "clock",
-                         f"camera timestamps not used: {self.report.clock.reason}")
+            self._refit()
         times = frame_times_us(frames, self.report.clock)
         for f, t in zip(frames, times):
-            if f.image is None or f.status != FrameStatus.OK:
-                self.log(self.camera_section, "frame_failed",
-                         f"capture {capture}: frame status {FrameStatus(f.status).name}")
-            try:
-                self._frames.put_nowait((capture, f, int(t)))
-            except queue.Full:
-                self.report.frames_dropped += 1
-                self.log(self.camera_section, "dropped",
-                         f"capture {capture}: frame queue full (writer behind)")
+            self._queue_frame(capture, f, int(t))
 
     def _write_frames(self) -> None:
         """Writer thread: frames waiting in the queue are appended together (one commit)."""
@@ -479,6 +617,21 @@ class Acquisition:
         }
 
 
+def continuous_mode(camera, asked: bool | None, back_to_back: bool, burst_frames: int,
+                    burst_fps: float, every_s: float) -> bool:
+    """Whether to keep the camera streaming: asked, else bursts back to back or a short gap.
+
+    Only a camera with ``stream(fps)`` streams. ``back_to_back`` is what the caller asked for:
+    the implicit back-to-back of a long schedule with ``captures`` given (a rehearsal or a link
+    check) keeps one start/stop per capture.
+    """
+    if not callable(getattr(camera, "stream", None)):
+        return False
+    if asked is not None:
+        return asked
+    return back_to_back or every_s - burst_frames / burst_fps < CONTINUOUS_GAP_S
+
+
 # ---- from a campaign -----------------------------------------------------------------------
 
 def build_plugins(campaign, log: Callable[[str, str, str], None] | None = None):
@@ -501,14 +654,16 @@ def build_plugins(campaign, log: Callable[[str, str, str], None] | None = None):
 
 
 def run_acquisition(campaign, store, *, captures: int | None, stop_event=None, progress=None,
-                    back_to_back: bool | None = None, queue_frames: int = 24) -> AcquisitionReport:
+                    back_to_back: bool | None = None, continuous: bool | None = None,
+                    queue_frames: int = 24) -> AcquisitionReport:
     """Acquire the campaign's sensors into ``store``: N captures (None: until stopped)."""
     camera, series = build_plugins(campaign)
     burst = campaign.camera.burst
     engine = Acquisition(
         camera, series, store, burst_frames=burst.frames, burst_fps=burst.fps,
         every_s=campaign.schedule.every_s, captures=captures, back_to_back=back_to_back,
-        frame_shape=(campaign.camera.height, campaign.camera.width), queue_frames=queue_frames,
+        continuous=continuous, frame_shape=(campaign.camera.height, campaign.camera.width),
+        queue_frames=queue_frames,
         stop_event=stop_event, progress=progress,
     )
     return engine.run()

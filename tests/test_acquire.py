@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import itertools
 import signal
 import subprocess
 import sys
@@ -441,3 +442,97 @@ def test_engine_import_stays_light():
     done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
                           check=False)
     assert done.returncode == 0, f"imported at module load: {done.stdout.strip()}"
+
+
+class StreamingCamera(ClockedCamera):
+    """A ClockedCamera that also streams (continuous mode); counts starts and can fail mid-way.
+
+    ``reboot_at``: its timestamp counter restarts from zero at that frame (a power cycle);
+    ``fail_at``: the stream raises SensorFault at that frame, once (the camera gone).
+    """
+
+    def __init__(self, reboot_at=None, fail_at=None, **kwargs):
+        super().__init__(**kwargs)
+        self.starts, self.opens = 0, 0
+        self.reboot_at, self.fail_at = reboot_at, fail_at
+
+    def open(self) -> None:
+        self.opens += 1
+
+    def stream(self, fps: float, frames=None):
+        self.starts += 1
+        start = time.monotonic()
+        for k in itertools.count():
+            time.sleep(max(0.0, start + k / fps - time.monotonic()))
+            if self.served == self.fail_at:
+                self.fail_at = None
+                raise SensorFault("disconnected", "camera gone; reconnecting failed")
+            if self.served == self.reboot_at:
+                self.offset_us, self.boot_us = 0, host_time_us()
+            yield from self.grab_burst(1, fps)
+
+
+def test_continuous_mode_is_chosen_for_back_to_back_or_short_gaps_only():
+    from pipeline.acquire import continuous_mode
+
+    cam = StreamingCamera()
+    assert continuous_mode(cam, None, True, 10, 10, 600)          # asked back to back
+    assert continuous_mode(cam, None, False, 10, 10, 1.5)         # 0.5 s gap
+    assert not continuous_mode(cam, None, False, 10, 10, 3.0)     # 2 s gap: bursts
+    assert not continuous_mode(cam, None, False, 10, 10, 600)     # a campaign's 10 minutes
+    assert not continuous_mode(cam, False, True, 10, 10, 0)       # asked not to
+    assert not continuous_mode(ClockedCamera(), None, True, 10, 10, 0)   # no stream()
+    engine = Acquisition(cam, {}, None, burst_frames=2, burst_fps=20, every_s=600, captures=3)
+    assert engine.back_to_back and not engine.continuous   # a rehearsal keeps one start a capture
+
+
+def test_continuous_back_to_back_cuts_one_stream_and_never_drops_a_long_burst(tmp_path):
+    store = CampaignStore.create(tmp_path / "cont.zarr")
+    camera = StreamingCamera()
+    report = Acquisition(camera, {}, store, burst_frames=12, burst_fps=20, every_s=0.0,
+                         captures=3, back_to_back=True, queue_frames=6).run()
+    assert report.continuous and camera.starts == 1
+    assert report.frames_dropped == 0 and report.frames_stored == 36   # bursts of 12 > queue 6
+    index = store.frame_index("camera")
+    assert list(index["capture"]) == [0] * 12 + [1] * 12 + [2] * 12
+    error_us = index["time_us"] - np.array(camera.truth_us)
+    assert np.max(np.abs(error_us)) <= 1000, error_us        # mapped camera time, not arrival
+    assert np.all(np.diff(index["time_us"]) > 0)
+    assert np.all(index["camera_time_us"] >= 0)
+
+
+def test_continuous_with_a_short_gap_keeps_the_schedule(tmp_path):
+    store = CampaignStore.create(tmp_path / "gap.zarr")
+    camera = StreamingCamera()
+    report = Acquisition(camera, {}, store, burst_frames=2, burst_fps=20, every_s=0.5,
+                         captures=3, back_to_back=False).run()
+    assert report.continuous and camera.starts == 1
+    index = store.frame_index("camera")
+    assert list(index["capture"]) == [0, 0, 1, 1, 2, 2]
+    starts_s = index["time_us"][::2] / 1e6
+    np.testing.assert_allclose(np.diff(starts_s), 0.5, atol=0.08)
+    assert report.frames_between >= 8                  # ~0.4 s of 20 fps between captures
+    assert "schedule" not in store.event_counts().get("camera", {})
+
+
+def test_continuous_clock_reset_is_detected_and_refitted(tmp_path):
+    store = CampaignStore.create(tmp_path / "reboot.zarr")
+    camera = StreamingCamera(reboot_at=9)
+    Acquisition(camera, {}, store, burst_frames=4, burst_fps=20, every_s=0.0,
+                captures=5, back_to_back=True).run()
+    error_us = store.frame_index()["time_us"] - np.array(camera.truth_us)
+    assert np.max(np.abs(error_us)) <= 1000, error_us
+    assert store.event_counts()["camera"]["clock_reset"] == 1
+
+
+def test_continuous_stream_failure_is_logged_reopened_and_goes_on(tmp_path):
+    store = CampaignStore.create(tmp_path / "fail.zarr")
+    camera = StreamingCamera(fail_at=6)
+    report = Acquisition(camera, {}, store, burst_frames=4, burst_fps=20, every_s=0.0,
+                         captures=4, back_to_back=True).run()
+    index = store.frame_index("camera")
+    assert report.captures == 4 and report.frames_stored == 14     # capture 1 cut at 2 frames
+    assert list(np.unique(index["capture"], return_counts=True)[1]) == [4, 2, 4, 4]
+    counts = store.event_counts()["camera"]
+    assert counts["disconnected"] == 1 and counts["short_burst"] == 1
+    assert camera.opens == 2 and camera.starts == 2
