@@ -6,7 +6,9 @@ compares every solved non-reference capture with truth.csv: RMSE per axis per me
 `graph` the mean one-sigma, RMSE/σ and the share of errors inside ±1.96σ (95% coverage).
 
     python benchmarks/pipeline_accuracy.py --quick        # 2 table4-x seeds, 3 frames
-    python benchmarks/pipeline_accuracy.py                # table4-x/y/z × 4 seeds + longterm-6d
+    python benchmarks/pipeline_accuracy.py                # table4-x/y/z × 4 seeds + longterm-6d 3 × 60
+
+A campaign's errors share its reference capture's error, so the statistics pool seeds.
 """
 
 from __future__ import annotations
@@ -106,12 +108,13 @@ def main() -> None:
     ap.add_argument("--frames", type=int, default=3)
     ap.add_argument("--seeds", type=int, default=None)
     ap.add_argument("--presets", default=None, help="comma list (default table4-x,table4-y,table4-z)")
-    ap.add_argument("--longterm", type=int, default=None, help="longterm-6d captures (0: skip)")
+    ap.add_argument("--longterm", type=int, default=None, help="longterm-6d captures per seed (0: skip)")
+    ap.add_argument("--longterm-seeds", type=int, default=3)
     args = ap.parse_args()
     logging.disable(logging.WARNING)
     seeds = args.seeds or (2 if args.quick else 4)
     presets = (args.presets or ("table4-x" if args.quick else "table4-x,table4-y,table4-z")).split(",")
-    longterm = args.longterm if args.longterm is not None else (0 if args.quick else 120)
+    longterm = args.longterm if args.longterm is not None else (0 if args.quick else 60)
     work = Path(tempfile.mkdtemp(prefix="pipeline_accuracy-"))
     all_table4 = []
     try:
@@ -125,9 +128,11 @@ def main() -> None:
             print_table(f"table4 pooled ({', '.join(presets)})", summarize(all_table4), {})
         if longterm:
             t0 = time.monotonic()
-            runs = [run_once("longterm-6d", 1, 2, longterm, args.noise, work)]
-            print_table(f"longterm-6d, noise {args.noise}, {longterm} captures, 2 frames/capture "
-                        f"({time.monotonic() - t0:.0f} s)", summarize(runs), {})
+            # one campaign's errors share its reference capture's error: pool several seeds
+            runs = [run_once("longterm-6d", s + 1, 2, longterm, args.noise, work)
+                    for s in range(args.longterm_seeds)]
+            print_table(f"longterm-6d, noise {args.noise}, {longterm} captures x seeds 1-{args.longterm_seeds}, "
+                        f"2 frames/capture ({time.monotonic() - t0:.0f} s)", summarize(runs), {})
     finally:
         shutil.rmtree(work, ignore_errors=True)
 

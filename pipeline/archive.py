@@ -65,6 +65,7 @@ class ImportReport:
     series_added: dict[str, int] = field(default_factory=dict)     # every series section
     duplicates_by_file: dict[str, int] = field(default_factory=dict)
     unsorted_files: list[str] = field(default_factory=list)
+    calibration: str = ""          # what calibration at import did ("" when none ran)
 
     def summary(self) -> str:
         dup = ", ".join(f"{Path(f).name} {n}" for f, n in self.duplicates_by_file.items() if n)
@@ -77,7 +78,8 @@ class ImportReport:
                    if self.samples_skipped_existing else "")
                 + f"; {self.duplicates_dropped} duplicate rows dropped" + (f" ({dup})" if dup else "")
                 + (f"; sorted {', '.join(Path(f).name for f in self.unsorted_files)}"
-                   if self.unsorted_files else ""))
+                   if self.unsorted_files else "")
+                + (f"; {self.calibration}" if self.calibration else ""))
 
 
 @dataclass(frozen=True)
@@ -317,8 +319,14 @@ def import_archive(archive_dir, store, *, progress: Callable[[int, int], None] |
     shape, dtype = _frame_format(plan, store)
     report = ImportReport(archive=str(plan.root))
     _record_table_repairs(plan, store, report)
-    if store.campaign_yaml() is None:
-        store.set_campaign_yaml(plan.campaign_yaml)
+    if store.campaign_yaml() in (None, plan.campaign_yaml):
+        calibrated = calibrate_at_import(plan.root, plan.campaign_yaml)
+        if calibrated is not None:
+            store.set_campaign_yaml(calibrated[0])
+            report.calibration = calibrated[1]
+            store.log_event("import", "calibrated", calibrated[1])
+        elif store.campaign_yaml() is None:
+            store.set_campaign_yaml(plan.campaign_yaml)
     elif store.campaign_yaml() != plan.campaign_yaml:
         store.log_event("import", "config_differs",
                         f"{plan.root}/campaign.yaml differs from the store's campaign YAML (kept the store's)")
@@ -330,6 +338,51 @@ def import_archive(archive_dir, store, *, progress: Callable[[int, int], None] |
     _import_frames(plan, store, shape, dtype, report, progress)
     store.log_event("import", "archive", report.summary())
     return report
+
+
+CALIBRATION_DIR = "calibration"
+
+
+def calibration_board(campaign: dict) -> tuple[int, int, float]:
+    """(cols, rows, square_mm) of the board seen in calibration/: the moving target's, else the first."""
+    targets = campaign.get("targets") or {}
+    if not targets:
+        raise ArchiveError("campaign.yaml: no targets, so no board to calibrate with")
+    moving = [t for t in targets.values() if t.get("role", "moving") == "moving"]
+    t = (moving or list(targets.values()))[0]
+    return int(t["cols"]), int(t["rows"]), float(t["square_mm"])
+
+
+def calibrate_at_import(root: Path, campaign_yaml: str) -> tuple[str, str] | None:
+    """When campaign.yaml has no camera.intrinsics but a calibration/ folder exists, calibrate
+    (pipeline/calibrate.py, k3 fixed at 0: monitoring lenses are narrow) and return the YAML with camera.intrinsics and camera.intrinsics_sigma
+    set, and a one-line message; None when there is nothing to do."""
+    import yaml
+
+    import cv2
+
+    from pipeline.calibrate import calibrate_images
+
+    campaign = yaml.safe_load(campaign_yaml) or {}
+    camera = campaign.get("camera") or {}
+    folder = Path(root) / CALIBRATION_DIR
+    if camera.get("intrinsics") is not None or not folder.is_dir():
+        return None
+    cols, rows, square_mm = calibration_board(campaign)
+    try:
+        cal = calibrate_images(folder, cols, rows, square_mm, flags=cv2.CALIB_FIX_K3)
+    except ValueError as exc:
+        raise ArchiveError(f"{folder}: calibration failed: {exc}") from None
+    i = cal.intrinsics
+    camera["intrinsics"] = {"fx": i.fx, "fy": i.fy, "cx": i.cx, "cy": i.cy, "dist": [float(d) for d in i.dist]}
+    camera["intrinsics_sigma"] = {k: float(v) for k, v in cal.sigma.items()}
+    campaign["camera"] = camera
+    text = yaml.safe_dump(campaign, sort_keys=False, default_flow_style=None)
+    msg = (f"calibrated from {len(cal.used)} images in {folder} ({len(cal.rejected)} rejected, RMS "
+           f"{cal.rms_px:.3f} px): fx {i.fx:.1f}±{cal.sigma['fx']:.1f}, fy {i.fy:.1f}±{cal.sigma['fy']:.1f}, "
+           f"cx {i.cx:.1f}±{cal.sigma['cx']:.1f}, cy {i.cy:.1f}±{cal.sigma['cy']:.1f} px; stored in the "
+           "store's campaign YAML")
+    return text, msg
 
 
 def _record_table_repairs(plan: ArchivePlan, store, report: ImportReport) -> None:

@@ -67,8 +67,12 @@ def calibrate_corners(
     return intr, sigma, float(rms)
 
 
-def calibrate_images(folder: str | Path, cols: int, rows: int, square_mm: float = 1.0) -> Calibration:
-    """Calibrate from every image in ``folder``; images without the board are listed as rejected."""
+def calibrate_images(folder: str | Path, cols: int, rows: int, square_mm: float = 1.0,
+                     flags: int = 0) -> Calibration:
+    """Calibrate from every image in ``folder``; images without the board are listed as rejected.
+
+    ``flags`` go to OpenCV (``cv2.CALIB_FIX_K3`` for a narrow lens: there k3 only trades off
+    against k2, e.g. k3 = 367 with k2 = -4.8 on the simulator's 14° field of view)."""
     paths = sorted(p for p in Path(folder).iterdir() if p.suffix.lower() in IMAGE_SUFFIXES)
     corners, used, rejected, size = [], [], [], None
     for path in paths:
@@ -85,5 +89,5 @@ def calibrate_images(folder: str | Path, cols: int, rows: int, square_mm: float 
         used.append(path.name)
     if len(corners) < 3:
         raise ValueError(f"{folder}: board {cols}x{rows} found in {len(corners)} images; need 3")
-    intr, sigma, rms = calibrate_corners(corners, cols, rows, square_mm, size)
+    intr, sigma, rms = calibrate_corners(corners, cols, rows, square_mm, size, flags)
     return Calibration(intr, sigma, rms, size, tuple(used), tuple(rejected))

@@ -52,19 +52,23 @@ def board_scale_sigma_px(corners_px: np.ndarray, mean_px: np.ndarray) -> tuple[f
     """Per-frame i.i.d.-equivalent sigma of the board-scale part of the burst scatter, and its dof.
 
     Shimmer warps a whole board smoothly, so its per-corner scatter understates what it does to a
-    pose (translation, scale, rotation: the affine part). The energy of each kept frame's
-    deviation from the burst mean in the 6-dim affine subspace, per dimension and corrected for
-    the mean's own share ((F-1)/F), is the sigma i.i.d. noise would need for the same pose error.
+    pose. A board's depth comes from its image scale, its orientation from the other linear modes
+    (rotation, stretch, shear), and at 9.75 m depth sets dz and, through the viewing angle, most
+    of dx: so the energy of each kept frame's deviation from the burst mean in the 4 linear modes
+    of the affine field (translation left out: shimmer's long waves put most energy there, and
+    it moves d by hundredths of a mm), per mode and corrected for the mean's share ((F-1)/F),
+    is the sigma i.i.d. noise would need for the same pose error.
     Only corners found in every frame count; (NaN, 0) with < 2 frames or < 4 such corners.
     """
     F = len(corners_px)
     common = np.isfinite(corners_px[..., 0]).all(axis=0) & np.isfinite(mean_px[:, 0])
     if F < 2 or common.sum() < 4:
         return float("nan"), 0
-    Q = affine_basis(mean_px[common])
+    Q = affine_basis(mean_px[common])[:, 2:]        # the linear modes (translation dropped)
     dev = (corners_px[:, common] - mean_px[None, common]).reshape(F, -1)
-    energy = np.sum((dev @ Q) ** 2) / (AFFINE_DIM * (F - 1))
-    return float(np.sqrt(energy)), AFFINE_DIM * (F - 1)
+    modes = Q.shape[1]
+    energy = np.sum((dev @ Q) ** 2) / (modes * (F - 1))
+    return float(np.sqrt(energy)), modes * (F - 1)
 
 
 def frame_deviation_px(corners_px: np.ndarray, reference_px: np.ndarray) -> np.ndarray:

@@ -43,3 +43,34 @@ def test_recovers_known_intrinsics_from_synthetic_views():
     assert rms < 0.1
     for key in ("fx", "fy", "cx", "cy"):
         assert abs(getattr(intr, key) - getattr(true, key)) < 5 * sigma[key] + 0.5, key
+
+
+def test_import_calibrates_an_archive_without_intrinsics(tmp_path):
+    """`hivbdm import` of an archive with calibration/ images and no camera.intrinsics stores the
+    calibration (values and sigmas) in the store's campaign YAML and says so."""
+    import yaml
+
+    from pipeline.archive import import_archive
+    from pipeline.config import parse_campaign
+    from pipeline.scenarios import make_scenario
+    from pipeline.simulate import write_archive
+    from stores.campaign import CampaignStore
+
+    scn = make_scenario("table4-x", captures=1, frames_per_capture=1, seed=2)
+    archive = write_archive(scn, tmp_path / "a", calibration_views=9, with_intrinsics=False)
+    store = CampaignStore.create(str(tmp_path / "s.zarr"), campaign_yaml=(archive / "campaign.yaml").read_text())
+    report = import_archive(archive, store)
+    assert "calibrated from 9 images" in report.summary()
+    camera = yaml.safe_load(store.campaign_yaml())["camera"]
+    sigma, true = camera["intrinsics_sigma"], scn.intrinsics_true
+    # the calibration's own sigmas: a few px on f and c for 9 views at 1-1.6 m (f ≈ 10400 px);
+    # 4 sigma + 0.5 px, far below a wrong square size (f off by its ratio) or swapped axes
+    for key in ("fx", "fy", "cx", "cy"):
+        assert 0 < sigma[key] < 20, key
+        assert abs(camera["intrinsics"][key] - getattr(true, key)) < 4 * sigma[key] + 0.5, key
+    assert abs(camera["intrinsics"]["dist"][0] - true.dist[0]) < 4 * sigma["k1"] + 1e-3
+    assert camera["intrinsics"]["dist"][4] == 0.0          # k3 fixed for the narrow lens
+    campaign = parse_campaign(store.campaign_yaml(), "stored", validate_plugins=False)
+    assert campaign.camera.intrinsics is not None and campaign.camera.intrinsics_sigma["fx"] == sigma["fx"]
+    again = import_archive(archive, store)                 # idempotent: the stored YAML is kept
+    assert again.calibration == "" and again.frames_added == 0
