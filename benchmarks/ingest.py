@@ -7,8 +7,11 @@ Streams 2592×2048 Mono8 frames (the simulator's renders of ``--scenario``) over
 loopback for ``--seconds`` (60; ``--quick`` 10) per packet-loss ratio (0 and 0.001) and mode:
 
 - ``engine``: through the acquisition engine (pipeline.acquire.Acquisition) in back-to-back
-  bursts of ``--burst`` frames, with the CX-1 emulator streaming tilt at 100 Hz over TCP and
-  the Modbus LVDT emulator polled at 10 Hz, each emulator in its own process;
+  captures of ``--burst`` frames cut from one continuous camera stream, with the CX-1 emulator
+  streaming tilt at 100 Hz over TCP and the Modbus LVDT emulator polled at 10 Hz, each
+  emulator in its own process;
+- ``bursts``: the same, with the engine starting and stopping the camera for each burst (its
+  mode for schedules with long gaps);
 - ``direct``: the gige plugin's continuous stream into a bounded queue and a writer thread that
   commits up to ``--batch`` frames per append (camera → store alone);
 - ``grab``: the same stream with the frames discarded (what the camera side costs).
@@ -84,6 +87,7 @@ class Run:
     tilt_hz: float = float("nan")
     tilt_lag_ms: list[float] = field(default_factory=list)
     lvdt_hz: float = float("nan")
+    stream_fps: float = float("nan")
 
 
 class CommitTimes:
@@ -278,12 +282,13 @@ def run_direct(args, lost_ratio: float, workdir: Path, *, keep: bool = True) -> 
     return run
 
 
-def run_engine(args, lost_ratio: float, workdir: Path) -> Run:
+def run_engine(args, lost_ratio: float, workdir: Path, mode: str = "engine") -> Run:
     """The acquisition engine with camera, CX-1 at 100 Hz and LVDT at 10 Hz, for ``--seconds``."""
-    run = Run("engine", lost_ratio, outage_s=args.outage)
-    truth = workdir / f"truth-engine-{lost_ratio}.jsonl"
+    run = Run(mode, lost_ratio, outage_s=args.outage)
+    truth = workdir / f"truth-{mode}-{lost_ratio}.jsonl"
     tilt_truth, lvdt_truth = workdir / "cx1-truth.csv", workdir / "lvdt-truth.csv"
     procs = [start_camera(args, lost_ratio, truth, workdir / "renders")]
+    continuous = mode == "engine"
     done = threading.Event()
     outage = threading.Thread(target=camera_outage, args=(
         procs, lambda *extra: start_camera(args, lost_ratio, truth, workdir / "renders", *extra),
@@ -301,12 +306,13 @@ def run_engine(args, lost_ratio: float, workdir: Path) -> Run:
                                                  register=LVDT_REGISTER, datatype=LVDT_DATATYPE,
                                                  rate_hz=10), SensorContext("lvdt")),
         }
-        path = workdir / f"engine-{lost_ratio}.zarr"
+        path = workdir / f"{mode}-{lost_ratio}.zarr"
         store = CommitTimes(CampaignStore.create(path, codec=args.codec))
         bursts = max(1, round(args.seconds * args.fps / args.burst))
         engine = Acquisition(camera, series, store, burst_frames=args.burst, burst_fps=args.fps,
                              every_s=0.0, captures=bursts, back_to_back=True,
-                             frame_shape=(args.height, args.width), queue_frames=args.queue)
+                             continuous=continuous, frame_shape=(args.height, args.width),
+                             queue_frames=args.queue)
         names = {"ingest": os.getpid(), "camera emulator": procs[0].pid,
                  "cx1 emulator": procs[1].pid, "lvdt emulator": procs[2].pid}
         with Monitor(names) as mon:
@@ -371,6 +377,8 @@ def finish(run: Run, mon: Monitor, store: CommitTimes, truth: Path, path: Path, 
         window = [k for k in served if first <= k <= last]
         run.served = len(window)
         run.lost = sum(1 for k in window if k not in committed)
+        if last > first:
+            run.stream_fps = (len(committed) - 1) / ((last - first) / 1e6)
     pairs = [(c, t, s, n, served[c]["host_time_ns"] / 1e3) for c, (t, s, n) in committed.items()
              if c in served]
     run.latency_ms = [(n / 1e3 - exposure_us) / 1e3 for _, _, _, n, exposure_us in pairs]
@@ -412,6 +420,7 @@ def table(runs: list[Run], args) -> str:
         ("frames committed (all statuses)", lambda r: f"{r.committed}"),
         ("committed frames/s", lambda r: f"{r.committed / r.seconds:.2f}"),
         ("whole frames committed/s", lambda r: f"{r.committed_ok / r.seconds:.2f}"),
+        ("committed frames/s, first → last frame", lambda r: f"{r.stream_fps:.2f}"),
         ("flagged UNREADABLE (stored blank)", lambda r: f"{r.flagged}"),
         ("dropped by the full queue", lambda r: f"{r.queue_drops}"),
         ("served but never committed", lambda r: f"{r.lost}"),
@@ -444,7 +453,7 @@ def parse_args(argv):
     parser.add_argument("--seconds", type=float, default=60.0)
     parser.add_argument("--fps", type=float, default=22.0)
     parser.add_argument("--lost-ratio", type=float, nargs="+", default=[0.0, 0.001])
-    parser.add_argument("--mode", nargs="+", choices=("engine", "direct", "grab"),
+    parser.add_argument("--mode", nargs="+", choices=("engine", "bursts", "direct", "grab"),
                         default=["engine"], help="grab: the camera side alone, frames discarded")
     parser.add_argument("--scenario", default="table4-x")
     parser.add_argument("--width", type=int, default=2592)
@@ -454,11 +463,11 @@ def parse_args(argv):
     parser.add_argument("--buffers", type=int, default=16, help="Aravis stream buffers")
     parser.add_argument("--queue", type=int, default=32, help="grab → writer queue, frames")
     parser.add_argument("--burst", type=int, default=22,
-                        help="engine mode: frames per burst (≤ --queue: the engine queues a "
-                             "burst at once, and drops what does not fit)")
+                        help="engine modes: frames per capture (bursts mode queues a burst "
+                             "at once, and drops what exceeds --queue)")
     parser.add_argument("--batch", type=int, default=8, help="direct mode: frames per append")
     parser.add_argument("--outage", type=float, default=0.0, metavar="S",
-                        help="engine mode: take the camera off the network for S seconds "
+                        help="engine modes: take the camera off the network for S seconds "
                              "at a third of each run")
     parser.add_argument("--codec", default="zstd-1", help="store frame codec")
     parser.add_argument("--workdir", type=Path, default=None, help="keep stores and logs here")
@@ -471,7 +480,8 @@ def parse_args(argv):
 
 def main(argv=None) -> int:
     args = parse_args(argv)
-    runners = {"engine": run_engine, "direct": run_direct,
+    runners = {"engine": run_engine, "bursts": lambda *a: run_engine(*a, mode="bursts"),
+               "direct": run_direct,
                "grab": lambda *a: run_direct(*a, keep=False)}
     with tempfile.TemporaryDirectory(prefix="hivbdm-ingest-") as tmp:
         workdir = args.workdir or Path(tmp)
@@ -481,7 +491,7 @@ def main(argv=None) -> int:
     print(f"GigE ingest: {args.width}x{args.height} Mono8 at {args.fps:g} fps from the emulated "
           f"camera, scenario {args.scenario} ({args.ring} distinct renders), packets of "
           f"{args.packet_size} B, {args.buffers} stream buffers, queue {args.queue} frames, "
-          f"engine bursts of {args.burst}, direct appends of ≤ {args.batch}, codec {args.codec}, "
+          f"engine captures of {args.burst}, direct appends of ≤ {args.batch}, codec {args.codec}, "
           f"{os.cpu_count()} cores, load average {os.getloadavg()[0]:.1f}")
     print(table(runs, args))
     return 0

@@ -4,8 +4,11 @@ Opens a camera by Aravis device id or IP address, sets pixel format, ROI, exposu
 rate and GVSP packet size, and streams into a ring of pre-allocated buffers. A frame that
 arrives incomplete (missing packets, size mismatch) or not at all (timeout) comes back flagged
 ``UNREADABLE`` with no image, and is counted; when the camera stops answering, the plugin
-reconnects with backoff and counts that too. ``gi`` is imported in :meth:`GigECamera.open`, so
-importing this module never needs Aravis.
+reconnects with backoff and counts that too. :meth:`GigECamera.grab_burst` starts and stops
+acquisition per burst; :meth:`GigECamera.stream` keeps the camera streaming until the caller
+closes it (the engine's continuous mode cuts it into captures, with no stop/start between
+them). ``gi`` is imported in :meth:`GigECamera.open`, so importing this module never needs
+Aravis.
 """
 
 from __future__ import annotations
@@ -175,7 +178,11 @@ class GigECamera(CameraPlugin):
         return list(self.stream(fps, frames))
 
     def stream(self, fps: float, frames: int | None = None) -> Iterator[Frame]:
-        """Frames at ``fps`` until ``frames`` were yielded (None: until the caller stops)."""
+        """Frames at ``fps`` until ``frames`` were yielded (None: until the caller closes it).
+
+        One AcquisitionStart for the whole stream; a camera gone mid-stream is reconnected and
+        restarted in place (SensorFault when that fails); closing the generator stops it.
+        """
         if self._aravis is None:
             self.open()
         elif self._camera is None:

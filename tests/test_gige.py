@@ -290,3 +290,27 @@ def test_a_second_emulator_on_the_same_address_refuses_to_start(emulator):
                              "64", "--height", "64"], cwd=REPO, capture_output=True, text=True,
                             check=False, timeout=60)
     assert second.returncode != 0 and "127.0.0.1:3956 is in use" in second.stderr
+
+
+@pytest.mark.camera
+def test_engine_continuous_mode_cuts_one_stream_into_captures(emulator, tmp_path):
+    from pipeline.acquire import Acquisition
+    from stores.campaign import CampaignStore
+
+    emu = emulator()
+    camera, _ = make_camera()
+    store = CampaignStore.create(tmp_path / "continuous.zarr")
+    report = Acquisition(camera, {}, store, burst_frames=6, burst_fps=20.0, every_s=0.0,
+                         captures=3, back_to_back=True, queue_frames=4,
+                         frame_shape=(HEIGHT, WIDTH)).run()
+    assert report.continuous and report.frames_dropped == 0 and report.frames_stored == 18
+    served = emu.served()
+    index = store.frame_index("camera")
+    records = [served[int(c)] for c in index["camera_time_us"]]
+    assert {r["burst"] for r in records} == {0}           # one AcquisitionStart for 3 captures
+    ids = [r["frame_id"] for r in records]
+    assert np.all(np.diff(ids) == 1), ids                 # nothing lost where the stream is cut
+    assert list(index["capture"]) == [0] * 6 + [1] * 6 + [2] * 6
+    assert set(index["status"]) == {FrameStatus.OK}
+    error_us = index["time_us"] - np.array([r["host_time_ns"] // 1000 for r in records])
+    assert np.max(np.abs(error_us)) < 20_000              # camera clock mapped to the host's
