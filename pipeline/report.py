@@ -179,7 +179,7 @@ def _plot_camera(results, out: Path) -> Path | None:
         ax2.set_ylabel("°C", color="#b03a2e")
     for ax in axes:
         ax.grid(alpha=0.3)
-        ax.legend(loc="upper left", fontsize=8, ncol=3)
+        ax.legend(loc="center left", bbox_to_anchor=(1.09, 0.5), fontsize=8, frameon=False)
     axes[0].set_title(f"Camera motion relative to the reference capture ({ds.attrs.get('method')})")
     path = out / "camera.png"
     fig.savefig(path, dpi=110)
