@@ -32,6 +32,7 @@ import csv
 import json
 import os
 import queue
+import shutil
 import signal
 import subprocess
 import sys
@@ -254,11 +255,21 @@ class NoStore:
         return range(len(frames))
 
 
+def fresh(*paths: Path) -> None:
+    """Remove what an earlier run left in ``--workdir`` (truth logs append, stores extend)."""
+    for path in paths:
+        if path.is_dir():
+            shutil.rmtree(path)
+        elif path.exists():
+            path.unlink()
+
+
 def run_direct(args, lost_ratio: float, workdir: Path, *, keep: bool = True) -> Run:
     """Camera → bounded queue → batched appends (or nothing), for ``--seconds``."""
     mode = "direct" if keep else "grab"
     run = Run(mode, lost_ratio)
     truth = workdir / f"truth-{mode}-{lost_ratio}.jsonl"
+    fresh(truth, workdir / f"{mode}-{lost_ratio}.zarr")
     emulator = start_camera(args, lost_ratio, truth, workdir / "renders")
     try:
         camera, context = make_camera(args)
@@ -287,6 +298,7 @@ def run_engine(args, lost_ratio: float, workdir: Path, mode: str = "engine") -> 
     run = Run(mode, lost_ratio, outage_s=args.outage)
     truth = workdir / f"truth-{mode}-{lost_ratio}.jsonl"
     tilt_truth, lvdt_truth = workdir / "cx1-truth.csv", workdir / "lvdt-truth.csv"
+    fresh(truth, tilt_truth, lvdt_truth, workdir / f"{mode}-{lost_ratio}.zarr")
     procs = [start_camera(args, lost_ratio, truth, workdir / "renders")]
     continuous = mode == "engine"
     done = threading.Event()

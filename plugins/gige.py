@@ -116,6 +116,15 @@ def frames_skipped(previous_id: int | None, frame_id: int) -> int:
     return 0
 
 
+def fresh_stamp_ns(stamp_ns: int, last_stamp_ns: int) -> int:
+    """A buffer's camera timestamp, or 0 when it is not this frame's.
+
+    A frame whose leader packet was lost keeps the stamp of the buffer's previous frame (one
+    ring of buffers earlier), so a stamp not after the last one seen is stale.
+    """
+    return stamp_ns if stamp_ns > last_stamp_ns else 0
+
+
 def region_from(roi: tuple[int, int, int, int] | None, campaign_size: tuple[int, int] | None,
                 sensor_size: tuple[int, int]) -> tuple[int, int, int, int]:
     """The (x, y, width, height) to set: the roi, else the campaign's size, else the sensor."""
@@ -147,6 +156,7 @@ class GigECamera(CameraPlugin):
         self._camera = None
         self._stream = None
         self._last_block_id: int | None = None
+        self._last_stamp_ns = 0
         self._streaming = False
         self._started_ns = 0
         self._fps = 1.0
@@ -229,7 +239,8 @@ class GigECamera(CameraPlugin):
         try:
             arrival_delay_us = max(0, (time.time_ns() - buffer.get_system_timestamp()) // 1000)
             time_us = now_us - arrival_delay_us
-            stamp_ns = buffer.get_timestamp()          # 0 when the leader packet was lost
+            stamp_ns = fresh_stamp_ns(buffer.get_timestamp(), self._last_stamp_ns)
+            self._last_stamp_ns = max(stamp_ns, self._last_stamp_ns)
             camera_time_us = stamp_ns // 1000 if stamp_ns > 0 else -1
             block_id = buffer.get_frame_id()
             skipped = frames_skipped(self._last_block_id, block_id)
@@ -282,6 +293,7 @@ class GigECamera(CameraPlugin):
             raise SensorFault("connect", message) from exc
         self._camera = camera
         self._last_block_id = None
+        self._last_stamp_ns = 0
 
     def _configure(self, camera) -> None:
         """Free-run, pixel format, region, exposure, gain, packet size; read back where it matters.
@@ -371,6 +383,7 @@ class GigECamera(CameraPlugin):
         while (stale := self._stream.try_pop_buffer()) is not None:
             self._stream.push_buffer(stale)
         self._last_block_id = None
+        self._last_stamp_ns = 0
         self._started_ns = time.time_ns()
         self._fps = fps
         camera.start_acquisition()

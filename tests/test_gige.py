@@ -22,6 +22,7 @@ from plugins.gige import (
     GigEConfig,
     GigEConfigError,
     frames_skipped,
+    fresh_stamp_ns,
     region_from,
 )
 
@@ -115,6 +116,13 @@ def test_frames_skipped_counts_gaps_across_the_16_bit_wrap():
     assert frames_skipped(7, 10) == 2
     assert frames_skipped(65534, 1) == 1        # 65535 was lost; block id 0 is never used
     assert frames_skipped(65535, 1) == 0
+
+
+def test_a_stamp_not_after_the_last_is_stale():
+    assert fresh_stamp_ns(2_000, 1_000) == 2_000
+    assert fresh_stamp_ns(1_000, 1_000) == 0           # the buffer's previous frame's stamp
+    assert fresh_stamp_ns(500, 1_000) == 0
+    assert fresh_stamp_ns(0, 0) == 0                   # no stamp at all
 
 
 def test_region_from_roi_campaign_or_sensor():
@@ -241,10 +249,12 @@ def test_region_off_the_sensor_is_a_config_error(emulator):
 @pytest.mark.camera
 def test_packet_loss_flags_frames_and_never_passes_a_partial_one(emulator):
     emu = emulator("--lost-ratio", "0.01")
-    camera, context = make_camera(frame_timeout_ms=500)
+    camera, context = make_camera(frame_timeout_ms=500, buffers=4)
     with camera:
         frames = camera.grab_burst(16, 20.0)
     served = emu.served()
+    stamps = [f.camera_time_us for f in frames if f.camera_time_us >= 0]
+    assert np.all(np.diff(stamps) > 0) and set(stamps) <= set(served)   # never a stale stamp
     bad = [f for f in frames if f.status == FrameStatus.UNREADABLE]
     good = [f for f in frames if f.status == FrameStatus.OK]
     assert bad and good and len(bad) + len(good) == 16
