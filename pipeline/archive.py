@@ -355,11 +355,11 @@ def calibration_board(campaign: dict) -> tuple[int, int, float]:
 
 def calibrate_at_import(root: Path, campaign_yaml: str) -> tuple[str, str] | None:
     """When campaign.yaml has no camera.intrinsics but a calibration/ folder exists, calibrate
-    (pipeline/calibrate.py, k3 fixed at 0: monitoring lenses are narrow) and return the YAML with camera.intrinsics and camera.intrinsics_sigma
-    set, and a one-line message; None when there is nothing to do."""
-    import yaml
-
+    (pipeline/calibrate.py, k3 fixed at 0: monitoring lenses are narrow) and return the YAML with
+    camera.intrinsics and camera.intrinsics_sigma set, and a one-line message; None when there is
+    nothing to do."""
     import cv2
+    import yaml
 
     from pipeline.calibrate import calibrate_images
 
@@ -374,12 +374,14 @@ def calibrate_at_import(root: Path, campaign_yaml: str) -> tuple[str, str] | Non
     except ValueError as exc:
         raise ArchiveError(f"{folder}: calibration failed: {exc}") from None
     i = cal.intrinsics
-    camera["intrinsics"] = {"fx": i.fx, "fy": i.fy, "cx": i.cx, "cy": i.cy, "dist": [float(d) for d in i.dist]}
+    camera["intrinsics"] = {"fx": i.fx, "fy": i.fy, "cx": i.cx, "cy": i.cy,
+                            "dist": [float(d) for d in i.dist]}
     camera["intrinsics_sigma"] = {k: float(v) for k, v in cal.sigma.items()}
     campaign["camera"] = camera
     text = yaml.safe_dump(campaign, sort_keys=False, default_flow_style=None)
     msg = (f"calibrated from {len(cal.used)} images in {folder} ({len(cal.rejected)} rejected, RMS "
-           f"{cal.rms_px:.3f} px): fx {i.fx:.1f}±{cal.sigma['fx']:.1f}, fy {i.fy:.1f}±{cal.sigma['fy']:.1f}, "
+           f"{cal.rms_px:.3f} px): fx {i.fx:.1f}±{cal.sigma['fx']:.1f}, "
+           f"fy {i.fy:.1f}±{cal.sigma['fy']:.1f}, "
            f"cx {i.cx:.1f}±{cal.sigma['cx']:.1f}, cy {i.cy:.1f}±{cal.sigma['cy']:.1f} px; stored in the "
            "store's campaign YAML")
     return text, msg

@@ -27,18 +27,19 @@ PRIOR_DOF = 24   # weight (dof) of the campaign median in each capture's board-s
 
 
 def shrunk_sigma_px(sigma_px: np.ndarray, dof: np.ndarray, prior_dof: int = PRIOR_DOF) -> np.ndarray:
-    """Per-capture sigmas pulled toward the campaign median: (dof s² + dof0 s0²) / (dof + dof0).
+    """Per-capture sigmas pulled toward the campaign's pooled one: (dof s² + dof0 s0²) / (dof + dof0).
 
-    A 2- or 3-frame burst has 6-12 dof: its own sigma scatters by 20-30%, and weights that noisy
-    make the sigmas' tails wrong. Captures without a scatter (one frame) get the median."""
+    A 2- or 3-frame burst has 4-8 dof: its own sigma scatters by 25-35%, and weights that noisy
+    make the sigmas' tails wrong. s0² is the dof-weighted mean of s² (unbiased; a median of s
+    with 4 dof is 8% low). Captures without a scatter (one frame) get s0."""
     sigma_px, dof = np.asarray(sigma_px, dtype=float), np.asarray(dof, dtype=float)
     ok = np.isfinite(sigma_px) & (dof > 0)
     if not ok.any():
         return np.full(sigma_px.shape, np.nan)
-    s0 = float(np.median(sigma_px[ok]))
     d = np.where(ok, dof, 0.0)
     s2 = np.where(ok, sigma_px, 0.0) ** 2
-    return np.sqrt((d * s2 + prior_dof * s0**2) / (d + prior_dof))
+    s0_2 = float(np.sum(d * s2) / np.sum(d))
+    return np.sqrt((d * s2 + prior_dof * s0_2) / (d + prior_dof))
 
 
 def effective_corner_sigma_px(frame_board_sigma_px: np.ndarray, n_frames: np.ndarray,
@@ -210,7 +211,8 @@ def assemble(store, campaign: Campaign, reference: int | None = None) -> Assembl
             k = boards[n].n_corners
             avg = average_burst(det["corners_px"][rows, j, :k].astype(float), det["status"][rows, j])
             corners[n][c] = avg.mean
-            frame_sigma[n][c], board_dof[n][c], n_used[n][c] = avg.frame_board_sigma_px, avg.board_dof, avg.n_used
+            frame_sigma[n][c], board_dof[n][c] = avg.frame_board_sigma_px, avg.board_dof
+            n_used[n][c] = avg.n_used
             frame_used |= ~avg.rejected & (det["status"][rows, j] <= FrameStatus.PARTIAL)
             if avg.n_used == 0:
                 quality[c] = max(quality[c], Quality.MISSING_TARGET)

@@ -57,12 +57,17 @@ def test_effective_sigma_averages_the_fast_part_only():
     assert eff[1] < eff[0]
 
 
-def test_shrinkage_pulls_noisy_captures_toward_the_median():
+def test_shrinkage_pulls_noisy_captures_toward_the_pooled_sigma():
     s = np.array([0.05, 0.05, 0.05, 0.20, np.nan])
     dof = np.array([8, 8, 8, 8, 0])
     out = shrunk_sigma_px(s, dof, prior_dof=24)
-    assert out[4] == pytest.approx(0.05)                   # no scatter (one frame): the median
-    assert 0.05 < out[3] < 0.20 and out[3] == pytest.approx(np.sqrt((8 * 0.04 + 24 * 0.0025) / 32))
+    pooled2 = (3 * 0.05**2 + 0.20**2) / 4
+    assert out[4] == pytest.approx(np.sqrt(pooled2))        # no scatter (one frame): the pooled one
+    assert 0.05 < out[3] < 0.20 and out[3] == pytest.approx(np.sqrt((8 * 0.04 + 24 * pooled2) / 32))
+    # unbiased in variance: 4-dof estimates of a true 0.1 px pool back to 0.1 (a median was 8% low)
+    rng = np.random.default_rng(3)
+    noisy = 0.1 * np.sqrt(rng.chisquare(4, 4000) / 4)
+    assert np.sqrt(np.mean(shrunk_sigma_px(noisy, np.full(4000, 4)) ** 2)) == pytest.approx(0.1, rel=0.02)
     assert np.all(np.isnan(shrunk_sigma_px(np.full(3, np.nan), np.zeros(3))))
 
 
