@@ -71,6 +71,7 @@ def write_archive(scenario: Scenario, out_dir, *, image_format: str = "png", bit
     campaign = scenario.campaign_dict()
     if not with_intrinsics:
         del campaign["camera"]["intrinsics"]
+        campaign["camera"].pop("intrinsics_sigma", None)   # import's calibration provides both
     with open(out / "campaign.yaml", "w") as f:
         yaml.safe_dump(campaign, f, sort_keys=False, default_flow_style=None)
 
