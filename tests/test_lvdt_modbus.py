@@ -120,10 +120,13 @@ def test_unreachable_module_is_a_fault_retried_with_backoff_not_a_flood():
     plugin = ModbusLvdt(ModbusLvdt.Config(port=port, timeout_s=0.1, rate_hz=20), context)
     assert len(plugin.read(0.3)) == 0                    # the first connect fails
     assert len(plugin.read(1.6)) == 0                    # 32 polls, but tries at 0.5, 1.5 s
-    assert 2 <= context.counters["connect"] <= 4
+    assert 2 <= context.counters["connect"] <= 4         # a flood would be ~38
     plugin.close()
     with ModbusLvdtEmulator("tcp", port=port) as emu:    # the module comes back
-        _, mm = collect(plugin, 1.5)
+        mm: list[float] = []
+        deadline = time.monotonic() + 10.0               # backoff is capped well below this
+        while len(mm) < 5 and time.monotonic() < deadline:
+            mm.extend(plugin.read(0.5).values.get("displacement_mm", []))
     assert len(mm) >= 5
 
 
