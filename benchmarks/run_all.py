@@ -11,12 +11,14 @@ import sys
 import time
 from pathlib import Path
 
-ORDER = ["render", "store", "detect", "accuracy", "ingest", "series_ingest", "memory"]
+ORDER = ["render", "store", "detect", "accuracy", "pipeline_accuracy", "ingest", "series_ingest",
+         "memory"]
 
 
 def main(argv: list[str]) -> int:
     here = Path(__file__).parent
     scripts = [here / f"{name}.py" for name in ORDER if (here / f"{name}.py").exists()]
+    scripts += sorted(p for p in here.glob("*.py") if p.stem not in ORDER and p.stem != "run_all")
     failed = []
     for script in scripts:
         print(f"\n=== {script.name} {' '.join(argv)} ===", flush=True)
