@@ -250,8 +250,8 @@ def assemble(store, campaign: Campaign, reference: int | None = None) -> Assembl
         raise UserError("camera.intrinsics missing: calibrate first (docs/estimation.md)")
     tilt_kw = {}
     if campaign.tilt is not None:
-        tilt_kw = dict(tilt_deg=tilt, tilt_sigma_deg=campaign.tilt.sigma_deg, R_cs=campaign.tilt.R_cs,
-                       temperature_c=synced.get("temperature_c"))
+        tilt_kw = {"tilt_deg": tilt, "tilt_sigma_deg": campaign.tilt.sigma_deg,
+                   "R_cs": campaign.tilt.R_cs, "temperature_c": synced.get("temperature_c")}
     data = CaptureData(
         time_us=t_mean, corners_px=corners, boards=boards, roles={n: roles[n] for n in names},
         intrinsics=cam.intrinsics.to_intrinsics(), reference=int(ref_pos[0]),

@@ -77,7 +77,13 @@ def test_import_process_gives_finite_graph_sigmas_from_the_archive_calibration(t
     import yaml
 
     from pipeline.archive import import_archive
-    from pipeline.process import assemble, load_campaign_for, solve_method, detect_frames, pending_detection
+    from pipeline.process import (
+        assemble,
+        detect_frames,
+        load_campaign_for,
+        pending_detection,
+        solve_method,
+    )
     from pipeline.scenarios import make_scenario
     from pipeline.simulate import write_archive
     from stores.campaign import CampaignStore
