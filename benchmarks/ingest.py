@@ -33,7 +33,6 @@ import json
 import os
 import queue
 import shutil
-import signal
 import subprocess
 import sys
 import tempfile
@@ -52,6 +51,7 @@ from pipeline.acquire import Acquisition, fit_camera_clock
 from pipeline.quality import FrameStatus
 from plugins.base import SensorContext
 from plugins.cx1 import CX1Tilt
+from plugins.emulators.rig import stop
 from plugins.gige import GigECamera, GigEConfig
 from plugins.lvdt_modbus import ModbusLvdt
 from stores.campaign import CampaignStore
@@ -160,17 +160,6 @@ def camera_outage(procs: list, restart, at_s: float, for_s: float, truth: Path,
     done.wait(for_s)
     start = json.loads(truth.read_text().splitlines()[0])
     procs[0] = restart("--boot-ns", str(start["boot_ns"]))
-
-
-def stop(proc: subprocess.Popen) -> None:
-    """SIGTERM (emulators write their truth on exit), then kill if it lingers."""
-    if proc.poll() is None:
-        proc.send_signal(signal.SIGTERM)
-        try:
-            proc.wait(timeout=15)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait()
 
 
 def make_camera(args) -> tuple[GigECamera, SensorContext]:
