@@ -10,11 +10,19 @@ from __future__ import annotations
 import hashlib
 import re
 from pathlib import Path
-from typing import Any, Literal
+from typing import Annotated, Any, Literal
 
 import numpy as np
 import yaml
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+from pydantic import (
+    AfterValidator,
+    BaseModel,
+    ConfigDict,
+    Field,
+    ValidationError,
+    field_validator,
+    model_validator,
+)
 
 from pipeline.geometry import Board, Intrinsics
 
@@ -101,19 +109,22 @@ class SeriesSection(_Section):
     pass
 
 
+def _check_box(v: tuple[int, int, int, int]) -> tuple[int, int, int, int]:
+    if v[2] <= v[0] or v[3] <= v[1] or min(v) < 0:
+        raise ValueError("expected [x0, y0, x1, y1] pixels with x1 > x0 ≥ 0 and y1 > y0 ≥ 0")
+    return v
+
+
+PixelBox = Annotated[tuple[int, int, int, int], AfterValidator(_check_box)]
+"""A pixel box [x0, y0, x1, y1] (ROIs of targets and cameras)."""
+
+
 class TargetModel(_Strict):
     cols: int = Field(ge=2)
     rows: int = Field(ge=2)
     square_mm: float = Field(gt=0)
-    roi: tuple[int, int, int, int] | None = None
+    roi: PixelBox | None = None
     role: Literal["stationary", "moving"] | None = None
-
-    @field_validator("roi")
-    @classmethod
-    def _box(cls, v):
-        if v is not None and (v[2] <= v[0] or v[3] <= v[1] or min(v) < 0):
-            raise ValueError("expected [x0, y0, x1, y1] pixels with x1 > x0 ≥ 0 and y1 > y0 ≥ 0")
-        return v
 
     def board(self) -> Board:
         return Board(self.cols, self.rows, self.square_mm)

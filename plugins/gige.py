@@ -18,8 +18,9 @@ from collections.abc import Iterator
 from typing import ClassVar, Literal
 
 import numpy as np
-from pydantic import Field, field_validator
+from pydantic import Field
 
+from pipeline.config import PixelBox
 from pipeline.quality import FrameStatus
 from plugins.base import CameraPlugin, Frame, PluginConfig, SensorFault
 
@@ -55,7 +56,7 @@ class GigEConfig(PluginConfig):
     packet_size: int | None = Field(None, ge=576, le=65000)   # bytes; None: negotiate
     exposure_us: float | None = Field(None, gt=0)
     gain_db: float | None = Field(None, ge=0)
-    roi: tuple[int, int, int, int] | None = None   # [x0, y0, x1, y1] sensor pixels
+    roi: PixelBox | None = None                    # [x0, y0, x1, y1] sensor pixels
     buffers: int = Field(16, ge=2, le=1024)        # stream buffers of one frame each
     frame_timeout_ms: int = Field(2000, gt=0)      # longest wait for a frame beyond its period
     packet_timeout_ms: int | None = Field(None, gt=0)     # Aravis default 20 ms
@@ -64,12 +65,6 @@ class GigEConfig(PluginConfig):
     reconnect_timeout_s: float = Field(30.0, ge=0)
     connect_attempts: int = Field(3, ge=1)         # at open: a GVCP reply lost under load
 
-    @field_validator("roi")
-    @classmethod
-    def _box(cls, v):
-        if v is not None and (v[2] <= v[0] or v[3] <= v[1] or min(v) < 0):
-            raise ValueError("expected [x0, y0, x1, y1] pixels with x1 > x0 ≥ 0 and y1 > y0 ≥ 0")
-        return v
 
 
 def import_aravis():
