@@ -104,22 +104,32 @@ def usable_corners(corners_px: np.ndarray, board_pts_mm: np.ndarray, min_corners
     return mask, ""
 
 
-def solve_board_pose(obj_mm: np.ndarray, img_px: np.ndarray, intr: Intrinsics):
-    """Pose of a planar board by IPPE (both solutions) + LM refinement; lowest RMS wins."""
+def board_pose_candidates(obj_mm: np.ndarray, img_px: np.ndarray, intr: Intrinsics):
+    """Both IPPE solutions of a planar board, each LM-refined, in front of the camera, best first.
+
+    At 9.75 m the two are close in RMS (a mirror flip of the board's out-of-plane rotation by
+    ~10-15 degrees): a single noisy view can pick the wrong one, a campaign rarely does.
+    """
     obj = np.ascontiguousarray(obj_mm, dtype=np.float64).reshape(-1, 1, 3)
     img = np.ascontiguousarray(img_px, dtype=np.float64).reshape(-1, 1, 2)
     K, dist = intr.K, intr.dist_array
     n, rvecs, tvecs, _ = cv2.solvePnPGeneric(obj, img, K, dist, flags=cv2.SOLVEPNP_IPPE)
-    best = None
+    out = []
     for rv, tv in zip(rvecs[:n], tvecs[:n]):
         rv, tv = cv2.solvePnPRefineLM(obj, img, K, dist, rv.copy(), tv.copy())
         proj, _ = cv2.projectPoints(obj, rv, tv, K, dist)
         rms = float(np.sqrt(np.mean(np.sum((proj - img) ** 2, axis=2))))
-        if tv.ravel()[2] > 0 and (best is None or rms < best[2]):
-            best = (cv2.Rodrigues(rv)[0], tv.ravel().copy(), rms)
-    if best is None:
+        if tv.ravel()[2] > 0:
+            out.append((cv2.Rodrigues(rv)[0], tv.ravel().copy(), rms))
+    return sorted(out, key=lambda c: c[2])
+
+
+def solve_board_pose(obj_mm: np.ndarray, img_px: np.ndarray, intr: Intrinsics):
+    """Pose of a planar board by IPPE (both solutions) + LM refinement; lowest RMS wins."""
+    candidates = board_pose_candidates(obj_mm, img_px, intr)
+    if not candidates:
         raise ValueError("no pose in front of the camera")
-    return best
+    return candidates[0]
 
 
 def solve_translation(obj_mm, img_px, R_cb, t0_mm, intr: Intrinsics, iterations: int = 10):

@@ -34,8 +34,10 @@ from pipeline.estimate import (
     P_SIGMA,
     PIER_ROTATION_SIGMA_DEG,
     PRINCIPAL_POINT_SIGMA_PX,
+    BoardPoses,
     SolveOptions,
     _tilt_constrained,
+    board_pose_candidates,
     board_poses,
     level_basis,
     tilt_up_vectors,
@@ -170,13 +172,40 @@ def prepare(data: CaptureData, options: SolveOptions) -> Prepared:
     init = {n: (p.R_cb, p.t_cb_mm) for n, p in closed.items()}
     if np.isfinite(up[data.reference]).all():
         for n in boards:
-            tc = _tilt_constrained(data, n, closed[n], up, options)
+            tc = campaign_tilt_constrained(data, n, closed[n], up, options)
             R, t = tc.R_cb, tc.t_cb_mm
             ok = np.isfinite(t).all(axis=1)
             init[n] = (np.where(ok[:, None, None], R, closed[n].R_cb),
                        np.where(ok[:, None], t, closed[n].t_cb_mm))
     return Prepared(data, options, boards, corners, masks, sigma, up, included, closed, init,
                     quality, notes)
+
+
+def campaign_tilt_constrained(data: CaptureData, name: str, free: BoardPoses, up: np.ndarray,
+                              options: SolveOptions) -> BoardPoses:
+    """Tilt-constrained poses from whichever IPPE solution at the reference capture fits the
+    whole campaign best (least summed squared reprojection error over all captures).
+
+    Every capture's initial rotation inherits the reference's, and the graph does not leave
+    that basin: with the mirror solution (near-equal RMS at 9.75 m) it settles ~14 degrees off
+    with the intrinsics bent to fit (k1 6 sigma, fx - fy 10 sigma from their prior).
+    """
+    from dataclasses import replace
+
+    ref = data.reference
+    if not free.ok(ref):
+        return _tilt_constrained(data, name, free, up, options)
+    mask = free.used[ref]
+    pts = data.boards[name].points_mm
+    best, best_cost = None, np.inf
+    for R, t, _ in board_pose_candidates(pts[mask], data.corners_px[name][ref][mask], data.intrinsics):
+        R_cb, t_cb = free.R_cb.copy(), free.t_cb_mm.copy()
+        R_cb[ref], t_cb[ref] = R, t
+        tc = _tilt_constrained(data, name, replace(free, R_cb=R_cb, t_cb_mm=t_cb), up, options)
+        cost = float(np.nansum(tc.rms_px**2 * free.n_used))
+        if cost < best_cost:
+            best, best_cost = tc, cost
+    return best if best is not None else _tilt_constrained(data, name, free, up, options)
 
 
 # --- values ----------------------------------------------------------------------------------

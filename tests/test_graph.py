@@ -168,3 +168,34 @@ def test_aspect_ratio_error_is_refined_not_read_as_board_tilt():
     tilt = np.abs(err(solve("tilt", bad), truth)).max(axis=0)
     graph = np.abs(err(solve("graph", bad), truth)).max(axis=0)
     assert tilt[0] > 1.0 and graph[0] < 0.4 * tilt[0]
+
+
+def test_reference_mirror_pose_is_rejected_by_the_campaign():
+    """A reference view that picks IPPE's mirror solution (near-equal RMS at 9.75 m) must not
+    seed every capture: the campaign's summed reprojection error chooses the true one."""
+    from pipeline.estimate import (_tilt_constrained, board_pose_candidates, board_poses,
+                                   tilt_up_vectors)
+    from pipeline.geometry import rotation_vector
+    from pipeline.graph import campaign_tilt_constrained
+
+    C = 24
+    truth = lab_truth(np.zeros((C, 3)), np.linspace(0.0, -0.004, C))
+    data = capture_data(truth, corner_sigma_px=0.05, tilt_sigma_deg=0.001, seed=3)
+    name, ref = "stationary", data.reference
+    free = board_poses(data, name)
+    pts, img = data.boards[name].points_mm, data.corners_px[name][ref]
+    R_true = truth.poses[name][0]
+
+    def off_deg(R, i=ref):
+        return np.degrees(np.linalg.norm(rotation_vector(R.T @ R_true[i])))
+
+    mirror = max(board_pose_candidates(pts, img, data.intrinsics), key=lambda c: off_deg(c[0]))
+    assert off_deg(mirror[0]) > 5.0
+    R_cb, t_cb = free.R_cb.copy(), free.t_cb_mm.copy()
+    R_cb[ref], t_cb[ref] = mirror[0], mirror[1]
+    forced = replace(free, R_cb=R_cb, t_cb_mm=t_cb)
+    up = tilt_up_vectors(data)
+    assert off_deg(_tilt_constrained(data, name, forced, up, SolveOptions()).R_cb[ref]) > 5.0
+    chosen = campaign_tilt_constrained(data, name, forced, up, SolveOptions())
+    assert off_deg(chosen.R_cb[ref]) < 3.0
+    assert off_deg(chosen.R_cb[-1], -1) < 3.0       # every capture inherits the choice
