@@ -189,16 +189,19 @@ def fmt3(v) -> str:
 
 
 def accuracy_table(profile: str, pool: np.ndarray, source: str, repeats: int,
-                   longterm_captures: int) -> dict:
+                   longterm_captures: int, longterm_seeds: int) -> dict:
+    """Every capture of a campaign shares its reference capture's error, so one longterm
+    campaign is one sample of that part (per seed, tilt and graph swap places): pool seeds."""
     paper = paper_figures()
     print(f"\nTable 2 — RMSE per axis (mm), profile '{profile}', corner errors: {source}, "
-          f"{repeats} repeats per table preset, longterm-6d {longterm_captures} captures once")
+          f"{repeats} repeats per table preset, longterm-6d {longterm_seeds} seeds × "
+          f"{longterm_captures} captures")
     print(f"{'preset':<12}{'method':<12}{'RMSE x, y, z':>24}{'paper x, y, z':>24}"
           f"{'CRB x, y, z':>24}{'RMSE/σ x, y, z':>24}{'cov95':>7}{'n':>6}")
     summary = {}
     for name in (*TABLES, "longterm-6d"):
         lt = name == "longterm-6d"
-        out, crb = run_preset(name, profile, pool, 1 if lt else repeats,
+        out, crb = run_preset(name, profile, pool, longterm_seeds if lt else repeats,
                               longterm_captures if lt else None)
         for m in METHODS:
             e, s = out[m]["err"], out[m]["sig"]
@@ -267,6 +270,7 @@ def main() -> None:
     args = parser.parse_args()
     repeats = 12 if args.quick else 40
     long_c = 288 if args.quick else 864
+    long_seeds = 3 if args.quick else 4
     if args.sigma_px is not None:
         pool, source = gaussian_pool(args.sigma_px), f"i.i.d. Gaussian {args.sigma_px} px"
     else:
@@ -281,7 +285,7 @@ def main() -> None:
               f"({iid * 9.75e-3:.2f} mm): the errors are spatially correlated (shimmer)")
         print(f"  corner sigma given to the solvers and the CRB (same depth effect, i.i.d.): "
               f"{effective_sigma_px(pool):.4f} px")
-    accuracy_table(args.profile, pool, source, repeats, long_c)
+    accuracy_table(args.profile, pool, source, repeats, long_c, long_seeds)
     speed_table(args.profile, pool, 844 if not args.quick else 268, 20)
 
 
