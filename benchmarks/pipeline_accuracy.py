@@ -51,7 +51,7 @@ def run_once(preset: str, seed: int, frames: int, captures: int | None, noise: s
         est = np.stack([ds[f"d{a}_mm"].values for a in "xyz"], axis=1)[keep]
         tru = np.stack([truth[int(c)] for c in caps[keep]])
         sig = (np.stack([ds[f"s{a}_mm"].values for a in "xyz"], axis=1)[keep]
-               if f"sx_mm" in ds else np.full_like(est, np.nan))
+               if "sx_mm" in ds else np.full_like(est, np.nan))
         out[m] = (est - tru, sig)
     shutil.rmtree(archive, ignore_errors=True)
     shutil.rmtree(store_path, ignore_errors=True)

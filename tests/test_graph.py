@@ -173,8 +173,12 @@ def test_aspect_ratio_error_is_refined_not_read_as_board_tilt():
 def test_reference_mirror_pose_is_rejected_by_the_campaign():
     """A reference view that picks IPPE's mirror solution (near-equal RMS at 9.75 m) must not
     seed every capture: the campaign's summed reprojection error chooses the true one."""
-    from pipeline.estimate import (_tilt_constrained, board_pose_candidates, board_poses,
-                                   tilt_up_vectors)
+    from pipeline.estimate import (
+        _tilt_constrained,
+        board_pose_candidates,
+        board_poses,
+        tilt_up_vectors,
+    )
     from pipeline.geometry import rotation_vector
     from pipeline.graph import campaign_tilt_constrained
 
