@@ -19,23 +19,12 @@ METHOD_CHOICES = ("stationary", "target", "tilt", "graph", "all")
 
 
 def _user_error_types() -> tuple[type[BaseException], ...]:
+    from pipeline.archive import ArchiveError
     from pipeline.config import ConfigError
     from plugins.registry import PluginError
+    from stores.campaign import StoreError
 
-    types: list[type[BaseException]] = [UserError, ConfigError, PluginError, FileNotFoundError]
-    try:
-        from pipeline.archive import ArchiveError
-
-        types.append(ArchiveError)
-    except ImportError:
-        pass
-    try:
-        from stores.campaign import StoreError
-
-        types.append(StoreError)
-    except ImportError:
-        pass
-    return tuple(types)
+    return (UserError, ConfigError, PluginError, ArchiveError, StoreError, FileNotFoundError)
 
 
 # --- commands --------------------------------------------------------------------------------
@@ -97,7 +86,7 @@ def cmd_import(args) -> int:
     yaml_text = check_archive(archive)
     store = CampaignStore.create(args.store, campaign_yaml=yaml_text)
     report = import_archive(archive, store, progress=_progress("importing"))
-    print(report.summary() if hasattr(report, "summary") else report)
+    print(report.summary())
     return 0
 
 

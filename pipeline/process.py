@@ -96,7 +96,7 @@ def pending_detection(store) -> np.ndarray:
 def _seed_tracker(tracker, store, names: list[str]) -> None:
     """Start tracking from the last detected positions (re-runs on a growing campaign)."""
     det = store.read_detections()
-    if det is None or not len(det["frame"]) or not hasattr(tracker, "seed"):
+    if det is None or not len(det["frame"]):
         return
     for j, name in enumerate(det["targets"]):
         if name not in names:

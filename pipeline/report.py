@@ -248,7 +248,7 @@ def _html(store, results, rows, images, paper_case) -> str:
         parts.append(f"<li><b>{m}</b>: {int((q <= 1).sum())}/{len(q)} captures solved; "
                      f"created {html.escape(str(ds.attrs.get('created', '')))}</li>")
     parts.append("</ul>")
-    counts = store.event_counts() if hasattr(store, "event_counts") else {}
+    counts = store.event_counts()
     if counts:
         parts.append("<h2>Sensor events</h2><table><tr><th>section</th><th>kind</th><th>count</th></tr>")
         for sec, kinds in counts.items():

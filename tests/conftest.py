@@ -21,6 +21,25 @@ def run_cli(*args: str, env: dict | None = None, timeout: float = 600) -> subpro
                           text=True, env=full_env, check=False, timeout=timeout, cwd=ROOT)
 
 
+def sigkill_after(args: list[str], rows: int, delay_s: float = 0.0) -> None:
+    """Run ``python ARGS`` (printing a running row count per line); SIGKILL it at ``rows``."""
+    import signal
+    import time
+
+    proc = subprocess.Popen([sys.executable, *args], stdout=subprocess.PIPE, text=True)
+    try:
+        for line in proc.stdout:          # EOF: it finished before reaching ``rows``
+            if int(line) >= rows:
+                break
+        time.sleep(delay_s)
+        proc.send_signal(signal.SIGKILL)
+        proc.wait(timeout=10)
+    finally:
+        proc.kill()
+        proc.wait()
+        proc.stdout.close()
+
+
 @pytest.fixture(scope="session", autouse=True)
 def example_plugin_site(tmp_path_factory) -> Path:
     """pip-install tests/example_plugin (a thermometer) into a site folder seen by every test.

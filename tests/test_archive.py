@@ -225,23 +225,11 @@ import_archive(sys.argv[1], store, progress=lambda done, total: print(done, flus
 
 
 def test_sigkilled_import_resumes_to_the_same_store(tmp_path):
-    import signal
-    import subprocess
-    import sys
+    from tests.conftest import sigkill_after
 
     archive = write_archive(tmp_path / "A", n_frames=40)
     path = str(tmp_path / "killed.zarr")
-    proc = subprocess.Popen([sys.executable, "-c", IMPORTER, str(archive), path],
-                            stdout=subprocess.PIPE, text=True)
-    try:
-        while int(proc.stdout.readline() or 40) < 12:
-            pass
-        proc.send_signal(signal.SIGKILL)
-        proc.wait(timeout=10)
-    finally:
-        proc.kill()
-        proc.wait()
-        proc.stdout.close()
+    sigkill_after(["-c", IMPORTER, str(archive), path], rows=12)
     store = CampaignStore.open(path, "a")
     n = len(store.frame_index("camera")["time_us"])
     assert 12 <= n < 40

@@ -2,11 +2,9 @@
 
 from __future__ import annotations
 
-import signal
 import subprocess
 import sys
 import textwrap
-import time
 import uuid
 
 import numpy as np
@@ -16,6 +14,7 @@ import zarr
 
 from pipeline.quality import FrameStatus
 from stores.campaign import CampaignStore, StoreError
+from tests.conftest import sigkill_after
 
 T0_US = 1_780_300_800_000_000          # 2026-06-01T08:00:00Z
 YAML = "name: test\ncamera: {width: 64, height: 48}\n"
@@ -195,17 +194,7 @@ WRITER = textwrap.dedent("""
 @pytest.mark.parametrize("delay_s", [0.0, 0.013, 0.037])
 def test_sigkilled_writer_leaves_only_whole_committed_frames(tmp_path, delay_s):
     path = str(tmp_path / "killed.zarr")
-    proc = subprocess.Popen([sys.executable, "-c", WRITER, path], stdout=subprocess.PIPE, text=True)
-    try:
-        while int(proc.stdout.readline() or 0) < 6:
-            pass
-        time.sleep(delay_s)
-        proc.send_signal(signal.SIGKILL)
-        proc.wait(timeout=10)
-    finally:
-        proc.kill()
-        proc.wait()
-        proc.stdout.close()
+    sigkill_after(["-c", WRITER, path], rows=6, delay_s=delay_s)
     store = CampaignStore.open(path, "a")
     index = store.frame_index()
     n = len(index["time_us"])
