@@ -12,7 +12,7 @@ the CRB implied by the simulated noise (graph linearized at the truth), RMSE / m
 sigma and the 95% interval coverage, pooled over Monte-Carlo repeats. Table 3 times the
 864-capture batch solve and iSAM2 appends.
 
-    python benchmarks/accuracy.py [--quick] [--profile paper] [--sigma-px S]
+    python benchmarks/accuracy.py [--quick] [--profile paper] [--sigma-px S] [--speed-only]
 """
 
 from __future__ import annotations
@@ -267,7 +267,12 @@ def main() -> None:
     parser.add_argument("--profile", default="paper", help="simulator noise profile")
     parser.add_argument("--sigma-px", type=float, default=None,
                         help="corner sigma instead of measuring it on renders")
+    parser.add_argument("--speed-only", action="store_true",
+                        help="only table 3 (i.i.d. 0.04 px corners): a quick re-time on a quiet host")
     args = parser.parse_args()
+    if args.speed_only:
+        speed_table(args.profile, gaussian_pool(0.04), 844, 20)
+        return
     repeats = 12 if args.quick else 40
     long_c = 288 if args.quick else 864
     long_seeds = 3 if args.quick else 4

@@ -356,8 +356,9 @@ def solve_tilt(data: CaptureData, options: SolveOptions) -> MethodResult:
     return _compose_eq18(res, data, constrained[s], {m: constrained[m] for m in data.moving})
 
 
-def _tilt_constrained(data, name, free: BoardPoses, up, options) -> BoardPoses:
-    """Board poses with R_i = Rodrigues(rvec(R_ref) + Δr_i) and translation re-solved (Eq. 19/20)."""
+def _tilt_constrained(data, name, free: BoardPoses, up, options, captures=None) -> BoardPoses:
+    """Board poses with R_i = Rodrigues(rvec(R_ref) + Δr_i) and translation re-solved (Eq. 19/20);
+    only at ``captures`` (indices) when given, NaN elsewhere."""
     ref = data.reference
     R = np.full_like(free.R_cb, np.nan)
     t = np.full_like(free.t_cb_mm, np.nan)
@@ -366,7 +367,7 @@ def _tilt_constrained(data, name, free: BoardPoses, up, options) -> BoardPoses:
         return BoardPoses(R, t, rms, free.n_used, free.quality, free.used)
     rvec_ref = rotation_vector(free.R_cb[ref])
     pts = data.boards[name].points_mm
-    for i in range(data.n_captures):
+    for i in range(data.n_captures) if captures is None else captures:
         if not (free.ok(i) and np.isfinite(up[i]).all()):
             continue
         R[i] = rotation_matrix(rvec_ref + tilt_increment_rvec(up[ref], up[i]))

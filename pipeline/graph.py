@@ -62,6 +62,7 @@ MARGINAL_RETRY_TIGHTEN = (0.3, 0.1)   # calibration-prior sigma factors tried wh
 ASPECT_SIGMA_PX = 20.0          # default calibration sigma of fx, fy (their difference is refined)
 RELINEARIZE_THRESHOLD = 1e-2  # iSAM2: tangent-space change (m, rad) that triggers relinearization
 RELINEARIZE_SKIP = 10
+COARSE_CAPTURES = 64            # batch: solve about this many captures first (coarse_start)
 UP_L = np.array([0.0, -1.0, 0.0])
 
 
@@ -184,7 +185,7 @@ def prepare(data: CaptureData, options: SolveOptions) -> Prepared:
 def campaign_tilt_constrained(data: CaptureData, name: str, free: BoardPoses, up: np.ndarray,
                               options: SolveOptions) -> BoardPoses:
     """Tilt-constrained poses from whichever IPPE solution at the reference capture fits the
-    whole campaign best (least summed squared reprojection error over all captures).
+    whole campaign best (least summed squared reprojection error over ~64 captures spread over the campaign).
 
     Every capture's initial rotation inherits the reference's, and the graph does not leave
     that basin: with the mirror solution (near-equal RMS at 9.75 m) it settles ~14 degrees off
@@ -197,15 +198,18 @@ def campaign_tilt_constrained(data: CaptureData, name: str, free: BoardPoses, up
         return _tilt_constrained(data, name, free, up, options)
     mask = free.used[ref]
     pts = data.boards[name].points_mm
-    best, best_cost = None, np.inf
+    C = data.n_captures
+    sample = np.union1d(np.arange(0, C, max(1, C // COARSE_CAPTURES)), [ref])
+    best, best_cost = free, np.inf
     for R, t, _ in board_pose_candidates(pts[mask], data.corners_px[name][ref][mask], data.intrinsics):
         R_cb, t_cb = free.R_cb.copy(), free.t_cb_mm.copy()
         R_cb[ref], t_cb[ref] = R, t
-        tc = _tilt_constrained(data, name, replace(free, R_cb=R_cb, t_cb_mm=t_cb), up, options)
+        candidate = replace(free, R_cb=R_cb, t_cb_mm=t_cb)
+        tc = _tilt_constrained(data, name, candidate, up, options, captures=sample)
         cost = float(np.nansum(tc.rms_px**2 * free.n_used))
         if cost < best_cost:
-            best, best_cost = tc, cost
-    return best if best is not None else _tilt_constrained(data, name, free, up, options)
+            best, best_cost = candidate, cost
+    return _tilt_constrained(data, name, best, up, options)
 
 
 # --- values ----------------------------------------------------------------------------------
@@ -446,6 +450,64 @@ def optimize(graph, values):
         return gtsam.LevenbergMarquardtOptimizer(graph, values, lm).optimize()
 
 
+def _copy_value(dst, src, key: int) -> None:
+    """Insert src's value at key into dst (the graph's variables: poses, points, Cal3DS2)."""
+    kind = chr(_g()[0].Symbol(key).chr())
+    read = {"p": src.atPoint3, "k": src.atCal3DS2}.get(kind, src.atPose3)
+    dst.insert(key, read(key))
+
+
+def _capture_keys(prep: Prepared, i: int) -> list[int]:
+    return [cam_key(i), *(mov_key(j, i) for j in range(len(prep.data.moving)))]
+
+
+def coarse_start(prep: Prepared, values):
+    """Values moved along the campaign's common modes by solving every k-th capture first.
+
+    The closed forms leave every capture with the reference view's error in the boards'
+    out-of-plane rotation (tens of mrad at 9.75 m); the graph removes it as one common mode
+    (camera yaw and lateral position move together: 41 mrad and 0.40 m on longterm-6d), which
+    dogleg walks in ~20 small steps of the whole 864-capture system. A ~64-capture subset walks
+    the same steps at a fraction of the cost; each capture then takes the correction interpolated
+    between its solved neighbours, and the full solve needs a few steps.
+    """
+    from dataclasses import replace
+
+    idx = np.flatnonzero(prep.included)
+    if len(idx) < 2 * COARSE_CAPTURES:
+        return values
+    ref = prep.data.reference
+    subset = np.union1d(idx[:: len(idx) // COARSE_CAPTURES], [ref])
+    included = np.zeros_like(prep.included)
+    included[subset] = True
+    sub_prep = replace(prep, included=included, options=replace(prep.options, drift_sigma_mm=None))
+    per_capture = {k for i in idx for k in _capture_keys(prep, i)}
+    kept = {k for i in subset for k in _capture_keys(prep, i)}
+    gtsam = _g()[0]
+    every_key = list(values.keys())
+    sub_values = gtsam.Values()
+    for k in every_key:
+        if k not in per_capture or k in kept:
+            _copy_value(sub_values, values, k)
+    solved = optimize(build_graph(sub_prep, sub_values, robust=False), sub_values)
+    out = gtsam.Values()
+    for k in every_key:
+        if k not in per_capture:
+            _copy_value(out, solved, k)
+    for slot in range(1 + len(prep.data.moving)):
+        keys = {i: _capture_keys(prep, i)[slot] for i in idx}
+        solved_at = [s for s in subset if solved.exists(keys[s])]
+        if not solved_at:
+            continue
+        deltas = np.array([values.atPose3(keys[s]).localCoordinates(solved.atPose3(keys[s]))
+                           for s in solved_at])
+        for i in idx:
+            if values.exists(keys[i]):
+                delta = np.array([np.interp(i, solved_at, d) for d in deltas.T])
+                out.insert(keys[i], values.atPose3(keys[i]).retract(delta))
+    return out
+
+
 def displacement_jacobian(N_ref, N_i) -> tuple[np.ndarray, np.ndarray]:
     """d = t(N_ref · N_i⁻¹) (m) and its 3×12 Jacobian w.r.t. the tangent spaces [N_ref, N_i]."""
     R0 = N_ref.rotation().matrix()
@@ -529,7 +591,7 @@ def solve_graph(data: CaptureData, options: SolveOptions | None = None) -> Metho
         res.quality[:] = np.maximum(res.quality, int(Quality.SOLVER_FAILED))
         return res
     try:
-        values = initial_values(prep, prep.init)
+        values = coarse_start(prep, initial_values(prep, prep.init))
         values = optimize(build_graph(prep, values, robust=False), values)
         graph = build_graph(prep, values, robust=options.huber_k is not None)
         if options.huber_k is not None:

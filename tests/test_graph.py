@@ -203,3 +203,32 @@ def test_reference_mirror_pose_is_rejected_by_the_campaign():
     chosen = campaign_tilt_constrained(data, name, forced, up, SolveOptions())
     assert off_deg(chosen.R_cb[ref]) < 3.0
     assert off_deg(chosen.R_cb[-1], -1) < 3.0       # every capture inherits the choice
+
+
+def test_coarse_start_reaches_the_direct_optimum():
+    """Solving a ~64-capture subset first only changes where dogleg starts, not where it ends:
+    on 200 captures both starts give the same displacements (to 1 µm) and the coarse start
+    is closer to the optimum in the common mode the closed forms get wrong."""
+    import gtsam
+
+    from pipeline import graph as G
+
+    C = 200
+    rng = np.random.default_rng(11)
+    d = rng.uniform(-5, 5, (C, 3))
+    d[0] = 0
+    truth = lab_truth(d, rng.uniform(-0.004, 0.0, C) * (np.arange(C) > 0))
+    data = capture_data(truth, corner_sigma_px=0.05, tilt_sigma_deg=0.003, seed=2)
+    prep = G.prepare(data, SolveOptions())
+    direct = G.initial_values(prep, prep.init)
+    coarse = G.coarse_start(prep, direct)
+    assert coarse.size() == direct.size()
+    graph = G.build_graph(prep, direct, robust=False)
+    ends = [G.optimize(graph, v) for v in (direct, coarse)]
+    assert graph.error(ends[1]) == pytest.approx(graph.error(ends[0]), rel=1e-7)
+    key = G.mov_key(0, C - 1)
+    np.testing.assert_allclose(ends[1].atPose3(key).translation(), ends[0].atPose3(key).translation(),
+                               atol=1e-6)
+    yaw = [np.linalg.norm(gtsam.Pose3.Logmap(v.atPose3(G.cam_key(C - 1)).between(
+        ends[0].atPose3(G.cam_key(C - 1))))[:3]) for v in (direct, coarse)]
+    assert yaw[1] < yaw[0]
