@@ -29,7 +29,7 @@ import numpy as np
 from pipeline.crb import Truth, crb_sigma_mm
 from pipeline.estimate import SolveOptions, solve
 from pipeline.measurements import CaptureData
-from pipeline.scenarios import make_scenario
+from pipeline.scenarios import burst_tilt_sigma_deg, make_scenario
 
 PAPER = Path(__file__).resolve().parents[1] / "pipeline" / "paper_results.json"
 METHODS = ("stationary", "target", "tilt", "graph", "graph+drift")
@@ -127,12 +127,8 @@ def gaussian_pool(sigma_px: float, size: int = 256, seed: int = 0) -> np.ndarray
 
 
 def tilt_sigma_deg(scn) -> float:
-    """One-sigma of a burst-mean CX-1 reading: white noise over ~20 samples, quantum, and the
-    temperature drift the graph does not model (0.1 °C of a burst-to-burst change)."""
-    p = scn.noise
-    n = 20
-    drift = 0.1 * max(abs(d) for d in p.tilt_drift_deg_per_c)
-    return float(np.sqrt(p.tilt_noise_deg**2 / n + p.tilt_resolution_deg**2 / 12 + drift**2 + 1e-8))
+    """One-sigma of a burst-mean CX-1 reading (~20 samples), as the simulator writes it."""
+    return burst_tilt_sigma_deg(scn.noise, 20)
 
 
 def render_error_pool(profile: str, captures: int, frames: int) -> np.ndarray:

@@ -301,7 +301,9 @@ class Scenario:
                 "intrinsics_sigma": calibration_sigma(self.noise, ic),
                 "burst": {"frames": self.frames_per_capture, "fps": FPS},
             },
-            "tilt": {"plugin": "cx1", "mounting": np.asarray(self.mounting_config).tolist()},
+            "tilt": {"plugin": "cx1", "mounting": np.asarray(self.mounting_config).tolist(),
+                     "sigma_deg": burst_tilt_sigma_deg(
+                         self.noise, TILT_BURST_HZ * self.frames_per_capture / FPS)},
             "lvdt": {"plugin": "lvdt-modbus"},
             "targets": targets,
             "reference_capture": 0,
@@ -364,6 +366,16 @@ def calibration_sigma(profile: NoiseProfile, intr: Intrinsics) -> dict[str, floa
     return {"fx": float(profile.fx_error_rel * intr.fx), "fy": float(profile.fx_error_rel * intr.fy),
             "cx": float(profile.principal_point_error_px), "cy": float(profile.principal_point_error_px),
             "k1": float(profile.k1_error), "k2": 0.0, "p1": 0.0, "p2": 0.0, "k3": 0.0}
+
+
+def burst_tilt_sigma_deg(profile: NoiseProfile, samples: float) -> float:
+    """One-sigma of a burst-mean CX-1 reading against the true attitude change (what
+    ``tilt.sigma_deg`` means): white noise over the burst's samples, the output quantum, and
+    0.1 °C of unmodelled temperature drift; the constant offset is absorbed by the graph."""
+    drift = 0.1 * max(abs(d) for d in profile.tilt_drift_deg_per_c)
+    var = (profile.tilt_noise_deg**2 / max(samples, 1.0) + profile.tilt_resolution_deg**2 / 12
+           + drift**2 + 1e-8)
+    return float(round(np.sqrt(var), 6))
 
 
 def _config_intrinsics(true: Intrinsics, profile: NoiseProfile,
