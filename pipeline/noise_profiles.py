@@ -2,8 +2,12 @@
 
 A profile is data only; ``pipeline/render.py`` and ``pipeline/scenarios.py`` apply it.
 ``clean`` has no randomness at all (exactness tests), ``default`` is a good lab day and
-``paper`` is meant to be tuned so that the paper's own methods land near its Table 4
-(only the numbers of the ``paper`` entry should change).
+``paper`` is tuned so that the paper's own methods land near its Table 4 (only the numbers of
+the ``paper`` entry should change). Its shimmer is short (100 px, about a board's size): that
+split of the error between a board's scale (depth, 150 ppm) and its perspective (out-of-plane
+rotation, 47 mrad) reproduces the paper's tilt-method depth error (2.7-2.8 mm on the x/y-move
+presets); the earlier 300 px waves gave 320 ppm and twice the paper's depth error
+(docs/estimation.md, "The paper profile").
 """
 
 from __future__ import annotations
@@ -64,8 +68,8 @@ PROFILES: dict[str, NoiseProfile] = {
     "paper": NoiseProfile(
         name="paper", blur_sigma_px=1.0, signal_e=4000.0, white_dn=170.0, read_noise_e=25.0,
         vignetting=0.25, light_day_amplitude=0.2, light_capture_jitter=0.05,
-        light_frame_flicker=0.01, shimmer_px=0.10, shimmer_capture_px=0.03,
-        shimmer_wavelength_px=300.0,
+        light_frame_flicker=0.01, shimmer_px=0.11, shimmer_capture_px=0.03,
+        shimmer_wavelength_px=100.0,
         fx_error_rel=0.002, principal_point_error_px=8.0, k1_error=0.02,
         tilt_noise_deg=0.003, tilt_offset_deg=(0.05, -0.04), tilt_drift_deg_per_c=(0.002, 0.003),
         tilt_resolution_deg=0.001, mounting_error_deg=0.05, temperature_noise_c=0.1,
