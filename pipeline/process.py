@@ -7,7 +7,7 @@ Prefect. Frames are streamed capture by capture, so memory does not grow with th
 from __future__ import annotations
 
 import logging
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -154,6 +154,41 @@ class Assembled:
     data: CaptureData
     capture: np.ndarray
     synced: dict[str, np.ndarray]
+    notes: list[str] = field(default_factory=list)
+
+
+TILT_SIGMA_LOOSE = 5.0   # tilt.sigma_deg over this many times the readings' burst scatter (or
+                         # under half of it): say so
+
+
+def burst_scatter_sigma_deg(t_us: np.ndarray, tilt_deg: np.ndarray, t0: np.ndarray,
+                            t1: np.ndarray) -> float:
+    """Median over captures of a burst-mean reading's white noise: the samples' scatter inside
+    each window [t0, t1] over sqrt(n), both axes pooled; NaN if no window has 3 samples."""
+    lo = np.searchsorted(t_us, t0, side="left")
+    hi = np.searchsorted(t_us, t1, side="right")
+    out = []
+    for a, b in zip(lo, hi):
+        w = tilt_deg[a:b]
+        w = w[np.isfinite(w).all(axis=1)]
+        if len(w) >= 3:
+            out.append(np.sqrt(np.mean(np.var(w, axis=0, ddof=1)) / len(w)))
+    return float(np.median(out)) if out else float("nan")
+
+
+def tilt_sigma_note(configured_deg: float, scatter_deg: float) -> str | None:
+    """A note when tilt.sigma_deg and the readings' own burst scatter disagree badly."""
+    if not np.isfinite(scatter_deg) or scatter_deg <= 0:
+        return None
+    if configured_deg > TILT_SIGMA_LOOSE * scatter_deg:
+        return (f"tilt.sigma_deg {configured_deg:g} deg is {configured_deg / scatter_deg:.0f}x the "
+                f"burst-mean scatter of the readings ({scatter_deg:.2g} deg): the graph weighs the "
+                "targets' pitch over the sensor's; set it to that scatter plus the sensor's slow "
+                "drift between captures (docs/sensors.md)")
+    if configured_deg < 0.5 * scatter_deg:     # a few samples per burst: a noisy scatter
+        return (f"tilt.sigma_deg {configured_deg:g} deg is below the burst-mean scatter of the "
+                f"readings ({scatter_deg:.2g} deg): the graph over-trusts the sensor")
+    return None
 
 
 def _window_means(t_us: np.ndarray, values: dict[str, np.ndarray], t0: np.ndarray, t1: np.ndarray):
@@ -226,6 +261,7 @@ def assemble(store, campaign: Campaign, reference: int | None = None) -> Assembl
     sigma = {n: effective_corner_sigma_px(shrunk_sigma_px(frame_sigma[n], board_dof[n]), n_used[n])
              for n in names}
     synced: dict[str, np.ndarray] = {"frames_used": used, "frames_rejected": rejected}
+    notes: list[str] = []
     tilt = None
     if "tilt" in store.sections():
         s = store.read_series("tilt")
@@ -233,6 +269,13 @@ def assemble(store, campaign: Campaign, reference: int | None = None) -> Assembl
                                          if k in s}, t0, t1)
         synced.update(m)
         tilt = np.stack([m["tilt_x_deg"], m["tilt_y_deg"]], axis=1)
+        if campaign.tilt is not None:
+            scatter = burst_scatter_sigma_deg(
+                s["time_us"], np.stack([s["tilt_x_deg"], s["tilt_y_deg"]], axis=1), t0, t1)
+            note = tilt_sigma_note(campaign.tilt.sigma_deg, scatter)
+            if note:
+                log.warning("%s", note)
+                notes.append(note)
     if "lvdt" in store.sections():
         s = store.read_series("lvdt")
         synced["lvdt_mm"] = _window_means(s["time_us"], {"d": s["displacement_mm"]}, t0, t1)["d"]
@@ -257,7 +300,7 @@ def assemble(store, campaign: Campaign, reference: int | None = None) -> Assembl
         intrinsics=cam.intrinsics.to_intrinsics(), reference=int(ref_pos[0]),
         corner_sigma_px=sigma, intrinsics_sigma=cam.intrinsics_sigma, quality=quality, **tilt_kw,
     )
-    return Assembled(data=data, capture=caps, synced=synced)
+    return Assembled(data=data, capture=caps, synced=synced, notes=notes)
 
 
 def solve_method(method: str, assembled: Assembled, campaign: Campaign):
@@ -268,7 +311,10 @@ def solve_method(method: str, assembled: Assembled, campaign: Campaign):
 
     options = replace(SolveOptions(), corner_sigma_px=campaign.processing.corner_sigma_px,
                       pier_rotation=campaign.processing.pier_rotation)
-    return solve(method, assembled.data, options)
+    result = solve(method, assembled.data, options)
+    if method == "graph":
+        result.notes[:0] = assembled.notes
+    return result
 
 
 def store_result(store, method: str, result, assembled: Assembled, yaml_text: str) -> None:

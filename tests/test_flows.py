@@ -66,3 +66,39 @@ def test_failed_run_is_recorded(prefect_harness, small_store):
         process_flow(small_store, ["graph"], reference=99)
     runs = CampaignStore.open(small_store).events(section="process")
     assert runs[-1]["kind"] == "failed" and "reference capture 99" in runs[-1]["message"]
+
+
+def test_tilt_sigma_is_checked_against_the_readings_scatter(small_store, tmp_path):
+    """The simulator writes the CX-1's burst-mean sigma: no note; a campaign claiming 0.05 deg
+    (10-100x the readings' scatter) gets a note that reaches the graph's results."""
+    import yaml
+
+    from pipeline import process
+    from pipeline.config import parse_campaign
+
+    store = CampaignStore.open(small_store, mode="a")
+    campaign, text = process.load_campaign_for(store)
+    process.detect_frames(store, campaign, process.pending_detection(store))
+    assert not process.assemble(store, campaign).notes
+    raw = yaml.safe_load(text)
+    raw["tilt"]["sigma_deg"] = 0.05
+    loose = parse_campaign(yaml.safe_dump(raw), "loose.yaml", validate_plugins=False)
+    assembled = process.assemble(store, loose)
+    assert len(assembled.notes) == 1 and "tilt.sigma_deg 0.05 deg is" in assembled.notes[0]
+    result = process.solve_method("graph", assembled, loose)
+    assert result.notes[0] == assembled.notes[0]
+    assert assembled.notes[0] not in process.solve_method("tilt", assembled, loose).notes
+
+
+def test_burst_scatter_of_white_tilt_noise():
+    from pipeline.process import burst_scatter_sigma_deg, tilt_sigma_note
+
+    rng = np.random.default_rng(0)
+    t = np.arange(0, 100_000_000, 50_000)                   # 20 Hz for 100 s
+    tilt = 0.3 + rng.normal(0.0, 0.002, (len(t), 2))
+    t0 = np.arange(0, 90_000_000, 10_000_000)
+    s = burst_scatter_sigma_deg(t, tilt, t0, t0 + 1_000_000)   # 1 s windows: ~21 samples
+    assert s == pytest.approx(0.002 / np.sqrt(21), rel=0.2)
+    assert tilt_sigma_note(0.005, s) is not None and tilt_sigma_note(0.001, s) is None
+    assert "over-trusts" in tilt_sigma_note(0.0002, s) and tilt_sigma_note(0.0003, s) is None
+    assert np.isnan(burst_scatter_sigma_deg(t[:2], tilt[:2], t0, t0 + 1))
