@@ -212,6 +212,8 @@ def accuracy_table(profile: str, pool: np.ndarray, source: str, repeats: int,
                   f"{fmt3(ratio):>24}{cov_txt:>7}{len(e):>6}")
             summary[(name, m)] = rmse
     headline(summary, paper)
+    paper_match(summary, paper)
+    depth_floor(pool, summary)
     return summary
 
 
@@ -228,6 +230,35 @@ def headline(summary: dict, paper: dict) -> None:
         p_out = np.mean(paper[("table4-z", p)])
         tag = "" if not m.startswith("graph") else "  (paper: its HIVBDM)"
         print(f"{m:<12}{ours_in:>10.3f}{ours_out:>14.3f}{p_in:>10.3f}{p_out:>11.3f}{tag}")
+
+
+def paper_match(summary: dict, paper: dict) -> None:
+    """How near the paper our own target and tilt land, cell by cell (the profile's calibration)."""
+    print("\nours / paper, table4 (the 'paper' profile is tuned for these to be near 1)")
+    ratios = []
+    for m in ("target", "tilt"):
+        cells = []
+        for a in "xyz":
+            r = summary[(f"table4-{a}", m)] / paper[(f"table4-{a}", m)]
+            ratios.extend(r)
+            cells.append(f"{a}-moves " + " ".join(f"{v:5.2f}" for v in r))
+        print(f"{m:<8}" + "   ".join(cells))
+    ratios = np.array(ratios)
+    inside = int(np.sum(np.abs(np.log(ratios)) <= np.log(2)))
+    print(f"within a factor of two: {inside}/{len(ratios)} cells; geometric mean |ratio| "
+          f"{np.exp(np.mean(np.abs(np.log(ratios)))):.2f}")
+
+
+def depth_floor(pool: np.ndarray, summary: dict) -> None:
+    """The moving target's depth is seen only in its own bursts, at the reference and at capture
+    i: √2 × one burst's board-scale depth error bounds dz for any method (no temporal prior on
+    the structure), hence the in-plane headline, whose mean over x, y, z includes dz."""
+    ppm, _ = scale_error_ppm(pool, GRID_PX)
+    dz = np.sqrt(2.0) * ppm * 9.75e-3
+    best = min(np.mean([summary[(f"table4-{a}", m)][2] for a in "xy"]) for m in ("graph", "graph+drift"))
+    print(f"\ndepth floor: dz >= sqrt(2) x {ppm * 9.75e-3:.2f} mm = {dz:.2f} mm on the x/y-move presets "
+          f"(best graph dz there {best:.2f} mm), so the in-plane headline >= {dz / 3:.2f} mm for any "
+          f"method; a 3x margin on the paper's 1.440 would need 0.480")
 
 
 def speed_table(profile: str, pool: np.ndarray, captures: int, appends: int) -> None:
@@ -271,7 +302,7 @@ def main() -> None:
         return
     repeats = 12 if args.quick else 40
     long_c = 288 if args.quick else 864
-    long_seeds = 3 if args.quick else 4
+    long_seeds = 4 if args.quick else 12
     if args.sigma_px is not None:
         pool, source = gaussian_pool(args.sigma_px), f"i.i.d. Gaussian {args.sigma_px} px"
     else:

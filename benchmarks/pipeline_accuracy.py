@@ -6,7 +6,7 @@ compares every solved non-reference capture with truth.csv: RMSE per axis per me
 `graph` the mean one-sigma, RMSE/σ and the share of errors inside ±1.96σ (95% coverage).
 
     python benchmarks/pipeline_accuracy.py --quick        # 2 table4-x seeds, 3 frames
-    python benchmarks/pipeline_accuracy.py                # table4-x/y/z × 4 seeds + longterm-6d 6 × 40
+    python benchmarks/pipeline_accuracy.py                # table4-x/y/z × 4 seeds + longterm-6d 16 × 15
 
 A campaign's errors share its reference capture's error, so the statistics pool seeds.
 """
@@ -109,12 +109,13 @@ def main() -> None:
     ap.add_argument("--seeds", type=int, default=None)
     ap.add_argument("--presets", default=None, help="comma list (default table4-x,table4-y,table4-z)")
     ap.add_argument("--longterm", type=int, default=None, help="longterm-6d captures per seed (0: skip)")
-    ap.add_argument("--longterm-seeds", type=int, default=6)
+    ap.add_argument("--longterm-seeds", type=int, default=16,
+                    help="campaigns: each is ~one sample of its reference capture's error")
     args = ap.parse_args()
     logging.disable(logging.WARNING)
     seeds = args.seeds or (2 if args.quick else 4)
     presets = (args.presets or ("table4-x" if args.quick else "table4-x,table4-y,table4-z")).split(",")
-    longterm = args.longterm if args.longterm is not None else (0 if args.quick else 40)
+    longterm = args.longterm if args.longterm is not None else (0 if args.quick else 15)
     work = Path(tempfile.mkdtemp(prefix="pipeline_accuracy-"))
     all_table4 = []
     try:

@@ -171,6 +171,7 @@ class ProcessingModel(_Strict):
     methods: list[Literal["stationary", "target", "tilt", "graph"]] = ["graph"]
     corner_sigma_px: float | None = Field(None, gt=0)
     pier_rotation: bool = False
+    camera_drift_sigma_mm: float | None = Field(None, gt=0)   # graph: camera between-factor
 
 
 class Campaign(_Strict):

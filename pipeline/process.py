@@ -310,7 +310,8 @@ def solve_method(method: str, assembled: Assembled, campaign: Campaign):
     from pipeline.estimate import SolveOptions, solve
 
     options = replace(SolveOptions(), corner_sigma_px=campaign.processing.corner_sigma_px,
-                      pier_rotation=campaign.processing.pier_rotation)
+                      pier_rotation=campaign.processing.pier_rotation,
+                      drift_sigma_mm=campaign.processing.camera_drift_sigma_mm)
     result = solve(method, assembled.data, options)
     if method == "graph":
         result.notes[:0] = assembled.notes

@@ -102,3 +102,28 @@ def test_burst_scatter_of_white_tilt_noise():
     assert tilt_sigma_note(0.005, s) is not None and tilt_sigma_note(0.001, s) is None
     assert "over-trusts" in tilt_sigma_note(0.0002, s) and tilt_sigma_note(0.0003, s) is None
     assert np.isnan(burst_scatter_sigma_deg(t[:2], tilt[:2], t0, t0 + 1))
+
+
+def test_camera_drift_key_reaches_the_graph(small_store):
+    """processing.camera_drift_sigma_mm adds the between-factor: on a fixed camera the camera
+    motion and dz change (and stay near truth); a non-positive value is a file:line error."""
+    import yaml
+
+    from pipeline import process
+    from pipeline.config import ConfigError, parse_campaign
+
+    store = CampaignStore.open(small_store, mode="a")
+    campaign, text = process.load_campaign_for(store)
+    process.detect_frames(store, campaign, process.pending_detection(store))
+    raw = yaml.safe_load(text)
+    raw["processing"] = {"camera_drift_sigma_mm": 0.2}
+    drift = parse_campaign(yaml.safe_dump(raw), "drift.yaml", validate_plugins=False)
+    assembled = process.assemble(store, drift)
+    plain = process.solve_method("graph", assembled, campaign)
+    tied = process.solve_method("graph", assembled, drift)
+    assert np.abs(tied.camera_t_mm - plain.camera_t_mm).max() > 1e-3
+    assert np.nanmax(np.abs(tied.camera_t_mm)) < np.nanmax(np.abs(plain.camera_t_mm))
+    np.testing.assert_allclose(tied.displacement_mm["moving"][:, 1], [0, 0, 1.588, 3.175], atol=0.3)
+    raw["processing"] = {"camera_drift_sigma_mm": 0}
+    with pytest.raises(ConfigError, match="camera_drift_sigma_mm"):
+        parse_campaign(yaml.safe_dump(raw), "drift.yaml", validate_plugins=False)
