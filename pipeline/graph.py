@@ -462,20 +462,22 @@ def _capture_keys(prep: Prepared, i: int) -> list[int]:
 
 
 def coarse_start(prep: Prepared, values):
-    """Values moved along the campaign's common modes by solving every k-th capture first.
+    """Values moved along the campaign's common modes by solving every k-th capture first
+    (None for campaigns under 2 × COARSE_CAPTURES: they start from the closed forms).
 
     The closed forms leave every capture with the reference view's error in the boards'
     out-of-plane rotation (tens of mrad at 9.75 m); the graph removes it as one common mode
     (camera yaw and lateral position move together: 41 mrad and 0.40 m on longterm-6d), which
     dogleg walks in ~20 small steps of the whole 864-capture system. A ~64-capture subset walks
     the same steps at a fraction of the cost; each capture then takes the correction interpolated
-    between its solved neighbours, and the full solve needs a few steps.
+    between its solved neighbours, and the full (Huber) solve needs 2-3 steps; a separate
+    full least-squares stage before it reached the same optimum (1e-9 relative, 1e-6 mm).
     """
     from dataclasses import replace
 
     idx = np.flatnonzero(prep.included)
     if len(idx) < 2 * COARSE_CAPTURES:
-        return values
+        return None
     ref = prep.data.reference
     subset = np.union1d(idx[:: len(idx) // COARSE_CAPTURES], [ref])
     included = np.zeros_like(prep.included)
@@ -591,10 +593,14 @@ def solve_graph(data: CaptureData, options: SolveOptions | None = None) -> Metho
         res.quality[:] = np.maximum(res.quality, int(Quality.SOLVER_FAILED))
         return res
     try:
-        values = coarse_start(prep, initial_values(prep, prep.init))
-        values = optimize(build_graph(prep, values, robust=False), values)
-        graph = build_graph(prep, values, robust=options.huber_k is not None)
-        if options.huber_k is not None:
+        robust = options.huber_k is not None
+        values = initial_values(prep, prep.init)
+        start = coarse_start(prep, values)
+        values = values if start is None else start
+        if start is None or not robust:     # plain least squares first: Huber starts near the optimum
+            values = optimize(build_graph(prep, values, robust=False), values)
+        graph = build_graph(prep, values, robust=robust)
+        if robust:
             values = optimize(graph, values)
         if not np.isfinite(graph.error(values)):
             raise RuntimeError("non-finite error at the solution")

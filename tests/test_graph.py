@@ -223,6 +223,7 @@ def test_coarse_start_reaches_the_direct_optimum():
     direct = G.initial_values(prep, prep.init)
     coarse = G.coarse_start(prep, direct)
     assert coarse.size() == direct.size()
+    assert G.coarse_start(replace(prep, included=prep.included & (np.arange(C) < 100)), direct) is None
     graph = G.build_graph(prep, direct, robust=False)
     ends = [G.optimize(graph, v) for v in (direct, coarse)]
     assert graph.error(ends[1]) == pytest.approx(graph.error(ends[0]), rel=1e-7)
