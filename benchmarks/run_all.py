@@ -11,7 +11,7 @@ import sys
 import time
 from pathlib import Path
 
-ORDER = ["render", "store", "detect", "accuracy", "pipeline_accuracy", "ingest", "series_ingest",
+ORDER = ["render", "store", "detect", "burst_sigma", "accuracy", "pipeline_accuracy", "ingest", "series_ingest",
          "memory"]
 
 

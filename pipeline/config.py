@@ -172,6 +172,7 @@ class ProcessingModel(_Strict):
     corner_sigma_px: float | None = Field(None, gt=0)
     pier_rotation: bool = False
     camera_drift_sigma_mm: float | None = Field(None, gt=0)   # graph: camera between-factor
+    slow_shimmer_ratio: float = Field(0.5, ge=0, le=5)        # burst-common / per-frame shimmer
 
 
 class Campaign(_Strict):

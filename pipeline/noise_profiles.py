@@ -37,6 +37,9 @@ class NoiseProfile:
     shimmer_px: float = 0.02              # RMS of the per-frame image warp, per axis
     shimmer_capture_px: float = 0.01      # RMS of the slow warp common to a burst's frames
     shimmer_wavelength_px: float = 400.0  # typical wavelength of the warp
+    # what this atmosphere's burst-mean board error is, per frame scatter: the campaign's
+    # processing.slow_shimmer_ratio (measured on renders by benchmarks/burst_sigma.py)
+    slow_shimmer_ratio: float = 0.5
     # calibration written to campaign.yaml vs the true camera
     fx_error_rel: float = 0.0005          # one-sigma relative error of fx (fy follows)
     principal_point_error_px: float = 2.0  # one-sigma error of cx, cy
@@ -69,7 +72,7 @@ PROFILES: dict[str, NoiseProfile] = {
         name="paper", blur_sigma_px=1.0, signal_e=4000.0, white_dn=170.0, read_noise_e=25.0,
         vignetting=0.25, light_day_amplitude=0.2, light_capture_jitter=0.05,
         light_frame_flicker=0.01, shimmer_px=0.11, shimmer_capture_px=0.03,
-        shimmer_wavelength_px=100.0,
+        shimmer_wavelength_px=100.0, slow_shimmer_ratio=0.3,
         fx_error_rel=0.002, principal_point_error_px=8.0, k1_error=0.02,
         tilt_noise_deg=0.003, tilt_offset_deg=(0.05, -0.04), tilt_drift_deg_per_c=(0.002, 0.003),
         tilt_resolution_deg=0.001, mounting_error_deg=0.05, temperature_noise_c=0.1,

@@ -20,8 +20,9 @@ log = logging.getLogger("hivbdm.process")
 METHODS = ("stationary", "target", "tilt", "graph")
 
 # The slow part of shimmer (common to a burst's frames, so no burst averages it) relative to the
-# per-frame board-scale scatter: 0.38-0.58 measured on rendered table4 bursts (default and paper
-# profiles, 3 and 10 frames; docs/estimation.md). It is the floor of the effective sigma.
+# per-frame board-scale scatter: the default of processing.slow_shimmer_ratio. Measured on
+# rendered bursts by benchmarks/burst_sigma.py: ~0.5 on the `default` profile (long waves),
+# ~0.3 on `paper` (short waves); a site property (docs/estimation.md).
 SLOW_SHIMMER_RATIO = 0.5
 PRIOR_DOF = 24   # weight (dof) of the campaign median in each capture's board-scale sigma
 
@@ -258,7 +259,8 @@ def assemble(store, campaign: Campaign, reference: int | None = None) -> Assembl
         if (det["status"][rows] == FrameStatus.UNREADABLE).all():
             quality[c] = Quality.UNREADABLE
 
-    sigma = {n: effective_corner_sigma_px(shrunk_sigma_px(frame_sigma[n], board_dof[n]), n_used[n])
+    rho = campaign.processing.slow_shimmer_ratio
+    sigma = {n: effective_corner_sigma_px(shrunk_sigma_px(frame_sigma[n], board_dof[n]), n_used[n], rho)
              for n in names}
     synced: dict[str, np.ndarray] = {"frames_used": used, "frames_rejected": rejected}
     notes: list[str] = []

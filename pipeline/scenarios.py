@@ -307,6 +307,7 @@ class Scenario:
             "lvdt": {"plugin": "lvdt-modbus"},
             "targets": targets,
             "reference_capture": 0,
+            "processing": {"slow_shimmer_ratio": self.noise.slow_shimmer_ratio},
         }
         if self.schedule_every:
             campaign["schedule"] = {"every": self.schedule_every}

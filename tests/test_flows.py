@@ -127,3 +127,22 @@ def test_camera_drift_key_reaches_the_graph(small_store):
     raw["processing"] = {"camera_drift_sigma_mm": 0}
     with pytest.raises(ConfigError, match="camera_drift_sigma_mm"):
         parse_campaign(yaml.safe_dump(raw), "drift.yaml", validate_plugins=False)
+
+
+def test_slow_shimmer_ratio_sets_the_corner_sigma_floor(small_store):
+    """processing.slow_shimmer_ratio is ρ in s·√(1/n + ρ²): 2-frame bursts, 0.5 → 0.3."""
+    import yaml
+
+    from pipeline import process
+    from pipeline.config import parse_campaign
+
+    store = CampaignStore.open(small_store, mode="a")
+    campaign, text = process.load_campaign_for(store)
+    process.detect_frames(store, campaign, process.pending_detection(store))
+    sig = {}
+    for rho in (0.5, 0.3):
+        raw = yaml.safe_load(text)
+        raw.setdefault("processing", {})["slow_shimmer_ratio"] = rho
+        c = parse_campaign(yaml.safe_dump(raw), "rho.yaml", validate_plugins=False)
+        sig[rho] = process.assemble(store, c).data.corner_sigma_px["moving"]
+    np.testing.assert_allclose(sig[0.3] / sig[0.5], np.sqrt((0.5 + 0.09) / (0.5 + 0.25)), rtol=1e-9)
