@@ -22,7 +22,7 @@ docs/estimation.md.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -191,8 +191,6 @@ def campaign_tilt_constrained(data: CaptureData, name: str, free: BoardPoses, up
     that basin: with the mirror solution (near-equal RMS at 9.75 m) it settles ~14 degrees off
     with the intrinsics bent to fit (k1 6 sigma, fx - fy 10 sigma from their prior).
     """
-    from dataclasses import replace
-
     ref = data.reference
     if not free.ok(ref):
         return _tilt_constrained(data, name, free, up, options)
@@ -473,8 +471,6 @@ def coarse_start(prep: Prepared, values):
     between its solved neighbours, and the full (Huber) solve needs 2-3 steps; a separate
     full least-squares stage before it reached the same optimum (1e-9 relative, 1e-6 mm).
     """
-    from dataclasses import replace
-
     idx = np.flatnonzero(prep.included)
     if len(idx) < 2 * COARSE_CAPTURES:
         return None
@@ -491,7 +487,10 @@ def coarse_start(prep: Prepared, values):
     for k in every_key:
         if k not in per_capture or k in kept:
             _copy_value(sub_values, values, k)
-    solved = optimize(build_graph(sub_prep, sub_values, robust=False), sub_values)
+    try:
+        solved = optimize(build_graph(sub_prep, sub_values, robust=False), sub_values)
+    except RuntimeError:        # the subset alone is degenerate: start the whole from the closed forms
+        return None
     out = gtsam.Values()
     for k in every_key:
         if k not in per_capture:
@@ -629,8 +628,6 @@ def marginals_with_retry(prep: Prepared, values, graph, notes: list[str]):
     """Marginal displacements and covariances; when Cholesky finds the system indeterminate (a
     loose calibration prior against very small pixel sigmas: condition ~1e15), retry with the
     calibration prior tightened and say so; None when every try failed."""
-    from dataclasses import replace
-
     try:
         return displacement_covariances(prep, graph, values)
     except RuntimeError as exc:
@@ -730,8 +727,6 @@ class IncrementalGraph:
     """
 
     def __init__(self, data: CaptureData, options: SolveOptions | None = None):
-        from dataclasses import replace
-
         gtsam = _g()[0]
         options = options or SolveOptions()
         self.prep = prepare(data, options)
@@ -826,8 +821,6 @@ class IncrementalGraph:
 
     def _extend(self, corners_px, tilt_deg, time_us, corner_sigma_px) -> int:
         """Append one capture's measurements to the prepared arrays; returns its index."""
-        from dataclasses import replace
-
         from pipeline.geometry import up_camera_from_tilt
 
         p, data = self.prep, self.prep.data
