@@ -173,6 +173,7 @@ class ProcessingModel(_Strict):
     pier_rotation: bool = False
     camera_drift_sigma_mm: float | None = Field(None, gt=0)   # graph: camera between-factor
     slow_shimmer_ratio: float = Field(0.5, ge=0, le=5)        # burst-common / per-frame shimmer
+    window_captures: int | None = Field(1000, ge=10)          # graph: captures per solved window
 
 
 class Campaign(_Strict):

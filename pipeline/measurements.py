@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -47,6 +47,18 @@ class CaptureData:
     def moving(self) -> list[str]:
         return [n for n, r in self.roles.items() if r == "moving"]
 
+    def select(self, rows: np.ndarray) -> CaptureData:
+        """The captures at ``rows`` (sorted indices, the reference among them) as a window."""
+        rows = np.asarray(rows)
+        pick = lambda a: None if a is None else np.asarray(a)[rows]
+        return replace(
+            self, time_us=self.time_us[rows], corners_px={n: c[rows] for n, c in self.corners_px.items()},
+            reference=int(np.flatnonzero(rows == self.reference)[0]),
+            corner_sigma_px={n: np.asarray(s)[rows] for n, s in self.corner_sigma_px.items()},
+            tilt_deg=pick(self.tilt_deg), temperature_c=pick(self.temperature_c),
+            quality=pick(self.quality),
+        )
+
 
 @dataclass
 class MethodResult:
@@ -70,3 +82,50 @@ class MethodResult:
     level_displacement_mm: dict[str, np.ndarray] | None = None
     level_sigma_mm: dict[str, np.ndarray] | None = None
     extras: dict[str, np.ndarray] = field(default_factory=dict)  # method-specific (C,) arrays
+
+
+def merge_windows(parts: list[tuple[np.ndarray, MethodResult]], n_captures: int,
+                  reference: int) -> MethodResult:
+    """One result from windows solved apart: rows (indices into the campaign) and their result.
+    A capture in several windows (the reference) keeps the first window's values."""
+    def fill(full, part, rows, taken):
+        new = ~taken[rows]
+        full[rows[new]] = part[new]
+
+    first = parts[0][1]
+    C = n_captures
+
+    def blank(a):
+        return np.full((C, *np.shape(a)[1:]), np.nan if np.issubdtype(np.asarray(a).dtype, np.floating)
+                       else 0, dtype=np.asarray(a).dtype)
+
+    out = MethodResult(
+        method=first.method,
+        displacement_mm={m: blank(v) for m, v in first.displacement_mm.items()},
+        sigma_mm={m: blank(v) for m, v in first.sigma_mm.items()},
+        camera_t_mm=blank(first.camera_t_mm), camera_r_deg=blank(first.camera_r_deg),
+        reproj_rms_px=blank(first.reproj_rms_px),
+        corners_used={n: blank(v) for n, v in first.corners_used.items()},
+        quality=blank(first.quality),
+        level_displacement_mm=(None if first.level_displacement_mm is None else
+                               {m: blank(v) for m, v in first.level_displacement_mm.items()}),
+        level_sigma_mm=(None if first.level_sigma_mm is None else
+                        {m: blank(v) for m, v in first.level_sigma_mm.items()}),
+        extras={k: blank(v) for k, v in first.extras.items()},
+    )
+    taken = np.zeros(C, dtype=bool)
+    for w, (rows, res) in enumerate(parts):
+        rows = np.asarray(rows)
+        for name in ("displacement_mm", "sigma_mm", "corners_used", "level_displacement_mm",
+                     "level_sigma_mm", "extras"):
+            mine, theirs = getattr(out, name), getattr(res, name)
+            for k in (mine or {}):
+                if theirs is not None and k in theirs:
+                    fill(mine[k], theirs[k], rows, taken)
+        for name in ("camera_t_mm", "camera_r_deg", "reproj_rms_px", "quality"):
+            fill(getattr(out, name), getattr(res, name), rows, taken)
+        own = rows[rows != reference] if len(rows) > 1 else rows
+        out.notes.extend(f"window {w + 1}/{len(parts)} (captures {own.min()}-{own.max()}): {n}"
+                         for n in res.notes)
+        taken[rows] = True
+    return out

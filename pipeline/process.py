@@ -313,7 +313,8 @@ def solve_method(method: str, assembled: Assembled, campaign: Campaign):
 
     options = replace(SolveOptions(), corner_sigma_px=campaign.processing.corner_sigma_px,
                       pier_rotation=campaign.processing.pier_rotation,
-                      drift_sigma_mm=campaign.processing.camera_drift_sigma_mm)
+                      drift_sigma_mm=campaign.processing.camera_drift_sigma_mm,
+                      window_captures=campaign.processing.window_captures)
     result = solve(method, assembled.data, options)
     if method == "graph":
         result.notes[:0] = assembled.notes

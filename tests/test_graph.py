@@ -233,3 +233,33 @@ def test_coarse_start_reaches_the_direct_optimum():
     yaw = [np.linalg.norm(gtsam.Pose3.Logmap(v.atPose3(G.cam_key(C - 1)).between(
         ends[0].atPose3(G.cam_key(C - 1))))[:3]) for v in (direct, coarse)]
     assert yaw[1] < yaw[0]
+
+
+def test_windows_cover_the_campaign_and_agree_with_one_graph():
+    """300 captures in windows of 100 (each with the reference) vs one graph: every capture
+    solved once, the reference at zero, displacements within the sigmas of the whole."""
+    from pipeline.estimate import capture_windows
+
+    wins = capture_windows(301, 0, 100)
+    assert [len(w) for w in wins] == [101, 101, 101] and all(w[0] == 0 for w in wins)
+    assert np.array_equal(np.unique(np.concatenate(wins)), np.arange(301))
+    assert [len(w) - 1 for w in capture_windows(250, 5, 100)] == [83, 83, 83]   # no stub window
+
+    C = 300
+    rng = np.random.default_rng(4)
+    d = rng.uniform(-5, 5, (C, 3))
+    d[0] = 0
+    truth = lab_truth(d, rng.uniform(-0.004, 0.0, C) * (np.arange(C) > 0))
+    data = capture_data(truth, corner_sigma_px=0.05, tilt_sigma_deg=0.003, seed=1)
+    data = replace(data, quality=np.where(np.arange(C) == 150, int(Quality.DEGRADED), 0).astype(np.int8))
+    whole = solve("graph", data)
+    split = solve("graph", data, SolveOptions(window_captures=100))
+    assert split.notes[0].startswith("graph: 300 captures solved in 3 windows")
+    assert np.isfinite(split.displacement_mm["moving"]).all() and np.isfinite(split.sigma_mm["moving"]).all()
+    np.testing.assert_allclose(split.displacement_mm["moving"][0], 0.0, atol=1e-12)
+    assert split.quality[150] == Quality.DEGRADED and (np.delete(split.quality, 150) == Quality.OK).all()
+    diff = split.displacement_mm["moving"] - whole.displacement_mm["moving"]
+    assert (np.abs(diff)[1:] < 2.0 * whole.sigma_mm["moving"][1:]).all()
+    # the windows' own error against truth is still near the whole graph's
+    rmse = lambda r: np.sqrt(np.mean(err(r, truth)[1:] ** 2, axis=0))
+    assert (rmse(split) < 1.3 * rmse(whole)).all()
