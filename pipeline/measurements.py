@@ -93,6 +93,7 @@ def merge_windows(parts: list[tuple[np.ndarray, MethodResult]], n_captures: int,
         full[rows[new]] = part[new]
 
     first = parts[0][1]
+    level = next((r for _, r in parts if r.level_displacement_mm is not None), first)
     C = n_captures
 
     def blank(a):
@@ -107,10 +108,10 @@ def merge_windows(parts: list[tuple[np.ndarray, MethodResult]], n_captures: int,
         reproj_rms_px=blank(first.reproj_rms_px),
         corners_used={n: blank(v) for n, v in first.corners_used.items()},
         quality=blank(first.quality),
-        level_displacement_mm=(None if first.level_displacement_mm is None else
-                               {m: blank(v) for m, v in first.level_displacement_mm.items()}),
-        level_sigma_mm=(None if first.level_sigma_mm is None else
-                        {m: blank(v) for m, v in first.level_sigma_mm.items()}),
+        level_displacement_mm=(None if level.level_displacement_mm is None else
+                               {m: blank(v) for m, v in level.level_displacement_mm.items()}),
+        level_sigma_mm=(None if level.level_sigma_mm is None else
+                        {m: blank(v) for m, v in level.level_sigma_mm.items()}),
         extras={k: blank(v) for k, v in first.extras.items()},
     )
     taken = np.zeros(C, dtype=bool)
