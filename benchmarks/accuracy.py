@@ -12,7 +12,7 @@ the CRB implied by the simulated noise (graph linearized at the truth), RMSE / m
 sigma and the 95% interval coverage, pooled over Monte-Carlo repeats. Table 3 times the
 864-capture batch solve and iSAM2 appends.
 
-    python benchmarks/accuracy.py [--quick] [--profile paper] [--sigma-px S] [--speed-only]
+    python benchmarks/accuracy.py [--quick] [--profile paper] [--sigma-px S] [--png F] [--speed-only]
 """
 
 from __future__ import annotations
@@ -211,6 +211,7 @@ def accuracy_table(profile: str, pool: np.ndarray, source: str, repeats: int,
             print(f"{name:<12}{m:<12}{fmt3(rmse):>24}{fmt3(ref):>24}{fmt3(bound):>24}"
                   f"{fmt3(ratio):>24}{cov_txt:>7}{len(e):>6}")
             summary[(name, m)] = rmse
+            summary[(name, m, "crb")] = bound
     headline(summary, paper)
     paper_match(summary, paper)
     depth_floor(pool, summary)
@@ -230,6 +231,43 @@ def headline(summary: dict, paper: dict) -> None:
         p_out = np.mean(paper[("table4-z", p)])
         tag = "" if not m.startswith("graph") else "  (paper: its HIVBDM)"
         print(f"{m:<12}{ours_in:>10.3f}{ours_out:>14.3f}{p_in:>10.3f}{p_out:>11.3f}{tag}")
+
+
+def plot_summary(summary: dict, paper: dict, path: str) -> None:
+    """RMSE per axis and method (log scale) per preset, the paper's figures as black ticks and
+    the graph's Cramér–Rao bound as grey ticks: one PNG a reader takes in at a glance."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    presets = ("table4-x", "table4-y", "table4-z", "longterm-6d")
+    methods = ("target", "tilt", "graph", "graph+drift")
+    colours = {"target": "#bbbbbb", "tilt": "#e69f00", "graph": "#0072b2", "graph+drift": "#56b4e9"}
+    fig, axes = plt.subplots(1, len(presets), figsize=(15, 4.2), sharey=True)
+    width = 0.2
+    for ax, name in zip(axes, presets):
+        for k, m in enumerate(methods):
+            xs = np.arange(3) + (k - 1.5) * width
+            ax.bar(xs, summary[(name, m)], width, color=colours[m], label=m)
+            if (name, m) in paper:
+                ax.scatter(xs, paper[(name, m)], marker="_", s=200, color="black", zorder=3,
+                           label="paper (same method)" if k == 0 else None)
+            if m.startswith("graph"):
+                ax.scatter(xs, summary[(name, m, "crb")], marker="_", s=200, color="#666666",
+                           zorder=3, label="Cramér–Rao bound" if m == "graph" else None)
+        ax.set_xticks(range(3), ["x", "y", "z (depth)"])
+        ax.set_yscale("log")
+        ax.set_title(name)
+        ax.grid(axis="y", which="both", alpha=0.3)
+    axes[0].set_ylabel("RMSE per axis, mm (log)")
+    handles, labels = axes[0].get_legend_handles_labels()
+    fig.legend(handles, labels, loc="upper center", ncol=6, frameon=False)
+    fig.suptitle("")
+    fig.tight_layout(rect=(0, 0, 1, 0.9))
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    print(f"\nwrote {path}")
 
 
 def paper_match(summary: dict, paper: dict) -> None:
@@ -294,6 +332,7 @@ def main() -> None:
     parser.add_argument("--profile", default="paper", help="simulator noise profile")
     parser.add_argument("--sigma-px", type=float, default=None,
                         help="corner sigma instead of measuring it on renders")
+    parser.add_argument("--png", default=None, help="also draw the RMSE table as a PNG here")
     parser.add_argument("--speed-only", action="store_true",
                         help="only table 3 (i.i.d. 0.04 px corners): a quick re-time on a quiet host")
     args = parser.parse_args()
@@ -317,7 +356,9 @@ def main() -> None:
               f"({iid * 9.75e-3:.2f} mm): the errors are spatially correlated (shimmer)")
         print(f"  corner sigma given to the solvers and the CRB (same depth effect, i.i.d.): "
               f"{effective_sigma_px(pool):.4f} px")
-    accuracy_table(args.profile, pool, source, repeats, long_c, long_seeds)
+    summary = accuracy_table(args.profile, pool, source, repeats, long_c, long_seeds)
+    if args.png:
+        plot_summary(summary, paper_figures(), args.png)
     speed_table(args.profile, pool, 844 if not args.quick else 268, 20)
 
 

@@ -215,7 +215,9 @@ def test_a_camera_clock_reset_is_detected_and_refitted(tmp_path):
     Acquisition(camera, {}, store, burst_frames=4, burst_fps=20, every_s=0.0,
                 captures=4).run()
     error_us = store.frame_index()["time_us"] - np.array(camera.truth_us)
-    assert np.max(np.abs(error_us)) <= 1000, error_us
+    # without the refit the frames after the reboot are off by the camera clock's jump (>= 0.1 s);
+    # with it, by the host's receive latency: 0.4-1.0 ms measured, 2 ms of room for a loaded CI host
+    assert np.max(np.abs(error_us)) <= 2000, error_us
     assert store.event_counts()["camera"]["clock_reset"] == 1
     assert set(store.event_counts()["camera"]) == {"clock_reset"}  # never fell back to arrival
 
@@ -521,7 +523,9 @@ def test_continuous_clock_reset_is_detected_and_refitted(tmp_path):
     Acquisition(camera, {}, store, burst_frames=4, burst_fps=20, every_s=0.0,
                 captures=5, back_to_back=True).run()
     error_us = store.frame_index()["time_us"] - np.array(camera.truth_us)
-    assert np.max(np.abs(error_us)) <= 1000, error_us
+    # without the refit the frames after the reboot are off by the camera clock's jump (>= 0.1 s);
+    # with it, by the host's receive latency: 0.4-1.0 ms measured, 2 ms of room for a loaded CI host
+    assert np.max(np.abs(error_us)) <= 2000, error_us
     assert store.event_counts()["camera"]["clock_reset"] == 1
 
 
