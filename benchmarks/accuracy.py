@@ -233,7 +233,7 @@ def headline(summary: dict, paper: dict) -> None:
         print(f"{m:<12}{ours_in:>10.3f}{ours_out:>14.3f}{p_in:>10.3f}{p_out:>11.3f}{tag}")
 
 
-def plot_summary(summary: dict, paper: dict, path: str) -> None:
+def plot_summary(summary: dict, paper: dict, path: str, title: str) -> None:
     """RMSE per axis and method (log scale) per preset, the paper's figures as black ticks and
     the graph's Cramér–Rao bound as grey ticks: one PNG a reader takes in at a glance."""
     import matplotlib
@@ -263,8 +263,8 @@ def plot_summary(summary: dict, paper: dict, path: str) -> None:
     axes[0].set_ylabel("RMSE per axis, mm (log)")
     handles, labels = axes[0].get_legend_handles_labels()
     fig.legend(handles, labels, loc="upper center", ncol=6, frameon=False)
-    fig.suptitle("")
-    fig.tight_layout(rect=(0, 0, 1, 0.9))
+    fig.suptitle(title, y=0.995, fontsize=10)
+    fig.tight_layout(rect=(0, 0, 1, 0.88))
     fig.savefig(path, dpi=110)
     plt.close(fig)
     print(f"\nwrote {path}")
@@ -358,7 +358,9 @@ def main() -> None:
               f"{effective_sigma_px(pool):.4f} px")
     summary = accuracy_table(args.profile, pool, source, repeats, long_c, long_seeds)
     if args.png:
-        plot_summary(summary, paper_figures(), args.png)
+        plot_summary(summary, paper_figures(), args.png,
+                     f"benchmarks/accuracy.py, profile '{args.profile}': RMSE per axis and method "
+                     f"({repeats} repeats per table preset, longterm {long_seeds} × {long_c} captures)")
     speed_table(args.profile, pool, 844 if not args.quick else 268, 20)
 
 
