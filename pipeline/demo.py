@@ -73,6 +73,9 @@ def run_demo(out: str, quick: bool = False, emulators: bool = True) -> int:
     print()
     print(format_table(table, paper_rows(), f"{SCENARIO}: paper lab geometry, 9.75 m, moving camera "
                                             f"({frames} frames/capture); RMSE in mm against truth"))
+    print("One campaign: its captures share the reference capture's error, so the order of the "
+          "methods\ncan change with the seed; benchmarks/accuracy.py pools hundreds of campaigns "
+          "(docs/estimation.md).")
     index = write_report(str(store_path), str(out_dir / "report"), truth=str(truth_path), paper_case="x_moves")
     print()
     print(f"store:   {store_path}")
