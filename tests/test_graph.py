@@ -18,6 +18,14 @@ def err(res, truth):
     return res.displacement_mm["moving"] - truth.displacement_mm
 
 
+def random_campaign(C: int, seed: int, span_mm: float = 5.0):
+    """Lab truth: random displacements (capture 0 the reference) and cantilever pitches."""
+    rng = np.random.default_rng(seed)
+    d = rng.uniform(-span_mm, span_mm, (C, 3))
+    d[0] = 0
+    return lab_truth(d, rng.uniform(-0.004, 0.0, C) * (np.arange(C) > 0))
+
+
 def test_exact_on_noise_free_data_with_k3_distortion():
     intr = Intrinsics(10416.7, 10400.0, 1290.0, 1030.0, (-0.2, 0.5, 1e-4, -2e-4, 3.0))
     truth = replace(table4_truth(2), intrinsics=intr)
@@ -37,11 +45,7 @@ def test_exact_on_noise_free_data_with_k3_distortion():
 
 def test_noisy_campaign_is_near_the_bound_and_honest():
     """48 captures, moving target and camera: RMSE near the CRB, sigmas match the errors."""
-    C = 48
-    rng = np.random.default_rng(7)
-    d = rng.uniform(-20, 20, (C, 3))
-    d[0] = 0
-    truth = lab_truth(d, rng.uniform(-0.004, 0.0, C) * (np.arange(C) > 0))
+    truth = random_campaign(48, 7, span_mm=20.0)
     errs, sig = [], []
     for seed in range(3):
         data = capture_data(truth, corner_sigma_px=0.05, tilt_sigma_deg=0.003, seed=seed)
@@ -214,10 +218,7 @@ def test_coarse_start_reaches_the_direct_optimum():
     from pipeline import graph as G
 
     C = 200
-    rng = np.random.default_rng(11)
-    d = rng.uniform(-5, 5, (C, 3))
-    d[0] = 0
-    truth = lab_truth(d, rng.uniform(-0.004, 0.0, C) * (np.arange(C) > 0))
+    truth = random_campaign(C, 11)
     data = capture_data(truth, corner_sigma_px=0.05, tilt_sigma_deg=0.003, seed=2)
     prep = G.prepare(data, SolveOptions())
     direct = G.initial_values(prep, prep.init)
@@ -246,10 +247,7 @@ def test_windows_cover_the_campaign_and_agree_with_one_graph():
     assert [len(w) - 1 for w in capture_windows(250, 5, 100)] == [83, 83, 83]   # no stub window
 
     C = 300
-    rng = np.random.default_rng(4)
-    d = rng.uniform(-5, 5, (C, 3))
-    d[0] = 0
-    truth = lab_truth(d, rng.uniform(-0.004, 0.0, C) * (np.arange(C) > 0))
+    truth = random_campaign(C, 4)
     data = capture_data(truth, corner_sigma_px=0.05, tilt_sigma_deg=0.003, seed=1)
     data = replace(data, quality=np.where(np.arange(C) == 150, int(Quality.DEGRADED), 0).astype(np.int8))
     whole = solve("graph", data)
