@@ -27,7 +27,7 @@ from dataclasses import dataclass
 
 from plugins.base import host_time_us
 from plugins.cx1 import nmea_checksum
-from plugins.emulators.source import SeriesSource, scenario_playback
+from plugins.emulators.source import SeriesSource, add_playback_args, scenario_playback
 
 
 @dataclass(frozen=True)
@@ -289,13 +289,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--disconnect-every", type=float, default=0.0, metavar="S",
                         help="unplug the port every S seconds")
     parser.add_argument("--polled", help="answer one line per request string instead of streaming")
-    parser.add_argument("--scenario", help="pipeline.scenarios name to play (default: test signal)")
-    parser.add_argument("--capture-period", type=float, metavar="S",
-                        help="play scenario capture k in [start + k·S, start + (k+1)·S)")
-    parser.add_argument("--start-us", type=int, help="host µs the playback starts (default: now)")
-    parser.add_argument("--noise", default="default", help="simulator noise profile")
+    add_playback_args(parser)
     parser.add_argument("--truth", help="write what was sent as CSV on exit")
-    parser.add_argument("--seed", type=int, default=0)
     args = parser.parse_args(argv)
 
     transport = PtyTransport(args.link) if args.pty else TcpTransport(args.tcp)

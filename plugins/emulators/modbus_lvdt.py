@@ -32,7 +32,7 @@ import tty
 from dataclasses import dataclass
 
 from plugins.base import host_time_us
-from plugins.emulators.source import SeriesSource, scenario_playback
+from plugins.emulators.source import SeriesSource, add_playback_args, scenario_playback
 
 RAW_FULL_SCALE = 65535
 INT16_COUNTS_PER_MM = 100
@@ -252,13 +252,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--timeouts", type=float, default=0.0, help="P(no reply)")
     parser.add_argument("--late", type=float, default=0.0, help="P(reply after --late-by)")
     parser.add_argument("--late-by", type=float, default=0.08, metavar="S")
-    parser.add_argument("--scenario", help="pipeline.scenarios name to play (default: test signal)")
-    parser.add_argument("--capture-period", type=float, metavar="S",
-                        help="play scenario capture k in [start + k·S, start + (k+1)·S)")
-    parser.add_argument("--start-us", type=int, help="host µs the playback starts (default: now)")
-    parser.add_argument("--noise", default="default", help="simulator noise profile")
+    add_playback_args(parser)
     parser.add_argument("--truth", help="write every request as CSV on exit")
-    parser.add_argument("--seed", type=int, default=0)
     args = parser.parse_args(argv)
 
     link = args.link or (os.path.join(tempfile.mkdtemp(prefix="lvdt-"), "ttyLVDT")

@@ -74,3 +74,13 @@ def scenario_playback(name: str | None, kind: str, seed: int = 0,
     scenario = make_scenario(name, seed=seed, noise=noise)
     series = scenario.tilt_series() if kind == "tilt" else scenario.lvdt_series()
     return Playback(series, np.asarray(scenario.frame_time_us)[:, 0])
+
+
+def add_playback_args(parser) -> None:
+    """The scenario-playback options every series emulator's command line shares."""
+    parser.add_argument("--scenario", help="pipeline.scenarios name to play (default: test signal)")
+    parser.add_argument("--capture-period", type=float, metavar="S",
+                        help="play scenario capture k in [start + k·S, start + (k+1)·S)")
+    parser.add_argument("--start-us", type=int, help="host µs the playback starts (default: now)")
+    parser.add_argument("--noise", default="default", help="simulator noise profile")
+    parser.add_argument("--seed", type=int, default=0)
