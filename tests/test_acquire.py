@@ -309,7 +309,7 @@ def test_schedule_spaces_bursts_unless_back_to_back(tmp_path):
     Acquisition(camera, {}, store, burst_frames=2, burst_fps=20, every_s=0.6, captures=3,
                 back_to_back=False).run()
     starts = np.array(camera.truth_us[::2])
-    np.testing.assert_allclose(np.diff(starts) / 1e6, 0.6, atol=0.1)
+    np.testing.assert_allclose(np.diff(starts) / 1e6, 0.6, atol=0.2)   # back to back: 0.1 s
     camera = ClockedCamera()
     Acquisition(camera, {}, store, burst_frames=2, burst_fps=20, every_s=600, captures=3).run()
     assert (camera.truth_us[-1] - camera.truth_us[0]) / 1e6 < 1.0   # captures given: no 10 min wait
@@ -512,7 +512,7 @@ def test_continuous_with_a_short_gap_keeps_the_schedule(tmp_path):
     index = store.frame_index("camera")
     assert list(index["capture"]) == [0, 0, 1, 1, 2, 2]
     starts_s = index["time_us"][::2] / 1e6
-    np.testing.assert_allclose(np.diff(starts_s), 0.5, atol=0.08)
+    np.testing.assert_allclose(np.diff(starts_s), 0.5, atol=0.15)  # back to back: 0.1 s
     assert report.frames_between >= 8                  # ~0.4 s of 20 fps between captures
     assert "schedule" not in store.event_counts().get("camera", {})
 

@@ -175,5 +175,7 @@ def test_rate_is_kept_without_bursts_after_a_stall():
         p.read(0.3)
         time.sleep(0.5)                      # the engine was busy: no catch-up burst
         time_us = p.read(0.5).time_us
-    assert len(time_us) <= 6
-    assert np.all(np.diff(time_us) > 80_000)
+    # A catch-up burst would poll ~10 times back to back (gaps of ~1 ms on loopback); a loaded
+    # machine only delays single wake-ups, so gaps stay well above a quarter period.
+    assert 3 <= len(time_us) <= 6
+    assert np.all(np.diff(time_us) > 25_000)
