@@ -176,8 +176,24 @@ def run_preset(name: str, profile: str, pool: np.ndarray, repeats: int, captures
         crb["graph+drift"].append(crb_sigma_mm(
             data, truth, SolveOptions(drift_sigma_mm=DRIFT_SIGMA_MM))["moving"][1:])
     for m in METHODS:
-        out[m] = {k: np.concatenate(v) for k, v in out[m].items()}
+        out[m] = {"by_seed": out[m]["err"], **{k: np.concatenate(v) for k, v in out[m].items()}}
     return out, {k: np.concatenate(v) for k, v in crb.items()}
+
+
+def paired_difference(by_seed_a: list, by_seed_b: list, draws: int = 2000, seed: int = 0):
+    """RMSE(a) − RMSE(b) per axis with a 95% bootstrap interval over seeds (mm).
+
+    Captures of one campaign share its reference capture's error, so the campaign, not the
+    capture, is the independent unit that is resampled; both methods see the same draws."""
+    sq_a = np.array([np.nansum(e**2, axis=0) for e in by_seed_a])
+    sq_b = np.array([np.nansum(e**2, axis=0) for e in by_seed_b])
+    n = np.array([np.sum(np.isfinite(e), axis=0) for e in by_seed_a])
+    rng = np.random.default_rng(seed)
+    picks = rng.integers(0, len(sq_a), size=(draws, len(sq_a)))
+    diff = (np.sqrt(sq_a[picks].sum(1) / n[picks].sum(1))
+            - np.sqrt(sq_b[picks].sum(1) / n[picks].sum(1)))
+    point = np.sqrt(sq_a.sum(0) / n.sum(0)) - np.sqrt(sq_b.sum(0) / n.sum(0))
+    return point, np.percentile(diff, 2.5, axis=0), np.percentile(diff, 97.5, axis=0)
 
 
 def fmt3(v) -> str:
@@ -212,10 +228,28 @@ def accuracy_table(profile: str, pool: np.ndarray, source: str, repeats: int,
                   f"{fmt3(ratio):>24}{cov_txt:>7}{len(e):>6}")
             summary[(name, m)] = rmse
             summary[(name, m, "crb")] = bound
+        for other in ("tilt", "target"):
+            summary[(name, "graph-" + other)] = paired_difference(
+                out["graph"]["by_seed"], out[other]["by_seed"])
+    graph_versus(summary)
     headline(summary, paper)
     paper_match(summary, paper)
     depth_floor(pool, summary)
     return summary
+
+
+def graph_versus(summary: dict) -> None:
+    """Is graph ≤ tilt and ≤ target? Paired RMSE differences with their bootstrap intervals."""
+    print("\ngraph − other method, RMSE difference per axis, mm [95% interval, bootstrap over "
+          "seeds]; negative = graph better, an interval across 0 = no detectable difference")
+    for name in (*TABLES, "longterm-6d"):
+        for other in ("tilt", "target"):
+            point, lo, hi = summary[(name, "graph-" + other)]
+            cells = "  ".join(f"{a} {p:+7.3f} [{l:+.3f}, {h:+.3f}]"
+                              for a, p, l, h in zip("xyz", point, lo, hi))
+            verdict = ("graph better or tied on every axis" if np.all(lo <= 0)
+                       else f"graph worse on {''.join(a for a, l in zip('xyz', lo) if l > 0)}")
+            print(f"{name:<12}vs {other:<8}{cells}   {verdict}")
 
 
 def headline(summary: dict, paper: dict) -> None:
@@ -297,6 +331,14 @@ def depth_floor(pool: np.ndarray, summary: dict) -> None:
     print(f"\ndepth floor: dz >= sqrt(2) x {ppm * 9.75e-3:.2f} mm = {dz:.2f} mm on the x/y-move presets "
           f"(best graph dz there {best:.2f} mm), so the in-plane headline >= {dz / 3:.2f} mm for any "
           f"method; a 3x margin on the paper's 1.440 would need 0.480")
+    paper = paper_figures()
+    still_in = np.mean([paper[(f"table2-{a}", "stationary")] for a in "xy"])
+    ours_in = np.mean([summary[(f"table2-{a}", "stationary")] for a in "xy"])
+    print(f"the paper's own camera, not moving at all (table 2, same headline definition): "
+          f"in-plane {still_in:.3f} mm (ours on the same presets: {ours_in:.3f}); a moving camera "
+          f"measures no better than a still one with the same target, so 0.480 is below what the "
+          f"paper's corners allow, whatever the compensation")
+
 
 
 def speed_table(profile: str, pool: np.ndarray, captures: int, appends: int) -> None:
