@@ -12,181 +12,43 @@ timestamps are mapped to host time by an offset and drift fitted over (camera ti
 arrival) pairs (``pipeline.clock.fit_camera_clock``); the mapping is kept in ``raw/<camera>``
 attrs. Faults go to the store's event log. A stop
 (``stop_event`` or Ctrl-C) finishes the current burst, flushes what arrived and commits it.
+
+The series threads live in ``pipeline.acquire_series``, the run's report in
+``pipeline.acquire_report``, and plugins built from a campaign plus ``hivbdm acquire`` in
+``pipeline.acquire_command``.
 """
 
 from __future__ import annotations
 
 import collections
 import queue
-import signal
 import sys
 import threading
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, field
 
 import numpy as np
 
-from pipeline.clock import ClockMap, fit_camera_clock, frame_times_us
+from pipeline.acquire_report import AcquisitionReport, SeriesStats
+from pipeline.acquire_series import SERIES_FLUSH_S, _SeriesThread
+from pipeline.clock import fit_camera_clock, frame_times_us
 from pipeline.quality import FrameStatus
 from plugins.base import CameraPlugin, Frame, SensorContext, SensorFault, SeriesPlugin, host_time_us
 
 CLOCK_JUMP_US = 500_000        # a burst this far off the fit means a new camera clock
 CLOCK_PAIRS_KEPT = 4000        # sliding window of the fit (≈ 3 days at 10 frames / 10 min)
 BACK_TO_BACK_ABOVE_S = 60.0    # with `captures` given, longer schedules run bursts back to back
-SERIES_FLUSH_S = 1.0
 PROGRESS_EVERY_S = 30.0        # progress between bursts of a long schedule
 SERIES_WARMUP_S = 3.0          # longest wait for the series sensors to open before a burst
 SERIES_TAIL_S = 0.5            # series keep logging this long after the last burst
-SERIES_READ_S = 0.25
-REOPEN_BACKOFF_S = (0.2, 5.0)
 CONTINUOUS_GAP_S = 1.0        # a schedule gap below this keeps the camera streaming
 CLOCK_JUMP_FRAMES = 3          # continuous mode: this many frames off the fit in a row = new clock
 WRITE_BATCH = 8                # frames waiting in the queue appended (and committed) together
 EVENT_QUEUE = 10_000           # events waiting for the disk; beyond this they are counted only
 
 
-@dataclass
-class SeriesStats:
-    """What one series thread did."""
-
-    samples: int = 0
-    batches: int = 0
-    faults: dict[str, int] = field(default_factory=dict)
-    first_us: int = -1
-    last_us: int = -1
-
-    @property
-    def rate_hz(self) -> float:
-        span = (self.last_us - self.first_us) / 1e6
-        return (self.samples - 1) / span if self.samples > 1 and span > 0 else 0.0
-
-
-@dataclass
-class AcquisitionReport:
-    """The outcome of a run: counts per sensor, the clock mapping, how it ended."""
-
-    captures: int = 0
-    frames_stored: int = 0
-    frames_flagged: int = 0
-    frames_dropped: int = 0
-    camera_faults: dict[str, int] = field(default_factory=dict)
-    series: dict[str, SeriesStats] = field(default_factory=dict)
-    clock: ClockMap | None = None
-    duration_s: float = 0.0
-    interrupted: bool = False
-    events_dropped: int = 0
-    continuous: bool = False
-    frames_between: int = 0        # continuous mode: streamed between captures, not stored
-
-    def lines(self) -> list[str]:
-        """A human summary, one line per sensor."""
-        out = [f"camera: {self.captures} captures, {self.frames_stored} frames stored "
-               f"({self.frames_flagged} flagged, {self.frames_dropped} dropped) in "
-               f"{self.duration_s:.1f} s" + _faults_text(self.camera_faults)]
-        if self.clock is not None:
-            c = self.clock
-            out.append(f"camera clock: {'fitted' if c.valid else 'NOT USED (' + c.reason + ')'}"
-                       f" over {c.n_pairs} frames, drift {c.drift_ppm:+.2f} ppm, "
-                       f"jitter {c.rms_us / 1e3:.2f} ms")
-        for name, s in self.series.items():
-            out.append(f"{name}: {s.samples} samples at {s.rate_hz:.1f} Hz"
-                       + _faults_text(s.faults))
-        return out
-
-
-def _faults_text(faults: dict[str, int]) -> str:
-    return "; faults " + ", ".join(f"{k} {v}" for k, v in sorted(faults.items())) if faults else ""
-
-
-class _SeriesThread(threading.Thread):
-    """Reads one series plugin until stopped, appending to the store in committed batches.
-
-    Faults the thread itself sees (a raised SensorFault, an open error) are counted in
-    ``stats`` and passed to ``log``, which only stores them.
-    """
-
-    def __init__(self, section: str, plugin: SeriesPlugin, store, stop: threading.Event,
-                 log: Callable[[str, str, str], None], stats: SeriesStats,
-                 flush_s: float = SERIES_FLUSH_S):
-        super().__init__(name=f"series-{section}", daemon=True)
-        self.section, self.plugin, self.store = section, plugin, store
-        self.stop, self.log, self.stats, self.flush_s = stop, log, stats, flush_s
-        self.ready = threading.Event()      # set once the sensor was opened (or failed to)
-
-    def run(self) -> None:
-        pending: list = []
-        last_flush = time.monotonic()
-        backoff = REOPEN_BACKOFF_S[0]
-        opened = self._open()
-        self.ready.set()
-        while not self.stop.is_set():
-            if not opened:
-                self.stop.wait(backoff)
-                backoff = min(backoff * 2, REOPEN_BACKOFF_S[1])
-                opened = self._open()
-                continue
-            try:
-                batch = self.plugin.read(SERIES_READ_S)
-                backoff = REOPEN_BACKOFF_S[0]
-            except SensorFault as exc:
-                self._fault(exc.kind, exc.message)
-                opened = self._reopen()
-                continue
-            except Exception as exc:     # noqa: BLE001 - a plugin bug must not stop the others
-                self._fault("error", f"{type(exc).__name__}: {exc}")
-                opened = self._reopen()
-                continue
-            if len(batch):
-                pending.append(batch)
-            if pending and time.monotonic() - last_flush >= self.flush_s:
-                self._flush(pending)
-                pending, last_flush = [], time.monotonic()
-        self._flush(pending)
-        self.plugin.close()
-
-    def _open(self) -> bool:
-        try:
-            self.plugin.open()
-            return True
-        except SensorFault as exc:
-            self._fault(exc.kind, exc.message)
-        except Exception as exc:         # noqa: BLE001
-            self._fault("error", f"open: {type(exc).__name__}: {exc}")
-        return False
-
-    def _reopen(self) -> bool:
-        self.plugin.close()
-        self.stop.wait(REOPEN_BACKOFF_S[0])
-        return self._open()
-
-    def _fault(self, kind: str, message: str) -> None:
-        self.stats.faults[kind] = self.stats.faults.get(kind, 0) + 1
-        self.log(self.section, kind, message)
-
-    def _flush(self, pending: list) -> None:
-        """One committed append of everything pending."""
-        if not pending:
-            return
-        t = np.concatenate([b.time_us for b in pending]).astype(np.int64)
-        names = sorted(set().union(*(b.values for b in pending)))
-        values = {v: np.concatenate([b.values.get(v, np.full(len(b), np.nan)) for b in pending])
-                  for v in names}
-        try:
-            self.store.append_series(self.section, t, values,
-                                     variables=dict(self.plugin.variables))
-        except Exception as exc:         # noqa: BLE001 - a full disk must not stop the sensor
-            self._fault("write_failed", f"{len(t)} samples lost: {type(exc).__name__}: {exc}")
-            return
-        self.stats.samples += len(t)
-        self.stats.batches += 1
-        if self.stats.first_us < 0:
-            self.stats.first_us = int(t[0])
-        self.stats.last_us = int(t[-1])
-
-
 class Acquisition:
-    """The core loop over already-built plugins (``run_acquisition`` builds them)."""
+    """The core loop over already-built plugins (built by ``acquire_command.run_acquisition``)."""
 
     def __init__(self, camera: CameraPlugin | None, series: dict[str, SeriesPlugin], store, *,
                  burst_frames: int, burst_fps: float, every_s: float,
@@ -630,103 +492,3 @@ def continuous_mode(camera, asked: bool | None, back_to_back: bool, burst_frames
     if asked is not None:
         return asked
     return back_to_back or every_s - burst_frames / burst_fps < CONTINUOUS_GAP_S
-
-
-# ---- from a campaign -----------------------------------------------------------------------
-
-def build_plugins(campaign, log: Callable[[str, str, str], None] | None = None):
-    """(camera plugin or None, {section: series plugin}) from the campaign's sensor sections."""
-    from plugins.registry import get_plugin
-
-    camera, series = None, {}
-    for name, section in campaign.sensor_sections().items():
-        cls = get_plugin(section.plugin)
-        config = section.plugin_config or cls.Config.model_validate(section.plugin_keys())
-        context = SensorContext(section=name, campaign=campaign)
-        if log is not None:
-            context.fault = lambda kind, message, s=name: log(s, kind, message)
-        plugin = cls(config=config, context=context)
-        if cls.kind == "camera":
-            camera = plugin
-        else:
-            series[name] = plugin
-    return camera, series
-
-
-def run_acquisition(campaign, store, *, captures: int | None, stop_event=None, progress=None,
-                    back_to_back: bool | None = None, continuous: bool | None = None,
-                    queue_frames: int = 24) -> AcquisitionReport:
-    """Acquire the campaign's sensors into ``store``: N captures (None: until stopped)."""
-    camera, series = build_plugins(campaign)
-    burst = campaign.camera.burst
-    engine = Acquisition(
-        camera, series, store, burst_frames=burst.frames, burst_fps=burst.fps,
-        every_s=campaign.schedule.every_s, captures=captures, back_to_back=back_to_back,
-        continuous=continuous, frame_shape=(campaign.camera.height, campaign.camera.width),
-        queue_frames=queue_frames,
-        stop_event=stop_event, progress=progress,
-    )
-    return engine.run()
-
-
-def print_progress(snapshot: dict) -> None:
-    """One status line per burst on stderr."""
-    parts = []
-    for name, s in snapshot["series"].items():
-        faults = sum(s["faults"].values())
-        parts.append(f"{name} {s['samples']} ({s['rate_hz']:.0f} Hz"
-                     + (f", {faults} faults)" if faults else ")"))
-    series = ", ".join(parts)
-    print(f"capture {snapshot['captures']}: {snapshot['frames_stored']} frames "
-          f"({snapshot['frames_dropped']} dropped, {snapshot['frames_flagged']} flagged); {series}",
-          file=sys.stderr, flush=True)
-
-
-def acquire_command(config_path: str, *, captures: int | None = None,
-                    store: str | None = None) -> int:
-    """`hivbdm acquire CONFIG [--captures N] [--store S]`: until N captures, Ctrl-C or SIGTERM."""
-    from pathlib import Path
-
-    from pipeline.config import load_campaign
-    from pipeline.errors import UserError
-    from stores.campaign import CampaignStore
-
-    campaign = load_campaign(config_path)
-    path = store or campaign.store
-    if not path:
-        raise UserError(f"{config_path}: store: not set; pass --store")
-    target = CampaignStore.create(path, campaign_yaml=Path(config_path).read_text())
-    what = f"{captures} captures" if captures is not None else "until Ctrl-C"
-    print(f"acquiring {campaign.name!r} into {path}: {what}, bursts of "
-          f"{campaign.camera.burst.frames} at {campaign.camera.burst.fps:g} fps every "
-          f"{campaign.schedule.every_s:g} s", file=sys.stderr)
-    stop, terminated = threading.Event(), threading.Event()
-
-    def on_sigterm(*_) -> None:                      # a service stop is as clean as Ctrl-C
-        terminated.set()
-        stop.set()
-
-    previous = signal.signal(signal.SIGTERM, on_sigterm)
-    try:
-        report = run_acquisition(campaign, target, captures=captures, stop_event=stop,
-                                 progress=print_progress)
-    finally:
-        signal.signal(signal.SIGTERM, previous)
-    for line in report.lines():
-        print(line)
-    if report.interrupted or terminated.is_set():
-        print("stopped; everything that arrived is committed")
-        return 0
-    silent = silent_sensors(report)
-    if silent:
-        print(f"no data from {', '.join(silent)}: check the connection (faults above and in "
-              f"the store's event log)", file=sys.stderr)
-        return 1
-    return 0
-
-
-def silent_sensors(report: AcquisitionReport) -> list[str]:
-    """Sensors that delivered nothing in a run (the link check fails on them)."""
-    silent = [] if report.frames_stored - report.frames_flagged > 0 or not report.captures \
-        else ["camera"]
-    return silent + [name for name, s in report.series.items() if s.samples == 0]

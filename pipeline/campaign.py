@@ -76,7 +76,7 @@ def serve(config_path: str, captures: int | None = None) -> int:
         from pipeline.errors import UserError
 
         raise UserError(f"{config_path}: store: required for a campaign")
-    from pipeline.acquire import run_acquisition
+    from pipeline.acquire_command import run_acquisition
     from stores.campaign import CampaignStore
 
     store = CampaignStore.create(campaign.store, campaign_yaml=Path(config_path).read_text())

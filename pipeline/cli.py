@@ -129,7 +129,7 @@ def cmd_report(args) -> int:
 
 
 def cmd_acquire(args) -> int:
-    from pipeline.acquire import acquire_command
+    from pipeline.acquire_command import acquire_command
 
     return acquire_command(args.config, captures=args.captures, store=args.store)
 

@@ -15,7 +15,8 @@ import numpy as np
 import pytest
 import xarray as xr
 
-from pipeline.acquire import Acquisition, run_acquisition
+from pipeline.acquire import Acquisition
+from pipeline.acquire_command import run_acquisition
 from pipeline.clock import fit_camera_clock
 from pipeline.quality import FrameStatus
 from plugins.base import CameraPlugin, Frame, SensorContext, SensorFault, host_time_us
