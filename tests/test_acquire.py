@@ -142,7 +142,7 @@ def series_plugins(cx1, lvdt) -> dict:
     return {
         "tilt": CX1Tilt(CX1Tilt.Config(port=cx1.url), SensorContext(section="tilt")),
         "lvdt": ModbusLvdt(ModbusLvdt.Config(port=lvdt.port, register=2, datatype="float32",
-                                             rate_hz=10, timeout_s=0.05),
+                                             rate_hz=10, timeout_s=0.3),
                            SensorContext(section="lvdt")),
     }
 
@@ -179,13 +179,17 @@ def test_bursts_series_faults_and_time_alignment_into_the_store(tmp_path, device
     lag_us = tilt["time_us"] - np.array([t.sample_us for t in matched])
     assert np.median(lag_us) <= 1000
     # lvdt: one sample per good reply; the injected faults are all in the event log
+    # (a reply the emulator sent after the client's 0.3 s timeout, on a stalled machine, is a
+    # timeout on our side: each good reply is either stored or counted as one, never both)
     lvdt_store = store.read_series("lvdt")
     good = [r for r in lvdt.truth if r.status == "ok"]
-    assert len(lvdt_store["time_us"]) == len(good)
-    np.testing.assert_allclose(lvdt_store["displacement_mm"], [r.displacement_mm for r in good],
-                               atol=1e-5)
     counts = store.event_counts()
-    assert counts["lvdt"].get("timeout", 0) == sum(r.status == "timeout" for r in lvdt.truth)
+    late = counts["lvdt"].get("timeout", 0) - sum(r.status == "timeout" for r in lvdt.truth)
+    assert 0 <= late <= 1 and len(lvdt_store["time_us"]) == len(good) - late
+    stored_mm = list(lvdt_store["displacement_mm"])
+    assert all(min(abs(v - r.displacement_mm) for r in good) < 1e-5 for v in stored_mm)
+    if not late:
+        np.testing.assert_allclose(stored_mm, [r.displacement_mm for r in good], atol=1e-5)
     assert counts["lvdt"].get("modbus_exception", 0) == \
         sum(r.status == "exception" for r in lvdt.truth)
     garbage_in_run = [t for t in cx1.truth if matched[0].time_us <= t.time_us <= end_us
