@@ -94,8 +94,12 @@ def capture_data(
     )
 
 
-def crb_sigma_mm(data: CaptureData, truth: Truth, options=None) -> dict[str, np.ndarray]:
+def crb_sigma_mm(data: CaptureData, truth: Truth, options=None,
+                 notes: list[str] | None = None) -> dict[str, np.ndarray]:
     """One-sigma Cramér–Rao bound of the displacement (C,3) per moving target, mm.
+
+    An indeterminate information matrix (tiny pixel sigmas against the calibration prior) is
+    retried as the product does, with the prior tightened; ``notes`` says so.
 
     The graph's plain least-squares factors linearized at the true poses: J^T J is the Fisher
     information of the Gaussian corner and tilt noise, its marginal covariance the bound.
@@ -103,12 +107,14 @@ def crb_sigma_mm(data: CaptureData, truth: Truth, options=None) -> dict[str, np.
     from dataclasses import replace
 
     from pipeline.estimate import SolveOptions
-    from pipeline.graph import build_graph, displacement_covariances, initial_values, prepare
+    from pipeline.graph import build_graph, initial_values, marginals_with_retry, prepare
 
     options = replace(options or SolveOptions(), huber_k=None)
     exact = replace(data, intrinsics=truth.intrinsics)
     prep = prepare(exact, options)
     values = initial_values(prep, truth.poses)
     graph = build_graph(prep, values, robust=False)
-    _, cov = displacement_covariances(prep, graph, values)
-    return {m: np.sqrt(np.einsum("cii->ci", c)) for m, c in cov.items()}
+    out = marginals_with_retry(prep, values, graph, notes if notes is not None else [])
+    if out is None:
+        return {m: np.full((data.n_captures, 3), np.nan) for m in data.moving}
+    return {m: np.sqrt(np.einsum("cii->ci", c)) for m, c in out[1].items()}

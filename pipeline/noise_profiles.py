@@ -12,7 +12,7 @@ presets); the earlier 300 px waves gave 320 ppm and twice the paper's depth erro
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 
 @dataclass(frozen=True)
@@ -79,6 +79,13 @@ PROFILES: dict[str, NoiseProfile] = {
         lvdt_noise_mm=0.02, lvdt_scale_error=0.02, frame_time_jitter_us=1000.0,
     ),
 }
+
+# The paper's still camera (its Table 2) saw less per-board depth noise than the `paper` profile
+# implies: the same lab with a third of the shimmer brings our `stationary` method's depth error
+# on the table2 presets near the paper's. A sensitivity case for the accuracy benchmark, not a
+# calibration (docs/estimation.md, "The paper profile").
+PROFILES["paper-still"] = replace(PROFILES["paper"], name="paper-still", shimmer_px=0.037,
+                                  shimmer_capture_px=0.01)
 
 
 def get_profile(name: str) -> NoiseProfile:
