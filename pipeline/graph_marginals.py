@@ -1,6 +1,7 @@
 """Uncertainty: displacements d_i = t(N_ref · N_i⁻¹) and their covariances from the graph's
-marginals, retried with a tightened calibration prior when Cholesky finds the system
-indeterminate.
+marginals. When GTSAM's Cholesky finds the system indeterminate, the same covariances come from
+a column-scaled sparse factorization (``EquilibratedMarginals``); only if that fails too is the
+calibration prior tightened (and the result says so).
 """
 
 from __future__ import annotations
@@ -29,10 +30,79 @@ def displacement_jacobian(N_ref, N_i) -> tuple[np.ndarray, np.ndarray]:
     return d, J
 
 
-def displacement_covariances(prep: Prepared, graph, values):
-    """Displacement (C,3) mm and covariance (C,3,3) mm² per moving target from the marginals."""
+class _Joint:
+    """A joint covariance with the two accessors of ``gtsam.JointMarginal`` used here."""
+
+    def __init__(self, keys: list[int], full: np.ndarray, dims: dict[int, int]):
+        self._full, self._at = full, {}
+        o = 0
+        for k in keys:
+            self._at[k] = slice(o, o + dims[k])
+            o += dims[k]
+
+    def at(self, a: int, b: int) -> np.ndarray:
+        return self._full[self._at[a], self._at[b]]
+
+    def fullMatrix(self) -> np.ndarray:  # gtsam's name
+        return self._full
+
+
+class EquilibratedMarginals:
+    """Joint marginal covariances from the graph's whitened Jacobian J at ``values``, its
+    columns scaled to unit norm before a sparse LU of the information matrix.
+
+    GTSAM's Marginals factor JᵀJ as it is. With pixel sigmas near 0.01 px, board points held
+    to 1 µm and a calibration prior in pixels, its condition number passes 1e15 and Cholesky
+    calls the system indeterminate although it is not: scaling the columns (D = diag of
+    1/‖J_col‖) brings it to ~1e10 and Σ = D (D JᵀJ D)⁻¹ D is the same covariance (checked
+    against GTSAM where both work, tests/test_graph.py). Tangent-space order per variable is
+    GTSAM's ([rotation, translation] for poses).
+    """
+
+    def __init__(self, graph, values):
+        import scipy.sparse as sp
+        from scipy.sparse.linalg import splu
+
+        keys = sorted(values.keys())       # sparseJacobian_ numbers the columns in key order
+        zero = values.zeroVectors()
+        self.dims = {k: int(zero.at(k).shape[0]) for k in keys}
+        starts = np.cumsum([0, *[self.dims[k] for k in keys]])
+        self.offset = dict(zip(keys, starts[:-1].tolist()))
+        n = int(starts[-1])
+        rows, cols, vals = graph.linearize(values).sparseJacobian_()
+        rows, cols = rows.astype(np.int64) - 1, cols.astype(np.int64) - 1
+        keep = cols < n                     # the last column is the right-hand side
+        J = sp.csc_matrix((vals[keep], (rows[keep], cols[keep])), shape=(int(rows.max()) + 1, n))
+        info = (J.T @ J).tocsc()
+        diag = info.diagonal()
+        if not np.all(diag > 0):
+            raise RuntimeError("a variable without any factor")
+        self._d = 1.0 / np.sqrt(diag)
+        D = sp.diags(self._d)
+        self._lu = splu((D @ info @ D).tocsc())
+        self._n = n
+
+    def _columns(self, keys: list[int]) -> np.ndarray:
+        """Σ[:, keys]: n × Σdims."""
+        idx = np.concatenate([np.arange(self.offset[k], self.offset[k] + self.dims[k]) for k in keys])
+        rhs = np.zeros((self._n, len(idx)))
+        rhs[idx, np.arange(len(idx))] = self._d[idx]
+        out = self._d[:, None] * self._lu.solve(rhs)
+        if not np.all(np.isfinite(out)):
+            raise RuntimeError("equilibrated factorization is singular")
+        return out[idx]
+
+    def jointMarginalCovariance(self, keys: list[int]) -> _Joint:  # gtsam's name
+        keys = list(keys)
+        full = self._columns(keys)
+        return _Joint(keys, 0.5 * (full + full.T), self.dims)
+
+
+def displacement_covariances(prep: Prepared, graph, values, marginals=None):
+    """Displacement (C,3) mm and covariance (C,3,3) mm² per moving target from the marginals
+    (GTSAM's unless ``marginals`` gives others with the same interface)."""
     gtsam = _g()[0]
-    marginals = gtsam.Marginals(graph, values)
+    marginals = marginals if marginals is not None else gtsam.Marginals(graph, values)
     blocks = _marginal_blocks(marginals, prep, values)
     return _read_displacements(prep, values, blocks.__getitem__,
                                lambda keys: marginals.jointMarginalCovariance(keys).fullMatrix())
@@ -96,12 +166,17 @@ def tightened_calibration(data: CaptureData, options: SolveOptions, factor: floa
 
 def marginals_with_retry(prep: Prepared, values, graph, notes: list[str]):
     """Marginal displacements and covariances; when Cholesky finds the system indeterminate (a
-    loose calibration prior against very small pixel sigmas: condition ~1e15), retry with the
-    calibration prior tightened and say so; None when every try failed."""
+    loose calibration prior against very small pixel sigmas: condition ~1e15), the same
+    covariances by ``EquilibratedMarginals``; failing that, the calibration prior tightened
+    (said in ``notes``); None when every try failed."""
     try:
         return displacement_covariances(prep, graph, values)
     except RuntimeError as exc:
         first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+    try:
+        return displacement_covariances(prep, graph, values, EquilibratedMarginals(graph, values))
+    except RuntimeError:
+        pass
     for factor in MARGINAL_RETRY_TIGHTEN:
         opts = replace(prep.options, intrinsics_sigma=tightened_calibration(prep.data, prep.options, factor))
         prep2 = replace(prep, options=opts)

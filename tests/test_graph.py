@@ -261,3 +261,40 @@ def test_windows_cover_the_campaign_and_agree_with_one_graph():
     # the windows' own error against truth is still near the whole graph's
     rmse = lambda r: np.sqrt(np.mean(err(r, truth)[1:] ** 2, axis=0))
     assert (rmse(split) < 1.3 * rmse(whole)).all()
+
+
+def test_tiny_pixel_sigmas_keep_exact_marginals():
+    """At 0.01 px GTSAM's Cholesky calls the information matrix indeterminate (condition
+    ~1e15); the column-scaled factorization gives GTSAM's covariances where both work and
+    honest ones where only it does, with the calibration prior left as it is."""
+    import gtsam
+
+    from pipeline import graph_marginals as GM
+    from pipeline.graph import build_graph, initial_values, prepare
+
+    truth = random_campaign(16, 3, span_mm=20.0)
+    data = capture_data(truth, corner_sigma_px=0.1, tilt_sigma_deg=0.003, seed=0)
+    prep = prepare(data, SolveOptions(huber_k=None))
+    values = initial_values(prep, truth.poses)
+    graph = build_graph(prep, values, robust=False)
+    _, gtsam_cov = GM.displacement_covariances(prep, graph, values)
+    _, scaled_cov = GM.displacement_covariances(prep, graph, values,
+                                                GM.EquilibratedMarginals(graph, values))
+    np.testing.assert_allclose(scaled_cov["moving"][1:], gtsam_cov["moving"][1:], rtol=1e-6)
+
+    errs, sig = [], []
+    for seed in range(6):
+        data = capture_data(truth, corner_sigma_px=0.01, tilt_sigma_deg=0.0005, seed=seed)
+        if seed == 0:
+            prep = prepare(data, SolveOptions(huber_k=None))
+            values = initial_values(prep, truth.poses)
+            with pytest.raises(RuntimeError):
+                gtsam.Marginals(build_graph(prep, values, robust=False), values)
+        res = solve("graph", data)
+        assert not any("marginals" in n for n in res.notes), res.notes
+        errs.append(err(res, truth)[1:])
+        sig.append(res.sigma_mm["moving"][1:])
+    errs, sig = np.concatenate(errs), np.concatenate(sig)
+    ratio = np.sqrt(np.mean(errs**2, axis=0)) / sig.mean(axis=0)
+    assert ((ratio > 0.7) & (ratio < 1.4)).all(), ratio
+    assert 0.85 < np.mean(np.abs(errs) < 1.96 * sig) < 1.0
