@@ -334,10 +334,11 @@ def depth_floor(pool: np.ndarray, summary: dict) -> None:
     paper = paper_figures()
     still_in = np.mean([paper[(f"table2-{a}", "stationary")] for a in "xy"])
     ours_in = np.mean([summary[(f"table2-{a}", "stationary")] for a in "xy"])
+    graph_still = np.mean([summary[(f"table2-{a}", "graph")] for a in "xy"])
     print(f"the paper's own camera, not moving at all (table 2, same headline definition): "
-          f"in-plane {still_in:.3f} mm (ours on the same presets: {ours_in:.3f}); a moving camera "
-          f"measures no better than a still one with the same target, so 0.480 is below what the "
-          f"paper's corners allow, whatever the compensation")
+          f"in-plane {still_in:.3f} mm, above the 0.480 of a 3x margin with no camera motion to "
+          f"compensate; on this profile's table2 presets our 'stationary' gives {ours_in:.3f}, "
+          f"graph {graph_still:.3f}")
 
 
 
