@@ -1,7 +1,8 @@
 """Uncertainty: displacements d_i = t(N_ref · N_i⁻¹) and their covariances from the graph's
 marginals. When GTSAM's Cholesky finds the system indeterminate, the same covariances come from
-a column-scaled sparse factorization (``EquilibratedMarginals``); only if that fails too is the
-calibration prior tightened (and the result says so).
+the calibration eliminated by hand or a column-scaled sparse factorization
+(``pipeline.graph_conditioning``); only if both fail is the calibration prior tightened (and
+the result says so).
 """
 
 from __future__ import annotations
@@ -11,6 +12,7 @@ from dataclasses import replace
 import numpy as np
 
 from pipeline.estimate import SolveOptions
+from pipeline.graph_conditioning import CalibrationSchurMarginals, EquilibratedMarginals
 from pipeline.graph_factors import ASPECT_SIGMA_PX, build_graph, cal_prior_information
 from pipeline.graph_keys import MM, _g, mov_key
 from pipeline.graph_prepare import Prepared, gauge_target
@@ -28,74 +30,6 @@ def displacement_jacobian(N_ref, N_i) -> tuple[np.ndarray, np.ndarray]:
     d = N_ref.translation() - R0 @ u
     J = np.hstack([R0 @ ux, R0, -R0 @ ux, -R0])
     return d, J
-
-
-class _Joint:
-    """A joint covariance with the two accessors of ``gtsam.JointMarginal`` used here."""
-
-    def __init__(self, keys: list[int], full: np.ndarray, dims: dict[int, int]):
-        self._full, self._at = full, {}
-        o = 0
-        for k in keys:
-            self._at[k] = slice(o, o + dims[k])
-            o += dims[k]
-
-    def at(self, a: int, b: int) -> np.ndarray:
-        return self._full[self._at[a], self._at[b]]
-
-    def fullMatrix(self) -> np.ndarray:  # gtsam's name
-        return self._full
-
-
-class EquilibratedMarginals:
-    """Joint marginal covariances from the graph's whitened Jacobian J at ``values``, its
-    columns scaled to unit norm before a sparse LU of the information matrix.
-
-    GTSAM's Marginals factor JᵀJ as it is. With pixel sigmas near 0.01 px, board points held
-    to 1 µm and a calibration prior in pixels, its condition number passes 1e15 and Cholesky
-    calls the system indeterminate although it is not: scaling the columns (D = diag of
-    1/‖J_col‖) brings it to ~1e10 and Σ = D (D JᵀJ D)⁻¹ D is the same covariance (checked
-    against GTSAM where both work, tests/test_graph.py). Tangent-space order per variable is
-    GTSAM's ([rotation, translation] for poses).
-    """
-
-    def __init__(self, graph, values):
-        import scipy.sparse as sp
-        from scipy.sparse.linalg import splu
-
-        keys = sorted(values.keys())       # sparseJacobian_ numbers the columns in key order
-        zero = values.zeroVectors()
-        self.dims = {k: int(zero.at(k).shape[0]) for k in keys}
-        starts = np.cumsum([0, *[self.dims[k] for k in keys]])
-        self.offset = dict(zip(keys, starts[:-1].tolist()))
-        n = int(starts[-1])
-        rows, cols, vals = graph.linearize(values).sparseJacobian_()
-        rows, cols = rows.astype(np.int64) - 1, cols.astype(np.int64) - 1
-        keep = cols < n                     # the last column is the right-hand side
-        J = sp.csc_matrix((vals[keep], (rows[keep], cols[keep])), shape=(int(rows.max()) + 1, n))
-        info = (J.T @ J).tocsc()
-        diag = info.diagonal()
-        if not np.all(diag > 0):
-            raise RuntimeError("a variable without any factor")
-        self._d = 1.0 / np.sqrt(diag)
-        D = sp.diags(self._d)
-        self._lu = splu((D @ info @ D).tocsc())
-        self._n = n
-
-    def _columns(self, keys: list[int]) -> np.ndarray:
-        """Σ[:, keys]: n × Σdims."""
-        idx = np.concatenate([np.arange(self.offset[k], self.offset[k] + self.dims[k]) for k in keys])
-        rhs = np.zeros((self._n, len(idx)))
-        rhs[idx, np.arange(len(idx))] = self._d[idx]
-        out = self._d[:, None] * self._lu.solve(rhs)
-        if not np.all(np.isfinite(out)):
-            raise RuntimeError("equilibrated factorization is singular")
-        return out[idx]
-
-    def jointMarginalCovariance(self, keys: list[int]) -> _Joint:  # gtsam's name
-        keys = list(keys)
-        full = self._columns(keys)
-        return _Joint(keys, 0.5 * (full + full.T), self.dims)
 
 
 def displacement_covariances(prep: Prepared, graph, values, marginals=None):
@@ -167,16 +101,19 @@ def tightened_calibration(data: CaptureData, options: SolveOptions, factor: floa
 def marginals_with_retry(prep: Prepared, values, graph, notes: list[str]):
     """Marginal displacements and covariances; when Cholesky finds the system indeterminate (a
     loose calibration prior against very small pixel sigmas: condition ~1e15), the same
-    covariances by ``EquilibratedMarginals``; failing that, the calibration prior tightened
+    covariances by ``CalibrationSchurMarginals``, else ``EquilibratedMarginals``; failing that, the calibration prior tightened
     (said in ``notes``); None when every try failed."""
     try:
         return displacement_covariances(prep, graph, values)
     except RuntimeError as exc:
         first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
-    try:
-        return displacement_covariances(prep, graph, values, EquilibratedMarginals(graph, values))
-    except RuntimeError:
-        pass
+    robust = prep.options.huber_k is not None
+    for fallback in (lambda: CalibrationSchurMarginals(prep, graph, values, robust),
+                     lambda: EquilibratedMarginals(graph, values)):
+        try:
+            return displacement_covariances(prep, graph, values, fallback())
+        except RuntimeError:
+            continue
     for factor in MARGINAL_RETRY_TIGHTEN:
         opts = replace(prep.options, intrinsics_sigma=tightened_calibration(prep.data, prep.options, factor))
         prep2 = replace(prep, options=opts)

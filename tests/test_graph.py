@@ -265,22 +265,35 @@ def test_windows_cover_the_campaign_and_agree_with_one_graph():
 
 def test_tiny_pixel_sigmas_keep_exact_marginals():
     """At 0.01 px GTSAM's Cholesky calls the information matrix indeterminate (condition
-    ~1e15); the column-scaled factorization gives GTSAM's covariances where both work and
-    honest ones where only it does, with the calibration prior left as it is."""
+    ~1e15); both fallbacks give GTSAM's covariances where it works, each other's where it does
+    not, and honest sigmas, with the calibration prior left as it is."""
     import gtsam
 
+    from pipeline import graph_conditioning as GC
     from pipeline import graph_marginals as GM
     from pipeline.graph import build_graph, initial_values, prepare
 
     truth = random_campaign(16, 3, span_mm=20.0)
-    data = capture_data(truth, corner_sigma_px=0.1, tilt_sigma_deg=0.003, seed=0)
-    prep = prepare(data, SolveOptions(huber_k=None))
-    values = initial_values(prep, truth.poses)
-    graph = build_graph(prep, values, robust=False)
-    _, gtsam_cov = GM.displacement_covariances(prep, graph, values)
-    _, scaled_cov = GM.displacement_covariances(prep, graph, values,
-                                                GM.EquilibratedMarginals(graph, values))
-    np.testing.assert_allclose(scaled_cov["moving"][1:], gtsam_cov["moving"][1:], rtol=1e-6)
+
+    def covariances(corner_sigma_px):
+        data = capture_data(truth, corner_sigma_px=corner_sigma_px, tilt_sigma_deg=0.003, seed=0)
+        prep = prepare(data, SolveOptions(huber_k=None))
+        values = initial_values(prep, truth.poses)
+        graph = build_graph(prep, values, robust=False)
+        out = {name: GM.displacement_covariances(prep, graph, values, m)[1]["moving"][1:]
+               for name, m in (("schur", GC.CalibrationSchurMarginals(prep, graph, values, False)),
+                               ("scaled", GC.EquilibratedMarginals(graph, values)))}
+        try:
+            out["gtsam"] = GM.displacement_covariances(prep, graph, values)[1]["moving"][1:]
+        except RuntimeError:
+            pass
+        return out
+
+    normal, tiny = covariances(0.1), covariances(0.01)
+    np.testing.assert_allclose(normal["schur"], normal["gtsam"], rtol=1e-6)
+    np.testing.assert_allclose(normal["scaled"], normal["gtsam"], rtol=1e-6)
+    assert "gtsam" not in tiny
+    np.testing.assert_allclose(tiny["schur"], tiny["scaled"], rtol=1e-6)
 
     errs, sig = [], []
     for seed in range(6):
