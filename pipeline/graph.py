@@ -22,7 +22,8 @@ docs/estimation.md.
 The parts, each importing only those before it: ``graph_keys`` (variables, units, gtsam
 values), ``graph_prepare`` (measurements and closed-form start poses), ``graph_factors``
 (factors, noise models, optimizer), ``graph_start`` (initial values, coarse start),
-``graph_marginals`` (covariances), ``graph_incremental`` (iSAM2). This module runs the batch
+``graph_conditioning`` (exact marginals where GTSAM's Cholesky gives up), ``graph_marginals``
+(covariances), ``graph_incremental`` (iSAM2). This module runs the batch
 solve and reads the result out; it re-exports the parts' public names.
 """
 
