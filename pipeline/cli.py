@@ -13,6 +13,7 @@ import sys
 from pathlib import Path
 
 from pipeline.errors import UserError
+from pipeline.noise_profiles import PROFILES
 
 METHOD_CHOICES = ("stationary", "target", "tilt", "graph", "all")
 
@@ -185,7 +186,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--captures", type=int)
     s.add_argument("--frames", type=int, help="frames per capture")
     s.add_argument("--seed", type=int, default=0)
-    s.add_argument("--noise", default="default", help="noise profile: clean, default, paper")
+    s.add_argument("--noise", default="default", help=f"noise profile: {', '.join(PROFILES)}")
     s.set_defaults(func=cmd_simulate)
 
     s = sub.add_parser("acquire", help="run the campaign's ingest plugins into its store")
