@@ -11,8 +11,8 @@ import sys
 import time
 from pathlib import Path
 
-ORDER = ["render", "store", "detect", "burst_sigma", "accuracy", "pipeline_accuracy", "ingest", "series_ingest",
-         "memory"]
+ORDER = ["render", "store", "detect", "burst_sigma", "accuracy", "graph_variants", "pipeline_accuracy",
+         "ingest", "series_ingest", "memory"]
 
 
 def main(argv: list[str]) -> int:
