@@ -110,8 +110,6 @@ class EquilibratedMarginals:
         return _Joint(keys, 0.5 * (full + full.T), self.dims)
 
 
-
-
 def _with_fixed_calibration(prep: Prepared, values) -> Prepared:
     """``prep`` with K held at its estimate in ``values`` (OpenCV's k3, folded into the
     corners at preparation, is kept), as ``IncrementalGraph`` does."""
@@ -143,7 +141,10 @@ class CalibrationSchurMarginals:
         lu, d = _scaled_lu(H_LL.tocsc())
         self._X = d[:, None] * lu.solve(d[:, None] * H_LK)
         S = H_KK - H_LK.T @ self._X
-        self._S_inv = np.linalg.inv(0.5 * (S + S.T))
+        try:
+            self._S_inv = np.linalg.inv(0.5 * (S + S.T))
+        except np.linalg.LinAlgError as exc:
+            raise RuntimeError(f"calibration Schur complement: {exc}") from None
         if not (np.all(np.isfinite(self._X)) and np.all(np.isfinite(self._S_inv))):
             raise RuntimeError("calibration Schur complement is singular")
         k0, kd = offset[cal_key()], self.dims[cal_key()]
