@@ -341,7 +341,6 @@ def depth_floor(pool: np.ndarray, summary: dict) -> None:
           f"graph {graph_still:.3f}")
 
 
-
 def speed_table(profile: str, pool: np.ndarray, captures: int, appends: int) -> None:
     from pipeline.graph import IncrementalGraph
 

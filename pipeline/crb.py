@@ -94,12 +94,11 @@ def capture_data(
     )
 
 
-def crb_sigma_mm(data: CaptureData, truth: Truth, options=None,
-                 notes: list[str] | None = None) -> dict[str, np.ndarray]:
+def crb_sigma_mm(data: CaptureData, truth: Truth, options=None) -> dict[str, np.ndarray]:
     """One-sigma Cramér–Rao bound of the displacement (C,3) per moving target, mm.
 
-    An indeterminate information matrix (tiny pixel sigmas against the calibration prior) is
-    retried as the product does, with the prior tightened; ``notes`` says so.
+    The marginals are computed as the product's are (``marginals_with_retry``: GTSAM's, else
+    the exact fallbacks of ``pipeline.graph_conditioning``); NaN if none works.
 
     The graph's plain least-squares factors linearized at the true poses: J^T J is the Fisher
     information of the Gaussian corner and tilt noise, its marginal covariance the bound.
@@ -114,7 +113,7 @@ def crb_sigma_mm(data: CaptureData, truth: Truth, options=None,
     prep = prepare(exact, options)
     values = initial_values(prep, truth.poses)
     graph = build_graph(prep, values, robust=False)
-    out = marginals_with_retry(prep, values, graph, notes if notes is not None else [])
+    out = marginals_with_retry(prep, values, graph, [])
     if out is None:
         return {m: np.full((data.n_captures, 3), np.nan) for m in data.moving}
     return {m: np.sqrt(np.einsum("cii->ci", c)) for m, c in out[1].items()}
