@@ -179,8 +179,14 @@ class Rfc2217Gateway:
             self.device.write(b"".join(self.manager.filter(data)))
 
     def _device_to_net(self) -> None:
+        import serial
+
         while not self.stop.is_set():
-            data = self.device.read(self.device.in_waiting or 1)
+            try:
+                data = self.device.read(self.device.in_waiting or 1)
+            except serial.SerialException:   # a pty can report readiness with nothing to read
+                time.sleep(0.01)             # (once seen under load): a gateway carries on
+                continue
             if data:
                 try:
                     self.write(b"".join(self.manager.escape(data)))
