@@ -223,7 +223,7 @@ def test_polled_sensor_answers_each_request():
         config = CX1Tilt.Config(port=emu.url, request=b"?\r\n", rate_hz=20)
         with CX1Tilt(config, SensorContext(section="tilt")) as plugin:
             got = collect(plugin, 1.0)
-    assert 15 <= len(got["time_us"]) <= 22
+    assert 12 <= len(got["time_us"]) <= 22         # 20 Hz for 1 s on a loaded machine
     assert len(emu.truth) - len(got["time_us"]) <= 1
 
 

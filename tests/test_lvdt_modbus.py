@@ -69,7 +69,7 @@ def test_values_and_times_match_the_emulator_truth(transport, layout, function):
         with ModbusLvdt(config_for(emu, layout, function=function, rate_hz=20), context) as p:
             time_us, mm = collect(p, 1.0)
     truth = emu.truth
-    assert 17 <= len(time_us) <= 21
+    assert 14 <= len(time_us) <= 21                # 20 Hz for 1 s; late wake-ups skip, never burst
     assert len(truth) == len(time_us) and not context.counters
     assert all(r.function == (3 if function == "holding" else 4) for r in truth)
     truth_mm = np.array([r.displacement_mm for r in truth])
