@@ -12,8 +12,9 @@ timestamps are mapped to host time by an offset and drift fitted over (camera ti
 arrival) pairs (``pipeline.clock.fit_camera_clock``); the mapping is kept in ``raw/<camera>``
 attrs. Faults go to the store's event log. A stop
 (``stop_event`` or Ctrl-C) finishes the current burst, flushes what arrived and commits it;
-Ctrl-C only sets the stop (a KeyboardInterrupt raised while a thread holds a queue or store
-lock could leave the writer waiting on it); a second Ctrl-C raises KeyboardInterrupt as before.
+Ctrl-C only sets the stop, through ``pipeline.signals`` (a KeyboardInterrupt raised while a
+thread holds a queue or store lock could leave the writer waiting on it, and an ``Event.set``
+in the handler itself can deadlock); a second Ctrl-C raises KeyboardInterrupt as before.
 
 The series threads live in ``pipeline.acquire_series``, the run's report in
 ``pipeline.acquire_report``, and plugins built from a campaign plus ``hivbdm acquire`` in
@@ -28,8 +29,7 @@ import signal
 import sys
 import threading
 import time
-from collections.abc import Callable, Iterator
-from contextlib import contextmanager
+from collections.abc import Callable
 
 import numpy as np
 
@@ -37,6 +37,7 @@ from pipeline.acquire_report import AcquisitionReport, SeriesStats
 from pipeline.acquire_series import SERIES_FLUSH_S, _SeriesThread
 from pipeline.clock import fit_camera_clock, frame_times_us
 from pipeline.quality import FrameStatus
+from pipeline.signals import relay_signals
 from plugins.base import CameraPlugin, Frame, SensorContext, SensorFault, SeriesPlugin, host_time_us
 
 CLOCK_JUMP_US = 500_000        # a burst this far off the fit means a new camera clock
@@ -49,28 +50,6 @@ CONTINUOUS_GAP_S = 1.0        # a schedule gap below this keeps the camera strea
 CLOCK_JUMP_FRAMES = 3          # continuous mode: this many frames off the fit in a row = new clock
 WRITE_BATCH = 8                # frames waiting in the queue appended (and committed) together
 EVENT_QUEUE = 10_000           # events waiting for the disk; beyond this they are counted only
-
-
-@contextmanager
-def ctrl_c_stops(stop: threading.Event, report: AcquisitionReport) -> Iterator[None]:
-    """In the main thread, the first SIGINT marks the report interrupted and sets ``stop``;
-    the handler before it (a KeyboardInterrupt) is back for the second one."""
-    if threading.current_thread() is not threading.main_thread():
-        yield
-        return
-    previous = signal.getsignal(signal.SIGINT)
-    restore = previous if previous is not None else signal.SIG_DFL
-
-    def on_sigint(*_) -> None:
-        report.interrupted = True
-        stop.set()
-        signal.signal(signal.SIGINT, restore)
-
-    signal.signal(signal.SIGINT, on_sigint)
-    try:
-        yield
-    finally:
-        signal.signal(signal.SIGINT, restore)
 
 
 class Acquisition:
@@ -156,8 +135,13 @@ class Acquisition:
 
     def run(self) -> AcquisitionReport:
         """Acquire until ``captures`` bursts are done or a stop; commit what arrived."""
-        with ctrl_c_stops(self.stop, self.report):
+        with relay_signals({signal.SIGINT: self._interrupt}, once=True):
             return self._run()
+
+    def _interrupt(self) -> None:
+        """Ctrl-C (from the signal relay thread): a stop like any other, marked as such."""
+        self.report.interrupted = True
+        self.stop.set()
 
     def _run(self) -> AcquisitionReport:
         start = time.monotonic()

@@ -14,6 +14,7 @@ from collections.abc import Callable
 
 from pipeline.acquire import Acquisition
 from pipeline.acquire_report import AcquisitionReport
+from pipeline.signals import relay_signals
 from plugins.base import SensorContext
 
 
@@ -85,16 +86,13 @@ def acquire_command(config_path: str, *, captures: int | None = None,
           f"{campaign.schedule.every_s:g} s", file=sys.stderr)
     stop, terminated = threading.Event(), threading.Event()
 
-    def on_sigterm(*_) -> None:                      # a service stop is as clean as Ctrl-C
+    def on_sigterm() -> None:                        # a service stop is as clean as Ctrl-C
         terminated.set()
         stop.set()
 
-    previous = signal.signal(signal.SIGTERM, on_sigterm)
-    try:
+    with relay_signals({signal.SIGTERM: on_sigterm}):
         report = run_acquisition(campaign, target, captures=captures, stop_event=stop,
                                  progress=print_progress)
-    finally:
-        signal.signal(signal.SIGTERM, previous)
     for line in report.lines():
         print(line)
     if report.interrupted or terminated.is_set():

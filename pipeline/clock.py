@@ -14,7 +14,7 @@ import numpy as np
 from plugins.base import Frame
 
 MAX_DRIFT = 1e-3               # |slope − 1| above this is not a clock (1000 ppm)
-MAX_CLOCK_RMS_US = 20_000.0    # scatter above this: camera time is not a usable clock
+MAX_CLOCK_SCATTER_US = 20_000.0  # median lag above the envelope beyond this: not a usable clock
 DRIFT_MIN_SPAN_S = 30.0        # fit the drift only over at least this much camera time
 ENVELOPE_QUANTILE = 2.0        # percent: the offset follows the earliest arrivals
 ENVELOPE_KEEP_PERCENT = 25.0   # refit the drift on the earliest quarter of arrivals ...
@@ -82,11 +82,14 @@ def fit_camera_clock(camera_time_us, host_time_us, *,
     residual = dh - (intercept + slope * dc)
     floor = float(np.percentile(residual, ENVELOPE_QUANTILE))
     rms = float(np.sqrt(np.mean((residual - floor) ** 2)))
+    # the median, not the RMS: one arrival late by 55 ms on a loaded host made a 5-pair fit
+    # 'not a clock' and stamped that burst with arrivals (seen in CI)
+    scatter = float(np.median(residual - floor))
     valid, reason = True, ""
     if not abs(slope - 1.0) <= MAX_DRIFT:
         valid, reason = False, f"slope {slope:.6g} is not a clock (>{MAX_DRIFT * 1e6:.0f} ppm)"
-    elif not rms <= MAX_CLOCK_RMS_US:
-        valid, reason = False, f"arrival scatter {rms / 1e3:.1f} ms about the fit"
+    elif not scatter <= MAX_CLOCK_SCATTER_US:
+        valid, reason = False, f"arrival scatter {scatter / 1e3:.1f} ms about the fit"
     return ClockMap(cam_ref, host_ref, float(intercept + floor), float(slope), rms, n,
                     valid, reason)
 

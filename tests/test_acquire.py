@@ -120,6 +120,19 @@ def test_clock_fit_over_a_short_span_keeps_slope_one_and_rejects_a_non_clock():
     assert not bad.valid and "not a clock" in bad.reason
 
 
+def test_one_late_arrival_in_the_first_burst_keeps_the_clock():
+    """A loaded host delivered frame 1 of the first 5-frame burst 55 ms late (CI): the clock
+    stays valid and maps every frame within 1 ms; arrivals scattered by 50 ms are no clock."""
+    cam = np.arange(5) * 100_000
+    true_host = 5_000_000 + cam
+    late = true_host + 500 + np.array([300, 55_000, 0, 20, 500])
+    clock = fit_camera_clock(cam, late)
+    assert clock.valid
+    assert np.max(np.abs(clock.to_host(cam) - true_host - 500)) <= 1000
+    noisy = true_host + np.array([0, 50_000, 100_000, 60_000, 30_000])
+    assert not fit_camera_clock(cam, noisy).valid
+
+
 @pytest.fixture
 def devices():
     faults = Faults(garbage=0.02, drop=0.01)

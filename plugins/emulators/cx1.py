@@ -25,6 +25,7 @@ import time
 import tty
 from dataclasses import dataclass
 
+from pipeline.signals import relay_signals
 from plugins.base import host_time_us
 from plugins.cx1 import nmea_checksum
 from plugins.emulators.source import SeriesSource, add_playback_args, scenario_playback
@@ -302,11 +303,10 @@ def main(argv: list[str] | None = None) -> int:
                            noise=args.noise,
                            seed=args.seed, polled=polled)
     stop = threading.Event()
-    signal.signal(signal.SIGTERM, lambda *_: stop.set())
-    signal.signal(signal.SIGINT, lambda *_: stop.set())
-    print(emulator.url, flush=True)
-    emulator.start()
-    stop.wait()
+    with relay_signals({signal.SIGTERM: stop.set, signal.SIGINT: stop.set}):
+        print(emulator.url, flush=True)
+        emulator.start()
+        stop.wait()
     emulator.stop()
     if args.truth:
         write_truth(args.truth, emulator.truth, emulator.disconnects_us)

@@ -36,6 +36,8 @@ from pathlib import Path
 
 import numpy as np
 
+from pipeline.signals import relay_signals
+
 GVCP_PORT = 3956
 REG_WIDTH = 0x100
 REG_HEIGHT = 0x104
@@ -340,16 +342,15 @@ def main(argv: list[str] | None = None) -> int:
                             meta={"scenario": args.scenario, "bit_depth": args.bit_depth,
                                   "render_s": round(render_s, 3)})
     stop = threading.Event()
-    for sig in (signal.SIGTERM, signal.SIGINT):
-        signal.signal(sig, lambda *_: stop.set())
-    print(json.dumps({"event": "ready", "address": args.address, "serial": args.serial,
-                      "width": args.width, "height": args.height, "render_s": round(render_s, 3)}),
-          flush=True)
-    try:
-        while not stop.wait(0.2):
-            pass
-    finally:
-        camera.close()
+    with relay_signals({signal.SIGTERM: stop.set, signal.SIGINT: stop.set}):
+        print(json.dumps({"event": "ready", "address": args.address, "serial": args.serial,
+                          "width": args.width, "height": args.height,
+                          "render_s": round(render_s, 3)}), flush=True)
+        try:
+            while not stop.wait(0.2):
+                pass
+        finally:
+            camera.close()
     return 0
 
 

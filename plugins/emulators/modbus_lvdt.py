@@ -31,6 +31,7 @@ import threading
 import tty
 from dataclasses import dataclass
 
+from pipeline.signals import relay_signals
 from plugins.base import host_time_us
 from plugins.emulators.source import SeriesSource, add_playback_args, scenario_playback
 
@@ -267,11 +268,10 @@ def main(argv: list[str] | None = None) -> int:
         baudrate=args.baudrate, link=link,
     )
     stop = threading.Event()
-    signal.signal(signal.SIGTERM, lambda *_: stop.set())
-    signal.signal(signal.SIGINT, lambda *_: stop.set())
-    emulator.start()
-    print(emulator.port, flush=True)
-    stop.wait()
+    with relay_signals({signal.SIGTERM: stop.set, signal.SIGINT: stop.set}):
+        emulator.start()
+        print(emulator.port, flush=True)
+        stop.wait()
     emulator.stop()
     if args.truth:
         write_truth(args.truth, emulator.truth)
