@@ -20,9 +20,8 @@ from dataclasses import replace
 
 import numpy as np
 
-from pipeline.geometry import Intrinsics
 from pipeline.graph_factors import build_graph
-from pipeline.graph_keys import _g, cal_key
+from pipeline.graph_keys import _g, _intrinsics, cal_key
 from pipeline.graph_prepare import Prepared
 
 
@@ -113,10 +112,7 @@ class EquilibratedMarginals:
 def _with_fixed_calibration(prep: Prepared, values) -> Prepared:
     """``prep`` with K held at its estimate in ``values`` (OpenCV's k3, folded into the
     corners at preparation, is kept), as ``IncrementalGraph`` does."""
-    cal = values.atCal3DS2(cal_key())
-    k = cal.k()
-    intr = Intrinsics(cal.fx(), cal.fy(), cal.px(), cal.py(),
-                      (k[0], k[1], k[2], k[3], prep.data.intrinsics.dist[4]))
+    intr = _intrinsics(values.atCal3DS2(cal_key()), prep.data.intrinsics.dist[4])
     return replace(prep, data=replace(prep.data, intrinsics=intr),
                    options=replace(prep.options, refine_intrinsics=False))
 

@@ -9,9 +9,8 @@ from dataclasses import replace
 import numpy as np
 
 from pipeline.estimate import CORNER_SIGMA_PX, SolveOptions, usable_corners
-from pipeline.geometry import Intrinsics
 from pipeline.graph_factors import add_capture_factors, build_graph, noise_models, optimize
-from pipeline.graph_keys import MM, _g, _pose, cal_key, cam_key, mov_key, stat_key
+from pipeline.graph_keys import MM, _g, _intrinsics, _pose, cal_key, cam_key, mov_key, stat_key
 from pipeline.graph_marginals import displacement_jacobian
 from pipeline.graph_prepare import _fold_k3, _four_term, gauge_target, prepare
 from pipeline.graph_start import initial_values
@@ -41,10 +40,7 @@ class IncrementalGraph:
         if robust:
             values = optimize(build_graph(self.prep, values, robust=True), values)
         if values.exists(cal_key()):
-            cal = values.atCal3DS2(cal_key())
-            k = cal.k()
-            intr = Intrinsics(cal.fx(), cal.fy(), cal.px(), cal.py(),
-                              (k[0], k[1], k[2], k[3], data.intrinsics.dist[4]))
+            intr = _intrinsics(values.atCal3DS2(cal_key()), data.intrinsics.dist[4])
             values.erase(cal_key())
             self.prep.data = replace(self.prep.data, intrinsics=intr)
         self.options = replace(options, refine_intrinsics=False)

@@ -53,3 +53,9 @@ def _pose(R: np.ndarray, t_mm: np.ndarray):
 def _cal3ds2(intr: Intrinsics):
     gtsam = _g()[0]
     return gtsam.Cal3DS2(intr.fx, intr.fy, 0.0, intr.cx, intr.cy, *intr.dist[:4])
+
+
+def _intrinsics(cal, k3: float) -> Intrinsics:
+    """A Cal3DS2 back to Intrinsics; OpenCV's k3 (Cal3DS2 has none) is carried over."""
+    k = cal.k()
+    return Intrinsics(cal.fx(), cal.fy(), cal.px(), cal.py(), (k[0], k[1], k[2], k[3], k3))
