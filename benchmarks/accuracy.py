@@ -26,12 +26,12 @@ from pathlib import Path
 
 import numpy as np
 
-from pipeline.crb import Truth, crb_sigma_mm
-from pipeline.estimate import SolveOptions, solve
-from pipeline.measurements import CaptureData
-from pipeline.scenarios import burst_tilt_sigma_deg, make_scenario
+from pipeline.estimation.graph._crb import Truth, crb_sigma_mm
+from pipeline.estimation._closed_forms import SolveOptions, solve
+from pipeline.core._measurements import CaptureData
+from pipeline.simulation._scenarios import burst_tilt_sigma_deg, make_scenario
 
-PAPER = Path(__file__).resolve().parents[1] / "pipeline" / "paper_results.json"
+PAPER = Path(__file__).resolve().parents[1] / "pipeline" / "processing" / "paper_results.json"
 METHODS = ("stationary", "target", "tilt", "graph", "graph+drift")
 DRIFT_SIGMA_MM = 1.0   # graph+drift: camera translation between consecutive captures (cantilever)
 
@@ -46,9 +46,8 @@ TABLES = ("table2-x", "table2-y", "table2-z", "table4-x", "table4-y", "table4-z"
 
 
 def paper_figures() -> dict:
-    """(preset, method) -> (rmse_x, rmse_y, rmse_z) from the paper (shared/reference copy)."""
-    path = PAPER if PAPER.exists() else Path("/work/shared/reference/paper_results.json")
-    ref = json.loads(path.read_text())
+    """(preset, method) -> (rmse_x, rmse_y, rmse_z) from the paper (the copy shipped with the report)."""
+    ref = json.loads(PAPER.read_text())
     out = {}
     for axis in "xyz":
         key = f"{axis}_moves"
@@ -62,7 +61,7 @@ def paper_figures() -> dict:
 
 
 def scenario_truth(scn) -> Truth:
-    """The scenario's exact board poses as a pipeline.crb.Truth."""
+    """The scenario's exact board poses as a pipeline.estimation.graph._crb.Truth."""
     C = scn.n_captures
     poses = {}
     for name in scn.boards:
@@ -133,7 +132,7 @@ def tilt_sigma_deg(scn) -> float:
 
 def render_error_pool(profile: str, captures: int, frames: int) -> np.ndarray:
     """Burst-mean corner errors (P, K, 2) px of the product's detector on rendered frames."""
-    from pipeline.detect import TargetSpec, average_burst, detect_target
+    from pipeline.detection._search import TargetSpec, average_burst, detect_target
 
     scn = make_scenario("table4-x", noise=profile, captures=captures, frames_per_capture=frames)
     fields = []
@@ -342,7 +341,7 @@ def depth_floor(pool: np.ndarray, summary: dict) -> None:
 
 
 def speed_table(profile: str, pool: np.ndarray, captures: int, appends: int) -> None:
-    from pipeline.graph import IncrementalGraph
+    from pipeline.estimation.graph._solve import IncrementalGraph
 
     scn = make_scenario("longterm-6d", noise=profile, captures=captures + appends, frames_per_capture=1)
     tilt, temp = burst_tilt(scn)

@@ -18,10 +18,10 @@ import argparse
 
 import numpy as np
 
-from pipeline.detect import TargetSpec, detect_target
-from pipeline.detect_burst import affine_basis, board_scale_sigma_px
-from pipeline.noise_profiles import get_profile
-from pipeline.scenarios import make_scenario
+from pipeline.detection._search import TargetSpec, detect_target
+from pipeline.detection._burst import affine_basis, board_scale_sigma_px
+from pipeline.simulation._noise_profiles import get_profile
+from pipeline.simulation._scenarios import make_scenario
 
 FRAMES = (2, 3, 5, 10)
 

@@ -5,7 +5,7 @@ distortion, blur, shot/read noise, per-frame shimmer) on a moving-camera preset;
 rendered first, then every method runs over the same frames on one core
 (``cv2.setNumThreads(1)``). Methods:
 
-- ``tracker``: pipeline.detect.Tracker (windows predicted from the last position, fast SB,
+- ``tracker``: pipeline.detection._search.Tracker (windows predicted from the last position, fast SB,
   edge-line refinement) — what the pipeline runs;
 - ``tracker, SB ACCURACY``: the same tracker measuring corners with SB's CALIB_CB_ACCURACY
   instead of the refinement (shows what the refinement buys);
@@ -35,9 +35,9 @@ from dataclasses import replace
 import cv2
 import numpy as np
 
-from pipeline.detect import TargetSpec, Tracker, average_burst, box_around, canonical_order
-from pipeline.quality import FrameStatus
-from pipeline.scenarios import make_scenario
+from pipeline.detection._search import TargetSpec, Tracker, average_burst, box_around, canonical_order
+from pipeline.core._quality import FrameStatus
+from pipeline.simulation._scenarios import make_scenario
 
 WRONG_INDEX_PX = 5.0
 
@@ -119,7 +119,7 @@ def accuracy(corners, truth, index, names, n_frames_per_capture):
 def empty_frames(scn, specs, shape, first_frame) -> None:
     """Table 2: frames without any board, after tracking a good frame (the first lost frame runs
     every pass, later ones skip the hard pass) — the simulator's wall texture, black, saturated."""
-    from pipeline.render import background_texture, expose, vignette_map
+    from pipeline.simulation._render import background_texture, expose, vignette_map
 
     rng = np.random.default_rng(11)
     wall = expose(background_texture(scn.width, scn.height, rng),

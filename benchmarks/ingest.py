@@ -6,7 +6,7 @@
 Streams 2592×2048 Mono8 frames (the simulator's renders of ``--scenario``) over GigE Vision on
 loopback for ``--seconds`` (60; ``--quick`` 10) per packet-loss ratio (0 and 0.001) and mode:
 
-- ``engine``: through the acquisition engine (pipeline.acquire.Acquisition) in back-to-back
+- ``engine``: through the acquisition engine (pipeline.acquisition._engine.Acquisition) in back-to-back
   captures of ``--burst`` frames cut from one continuous camera stream, with the CX-1 emulator
   streaming tilt at 100 Hz over TCP and the Modbus LVDT emulator polled at 10 Hz, each
   emulator in its own process;
@@ -47,8 +47,8 @@ import psutil
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-from pipeline.acquire import Acquisition, fit_camera_clock
-from pipeline.quality import FrameStatus
+from pipeline.acquisition._engine import Acquisition, fit_camera_clock
+from pipeline.core._quality import FrameStatus
 from plugins.base import SensorContext
 from plugins.cx1 import CX1Tilt
 from plugins.emulators.rig import stop

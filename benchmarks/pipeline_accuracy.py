@@ -27,11 +27,11 @@ METHODS = ("stationary", "target", "tilt", "graph")
 
 def run_once(preset: str, seed: int, frames: int, captures: int | None, noise: str, work: Path):
     """Errors (N,3) per method and graph sigmas (N,3), mm, of one simulated campaign."""
-    from pipeline.archive import import_archive
-    from pipeline.flows import run_process
-    from pipeline.report import read_truth
-    from pipeline.scenarios import make_scenario
-    from pipeline.simulate import write_archive
+    from pipeline.acquisition._archive import import_archive
+    from pipeline.processing.flows import run_process
+    from pipeline.processing._report import read_truth
+    from pipeline.simulation._scenarios import make_scenario
+    from pipeline.simulation._archive_writer import write_archive
     from stores.campaign import CampaignStore
 
     archive, store_path = work / f"{preset}-{seed}", work / f"{preset}-{seed}.zarr"

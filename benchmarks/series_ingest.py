@@ -3,7 +3,7 @@
     python benchmarks/series_ingest.py [--quick] [--seconds S]
 
 The CX-1 (pty and TCP, 100 Hz) and the Modbus LVDT (TCP and RTU over a pty pair,
-10 Hz) run through ``pipeline.acquire.Acquisition`` into a campaign store for S seconds
+10 Hz) run through ``pipeline.acquisition._engine.Acquisition`` into a campaign store for S seconds
 (20; ``--quick`` 5), clean and with faults injected. Reported per run: samples/s stored,
 good lines/replies the device sent while connected but that were not stored (lost), stored
 twice (duplicated), faults injected vs counted in the store's event log, and the time error
@@ -32,7 +32,7 @@ import numpy as np
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-from pipeline.acquire import Acquisition
+from pipeline.acquisition._engine import Acquisition
 from plugins.base import SensorContext
 from plugins.cx1 import CX1Tilt
 from plugins.lvdt_modbus import ModbusLvdt

@@ -89,7 +89,7 @@ def codec_table(n_frames: int, repeats: int, batch: int) -> None:
 # VmHWM, not ru_maxrss: Linux carries ru_maxrss of the forking parent across exec.
 CHILD = """
 import json, sys
-from pipeline.archive import import_archive
+from pipeline.acquisition._archive import import_archive
 from stores.campaign import CampaignStore
 def status_kb(key):
     with open("/proc/self/status") as fh:
@@ -105,7 +105,7 @@ def write_small_archive(root: Path, n: int, width: int, height: int) -> None:
     """An archive of ``n`` noisy frames (PNG) in bursts of 10, with tilt: for the RSS test."""
     import cv2
 
-    from pipeline.archive import format_time_us
+    from pipeline.acquisition._archive import format_time_us
 
     (root / "frames").mkdir(parents=True)
     (root / "campaign.yaml").write_text(

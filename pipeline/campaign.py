@@ -73,10 +73,10 @@ def serve(config_path: str, captures: int | None = None) -> int:
     """Acquire on the schedule and process on the schedule until Ctrl-C (or N captures)."""
     campaign = load_campaign(config_path)
     if not campaign.store:
-        from pipeline.errors import UserError
+        from pipeline.core._errors import UserError
 
         raise UserError(f"{config_path}: store: required for a campaign")
-    from pipeline.acquire_command import run_acquisition
+    from pipeline.acquisition._command import run_acquisition
     from stores.campaign import CampaignStore
 
     store = CampaignStore.create(campaign.store, campaign_yaml=Path(config_path).read_text())
@@ -84,7 +84,7 @@ def serve(config_path: str, captures: int | None = None) -> int:
     if captures is not None:
         # bounded run (rehearsals, tests): acquire N captures, then process once, no scheduler
         run_acquisition(campaign, store, captures=captures, stop_event=stop)
-        from pipeline.flows import run_process
+        from pipeline.processing.flows import run_process
 
         for method in campaign.processing.methods:
             print(run_process(campaign.store, method=method))
@@ -92,7 +92,7 @@ def serve(config_path: str, captures: int | None = None) -> int:
     with standing_prefect_server() as url:
         from prefect import serve as prefect_serve
 
-        from pipeline.flows import process_flow
+        from pipeline.processing.flows import process_flow
 
         acq = threading.Thread(target=run_acquisition, name="acquisition", daemon=True,
                                kwargs={"campaign": campaign, "store": store, "captures": None,
@@ -202,11 +202,11 @@ def status(config_path: str, store: str | None = None) -> int:
     campaign = load_campaign(config_path, validate_plugins=False)
     path = store or campaign.store
     if not path:
-        from pipeline.errors import UserError
+        from pipeline.core._errors import UserError
 
         raise UserError(f"{config_path}: store: not set; pass --store")
     if "://" not in str(path) and not Path(path).exists():
-        from pipeline.errors import UserError
+        from pipeline.core._errors import UserError
 
         raise UserError(f"{path}: no store yet (run `hivbdm campaign serve {config_path}`)")
     for line in status_lines(CampaignStore.open(path, mode="r"), campaign):

@@ -12,15 +12,15 @@ import os
 import sys
 from pathlib import Path
 
-from pipeline.errors import UserError
-from pipeline.noise_profiles import PROFILES
+from pipeline.core._errors import UserError
+from pipeline.simulation._noise_profiles import PROFILES
 
 METHOD_CHOICES = ("stationary", "target", "tilt", "graph", "all")
 
 
 
 def _user_error_types() -> tuple[type[BaseException], ...]:
-    from pipeline.archive import ArchiveError
+    from pipeline.acquisition._archive import ArchiveError
     from pipeline.config import ConfigError
     from plugins.registry import PluginError
     from stores.campaign import StoreError
@@ -60,8 +60,8 @@ def cmd_plugins(args) -> int:
 
 
 def cmd_simulate(args) -> int:
-    from pipeline.scenarios import SCENARIOS, make_scenario
-    from pipeline.simulate import write_archive
+    from pipeline.simulation._scenarios import SCENARIOS, make_scenario
+    from pipeline.simulation._archive_writer import write_archive
 
     if args.scenario not in SCENARIOS:
         raise UserError(f"unknown scenario {args.scenario!r}; choose one of {', '.join(SCENARIOS)}")
@@ -76,13 +76,13 @@ def cmd_simulate(args) -> int:
 
 
 def cmd_import(args) -> int:
-    from pipeline.archive import import_archive
+    from pipeline.acquisition._archive import import_archive
     from stores.campaign import CampaignStore
 
     archive = Path(args.archive)
     if not (archive / "frames.csv").is_file():
         raise UserError(f"{archive}: not an archive folder (no frames.csv)")
-    from pipeline.archive import check_archive
+    from pipeline.acquisition._archive import check_archive
 
     yaml_text = check_archive(archive)
     store = CampaignStore.create(args.store, campaign_yaml=yaml_text)
@@ -92,7 +92,7 @@ def cmd_import(args) -> int:
 
 
 def cmd_process(args) -> int:
-    from pipeline.flows import run_process
+    from pipeline.processing.flows import run_process
 
     summary = run_process(args.store, method=args.method, reference=args.reference,
                           force=args.force, config=args.config)
@@ -101,7 +101,7 @@ def cmd_process(args) -> int:
 
 
 def cmd_export(args) -> int:
-    from pipeline.compose import export_csv, export_netcdf
+    from pipeline.processing._compose import export_csv, export_netcdf
     from stores.campaign import CampaignStore
 
     if not (args.csv or args.netcdf):
@@ -122,7 +122,7 @@ def cmd_export(args) -> int:
 
 
 def cmd_report(args) -> int:
-    from pipeline.report import write_report
+    from pipeline.processing._report import write_report
 
     index = write_report(args.store, args.out, truth=args.truth)
     print(f"wrote {index}")
@@ -130,7 +130,7 @@ def cmd_report(args) -> int:
 
 
 def cmd_acquire(args) -> int:
-    from pipeline.acquire_command import acquire_command
+    from pipeline.acquisition._command import acquire_command
 
     return acquire_command(args.config, captures=args.captures, store=args.store)
 

@@ -24,7 +24,7 @@ from pydantic import (
     model_validator,
 )
 
-from pipeline.geometry import Board, Intrinsics
+from pipeline.core._geometry import Board, Intrinsics
 
 
 class ConfigError(ValueError):

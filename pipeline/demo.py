@@ -18,7 +18,7 @@ SCENARIO = "table4-x"
 
 
 def paper_rows(case: str = "x_moves") -> dict[str, np.ndarray]:
-    from pipeline.report import PAPER_RESULTS
+    from pipeline.processing._report import PAPER_RESULTS
 
     data = json.loads(PAPER_RESULTS.read_text())
     t4o = data["table4_moving_camera_stationary_target_only"][case]
@@ -41,8 +41,8 @@ def format_table(table: dict[str, dict], paper: dict[str, np.ndarray], title: st
 
 
 def run_demo(out: str, quick: bool = False, emulators: bool = True) -> int:
-    from pipeline.flows import run_process
-    from pipeline.report import read_truth, rmse_table, write_report
+    from pipeline.processing.flows import run_process
+    from pipeline.processing._report import read_truth, rmse_table, write_report
     from stores.campaign import CampaignStore
 
     out_dir = Path(out)
@@ -63,7 +63,7 @@ def run_demo(out: str, quick: bool = False, emulators: bool = True) -> int:
     print(f"[{time.monotonic() - t0:5.1f} s] processed with every method")
 
     store = CampaignStore.open(str(store_path), mode="r")
-    from pipeline.compose import export_csv
+    from pipeline.processing._compose import export_csv
 
     results = {m: store.read_results(m) for m in ("stationary", "target", "tilt", "graph")
                if m in store.methods()}
@@ -88,9 +88,9 @@ def run_demo(out: str, quick: bool = False, emulators: bool = True) -> int:
 def _simulate_and_import(out_dir: Path, store_path: Path, frames: int) -> Path:
     import shutil
 
-    from pipeline.archive import import_archive
-    from pipeline.scenarios import make_scenario
-    from pipeline.simulate import write_archive
+    from pipeline.acquisition._archive import import_archive
+    from pipeline.simulation._scenarios import make_scenario
+    from pipeline.simulation._archive_writer import write_archive
     from stores.campaign import CampaignStore
 
     archive = out_dir / "archive"

@@ -59,9 +59,9 @@ def write_truth_for_store(store, scenario, camera_truth: Path, path: Path) -> Pa
 def acquire_with_emulators(scenario_name: str, out_dir: Path, store_path: Path, *,
                            frames_per_capture: int, seed: int = 1) -> Path:
     """Run the rig, acquire every capture of the scenario into ``store_path``; return truth.csv."""
-    from pipeline.acquire_command import print_progress, run_acquisition
+    from pipeline.acquisition._command import print_progress, run_acquisition
     from pipeline.config import load_campaign
-    from pipeline.scenarios import make_scenario
+    from pipeline.simulation._scenarios import make_scenario
     from plugins.emulators.rig import start_rig
     from stores.campaign import CampaignStore
 

@@ -66,7 +66,7 @@ class Samples:
 
 @dataclass
 class Frame:
-    """One camera frame: pixels, host time, camera timestamp, status (pipeline.quality.FrameStatus)."""
+    """One camera frame: pixels, host time, camera timestamp, status (pipeline.core._quality.FrameStatus)."""
 
     image: np.ndarray | None
     time_us: int

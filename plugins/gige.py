@@ -21,7 +21,7 @@ import numpy as np
 from pydantic import Field
 
 from pipeline.config import PixelBox
-from pipeline.quality import FrameStatus
+from pipeline.core._quality import FrameStatus
 from plugins.base import CameraPlugin, Frame, PluginConfig, SensorFault
 
 INSTALL_HINT = (

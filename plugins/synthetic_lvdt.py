@@ -1,7 +1,7 @@
 """The `synthetic-lvdt` plugin: a simulated string pot on the camera, streaming its drop (mm).
 
 Like `synthetic-tilt`, it follows the capture the `synthetic` camera is shooting; the reading
-is the camera's drop since capture 0, positive down, through pipeline.scenarios' LVDT model.
+is the camera's drop since capture 0, positive down, through pipeline.simulation._scenarios' LVDT model.
 """
 
 from __future__ import annotations
@@ -34,7 +34,7 @@ class SyntheticLvdt(SeriesPlugin):
         self._rng = np.random.default_rng([self.config.seed, 7102])
 
     def read(self, timeout_s: float = 1.0) -> Samples:
-        from pipeline.scenarios import lvdt_reading
+        from pipeline.simulation._scenarios import lvdt_reading
 
         times = self._clock.due(timeout_s)
         scenario, c = self._scenario, self._stage.capture

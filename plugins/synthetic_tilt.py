@@ -1,7 +1,7 @@
 """The `synthetic-tilt` plugin: a simulated CX-1 streaming the scenario's tilt at ``rate_hz``.
 
 It reads the pose of the capture the `synthetic` camera is shooting (same scenario and
-seed) and applies the CX-1 model of pipeline.scenarios (noise, offset, temperature drift).
+seed) and applies the CX-1 model of pipeline.simulation._scenarios (noise, offset, temperature drift).
 """
 
 from __future__ import annotations
@@ -56,7 +56,7 @@ class SyntheticTilt(SeriesPlugin):
         self._rng = np.random.default_rng([self.config.seed, 7101])
 
     def read(self, timeout_s: float = 1.0) -> Samples:
-        from pipeline.scenarios import cx1_reading
+        from pipeline.simulation._scenarios import cx1_reading
 
         times = self._clock.due(timeout_s)
         scenario, c = self._scenario, self._stage.capture

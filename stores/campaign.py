@@ -18,7 +18,7 @@ import numpy as np
 import zarr
 from zarr.storage import LocalStore
 
-from pipeline.quality import FrameStatus, flag_attrs
+from pipeline.core._quality import FrameStatus, flag_attrs
 from stores import _layout as L
 from stores import _protocol as P
 from stores._locks import GroupLocks

@@ -15,10 +15,10 @@ import numpy as np
 import pytest
 import xarray as xr
 
-from pipeline.acquire import Acquisition
-from pipeline.acquire_command import run_acquisition
-from pipeline.clock import fit_camera_clock
-from pipeline.quality import FrameStatus
+from pipeline.acquisition._engine import Acquisition
+from pipeline.acquisition._command import run_acquisition
+from pipeline.acquisition._clock import fit_camera_clock
+from pipeline.core._quality import FrameStatus
 from plugins.base import CameraPlugin, Frame, SensorContext, SensorFault, host_time_us
 from plugins.cx1 import CX1Tilt
 from plugins.emulators.cx1 import CX1Emulator, Faults, PtyTransport
@@ -293,7 +293,7 @@ def test_a_killed_acquisition_keeps_every_committed_row(tmp_path):
         import sys
         sys.path.insert(0, {str(tmp_path.parent.parent)!r})
         from tests.test_acquire import ClockedCamera
-        from pipeline.acquire import Acquisition
+        from pipeline.acquisition._engine import Acquisition
         from plugins.base import SensorContext
         from plugins.emulators.cx1 import CX1Emulator, TcpTransport
         from plugins.cx1 import CX1Tilt
@@ -339,7 +339,7 @@ def test_ctrl_c_is_a_clean_stop(tmp_path):
         import sys
         sys.path.insert(0, {str(tmp_path.parent.parent)!r})
         from tests.test_acquire import ClockedCamera
-        from pipeline.acquire import Acquisition
+        from pipeline.acquisition._engine import Acquisition
         from stores.campaign import CampaignStore
         store = CampaignStore.create({str(tmp_path / 'int.zarr')!r})
         print("started", flush=True)
@@ -456,7 +456,7 @@ def test_hivbdm_acquire_stops_cleanly_on_sigterm(tmp_path, devices):
 
 
 def test_engine_import_stays_light():
-    code = ("import sys, pipeline.acquire, plugins.emulators.cx1, plugins.emulators.modbus_lvdt; "
+    code = ("import sys, pipeline.acquisition._engine, plugins.emulators.cx1, plugins.emulators.modbus_lvdt; "
             "heavy = {'serial', 'pymodbus', 'zarr', 'gi', 'cv2', 'prefect'} & set(sys.modules); "
             "print(', '.join(sorted(heavy))); sys.exit(bool(heavy))")
     done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
@@ -493,7 +493,7 @@ class StreamingCamera(ClockedCamera):
 
 
 def test_continuous_mode_is_chosen_for_back_to_back_or_short_gaps_only():
-    from pipeline.acquire import continuous_mode
+    from pipeline.acquisition._engine import continuous_mode
 
     cam = StreamingCamera()
     assert continuous_mode(cam, None, True, 10, 10, 600)          # asked back to back

@@ -5,8 +5,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from pipeline.calibrate import calibrate_corners, calibrate_images
-from pipeline.geometry import Intrinsics, board_points_mm, project_points, rot_x, rot_y
+from pipeline.estimation._calibrate import calibrate_corners, calibrate_images
+from pipeline.core._geometry import Intrinsics, board_points_mm, project_points, rot_x, rot_y
 
 DATA = Path("/work/shared/data/opencv-left")
 # README reference (OpenCV 5.1, classic detector + cornerSubPix 11x11, default flags)
@@ -50,10 +50,10 @@ def test_import_calibrates_an_archive_without_intrinsics(tmp_path):
     calibration (values and sigmas) in the store's campaign YAML and says so."""
     import yaml
 
-    from pipeline.archive import import_archive
+    from pipeline.acquisition._archive import import_archive
     from pipeline.config import parse_campaign
-    from pipeline.scenarios import make_scenario
-    from pipeline.simulate import write_archive
+    from pipeline.simulation._scenarios import make_scenario
+    from pipeline.simulation._archive_writer import write_archive
     from stores.campaign import CampaignStore
 
     scn = make_scenario("table4-x", captures=1, frames_per_capture=1, seed=2)

@@ -6,8 +6,8 @@ import shutil
 
 import pytest
 
-from pipeline.scenarios import make_scenario
-from pipeline.simulate import write_archive
+from pipeline.simulation._scenarios import make_scenario
+from pipeline.simulation._archive_writer import write_archive
 from tests.conftest import run_cli
 
 

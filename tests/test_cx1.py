@@ -263,7 +263,7 @@ def test_module_import_stays_light():
 
 
 def test_scenario_playback_follows_one_capture_per_period():
-    from pipeline.scenarios import make_scenario
+    from pipeline.simulation._scenarios import make_scenario
 
     scenario = make_scenario("table4-y")
     tilt_y = [scenario.true_tilt_deg(k)[1] for k in range(3)]

@@ -6,7 +6,7 @@ import cv2
 import numpy as np
 import pytest
 
-from pipeline.detect import (
+from pipeline.detection._search import (
     TargetSpec,
     Tracker,
     average_burst,
@@ -15,14 +15,14 @@ from pipeline.detect import (
     detect_target,
     fit_homography,
 )
-from pipeline.detect_synth import (
+from pipeline.simulation._warp import (
     SynthBoard,
     pose_homography,
     render_radiance,
     to_uint8,
     two_board_scene,
 )
-from pipeline.quality import FrameStatus
+from pipeline.core._quality import FrameStatus
 
 SHAPE = (1400, 2000)           # smaller than the camera's frame: fast, same board size
 MOVING = TargetSpec("moving", 5, 4, 31.75, roi=(900, 800, 1300, 1200))

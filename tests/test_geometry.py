@@ -6,7 +6,7 @@ import cv2
 import numpy as np
 import pytest
 
-from pipeline import geometry as g
+from pipeline.core import _geometry as g
 
 R_CS = np.array([[1.0, 0, 0], [0, 0, -1], [0, 1, 0]])
 

@@ -12,7 +12,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from pipeline.quality import FrameStatus
+from pipeline.core._quality import FrameStatus
 from plugins.base import SensorContext, SensorFault
 from plugins.emulators.gige_camera import crop_roi, to_pixel_format
 from plugins.emulators.gige_camera import test_pattern as ramp
@@ -209,7 +209,7 @@ def test_a_burst_never_gets_frames_left_from_the_last_one(emulator):
 
 @pytest.mark.camera
 def test_frames_are_the_simulators_renders(emulator):
-    from pipeline.scenarios import make_scenario
+    from pipeline.simulation._scenarios import make_scenario
 
     scene = make_scenario("table4-x", captures=2, frames_per_capture=1, seed=3)
     emu = emulator("--scenario", "table4-x", "--captures", "2", "--frames-per-capture", "1",
@@ -225,7 +225,7 @@ def test_frames_are_the_simulators_renders(emulator):
 
 @pytest.mark.camera
 def test_mono12_from_a_16_bit_render_keeps_its_low_bits(emulator):
-    from pipeline.scenarios import make_scenario
+    from pipeline.simulation._scenarios import make_scenario
 
     scene = make_scenario("table4-y", captures=1, frames_per_capture=1, seed=4)
     emulator("--scenario", "table4-y", "--frames-per-capture", "1", "--seed", "4",
@@ -304,7 +304,7 @@ def test_a_second_emulator_on_the_same_address_refuses_to_start(emulator):
 
 @pytest.mark.camera
 def test_engine_continuous_mode_cuts_one_stream_into_captures(emulator, tmp_path):
-    from pipeline.acquire import Acquisition
+    from pipeline.acquisition._engine import Acquisition
     from stores.campaign import CampaignStore
 
     emu = emulator()

@@ -16,8 +16,8 @@ BUILTINS = {"replay", "synthetic", "synthetic-tilt", "synthetic-lvdt", "gige", "
 
 
 def test_import_pipeline_stays_light():
-    code = ("import sys, pipeline, pipeline.config, pipeline.cli, pipeline.geometry, "
-            "pipeline.compose, pipeline.process, plugins.registry, plugins.base, stores; "
+    code = ("import sys, pipeline, pipeline.config, pipeline.cli, pipeline.core._geometry, "
+            "pipeline.processing._compose, pipeline.processing._steps, plugins.registry, plugins.base, stores; "
             "from plugins.registry import available_plugins; available_plugins(); "
             f"print([m for m in {HEAVY!r} if m in sys.modules])")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT,

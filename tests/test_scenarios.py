@@ -10,15 +10,15 @@ import numpy as np
 import pytest
 import yaml
 
-from pipeline.geometry import displacement_eq18, rotation_vector, tilt_from_R_wc
-from pipeline.scenarios import (
+from pipeline.core._geometry import displacement_eq18, rotation_vector, tilt_from_R_wc
+from pipeline.simulation._scenarios import (
     CANTILEVER_MM,
     SCENARIOS,
     TABLE_DISPLACEMENTS_MM,
     make_scenario,
     tilt_deg_many,
 )
-from pipeline.simulate import write_archive
+from pipeline.simulation._archive_writer import write_archive
 
 ISO_Z = re.compile(r"^\d{4}-\d\d-\d\dT\d\d:\d\d:\d\d\.\d{6}Z$")
 

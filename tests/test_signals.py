@@ -8,7 +8,7 @@ import time
 
 CHILD = textwrap.dedent("""
     import signal, sys, threading
-    from pipeline.signals import relay_signals
+    from pipeline.core._signals import relay_signals
     flag = threading.Event()
     signal.signal(signal.SIGUSR1, signal.SIG_IGN)   # restored after: the parent keeps sending
     with relay_signals({signal.SIGUSR1: flag.set}):
@@ -41,7 +41,7 @@ def test_a_signal_storm_during_event_waits_neither_hangs_nor_recurses():
 def test_outside_the_main_thread_nothing_is_installed():
     import threading
 
-    from pipeline.signals import relay_signals
+    from pipeline.core._signals import relay_signals
 
     before = signal.getsignal(signal.SIGUSR1)
     seen = []

@@ -12,7 +12,7 @@ import pytest
 import xarray as xr
 import zarr
 
-from pipeline.quality import FrameStatus
+from pipeline.core._quality import FrameStatus
 from stores.campaign import CampaignStore, StoreError
 from tests.conftest import sigkill_after
 
@@ -275,7 +275,7 @@ def test_events_counted_per_section_and_kind(store):
 
 
 def test_store_import_does_not_pull_heavy_optional_libraries():
-    code = ("import sys, stores.campaign, pipeline.archive; "
+    code = ("import sys, stores.campaign, pipeline.acquisition._archive; "
             "print(sorted(m for m in ('xarray', 'cv2', 'prefect', 'gtsam', 'gi') if m in sys.modules))")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "[]"

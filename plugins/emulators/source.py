@@ -69,7 +69,7 @@ def scenario_playback(name: str | None, kind: str, seed: int = 0,
     """The simulator's ``tilt_series()`` / ``lvdt_series()`` of scenario ``name`` (None: none)."""
     if not name:
         return None
-    from pipeline.scenarios import make_scenario
+    from pipeline.simulation._scenarios import make_scenario
 
     scenario = make_scenario(name, seed=seed, noise=noise)
     series = scenario.tilt_series() if kind == "tilt" else scenario.lvdt_series()
@@ -78,7 +78,7 @@ def scenario_playback(name: str | None, kind: str, seed: int = 0,
 
 def add_playback_args(parser) -> None:
     """The scenario-playback options every series emulator's command line shares."""
-    parser.add_argument("--scenario", help="pipeline.scenarios name to play (default: test signal)")
+    parser.add_argument("--scenario", help="pipeline.simulation._scenarios name to play (default: test signal)")
     parser.add_argument("--capture-period", type=float, metavar="S",
                         help="play scenario capture k in [start + k·S, start + (k+1)·S)")
     parser.add_argument("--start-us", type=int, help="host µs the playback starts (default: now)")

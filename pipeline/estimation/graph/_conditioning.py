@@ -1,0 +1,153 @@
+"""Marginal covariances where GTSAM's Cholesky calls the graph indeterminate although it is not.
+
+With pixel sigmas of 0.01–0.02 px, board points held to 1 µm and a calibration prior in pixels,
+the information matrix JᵀJ reaches a condition number of ~1e15. Two exact ways around it, with
+the accessors of ``gtsam.Marginals`` that ``pipeline.estimation.graph._marginals`` uses:
+
+- ``CalibrationSchurMarginals``: GTSAM's marginals of the graph with the calibration K held at
+  its estimate (they work: tested down to 0.001 px), plus K's share by the block inverse,
+  ``Σ_LL = H_LL⁻¹ + X S⁻¹ Xᵀ`` with ``X = H_LL⁻¹ H_LK`` and ``S = H_KK − H_KL X`` (nine solves);
+- ``EquilibratedMarginals``: the whole information matrix scaled to a unit diagonal (condition
+  ~1e10) and factored by a sparse LU; one solve per tangent dimension asked for (slow on long
+  campaigns: 864 captures 20 s), for graphs without K or if the first fails.
+
+Both agree with GTSAM's Marginals to 1e-9 where those work (tests/test_graph.py).
+"""
+
+from __future__ import annotations
+
+from dataclasses import replace
+
+import numpy as np
+
+from pipeline.estimation.graph._factors import build_graph
+from pipeline.estimation.graph._keys import _g, _intrinsics, cal_key
+from pipeline.estimation.graph._prepare import Prepared
+
+
+class _Joint:
+    """A joint covariance with the two accessors of ``gtsam.JointMarginal`` used here."""
+
+    def __init__(self, keys: list[int], full: np.ndarray, dims: dict[int, int]):
+        self._full, self._at = full, {}
+        o = 0
+        for k in keys:
+            self._at[k] = slice(o, o + dims[k])
+            o += dims[k]
+
+    def at(self, a: int, b: int) -> np.ndarray:
+        return self._full[self._at[a], self._at[b]]
+
+    def fullMatrix(self) -> np.ndarray:  # gtsam's name
+        return self._full
+
+
+def whitened_information(graph, values):
+    """(JᵀJ as a sparse CSC matrix, {key: column offset}, {key: dimension}) at ``values``."""
+    import scipy.sparse as sp
+
+    keys = sorted(values.keys())           # sparseJacobian_ numbers the columns in key order
+    zero = values.zeroVectors()
+    dims = {k: int(zero.at(k).shape[0]) for k in keys}
+    starts = np.cumsum([0, *[dims[k] for k in keys]])
+    offset = dict(zip(keys, starts[:-1].tolist()))
+    n = int(starts[-1])
+    rows, cols, vals = graph.linearize(values).sparseJacobian_()
+    rows, cols = rows.astype(np.int64) - 1, cols.astype(np.int64) - 1
+    keep = cols < n                         # the last column is the right-hand side
+    J = sp.csc_matrix((vals[keep], (rows[keep], cols[keep])), shape=(int(rows.max()) + 1, n))
+    return (J.T @ J).tocsc(), offset, dims
+
+
+def _scaled_lu(info):
+    """(LU of D·info·D, d) with D = diag(d) scaling info to a unit diagonal."""
+    import scipy.sparse as sp
+    from scipy.sparse.linalg import splu
+
+    diag = info.diagonal()
+    if not np.all(diag > 0):
+        raise RuntimeError("a variable without any factor")
+    d = 1.0 / np.sqrt(diag)
+    D = sp.diags(d)
+    return splu((D @ info @ D).tocsc()), d
+
+
+def _indices(keys: list[int], offset: dict[int, int], dims: dict[int, int]) -> np.ndarray:
+    return np.concatenate([np.arange(offset[k], offset[k] + dims[k]) for k in keys])
+
+
+class EquilibratedMarginals:
+    """Joint marginal covariances from the graph's whitened Jacobian J at ``values``, its
+    columns scaled to unit norm before a sparse LU of the information matrix.
+
+    GTSAM's Marginals factor JᵀJ as it is. With pixel sigmas near 0.01 px, board points held
+    to 1 µm and a calibration prior in pixels, its condition number passes 1e15 and Cholesky
+    calls the system indeterminate although it is not: scaling the columns (D = diag of
+    1/‖J_col‖) brings it to ~1e10 and Σ = D (D JᵀJ D)⁻¹ D is the same covariance (checked
+    against GTSAM where both work, tests/test_graph.py). Tangent-space order per variable is
+    GTSAM's ([rotation, translation] for poses).
+    """
+
+    def __init__(self, graph, values):
+        info, self.offset, self.dims = whitened_information(graph, values)
+        self._lu, self._d = _scaled_lu(info)
+        self._n = info.shape[0]
+
+    def _columns(self, keys: list[int]) -> np.ndarray:
+        """Σ[:, keys]: n × Σdims."""
+        idx = _indices(keys, self.offset, self.dims)
+        rhs = np.zeros((self._n, len(idx)))
+        rhs[idx, np.arange(len(idx))] = self._d[idx]
+        out = self._d[:, None] * self._lu.solve(rhs)
+        if not np.all(np.isfinite(out)):
+            raise RuntimeError("equilibrated factorization is singular")
+        return out[idx]
+
+    def jointMarginalCovariance(self, keys: list[int]) -> _Joint:  # gtsam's name
+        keys = list(keys)
+        full = self._columns(keys)
+        return _Joint(keys, 0.5 * (full + full.T), self.dims)
+
+
+def _with_fixed_calibration(prep: Prepared, values) -> Prepared:
+    """``prep`` with K held at its estimate in ``values`` (OpenCV's k3, folded into the
+    corners at preparation, is kept), as ``IncrementalGraph`` does."""
+    intr = _intrinsics(values.atCal3DS2(cal_key()), prep.data.intrinsics.dist[4])
+    return replace(prep, data=replace(prep.data, intrinsics=intr),
+                   options=replace(prep.options, refine_intrinsics=False))
+
+
+class CalibrationSchurMarginals:
+    """GTSAM's marginals with K fixed, plus K's share by the block inverse (see the module)."""
+
+    def __init__(self, prep: Prepared, graph, values, robust: bool):
+        gtsam = _g()[0]
+        if not values.exists(cal_key()):
+            raise RuntimeError("no calibration variable to eliminate")
+        fixed_values = gtsam.Values(values)
+        fixed_values.erase(cal_key())
+        fixed_graph = build_graph(_with_fixed_calibration(prep, values), fixed_values, robust)
+        self._inner = gtsam.Marginals(fixed_graph, fixed_values)
+        info, offset, self.dims = whitened_information(graph, values)
+        k_idx = _indices([cal_key()], offset, self.dims)
+        rest = np.setdiff1d(np.arange(info.shape[0]), k_idx)
+        H_LL = info[rest][:, rest]
+        H_LK = info[rest][:, k_idx].toarray()
+        H_KK = info[k_idx][:, k_idx].toarray()
+        lu, d = _scaled_lu(H_LL.tocsc())
+        self._X = d[:, None] * lu.solve(d[:, None] * H_LK)
+        S = H_KK - H_LK.T @ self._X
+        try:
+            self._S_inv = np.linalg.inv(0.5 * (S + S.T))
+        except np.linalg.LinAlgError as exc:
+            raise RuntimeError(f"calibration Schur complement: {exc}") from None
+        if not (np.all(np.isfinite(self._X)) and np.all(np.isfinite(self._S_inv))):
+            raise RuntimeError("calibration Schur complement is singular")
+        k0, kd = offset[cal_key()], self.dims[cal_key()]
+        self._offset = {k: o - kd * (o > k0) for k, o in offset.items() if k != cal_key()}
+
+    def jointMarginalCovariance(self, keys: list[int]) -> _Joint:  # gtsam's name
+        keys = list(keys)
+        X = self._X[_indices(keys, self._offset, self.dims)]
+        full = self._inner.jointMarginalCovariance(keys).fullMatrix() + X @ self._S_inv @ X.T
+        return _Joint(keys, 0.5 * (full + full.T), self.dims)

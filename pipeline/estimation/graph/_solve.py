@@ -1,0 +1,203 @@
+"""The ``graph`` method: one GTSAM factor graph over all captures, with marginal covariances.
+
+Frames (metres inside the graph, mm outside):
+- L, the level frame: y down along the sensed gravity, origin at the (first) moving board's
+  origin at the reference capture, x its x axis made horizontal (that frame without tilt);
+- ``W_i = L T c_i``: camera pose per capture;
+- ``H_b = b T L``: each stationary board's (constant) pose, seen from L;
+- ``N_i = m_i T L``: the moving board's pose at capture i, inverted; ``N_ref`` is its
+  reference pose and a BetweenFactor(N_ref, N_i) holds its rotation (translation-only
+  structure) while leaving the translation free, so ``d_i = t(N_ref · N_i⁻¹)`` is the
+  displacement in the moving board's frame at the reference capture.
+
+Factors, all native: ``ProjectionFactorPPPCCal3DS2`` (camera ``N_i · W_i`` or ``H_b · W_i``,
+board points on tight priors, shared Cal3DS2 on its calibration prior), one
+``AttitudeFactorPose3`` per capture from the CX-1 (2 DOF), a yaw prior about gravity vs the
+reference capture (the DOF the inclinometer cannot see), optional drift between-factors.
+Plain least squares first, then Huber. The constant tilt offset / mounting correction of the
+sensor is absorbed by the boards' tilts w.r.t. L (L is "the frame in which the sensor reads
+level"). See
+docs/estimation.md.
+
+The parts, each importing only those before it: ``graph_keys`` (variables, units, gtsam
+values), ``graph_prepare`` (measurements and closed-form start poses), ``graph_factors``
+(factors, noise models, optimizer), ``graph_start`` (initial values, coarse start),
+``graph_conditioning`` (exact marginals where GTSAM's Cholesky gives up), ``graph_marginals``
+(covariances), ``graph_incremental`` (iSAM2). This module runs the batch
+solve and reads the result out; it re-exports the parts' public names.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from pipeline.estimation._closed_forms import SolveOptions, level_basis
+from pipeline.core._geometry import Intrinsics, rotation_vector
+from pipeline.estimation.graph._factors import (
+    NoiseModels,
+    add_capture_factors,
+    build_graph,
+    cal_prior_information,
+    noise_models,
+    optimize,
+)
+from pipeline.estimation.graph._incremental import IncrementalGraph
+from pipeline.estimation.graph._keys import (
+    MM,
+    UP_L,
+    _cal3ds2,
+    cal_key,
+    cam_key,
+    mov_key,
+    point_key,
+    stat_key,
+)
+from pipeline.estimation.graph._marginals import (
+    _read_displacements,
+    displacement_covariances,
+    displacement_jacobian,
+    marginals_with_retry,
+    tightened_calibration,
+)
+from pipeline.estimation.graph._prepare import Prepared, campaign_tilt_constrained, gauge_target, prepare
+from pipeline.estimation.graph._start import coarse_start, initial_values, level_rotation_in_board
+from pipeline.core._measurements import CaptureData, MethodResult
+from pipeline.core._quality import Quality
+
+__all__ = [
+    "MM",
+    "IncrementalGraph",
+    "NoiseModels",
+    "Prepared",
+    "add_capture_factors",
+    "build_graph",
+    "cal_key",
+    "cal_prior_information",
+    "cam_key",
+    "campaign_tilt_constrained",
+    "coarse_start",
+    "displacement_covariances",
+    "displacement_jacobian",
+    "fill_result",
+    "gauge_target",
+    "initial_values",
+    "level_rotation_in_board",
+    "marginals_with_retry",
+    "mov_key",
+    "noise_models",
+    "optimize",
+    "point_key",
+    "prepare",
+    "reprojection_rms",
+    "solve_graph",
+    "stat_key",
+    "tightened_calibration",
+]
+
+
+def solve_graph(data: CaptureData, options: SolveOptions | None = None) -> MethodResult:
+    """Batch solve (LS, then Huber) with marginal sigmas; failures become NaN with a note."""
+    from pipeline.estimation._closed_forms import _empty_result
+
+    options = options or SolveOptions()
+    res = _empty_result("graph", data)
+    prep = prepare(data, options)
+    res.notes.extend(prep.notes)
+    res.quality[:] = prep.quality
+    for n in prep.boards:
+        res.corners_used[n] = prep.masks[n].sum(axis=1)
+    ref = data.reference
+    if gauge_target(prep) is None:
+        res.notes.append(f"graph: reference capture {ref} lacks the stationary or every moving "
+                         "target: all NaN")
+        res.quality[:] = np.maximum(res.quality, int(Quality.SOLVER_FAILED))
+        return res
+    try:
+        robust = options.huber_k is not None
+        values = initial_values(prep, prep.init)
+        start = coarse_start(prep, values)
+        values = values if start is None else start
+        if start is None or not robust:     # plain least squares first: Huber starts near the optimum
+            values = optimize(build_graph(prep, values, robust=False), values)
+        graph = build_graph(prep, values, robust=robust)
+        if robust:
+            values = optimize(graph, values)
+        if not np.isfinite(graph.error(values)):
+            raise RuntimeError("non-finite error at the solution")
+    except RuntimeError as exc:
+        res.notes.append(f"graph: optimizer failed ({exc}): all NaN")
+        res.quality[:] = np.maximum(res.quality, int(Quality.SOLVER_FAILED))
+        return res
+    disp, cov = _read_displacements(prep, values)
+    if options.marginals:
+        disp, cov = marginals_with_retry(prep, values, graph, res.notes) or (disp, cov)
+    return fill_result(res, prep, values, disp, cov)
+
+
+def fill_result(res: MethodResult, prep: Prepared, values, disp, cov) -> MethodResult:
+    """Displacements, sigmas, level frame, camera motion, residuals and tilt residuals."""
+    data, ref = prep.data, prep.data.reference
+    C = data.n_captures
+    W = {i: values.atPose3(cam_key(i)) for i in range(C) if values.exists(cam_key(i))}
+    for m in data.moving:
+        res.displacement_mm[m] = disp[m]
+        res.sigma_mm[m] = np.sqrt(np.clip(np.einsum("cii->ci", cov[m]), 0, None))
+        bad = ~np.isfinite(disp[m]).all(axis=1)
+        res.quality[bad & (res.quality <= Quality.DEGRADED)] = Quality.SOLVER_FAILED
+    for i, Wi in W.items():
+        rel = W[ref].between(Wi)
+        res.camera_t_mm[i] = rel.translation() / MM
+        res.camera_r_deg[i] = np.degrees(rotation_vector(rel.rotation().matrix()))
+    res.reproj_rms_px = reprojection_rms(prep, values)
+    if prep.use_tilt:
+        down_cam = W[ref].rotation().matrix().T @ np.array([0.0, 1.0, 0.0])
+        res.level_displacement_mm, res.level_sigma_mm = {}, {}
+        for j, m in enumerate(data.moving):
+            if not values.exists(mov_key(j, ref)):
+                res.level_displacement_mm[m] = np.full((C, 3), np.nan)
+                res.level_sigma_mm[m] = np.full((C, 3), np.nan)
+                continue
+            B = level_basis(_R_cm(W[ref], values, j, ref), down_cam)
+            res.level_displacement_mm[m] = disp[m] @ B.T
+            res.level_sigma_mm[m] = np.sqrt(np.clip(np.einsum("ij,cjk,ik->ci", B, cov[m], B), 0, None))
+        tilt_res = np.full(C, np.nan)
+        for i, Wi in W.items():
+            if np.isfinite(prep.up_cam[i]).all():
+                est = Wi.rotation().matrix().T @ UP_L
+                tilt_res[i] = np.degrees(np.arccos(np.clip(est @ prep.up_cam[i], -1, 1)))
+        res.extras["tilt_residual_deg"] = tilt_res
+    return res
+
+
+def _R_cm(W_ref, values, j: int, ref: int) -> np.ndarray:
+    """Rotation of the moving board in the reference camera: (W_ref⁻¹ · N_ref⁻¹).R."""
+    return W_ref.inverse().compose(values.atPose3(mov_key(j, ref)).inverse()).rotation().matrix()
+
+
+def reprojection_rms(prep: Prepared, values) -> np.ndarray:
+    """RMS (px) over every corner of every board used in each capture."""
+    from pipeline.core._geometry import project_points
+
+    data = prep.data
+    cal = values.atCal3DS2(cal_key()) if values.exists(cal_key()) else _cal3ds2(data.intrinsics)
+    k = cal.k()
+    intr = Intrinsics(cal.fx(), cal.fy(), cal.px(), cal.py(), (k[0], k[1], k[2], k[3], 0.0))
+    n_stat = len(data.stationary)
+    C = data.n_captures
+    sq, cnt = np.zeros(C), np.zeros(C)
+    for i in range(C):
+        if not values.exists(cam_key(i)):
+            continue
+        W = values.atPose3(cam_key(i))
+        for b, n in enumerate(prep.boards):
+            key = stat_key(b) if b < n_stat else mov_key(b - n_stat, i)
+            mask = prep.masks[n][i]
+            if not (values.exists(key) and mask.any()):
+                continue
+            cTb = values.atPose3(key).compose(W).inverse()
+            proj = project_points(data.boards[n].points_mm[mask], cTb.rotation().matrix(),
+                                  cTb.translation() / MM, intr)
+            sq[i] += np.sum((proj - prep.corners[n][i][mask]) ** 2)
+            cnt[i] += mask.sum()
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return np.where(cnt > 0, np.sqrt(sq / np.maximum(cnt, 1)), np.nan)
