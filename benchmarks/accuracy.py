@@ -26,10 +26,11 @@ from pathlib import Path
 
 import numpy as np
 
-from pipeline.estimation.graph._crb import Truth, crb_sigma_mm
-from pipeline.estimation._closed_forms import SolveOptions, solve
-from pipeline.core._measurements import CaptureData
-from pipeline.simulation._scenarios import burst_tilt_sigma_deg, make_scenario
+from pipeline.core import CaptureData
+from pipeline.detection import TargetSpec, average_burst, detect_target
+from pipeline.estimation import SolveOptions, solve
+from pipeline.estimation.graph import IncrementalGraph, Truth, crb_sigma_mm
+from pipeline.simulation import burst_tilt_sigma_deg, make_scenario
 
 PAPER = Path(__file__).resolve().parents[1] / "pipeline" / "processing" / "paper_results.json"
 METHODS = ("stationary", "target", "tilt", "graph", "graph+drift")
@@ -132,7 +133,6 @@ def tilt_sigma_deg(scn) -> float:
 
 def render_error_pool(profile: str, captures: int, frames: int) -> np.ndarray:
     """Burst-mean corner errors (P, K, 2) px of the product's detector on rendered frames."""
-    from pipeline.detection._search import TargetSpec, average_burst, detect_target
 
     scn = make_scenario("table4-x", noise=profile, captures=captures, frames_per_capture=frames)
     fields = []
@@ -341,7 +341,6 @@ def depth_floor(pool: np.ndarray, summary: dict) -> None:
 
 
 def speed_table(profile: str, pool: np.ndarray, captures: int, appends: int) -> None:
-    from pipeline.estimation.graph._solve import IncrementalGraph
 
     scn = make_scenario("longterm-6d", noise=profile, captures=captures + appends, frames_per_capture=1)
     tilt, temp = burst_tilt(scn)

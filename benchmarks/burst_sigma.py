@@ -18,10 +18,8 @@ import argparse
 
 import numpy as np
 
-from pipeline.detection._search import TargetSpec, detect_target
-from pipeline.detection._burst import affine_basis, board_scale_sigma_px
-from pipeline.simulation._noise_profiles import get_profile
-from pipeline.simulation._scenarios import make_scenario
+from pipeline.detection import TargetSpec, affine_basis, board_scale_sigma_px, detect_target
+from pipeline.simulation import get_profile, make_scenario
 
 FRAMES = (2, 3, 5, 10)
 

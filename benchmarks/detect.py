@@ -35,9 +35,9 @@ from dataclasses import replace
 import cv2
 import numpy as np
 
-from pipeline.detection._search import TargetSpec, Tracker, average_burst, box_around, canonical_order
-from pipeline.core._quality import FrameStatus
-from pipeline.simulation._scenarios import make_scenario
+from pipeline.core import FrameStatus
+from pipeline.detection import TargetSpec, Tracker, average_burst, box_around, canonical_order
+from pipeline.simulation import background_texture, expose, make_scenario, vignette_map
 
 WRONG_INDEX_PX = 5.0
 
@@ -119,7 +119,6 @@ def accuracy(corners, truth, index, names, n_frames_per_capture):
 def empty_frames(scn, specs, shape, first_frame) -> None:
     """Table 2: frames without any board, after tracking a good frame (the first lost frame runs
     every pass, later ones skip the hard pass) — the simulator's wall texture, black, saturated."""
-    from pipeline.simulation._render import background_texture, expose, vignette_map
 
     rng = np.random.default_rng(11)
     wall = expose(background_texture(scn.width, scn.height, rng),

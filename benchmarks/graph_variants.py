@@ -25,8 +25,8 @@ from accuracy import (
     tilt_sigma_deg,
 )
 
-from pipeline.estimation._closed_forms import SolveOptions, solve
-from pipeline.simulation._scenarios import make_scenario
+from pipeline.estimation import SolveOptions, solve
+from pipeline.simulation import make_scenario
 
 
 def variants(tilt_sigma: float) -> dict[str, SolveOptions]:

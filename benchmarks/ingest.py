@@ -47,14 +47,14 @@ import psutil
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-from pipeline.acquisition._engine import Acquisition, fit_camera_clock
-from pipeline.core._quality import FrameStatus
+from pipeline.acquisition import Acquisition, fit_camera_clock
+from pipeline.core import FrameStatus
 from plugins.base import SensorContext
 from plugins.cx1 import CX1Tilt
 from plugins.emulators.rig import stop
 from plugins.gige import GigECamera, GigEConfig
 from plugins.lvdt_modbus import ModbusLvdt
-from stores.campaign import CampaignStore
+from stores import CampaignStore
 
 READY_TIMEOUT_S = 300.0
 RSS_SAMPLE_S = 0.5

@@ -22,17 +22,18 @@ from pathlib import Path
 
 import numpy as np
 
+from pipeline.acquisition import import_archive
+from pipeline.demo import paper_rows as rows
+from pipeline.processing import read_truth
+from pipeline.processing.flows import run_process
+from pipeline.simulation import make_scenario, write_archive
+from stores import CampaignStore
+
 METHODS = ("stationary", "target", "tilt", "graph")
 
 
 def run_once(preset: str, seed: int, frames: int, captures: int | None, noise: str, work: Path):
     """Errors (N,3) per method and graph sigmas (N,3), mm, of one simulated campaign."""
-    from pipeline.acquisition._archive import import_archive
-    from pipeline.processing.flows import run_process
-    from pipeline.processing._report import read_truth
-    from pipeline.simulation._scenarios import make_scenario
-    from pipeline.simulation._archive_writer import write_archive
-    from stores.campaign import CampaignStore
 
     archive, store_path = work / f"{preset}-{seed}", work / f"{preset}-{seed}.zarr"
     scn = make_scenario(preset, captures=captures, frames_per_capture=frames, seed=seed, noise=noise)
@@ -79,7 +80,6 @@ def summarize(runs: list[dict]) -> dict:
 
 
 def paper_rows(preset: str) -> dict:
-    from pipeline.demo import paper_rows as rows
 
     case = {"table4-x": "x_moves", "table4-y": "y_moves", "table4-z": "z_moves"}.get(preset)
     return rows(case) if case else {}

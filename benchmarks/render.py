@@ -23,8 +23,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from pipeline.simulation._scenarios import make_scenario
-from pipeline.simulation._archive_writer import write_archive
+from pipeline.simulation import make_scenario, write_archive
 
 
 def time_renders(profile: str, supersample: int, frames: int) -> np.ndarray:

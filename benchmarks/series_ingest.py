@@ -32,11 +32,11 @@ import numpy as np
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-from pipeline.acquisition._engine import Acquisition
+from pipeline.acquisition import Acquisition
 from plugins.base import SensorContext
 from plugins.cx1 import CX1Tilt
 from plugins.lvdt_modbus import ModbusLvdt
-from stores.campaign import CampaignStore
+from stores import CampaignStore
 
 IN_FLIGHT_US = 100_000        # a line sent this shortly before an unplug may die with the port
 

@@ -25,6 +25,9 @@ from pathlib import Path
 
 import numpy as np
 
+from pipeline.acquisition import format_time_us
+from stores import CampaignStore
+
 CODECS = ("zstd-1", "blosc-lz4", "blosc-zstd1", "zstd-3", "none")
 T0_US = 1_780_300_800_000_000
 
@@ -49,7 +52,6 @@ def frames_bytes(store_path: str) -> int:
 
 def bench_codec(codec: str, frames: np.ndarray, n_frames: int, batch: int, workdir: Path) -> dict:
     """One run: append ``n_frames`` (cycling ``frames``), then read them all back."""
-    from stores.campaign import CampaignStore
 
     path = str(workdir / f"{codec}.zarr")
     shutil.rmtree(path, ignore_errors=True)
@@ -90,7 +92,7 @@ def codec_table(n_frames: int, repeats: int, batch: int) -> None:
 CHILD = """
 import json, sys
 from pipeline.acquisition._archive import import_archive
-from stores.campaign import CampaignStore
+from stores import CampaignStore
 def status_kb(key):
     with open("/proc/self/status") as fh:
         return next(int(line.split()[1]) for line in fh if line.startswith(key + ":"))
@@ -105,7 +107,6 @@ def write_small_archive(root: Path, n: int, width: int, height: int) -> None:
     """An archive of ``n`` noisy frames (PNG) in bursts of 10, with tilt: for the RSS test."""
     import cv2
 
-    from pipeline.acquisition._archive import format_time_us
 
     (root / "frames").mkdir(parents=True)
     (root / "campaign.yaml").write_text(
@@ -148,7 +149,6 @@ def import_rss_table(counts: list[int], width: int, height: int) -> None:
 
 def small_writes_table(calls: int) -> None:
     """Latency of the small appends the acquisition engine makes (each one commits)."""
-    from stores.campaign import CampaignStore
 
     print(f"\nTable 3. Small committed writes, local store, median of {calls} calls")
     print(f"{'operation':<44} {'ms/call':>8}")

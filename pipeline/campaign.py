@@ -23,7 +23,10 @@ from pathlib import Path
 
 import numpy as np
 
+from pipeline.acquisition import run_acquisition
 from pipeline.config import load_campaign, parse_duration_s
+from pipeline.core import UserError
+from stores import CampaignStore
 
 PREFECT_HOME = Path(os.environ.get("HIVBDM_HOME", Path.home() / ".hivbdm")) / "prefect"
 
@@ -73,11 +76,8 @@ def serve(config_path: str, captures: int | None = None) -> int:
     """Acquire on the schedule and process on the schedule until Ctrl-C (or N captures)."""
     campaign = load_campaign(config_path)
     if not campaign.store:
-        from pipeline.core._errors import UserError
 
         raise UserError(f"{config_path}: store: required for a campaign")
-    from pipeline.acquisition._command import run_acquisition
-    from stores.campaign import CampaignStore
 
     store = CampaignStore.create(campaign.store, campaign_yaml=Path(config_path).read_text())
     stop = threading.Event()
@@ -197,16 +197,13 @@ def _existing_parent(path) -> Path:
 
 
 def status(config_path: str, store: str | None = None) -> int:
-    from stores.campaign import CampaignStore
 
     campaign = load_campaign(config_path, validate_plugins=False)
     path = store or campaign.store
     if not path:
-        from pipeline.core._errors import UserError
 
         raise UserError(f"{config_path}: store: not set; pass --store")
     if "://" not in str(path) and not Path(path).exists():
-        from pipeline.core._errors import UserError
 
         raise UserError(f"{path}: no store yet (run `hivbdm campaign serve {config_path}`)")
     for line in status_lines(CampaignStore.open(path, mode="r"), campaign):

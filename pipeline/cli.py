@@ -12,18 +12,21 @@ import os
 import sys
 from pathlib import Path
 
-from pipeline.core._errors import UserError
-from pipeline.simulation._noise_profiles import PROFILES
+from pipeline import campaign
+from pipeline.acquisition import ArchiveError, acquire_command, check_archive, import_archive
+from pipeline.config import ConfigError, load_campaign
+from pipeline.core import UserError
+from pipeline.demo import run_demo
+from pipeline.processing import export_csv, export_netcdf, write_report
+from pipeline.simulation import PROFILES, SCENARIOS, make_scenario, write_archive
+from plugins.registry import PluginError, describe_plugins
+from stores import CampaignStore, StoreError
 
 METHOD_CHOICES = ("stationary", "target", "tilt", "graph", "all")
 
 
 
 def _user_error_types() -> tuple[type[BaseException], ...]:
-    from pipeline.acquisition._archive import ArchiveError
-    from pipeline.config import ConfigError
-    from plugins.registry import PluginError
-    from stores.campaign import StoreError
 
     return (UserError, ConfigError, PluginError, ArchiveError, StoreError, FileNotFoundError)
 
@@ -31,7 +34,6 @@ def _user_error_types() -> tuple[type[BaseException], ...]:
 # --- commands --------------------------------------------------------------------------------
 
 def cmd_validate(args) -> int:
-    from pipeline.config import load_campaign
 
     campaign = load_campaign(args.config)
     sections = ", ".join(f"{k} ({v.plugin})" for k, v in campaign.sensor_sections().items())
@@ -43,7 +45,6 @@ def cmd_validate(args) -> int:
 def cmd_plugins(args) -> int:
     import warnings
 
-    from plugins.registry import describe_plugins
 
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
@@ -60,8 +61,6 @@ def cmd_plugins(args) -> int:
 
 
 def cmd_simulate(args) -> int:
-    from pipeline.simulation._scenarios import SCENARIOS, make_scenario
-    from pipeline.simulation._archive_writer import write_archive
 
     if args.scenario not in SCENARIOS:
         raise UserError(f"unknown scenario {args.scenario!r}; choose one of {', '.join(SCENARIOS)}")
@@ -76,13 +75,10 @@ def cmd_simulate(args) -> int:
 
 
 def cmd_import(args) -> int:
-    from pipeline.acquisition._archive import import_archive
-    from stores.campaign import CampaignStore
 
     archive = Path(args.archive)
     if not (archive / "frames.csv").is_file():
         raise UserError(f"{archive}: not an archive folder (no frames.csv)")
-    from pipeline.acquisition._archive import check_archive
 
     yaml_text = check_archive(archive)
     store = CampaignStore.create(args.store, campaign_yaml=yaml_text)
@@ -101,8 +97,6 @@ def cmd_process(args) -> int:
 
 
 def cmd_export(args) -> int:
-    from pipeline.processing._compose import export_csv, export_netcdf
-    from stores.campaign import CampaignStore
 
     if not (args.csv or args.netcdf):
         raise UserError("export: give --csv FILE or --netcdf FILE")
@@ -122,7 +116,6 @@ def cmd_export(args) -> int:
 
 
 def cmd_report(args) -> int:
-    from pipeline.processing._report import write_report
 
     index = write_report(args.store, args.out, truth=args.truth)
     print(f"wrote {index}")
@@ -130,13 +123,11 @@ def cmd_report(args) -> int:
 
 
 def cmd_acquire(args) -> int:
-    from pipeline.acquisition._command import acquire_command
 
     return acquire_command(args.config, captures=args.captures, store=args.store)
 
 
 def cmd_campaign(args) -> int:
-    from pipeline import campaign
 
     if args.action == "serve":
         return campaign.serve(args.config, captures=args.captures)
@@ -144,7 +135,6 @@ def cmd_campaign(args) -> int:
 
 
 def cmd_demo(args) -> int:
-    from pipeline.demo import run_demo
 
     return run_demo(args.out, quick=args.quick, emulators=not args.no_emulators)
 

@@ -10,12 +10,11 @@ from __future__ import annotations
 import hashlib
 import re
 from pathlib import Path
-from typing import Annotated, Any, Literal
+from typing import Any, Literal
 
 import numpy as np
 import yaml
 from pydantic import (
-    AfterValidator,
     BaseModel,
     ConfigDict,
     Field,
@@ -24,7 +23,8 @@ from pydantic import (
     model_validator,
 )
 
-from pipeline.core._geometry import Board, Intrinsics
+from pipeline.core import Board, Intrinsics, PixelBox
+from plugins.registry import PluginError, get_plugin
 
 
 class ConfigError(ValueError):
@@ -109,14 +109,6 @@ class SeriesSection(_Section):
     pass
 
 
-def _check_box(v: tuple[int, int, int, int]) -> tuple[int, int, int, int]:
-    if v[2] <= v[0] or v[3] <= v[1] or min(v) < 0:
-        raise ValueError("expected [x0, y0, x1, y1] pixels with x1 > x0 ≥ 0 and y1 > y0 ≥ 0")
-    return v
-
-
-PixelBox = Annotated[tuple[int, int, int, int], AfterValidator(_check_box)]
-"""A pixel box [x0, y0, x1, y1] (ROIs of targets and cameras)."""
 
 
 class TargetModel(_Strict):
@@ -302,7 +294,6 @@ def parse_campaign(text: str, file: str = "<campaign>", base_dir: Path | None = 
 
 
 def _validate_plugin_sections(campaign: Campaign, file: str, root) -> None:
-    from plugins.registry import PluginError, get_plugin
 
     for name, section in campaign.sensor_sections().items():
         try:

@@ -14,11 +14,16 @@ from pathlib import Path
 
 import numpy as np
 
+from pipeline.acquisition import import_archive
+from pipeline.demo_live import acquire_with_emulators
+from pipeline.processing import PAPER_RESULTS, export_csv, read_truth, rmse_table, write_report
+from pipeline.simulation import make_scenario, write_archive
+from stores import CampaignStore
+
 SCENARIO = "table4-x"
 
 
 def paper_rows(case: str = "x_moves") -> dict[str, np.ndarray]:
-    from pipeline.processing._report import PAPER_RESULTS
 
     data = json.loads(PAPER_RESULTS.read_text())
     t4o = data["table4_moving_camera_stationary_target_only"][case]
@@ -42,8 +47,6 @@ def format_table(table: dict[str, dict], paper: dict[str, np.ndarray], title: st
 
 def run_demo(out: str, quick: bool = False, emulators: bool = True) -> int:
     from pipeline.processing.flows import run_process
-    from pipeline.processing._report import read_truth, rmse_table, write_report
-    from stores.campaign import CampaignStore
 
     out_dir = Path(out)
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -51,7 +54,6 @@ def run_demo(out: str, quick: bool = False, emulators: bool = True) -> int:
     frames = 3 if quick else 10
     t0 = time.monotonic()
     if emulators:
-        from pipeline.demo_live import acquire_with_emulators
 
         truth_path = acquire_with_emulators(SCENARIO, out_dir, store_path, frames_per_capture=frames)
         how = "acquired from emulated GigE camera, CX-1 and Modbus LVDT"
@@ -63,7 +65,6 @@ def run_demo(out: str, quick: bool = False, emulators: bool = True) -> int:
     print(f"[{time.monotonic() - t0:5.1f} s] processed with every method")
 
     store = CampaignStore.open(str(store_path), mode="r")
-    from pipeline.processing._compose import export_csv
 
     results = {m: store.read_results(m) for m in ("stationary", "target", "tilt", "graph")
                if m in store.methods()}
@@ -88,10 +89,6 @@ def run_demo(out: str, quick: bool = False, emulators: bool = True) -> int:
 def _simulate_and_import(out_dir: Path, store_path: Path, frames: int) -> Path:
     import shutil
 
-    from pipeline.acquisition._archive import import_archive
-    from pipeline.simulation._scenarios import make_scenario
-    from pipeline.simulation._archive_writer import write_archive
-    from stores.campaign import CampaignStore
 
     archive = out_dir / "archive"
     shutil.rmtree(archive, ignore_errors=True)

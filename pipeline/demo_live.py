@@ -14,6 +14,12 @@ from pathlib import Path
 import numpy as np
 import yaml
 
+from pipeline.acquisition import print_progress, run_acquisition
+from pipeline.config import load_campaign
+from pipeline.simulation import make_scenario
+from plugins.emulators.rig import served_captures, start_rig
+from stores import CampaignStore
+
 CAPTURE_PERIOD_MARGIN_S = 2.0     # slot length beyond the burst itself
 LVDT_RANGE_MM = (0.0, 50.0)       # emulated analog-input module: raw 0–65535 over this range
 
@@ -36,7 +42,6 @@ def live_campaign(scenario, rig, store_path: Path) -> dict:
 
 def write_truth_for_store(store, scenario, camera_truth: Path, path: Path) -> Path:
     """truth.csv for the store's captures, mapping each to the scenario capture the camera served."""
-    from plugins.emulators.rig import served_captures
 
     served = served_captures(camera_truth)
     index = store.frame_index("camera")
@@ -59,11 +64,6 @@ def write_truth_for_store(store, scenario, camera_truth: Path, path: Path) -> Pa
 def acquire_with_emulators(scenario_name: str, out_dir: Path, store_path: Path, *,
                            frames_per_capture: int, seed: int = 1) -> Path:
     """Run the rig, acquire every capture of the scenario into ``store_path``; return truth.csv."""
-    from pipeline.acquisition._command import print_progress, run_acquisition
-    from pipeline.config import load_campaign
-    from pipeline.simulation._scenarios import make_scenario
-    from plugins.emulators.rig import start_rig
-    from stores.campaign import CampaignStore
 
     scenario = make_scenario(scenario_name, frames_per_capture=frames_per_capture, seed=seed)
     captures = len(scenario.capture_time_us)

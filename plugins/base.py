@@ -8,13 +8,14 @@ its campaign section that the core does not own. See docs/plugins.md.
 
 from __future__ import annotations
 
-import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import ClassVar
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict
+
+from pipeline.core import host_time_us
 
 
 class PluginConfig(BaseModel):
@@ -30,11 +31,6 @@ class SensorFault(Exception):
         super().__init__(f"{kind}: {message}")
         self.kind = kind
         self.message = message
-
-
-def host_time_us() -> int:
-    """The acquisition clock: host wall time, int64 microseconds since the Unix epoch."""
-    return time.time_ns() // 1000
 
 
 @dataclass

@@ -20,8 +20,7 @@ from typing import ClassVar, Literal
 import numpy as np
 from pydantic import Field
 
-from pipeline.config import PixelBox
-from pipeline.core._quality import FrameStatus
+from pipeline.core import FrameStatus, PixelBox
 from plugins.base import CameraPlugin, Frame, PluginConfig, SensorFault
 
 INSTALL_HINT = (

@@ -45,7 +45,7 @@ def stage(scenario: str, seed: int) -> Stage:
 @functools.lru_cache(maxsize=8)
 def world(scenario: str, seed: int, noise: str):
     """The Scenario of (scenario, seed, noise), built once per process."""
-    from pipeline.simulation._scenarios import make_scenario
+    from pipeline.simulation import make_scenario
 
     return make_scenario(scenario, seed=seed, noise=noise)
 

@@ -34,7 +34,7 @@ class SyntheticLvdt(SeriesPlugin):
         self._rng = np.random.default_rng([self.config.seed, 7102])
 
     def read(self, timeout_s: float = 1.0) -> Samples:
-        from pipeline.simulation._scenarios import lvdt_reading
+        from pipeline.simulation import lvdt_reading
 
         times = self._clock.due(timeout_s)
         scenario, c = self._scenario, self._stage.capture

@@ -56,7 +56,7 @@ class SyntheticTilt(SeriesPlugin):
         self._rng = np.random.default_rng([self.config.seed, 7101])
 
     def read(self, timeout_s: float = 1.0) -> Samples:
-        from pipeline.simulation._scenarios import cx1_reading
+        from pipeline.simulation import cx1_reading
 
         times = self._clock.due(timeout_s)
         scenario, c = self._scenario, self._stage.capture

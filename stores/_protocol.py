@@ -1,6 +1,6 @@
 """The commit protocol on zarr groups: write rows, then advance ``committed``; truncate tails.
 
-Plain functions on ``zarr.Group`` objects, used by :class:`stores.campaign.CampaignStore`.
+Plain functions on ``zarr.Group`` objects, used by :class:`stores.CampaignStore`.
 Multi-array writes and reads go to zarr's event loop in one trip (``asyncio.gather``).
 """
 

@@ -15,16 +15,15 @@ import numpy as np
 import pytest
 import xarray as xr
 
-from pipeline.acquisition._engine import Acquisition
-from pipeline.acquisition._command import run_acquisition
-from pipeline.acquisition._clock import fit_camera_clock
-from pipeline.core._quality import FrameStatus
+from pipeline.acquisition import Acquisition, continuous_mode, fit_camera_clock, run_acquisition
+from pipeline.config import load_campaign
+from pipeline.core import FrameStatus
 from plugins.base import CameraPlugin, Frame, SensorContext, SensorFault, host_time_us
 from plugins.cx1 import CX1Tilt
 from plugins.emulators.cx1 import CX1Emulator, Faults, PtyTransport
 from plugins.emulators.modbus_lvdt import ModbusLvdtEmulator
 from plugins.lvdt_modbus import ModbusLvdt
-from stores.campaign import CampaignStore
+from stores import CampaignStore
 
 SHAPE = (48, 64)
 
@@ -297,7 +296,7 @@ def test_a_killed_acquisition_keeps_every_committed_row(tmp_path):
         from plugins.base import SensorContext
         from plugins.emulators.cx1 import CX1Emulator, TcpTransport
         from plugins.cx1 import CX1Tilt
-        from stores.campaign import CampaignStore
+        from stores import CampaignStore
         store = CampaignStore.create({str(path)!r})
         emu = CX1Emulator(TcpTransport(), rate_hz=200).start()
         tilt = CX1Tilt(CX1Tilt.Config(port=emu.url), SensorContext(section="tilt"))
@@ -340,7 +339,7 @@ def test_ctrl_c_is_a_clean_stop(tmp_path):
         sys.path.insert(0, {str(tmp_path.parent.parent)!r})
         from tests.test_acquire import ClockedCamera
         from pipeline.acquisition._engine import Acquisition
-        from stores.campaign import CampaignStore
+        from stores import CampaignStore
         store = CampaignStore.create({str(tmp_path / 'int.zarr')!r})
         print("started", flush=True)
         report = Acquisition(ClockedCamera(), {{}}, store, burst_frames=4, burst_fps=20,
@@ -400,7 +399,6 @@ def write_rehearsal(tmp_path, cx1, lvdt):
 
 
 def test_run_acquisition_from_a_campaign_with_a_third_party_section(tmp_path, devices):
-    from pipeline.config import load_campaign
 
     cx1, lvdt = devices
     config = write_rehearsal(tmp_path, cx1, lvdt)
@@ -493,7 +491,6 @@ class StreamingCamera(ClockedCamera):
 
 
 def test_continuous_mode_is_chosen_for_back_to_back_or_short_gaps_only():
-    from pipeline.acquisition._engine import continuous_mode
 
     cam = StreamingCamera()
     assert continuous_mode(cam, None, True, 10, 10, 600)          # asked back to back

@@ -8,7 +8,7 @@ import cv2
 import numpy as np
 import pytest
 
-from pipeline.acquisition._archive import (
+from pipeline.acquisition import (
     ArchiveError,
     check_archive,
     format_time_us,
@@ -16,8 +16,8 @@ from pipeline.acquisition._archive import (
     parse_time_us,
     read_archive_table,
 )
-from pipeline.core._quality import FrameStatus
-from stores.campaign import CampaignStore
+from pipeline.core import FrameStatus
+from stores import CampaignStore
 
 T0_US = 1_780_300_800_000_000          # 2026-06-01T08:00:00Z
 CAMPAIGN = """\
@@ -218,7 +218,7 @@ def test_interrupted_import_leaves_whole_rows_and_resumes(tmp_path, store):
 IMPORTER = """
 import sys
 from pipeline.acquisition._archive import import_archive
-from stores.campaign import CampaignStore
+from stores import CampaignStore
 store = CampaignStore.create(sys.argv[2])
 import_archive(sys.argv[1], store, progress=lambda done, total: print(done, flush=True))
 """

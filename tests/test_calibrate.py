@@ -1,20 +1,31 @@
-"""Zhang calibration on OpenCV's real left*.jpg photographs vs the reference in shared/data/README.md."""
+"""Zhang calibration on OpenCV's real left*.jpg photographs vs the reference in
+tests/data/opencv-left/README.md (the photographs and their licence live beside it)."""
 
 from pathlib import Path
 
 import numpy as np
 import pytest
 
-from pipeline.estimation._calibrate import calibrate_corners, calibrate_images
-from pipeline.core._geometry import Intrinsics, board_points_mm, project_points, rot_x, rot_y
+from pipeline.acquisition import import_archive
+from pipeline.config import parse_campaign
+from pipeline.core import Intrinsics, board_points_mm, project_points, rot_x, rot_y
+from pipeline.estimation import calibrate_corners, calibrate_images
+from pipeline.simulation import make_scenario, write_archive
+from stores import CampaignStore
 
-DATA = Path("/work/shared/data/opencv-left")
+DATA = Path(__file__).parent / "data" / "opencv-left"
 # README reference (OpenCV 5.1, classic detector + cornerSubPix 11x11, default flags)
 REF = {"rms": 0.409, "fx": 536.07, "fy": 536.02, "cx": 342.37, "cy": 235.54,
        "dist": (-0.2651, -0.0467, 0.0018, -0.0003, 0.2523)}
 
 
-@pytest.mark.skipif(not DATA.exists(), reason="shared calibration photographs not present")
+def test_the_opencv_left_photographs_are_all_there():
+    # the repository carries them (no skip): a missing or truncated copy fails here, by name
+    names = sorted(p.name for p in DATA.glob("left*.jpg"))
+    assert names == [f"left{k:02d}.jpg" for k in (1, 2, 3, 4, 5, 6, 7, 8, 9, 11, 12, 13, 15)]
+    assert (DATA / "LICENSE").is_file() and (DATA / "README.md").is_file()
+
+
 def test_calibrates_the_opencv_left_images_like_the_reference():
     cal = calibrate_images(DATA, 9, 6)
     assert len(cal.used) == 13 and not cal.rejected
@@ -50,11 +61,6 @@ def test_import_calibrates_an_archive_without_intrinsics(tmp_path):
     calibration (values and sigmas) in the store's campaign YAML and says so."""
     import yaml
 
-    from pipeline.acquisition._archive import import_archive
-    from pipeline.config import parse_campaign
-    from pipeline.simulation._scenarios import make_scenario
-    from pipeline.simulation._archive_writer import write_archive
-    from stores.campaign import CampaignStore
 
     scn = make_scenario("table4-x", captures=1, frames_per_capture=1, seed=2)
     archive = write_archive(scn, tmp_path / "a", calibration_views=9, with_intrinsics=False)

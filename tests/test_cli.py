@@ -6,8 +6,7 @@ import shutil
 
 import pytest
 
-from pipeline.simulation._scenarios import make_scenario
-from pipeline.simulation._archive_writer import write_archive
+from pipeline.simulation import make_scenario, write_archive
 from tests.conftest import run_cli
 
 

@@ -15,6 +15,7 @@ import numpy as np
 import pydantic
 import pytest
 
+from pipeline.simulation import make_scenario
 from plugins.base import SensorContext
 from plugins.cx1 import DEFAULT_FORMAT, CX1Tilt, LineError, nmea_checksum, parse_line
 from plugins.emulators.cx1 import CX1Emulator, Faults, PtyTransport, TcpTransport, sentence
@@ -263,7 +264,6 @@ def test_module_import_stays_light():
 
 
 def test_scenario_playback_follows_one_capture_per_period():
-    from pipeline.simulation._scenarios import make_scenario
 
     scenario = make_scenario("table4-y")
     tilt_y = [scenario.true_tilt_deg(k)[1] for k in range(3)]

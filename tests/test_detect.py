@@ -6,7 +6,8 @@ import cv2
 import numpy as np
 import pytest
 
-from pipeline.detection._search import (
+from pipeline.core import FrameStatus
+from pipeline.detection import (
     TargetSpec,
     Tracker,
     average_burst,
@@ -15,14 +16,13 @@ from pipeline.detection._search import (
     detect_target,
     fit_homography,
 )
-from pipeline.simulation._warp import (
+from pipeline.simulation import (
     SynthBoard,
     pose_homography,
     render_radiance,
     to_uint8,
     two_board_scene,
 )
-from pipeline.core._quality import FrameStatus
 
 SHAPE = (1400, 2000)           # smaller than the camera's frame: fast, same board size
 MOVING = TargetSpec("moving", 5, 4, 31.75, roi=(900, 800, 1300, 1200))

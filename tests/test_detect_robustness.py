@@ -11,9 +11,15 @@ import cv2
 import numpy as np
 import pytest
 
-from pipeline.detection._search import TargetSpec, Tracker, box_around, detect_target
-from pipeline.simulation._warp import SynthBoard, render_radiance, to_uint8, two_board_scene
-from pipeline.core._quality import FrameStatus
+from pipeline.core import FrameStatus
+from pipeline.detection import TargetSpec, Tracker, box_around, detect_target
+from pipeline.simulation import (
+    SynthBoard,
+    make_scenario,
+    render_radiance,
+    to_uint8,
+    two_board_scene,
+)
 
 SHAPE = (1400, 2000)
 MOVING = TargetSpec("moving", 5, 4, 31.75, roi=(900, 800, 1300, 1200))
@@ -189,7 +195,6 @@ def test_frames_without_boards_are_missing_and_fast(radiance, kind):
 
 def test_simulator_frames_tracked_with_correct_indices():
     """The project's simulator (ray-cast, distortion, shimmer, noise): both boards every frame."""
-    from pipeline.simulation._scenarios import make_scenario
 
     scn = make_scenario("table4-x", captures=2, frames_per_capture=2, noise="default", seed=1)
     specs = [TargetSpec(n, b.cols, b.rows, b.square_mm, scn.rois[n], scn.roles[n])

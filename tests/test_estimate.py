@@ -5,17 +5,23 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from pipeline.estimation.graph._crb import capture_data, lab_truth, table4_truth
-from pipeline.estimation._closed_forms import (
+from pipeline.core import (
+    DEFAULT_MOUNTING,
+    Quality,
+    rot_x,
+    rotation_matrix,
+    tilt_from_R_wc,
+    up_camera_from_tilt,
+)
+from pipeline.estimation import (
     METHODS,
     level_basis,
     solve,
     tilt_increment_rvec,
+    tilt_outliers,
     usable_corners,
 )
-from pipeline.core._geometry import rot_x, rotation_matrix, tilt_from_R_wc, up_camera_from_tilt
-from pipeline.core._measurements import DEFAULT_MOUNTING
-from pipeline.core._quality import Quality
+from pipeline.estimation.graph import capture_data, lab_truth, table4_truth
 
 
 def rmse(res, truth, skip_ref=True):
@@ -146,7 +152,6 @@ def test_reference_without_target_gives_all_nan_without_exception(table4_x):
 
 
 def test_tilt_spike_gate_flags_only_the_spike():
-    from pipeline.estimation._closed_forms import tilt_outliers
 
     tilt = np.zeros((8, 2))
     tilt[1:] = [0.2, -0.23]                  # the weight step is not a spike

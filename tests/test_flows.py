@@ -5,10 +5,14 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from pipeline.acquisition._archive import import_archive
-from pipeline.simulation._scenarios import make_scenario
-from pipeline.simulation._archive_writer import write_archive
-from stores.campaign import CampaignStore
+from pipeline.acquisition import import_archive
+from pipeline.config import ConfigError, parse_campaign
+from pipeline.core import UserError
+from pipeline.processing import _steps as process
+from pipeline.processing import burst_scatter_sigma_deg, tilt_sigma_note
+from pipeline.processing.flows import process_flow
+from pipeline.simulation import make_scenario, write_archive
+from stores import CampaignStore
 
 pytestmark = pytest.mark.slow
 
@@ -24,8 +28,6 @@ def small_store(tmp_path_factory):
 
 
 def test_flow_detects_once_and_solves(prefect_harness, small_store):
-    from pipeline.processing import _steps as process
-    from pipeline.processing.flows import process_flow
 
     lines = process_flow(small_store, ["stationary", "graph"])
     assert [line.split(":")[0] for line in lines] == ["stationary", "graph"]
@@ -50,7 +52,6 @@ def test_flow_detects_once_and_solves(prefect_harness, small_store):
 
 
 def test_flow_force_redoes_detection(prefect_harness, small_store):
-    from pipeline.processing.flows import process_flow
 
     process_flow(small_store, ["target"], force=True)
     store = CampaignStore.open(small_store)
@@ -59,8 +60,6 @@ def test_flow_force_redoes_detection(prefect_harness, small_store):
 
 
 def test_failed_run_is_recorded(prefect_harness, small_store):
-    from pipeline.core._errors import UserError
-    from pipeline.processing.flows import process_flow
 
     with pytest.raises(UserError, match="reference capture 99"):
         process_flow(small_store, ["graph"], reference=99)
@@ -73,8 +72,6 @@ def test_tilt_sigma_is_checked_against_the_readings_scatter(small_store, tmp_pat
     (10-100x the readings' scatter) gets a note that reaches the graph's results."""
     import yaml
 
-    from pipeline.processing import _steps as process
-    from pipeline.config import parse_campaign
 
     store = CampaignStore.open(small_store, mode="a")
     campaign, text = process.load_campaign_for(store)
@@ -91,7 +88,6 @@ def test_tilt_sigma_is_checked_against_the_readings_scatter(small_store, tmp_pat
 
 
 def test_burst_scatter_of_white_tilt_noise():
-    from pipeline.processing._steps import burst_scatter_sigma_deg, tilt_sigma_note
 
     rng = np.random.default_rng(0)
     t = np.arange(0, 100_000_000, 50_000)                   # 20 Hz for 100 s
@@ -109,8 +105,6 @@ def test_camera_drift_key_reaches_the_graph(small_store):
     motion and dz change (and stay near truth); a non-positive value is a file:line error."""
     import yaml
 
-    from pipeline.processing import _steps as process
-    from pipeline.config import ConfigError, parse_campaign
 
     store = CampaignStore.open(small_store, mode="a")
     campaign, text = process.load_campaign_for(store)
@@ -133,8 +127,6 @@ def test_slow_shimmer_ratio_sets_the_corner_sigma_floor(small_store):
     """processing.slow_shimmer_ratio is ρ in s·√(1/n + ρ²): 2-frame bursts, 0.5 → 0.3."""
     import yaml
 
-    from pipeline.processing import _steps as process
-    from pipeline.config import parse_campaign
 
     store = CampaignStore.open(small_store, mode="a")
     campaign, text = process.load_campaign_for(store)

@@ -12,7 +12,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from pipeline.core._quality import FrameStatus
+from pipeline.acquisition import Acquisition
+from pipeline.core import FrameStatus
+from pipeline.simulation import make_scenario
 from plugins.base import SensorContext, SensorFault
 from plugins.emulators.gige_camera import crop_roi, to_pixel_format
 from plugins.emulators.gige_camera import test_pattern as ramp
@@ -25,6 +27,7 @@ from plugins.gige import (
     fresh_stamp_ns,
     region_from,
 )
+from stores import CampaignStore
 
 REPO = Path(__file__).resolve().parents[1]
 WIDTH, HEIGHT = 640, 512
@@ -209,7 +212,6 @@ def test_a_burst_never_gets_frames_left_from_the_last_one(emulator):
 
 @pytest.mark.camera
 def test_frames_are_the_simulators_renders(emulator):
-    from pipeline.simulation._scenarios import make_scenario
 
     scene = make_scenario("table4-x", captures=2, frames_per_capture=1, seed=3)
     emu = emulator("--scenario", "table4-x", "--captures", "2", "--frames-per-capture", "1",
@@ -225,7 +227,6 @@ def test_frames_are_the_simulators_renders(emulator):
 
 @pytest.mark.camera
 def test_mono12_from_a_16_bit_render_keeps_its_low_bits(emulator):
-    from pipeline.simulation._scenarios import make_scenario
 
     scene = make_scenario("table4-y", captures=1, frames_per_capture=1, seed=4)
     emulator("--scenario", "table4-y", "--frames-per-capture", "1", "--seed", "4",
@@ -304,8 +305,6 @@ def test_a_second_emulator_on_the_same_address_refuses_to_start(emulator):
 
 @pytest.mark.camera
 def test_engine_continuous_mode_cuts_one_stream_into_captures(emulator, tmp_path):
-    from pipeline.acquisition._engine import Acquisition
-    from stores.campaign import CampaignStore
 
     emu = emulator()
     camera, _ = make_camera()

@@ -7,11 +7,28 @@ import pytest
 
 pytest.importorskip("gtsam")
 
-from pipeline.estimation.graph._crb import capture_data, crb_sigma_mm, lab_truth, table4_truth
-from pipeline.estimation._closed_forms import SolveOptions, solve
-from pipeline.core._geometry import Intrinsics
-from pipeline.estimation.graph._solve import IncrementalGraph, displacement_jacobian
-from pipeline.core._quality import Quality
+from pipeline.core import Intrinsics, Quality, rotation_vector
+from pipeline.estimation import (
+    SolveOptions,
+    board_pose_candidates,
+    board_poses,
+    capture_windows,
+    solve,
+    tilt_constrained_poses,
+    tilt_up_vectors,
+)
+from pipeline.estimation.graph import _conditioning as GC
+from pipeline.estimation.graph import _marginals as GM
+from pipeline.estimation.graph import _solve as G
+from pipeline.estimation.graph import capture_data, crb_sigma_mm, lab_truth, table4_truth
+from pipeline.estimation.graph._solve import (
+    IncrementalGraph,
+    build_graph,
+    campaign_tilt_constrained,
+    displacement_jacobian,
+    initial_values,
+    prepare,
+)
 
 
 def err(res, truth):
@@ -177,14 +194,6 @@ def test_aspect_ratio_error_is_refined_not_read_as_board_tilt():
 def test_reference_mirror_pose_is_rejected_by_the_campaign():
     """A reference view that picks IPPE's mirror solution (near-equal RMS at 9.75 m) must not
     seed every capture: the campaign's summed reprojection error chooses the true one."""
-    from pipeline.estimation._closed_forms import (
-        _tilt_constrained,
-        board_pose_candidates,
-        board_poses,
-        tilt_up_vectors,
-    )
-    from pipeline.core._geometry import rotation_vector
-    from pipeline.estimation.graph._solve import campaign_tilt_constrained
 
     C = 24
     truth = lab_truth(np.zeros((C, 3)), np.linspace(0.0, -0.004, C))
@@ -203,7 +212,7 @@ def test_reference_mirror_pose_is_rejected_by_the_campaign():
     R_cb[ref], t_cb[ref] = mirror[0], mirror[1]
     forced = replace(free, R_cb=R_cb, t_cb_mm=t_cb)
     up = tilt_up_vectors(data)
-    assert off_deg(_tilt_constrained(data, name, forced, up, SolveOptions()).R_cb[ref]) > 5.0
+    assert off_deg(tilt_constrained_poses(data, name, forced, up, SolveOptions()).R_cb[ref]) > 5.0
     chosen = campaign_tilt_constrained(data, name, forced, up, SolveOptions())
     assert off_deg(chosen.R_cb[ref]) < 3.0
     assert off_deg(chosen.R_cb[-1], -1) < 3.0       # every capture inherits the choice
@@ -215,7 +224,6 @@ def test_coarse_start_reaches_the_direct_optimum():
     is closer to the optimum in the common mode the closed forms get wrong."""
     import gtsam
 
-    from pipeline.estimation.graph import _solve as G
 
     C = 200
     truth = random_campaign(C, 11)
@@ -239,7 +247,6 @@ def test_coarse_start_reaches_the_direct_optimum():
 def test_windows_cover_the_campaign_and_agree_with_one_graph():
     """300 captures in windows of 100 (each with the reference) vs one graph: every capture
     solved once, the reference at zero, displacements within the sigmas of the whole."""
-    from pipeline.estimation._closed_forms import capture_windows
 
     wins = capture_windows(301, 0, 100)
     assert [len(w) for w in wins] == [101, 101, 101] and all(w[0] == 0 for w in wins)
@@ -269,9 +276,6 @@ def test_tiny_pixel_sigmas_keep_exact_marginals():
     not, and honest sigmas, with the calibration prior left as it is."""
     import gtsam
 
-    from pipeline.estimation.graph import _conditioning as GC
-    from pipeline.estimation.graph import _marginals as GM
-    from pipeline.estimation.graph._solve import build_graph, initial_values, prepare
 
     truth = random_campaign(16, 3, span_mm=20.0)
 

@@ -5,9 +5,21 @@ how honest they are on many captures)."""
 import numpy as np
 import pytest
 
-from pipeline.detection._burst import average_burst, board_scale_sigma_px
-from pipeline.core._geometry import board_points_mm
-from pipeline.processing._steps import SLOW_SHIMMER_RATIO, effective_corner_sigma_px, shrunk_sigma_px
+from pipeline.acquisition import import_archive
+from pipeline.core import board_points_mm
+from pipeline.detection import average_burst, board_scale_sigma_px
+from pipeline.processing import (
+    SLOW_SHIMMER_RATIO,
+    assemble,
+    detect_frames,
+    effective_corner_sigma_px,
+    load_campaign_for,
+    pending_detection,
+    shrunk_sigma_px,
+    solve_method,
+)
+from pipeline.simulation import make_scenario, write_archive
+from stores import CampaignStore
 
 GRID_PX = board_points_mm(5, 4, 34.0)[:, :2] + [800.0, 900.0]     # a 5×4 board of 34 px squares
 
@@ -76,17 +88,6 @@ def test_import_process_gives_finite_graph_sigmas_from_the_archive_calibration(t
     simulator's camera.intrinsics_sigma reaches the graph, corner sigmas are board-scale ones."""
     import yaml
 
-    from pipeline.acquisition._archive import import_archive
-    from pipeline.processing._steps import (
-        assemble,
-        detect_frames,
-        load_campaign_for,
-        pending_detection,
-        solve_method,
-    )
-    from pipeline.simulation._scenarios import make_scenario
-    from pipeline.simulation._archive_writer import write_archive
-    from stores.campaign import CampaignStore
 
     scn = make_scenario("table4-x", captures=3, frames_per_capture=3, seed=4)
     archive = write_archive(scn, tmp_path / "a")

@@ -8,16 +8,17 @@ import cv2
 import numpy as np
 import pytest
 
-from pipeline.core._geometry import Intrinsics, distort_normalized
-from pipeline.simulation._noise_profiles import PROFILES, get_profile
-from pipeline.simulation._render import (
+from pipeline.core import Intrinsics, distort_normalized
+from pipeline.simulation import (
+    PROFILES,
     WHITE,
     distortion_jacobian_px,
     expose,
+    get_profile,
+    make_scenario,
     shimmer_field,
     undistort_normalized,
 )
-from pipeline.simulation._scenarios import make_scenario
 
 INTR = Intrinsics(10416.7, 10416.7, 1299.4, 1021.7, (-0.05, 0.08, 2e-4, -1e-4, 0.0))
 

@@ -10,15 +10,16 @@ import numpy as np
 import pytest
 import yaml
 
-from pipeline.core._geometry import displacement_eq18, rotation_vector, tilt_from_R_wc
-from pipeline.simulation._scenarios import (
+from pipeline.config import parse_campaign
+from pipeline.core import displacement_eq18, rotation_vector, tilt_from_R_wc
+from pipeline.simulation import (
     CANTILEVER_MM,
     SCENARIOS,
     TABLE_DISPLACEMENTS_MM,
     make_scenario,
     tilt_deg_many,
+    write_archive,
 )
-from pipeline.simulation._archive_writer import write_archive
 
 ISO_Z = re.compile(r"^\d{4}-\d\d-\d\dT\d\d:\d\d:\d\d\.\d{6}Z$")
 
@@ -164,7 +165,6 @@ def test_config_intrinsics_differ_from_truth_except_clean():
 
 
 def test_campaign_dict_passes_the_campaign_schema():
-    from pipeline.config import parse_campaign
 
     scn = make_scenario("table4-y", frames_per_capture=3)
     text = yaml.safe_dump(scn.campaign_dict(), sort_keys=False)
@@ -192,7 +192,6 @@ def _rows(path):
 
 
 def test_write_archive_files_and_headers(tmp_path):
-    from pipeline.config import parse_campaign
 
     scn = make_scenario("table4-x", captures=2, frames_per_capture=1, seed=1)
     calls = []

@@ -6,6 +6,8 @@ import sys
 import textwrap
 import time
 
+from pipeline.core import relay_signals
+
 CHILD = textwrap.dedent("""
     import signal, sys, threading
     from pipeline.core._signals import relay_signals
@@ -41,7 +43,6 @@ def test_a_signal_storm_during_event_waits_neither_hangs_nor_recurses():
 def test_outside_the_main_thread_nothing_is_installed():
     import threading
 
-    from pipeline.core._signals import relay_signals
 
     before = signal.getsignal(signal.SIGUSR1)
     seen = []

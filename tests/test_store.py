@@ -12,8 +12,8 @@ import pytest
 import xarray as xr
 import zarr
 
-from pipeline.core._quality import FrameStatus
-from stores.campaign import CampaignStore, StoreError
+from pipeline.core import FrameStatus
+from stores import CampaignStore, StoreError
 from tests.conftest import sigkill_after
 
 T0_US = 1_780_300_800_000_000          # 2026-06-01T08:00:00Z
@@ -176,7 +176,7 @@ def test_reader_ignores_uncommitted_rows_and_append_open_truncates(store):
 
 WRITER = textwrap.dedent("""
     import sys, numpy as np
-    from stores.campaign import CampaignStore, StoreError
+    from stores import CampaignStore, StoreError
     store = CampaignStore.create(sys.argv[1])
     i = 0
     while True:
@@ -275,7 +275,7 @@ def test_events_counted_per_section_and_kind(store):
 
 
 def test_store_import_does_not_pull_heavy_optional_libraries():
-    code = ("import sys, stores.campaign, pipeline.acquisition._archive; "
+    code = ("import sys, stores, pipeline.acquisition._archive; "
             "print(sorted(m for m in ('xarray', 'cv2', 'prefect', 'gtsam', 'gi') if m in sys.modules))")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "[]"
@@ -356,7 +356,7 @@ def test_recovery_spares_a_group_whose_writer_is_alive(store):
 
 LOGGER = textwrap.dedent("""
     import sys
-    from stores.campaign import CampaignStore
+    from stores import CampaignStore
     store = CampaignStore.open(sys.argv[1], "a")
     for i in range(25):
         store.log_event(sys.argv[2], "tick", f"{sys.argv[2]} {i}")

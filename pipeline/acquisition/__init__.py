@@ -1,0 +1,39 @@
+"""Acquisition: the engine (bursts on schedule, series threads, one clock), its run report,
+``hivbdm acquire``, the camera clock fit and the archive import.
+"""
+
+from pipeline.acquisition._archive import (
+    ArchiveError,
+    check_archive,
+    format_time_us,
+    import_archive,
+    parse_time_us,
+    read_archive_table,
+)
+from pipeline.acquisition._clock import (
+    fit_camera_clock,
+)
+from pipeline.acquisition._command import (
+    acquire_command,
+    print_progress,
+    run_acquisition,
+)
+from pipeline.acquisition._engine import (
+    Acquisition,
+    continuous_mode,
+)
+
+__all__ = [
+    "Acquisition",
+    "ArchiveError",
+    "acquire_command",
+    "check_archive",
+    "continuous_mode",
+    "fit_camera_clock",
+    "format_time_us",
+    "import_archive",
+    "parse_time_us",
+    "print_progress",
+    "read_archive_table",
+    "run_acquisition",
+]

@@ -18,7 +18,9 @@ from pathlib import Path
 
 import numpy as np
 
-from pipeline.core._quality import FrameStatus
+from pipeline.core import FrameStatus
+from pipeline.estimation import calibrate_images
+from stores import variable_attrs
 
 EPOCH = datetime(1970, 1, 1, tzinfo=UTC)
 FRAME_BATCH = 4                  # frames per committed append: a few chunks, bounded memory
@@ -361,7 +363,6 @@ def calibrate_at_import(root: Path, campaign_yaml: str) -> tuple[str, str] | Non
     import cv2
     import yaml
 
-    from pipeline.estimation._calibrate import calibrate_images
 
     campaign = yaml.safe_load(campaign_yaml) or {}
     camera = campaign.get("camera") or {}
@@ -416,7 +417,6 @@ def _import_series(store, section: str, table: ArchiveTable, report: ImportRepor
 
 
 def _declared_units(name: str) -> tuple[str, str]:
-    from stores._layout import variable_attrs
 
     try:
         attrs = variable_attrs(name, None)

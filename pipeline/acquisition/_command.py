@@ -14,13 +14,15 @@ from collections.abc import Callable
 
 from pipeline.acquisition._engine import Acquisition
 from pipeline.acquisition._report import AcquisitionReport
-from pipeline.core._signals import relay_signals
+from pipeline.config import load_campaign
+from pipeline.core import UserError, relay_signals
 from plugins.base import SensorContext
+from plugins.registry import get_plugin
+from stores import CampaignStore
 
 
 def build_plugins(campaign, log: Callable[[str, str, str], None] | None = None):
     """(camera plugin or None, {section: series plugin}) from the campaign's sensor sections."""
-    from plugins.registry import get_plugin
 
     camera, series = None, {}
     for name, section in campaign.sensor_sections().items():
@@ -71,9 +73,6 @@ def acquire_command(config_path: str, *, captures: int | None = None,
     """`hivbdm acquire CONFIG [--captures N] [--store S]`: until N captures, Ctrl-C or SIGTERM."""
     from pathlib import Path
 
-    from pipeline.config import load_campaign
-    from pipeline.core._errors import UserError
-    from stores.campaign import CampaignStore
 
     campaign = load_campaign(config_path)
     path = store or campaign.store

@@ -33,11 +33,10 @@ from collections.abc import Callable
 
 import numpy as np
 
+from pipeline.acquisition._clock import fit_camera_clock, frame_times_us
 from pipeline.acquisition._report import AcquisitionReport, SeriesStats
 from pipeline.acquisition._series import SERIES_FLUSH_S, _SeriesThread
-from pipeline.acquisition._clock import fit_camera_clock, frame_times_us
-from pipeline.core._quality import FrameStatus
-from pipeline.core._signals import relay_signals
+from pipeline.core import FrameStatus, relay_signals
 from plugins.base import CameraPlugin, Frame, SensorContext, SensorFault, SeriesPlugin, host_time_us
 
 CLOCK_JUMP_US = 500_000        # a burst this far off the fit means a new camera clock

@@ -1,0 +1,71 @@
+"""The leaf of the pipeline: frames and geometry, quality codes, measurement records,
+user errors, signal handling and small shared types. It imports nothing else of the project.
+"""
+
+from pipeline.core._errors import (
+    UserError,
+)
+from pipeline.core._geometry import (
+    UP_WORLD,
+    Board,
+    Intrinsics,
+    board_points_mm,
+    displacement_eq18,
+    distort_normalized,
+    project_points,
+    rot_x,
+    rot_y,
+    rot_z,
+    rotation_matrix,
+    rotation_vector,
+    tilt_from_R_wc,
+    up_camera_from_tilt,
+)
+from pipeline.core._measurements import (
+    DEFAULT_MOUNTING,
+    CaptureData,
+    MethodResult,
+    merge_windows,
+)
+from pipeline.core._quality import (
+    FrameStatus,
+    Quality,
+    flag_attrs,
+)
+from pipeline.core._signals import (
+    relay_signals,
+)
+from pipeline.core._types import (
+    PixelBox,
+    Window,
+    host_time_us,
+)
+
+__all__ = [
+    "DEFAULT_MOUNTING",
+    "UP_WORLD",
+    "Board",
+    "CaptureData",
+    "FrameStatus",
+    "Intrinsics",
+    "MethodResult",
+    "PixelBox",
+    "Quality",
+    "UserError",
+    "Window",
+    "board_points_mm",
+    "displacement_eq18",
+    "distort_normalized",
+    "flag_attrs",
+    "host_time_us",
+    "merge_windows",
+    "project_points",
+    "relay_signals",
+    "rot_x",
+    "rot_y",
+    "rot_z",
+    "rotation_matrix",
+    "rotation_vector",
+    "tilt_from_R_wc",
+    "up_camera_from_tilt",
+]

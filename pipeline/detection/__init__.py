@@ -1,0 +1,35 @@
+"""Two-target checkerboard detection: target search, the tracker, corner refinement and
+burst averaging, with corners in the contract's canonical order.
+"""
+
+from pipeline.detection._burst import (
+    BurstAverage,
+    affine_basis,
+    average_burst,
+    board_scale_sigma_px,
+)
+from pipeline.detection._search import (
+    TargetDetection,
+    TargetSpec,
+    box_around,
+    canonical_order,
+    detect_target,
+    fit_homography,
+)
+from pipeline.detection._track import (
+    Tracker,
+)
+
+__all__ = [
+    "BurstAverage",
+    "TargetDetection",
+    "TargetSpec",
+    "Tracker",
+    "affine_basis",
+    "average_burst",
+    "board_scale_sigma_px",
+    "box_around",
+    "canonical_order",
+    "detect_target",
+    "fit_homography",
+]

@@ -7,7 +7,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from pipeline.core._quality import FrameStatus
+from pipeline.core import FrameStatus
 
 MAD_TO_SIGMA = 1.4826
 FLOOR_PX = 0.02   # frames within this RMS of the burst median are never rejected

@@ -16,8 +16,8 @@ from dataclasses import dataclass, field
 import cv2
 import numpy as np
 
+from pipeline.core import FrameStatus, Window
 from pipeline.detection._refine import refine_grid
-from pipeline.core._quality import FrameStatus
 
 SB_FLAGS = cv2.CALIB_CB_ACCURACY   # SB's own sub-pixel mode (2× upsampling): used without refine
 SB_LOCATE_FLAGS = 0                # fast SB, then refine_grid (more accurate than ACCURACY)
@@ -31,9 +31,6 @@ PLACE_MAX_SQ = 0.35     # a sub-grid is placed only if it lies within this many 
 PLACE_MARGIN_SQ = 0.3   # ... and every other placement is worse by at least this many squares
 
 MAD_TO_SIGMA = 1.4826
-
-Window = tuple[int, int, int, int]  # (x0, y0, x1, y1) pixels, end exclusive
-
 
 @dataclass(frozen=True)
 class TargetSpec:
@@ -341,21 +338,3 @@ def detect_target(
     placed = place_subgrid(refine_grid(image, sub) if refine else sub, predicted_px,
                            spec.cols, spec.rows)
     return missing(spec, window) if placed is None else validated(placed, spec, window)
-
-
-# Public API in one place. detect_track imports this module, so Tracker is resolved lazily.
-from pipeline.detection._burst import BurstAverage, average_burst
-
-
-def __getattr__(name: str):
-    if name == "Tracker":
-        from pipeline.detection._track import Tracker
-
-        return Tracker
-    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
-
-__all__ = [
-    "BurstAverage", "TargetDetection", "TargetSpec",
-    "Tracker",  # noqa: F822  (resolved by __getattr__)
-    "average_burst", "box_around", "canonical_order", "detect_target", "fit_homography",
-]

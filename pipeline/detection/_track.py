@@ -22,6 +22,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
+from pipeline.core import FrameStatus
 from pipeline.detection._search import (
     TargetDetection,
     TargetSpec,
@@ -35,7 +36,6 @@ from pipeline.detection._search import (
     missing,
     square_size_px,
 )
-from pipeline.core._quality import FrameStatus
 
 BORDER_SQ = 1.3          # outer squares + white margin around the inner corners, in squares
 MASK_SQ = 1.8            # painted-out box around a found board, in squares

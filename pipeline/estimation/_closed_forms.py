@@ -14,49 +14,28 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from pipeline.core._geometry import (
+from pipeline.core import (
+    CaptureData,
     Intrinsics,
+    MethodResult,
+    Quality,
     displacement_eq18,
+    merge_windows,
+    project_points,
     rotation_matrix,
     rotation_vector,
     up_camera_from_tilt,
 )
-from pipeline.core._measurements import CaptureData, MethodResult
-from pipeline.core._quality import Quality
+from pipeline.estimation._options import (
+    CORNER_OUTLIER_PX,
+    MAX_RMS_PX,
+    MIN_CORNERS,
+    TILT_GATE_DEG,
+    TILT_GATE_WINDOW,
+    SolveOptions,
+)
 
 METHODS = ("stationary", "target", "tilt", "graph")
-
-CORNER_SIGMA_PX = 0.05          # default one-sigma of a burst-averaged corner coordinate
-MIN_CORNERS = 6                 # fewest corners of one board for a pose
-MAX_RMS_PX = 2.0                # a closed-form pose with a worse reprojection RMS is rejected
-HUBER_K = 3.0                   # Huber threshold in sigmas: 1.345 cost 9% RMSE in depth here (measured)
-PRINCIPAL_POINT_SIGMA_PX = 5.0  # calibration prior when the campaign gives no sigmas
-FOCAL_SIGMA_PX = 1.0            # cap: at 9.75 m the frames add no information on f (see graph)
-K1_SIGMA, K2_SIGMA, P_SIGMA = 0.02, 0.2, 2e-4
-TILT_GATE_DEG = 0.5             # a reading this far from its neighbours' median is an outlier
-TILT_GATE_WINDOW = 2            # neighbours on each side for that median
-CORNER_OUTLIER_PX = 1.0         # a corner this far (and 5x the median) from its pose is dropped
-YAW_SIGMA_DEG = 0.01            # camera yaw about gravity vs the reference (the tilt cannot see it)
-PIER_ROTATION_SIGMA_DEG = 1.0   # moving-target rotation freedom when pier_rotation is on
-
-
-@dataclass(frozen=True)
-class SolveOptions:
-    """Noise levels and switches of the solvers; None means 'from the data, else the default'."""
-
-    corner_sigma_px: float | None = None
-    tilt_sigma_deg: float | None = None
-    intrinsics_sigma: dict[str, float] | None = None
-    huber_k: float | None = HUBER_K          # None: plain least squares only
-    pier_rotation: bool = False              # graph: let the moving target rotate too
-    use_tilt: bool = True                    # graph: attitude factors from the CX-1
-    yaw_sigma_deg: float | None = YAW_SIGMA_DEG  # graph, with tilt: yaw prior vs reference
-    drift_sigma_mm: float | None = None      # graph: between-factor on consecutive camera poses
-    refine_intrinsics: bool = True           # graph: Cal3DS2 variable on its prior
-    marginals: bool = True                   # graph: compute sigmas
-    window_captures: int | None = None       # graph: solve windows of this many captures
-    min_corners: int = MIN_CORNERS
-
 
 def solve(method: str, data: CaptureData, options: SolveOptions | None = None) -> MethodResult:
     """Run one method on a campaign (or a window of it)."""
@@ -86,8 +65,7 @@ def solve_graph_windows(data: CaptureData, options: SolveOptions) -> MethodResul
     window holds the reference capture, so all displacements share its frame and origin; each
     window estimates the common variables (boards, intrinsics) anew, so a window boundary can
     step by a fraction of the sigmas."""
-    from pipeline.estimation.graph._solve import solve_graph
-    from pipeline.core._measurements import merge_windows
+    from pipeline.estimation.graph import solve_graph
 
     size = options.window_captures
     if size is None or data.n_captures <= size + 1:
@@ -223,7 +201,6 @@ def board_poses(data: CaptureData, name: str, min_corners: int = MIN_CORNERS) ->
 
 def _drop_outlier_corners(pts, img, mask, R, t, intr: Intrinsics) -> np.ndarray:
     """Mask without corners far from the pose's reprojection (a wrong detection)."""
-    from pipeline.core._geometry import project_points
 
     r = np.full(len(pts), np.inf)
     r[mask] = np.linalg.norm(project_points(pts[mask], R, t, intr) - img[mask], axis=1)
@@ -309,7 +286,7 @@ def tilt_up_vectors(data: CaptureData, notes: list[str] | None = None) -> np.nda
 
 # --- methods ---------------------------------------------------------------------------------
 
-def _empty_result(method: str, data: CaptureData) -> MethodResult:
+def empty_result(method: str, data: CaptureData) -> MethodResult:
     C = data.n_captures
     nan3 = lambda: np.full((C, 3), np.nan)
     return MethodResult(
@@ -328,7 +305,7 @@ def _merge_quality(q: np.ndarray, other: np.ndarray) -> None:
 
 
 def _start(method: str, data: CaptureData, options: SolveOptions, names: list[str]):
-    res = _empty_result(method, data)
+    res = empty_result(method, data)
     if data.quality is not None:
         _merge_quality(res.quality, np.asarray(data.quality))
     poses = {n: board_poses(data, n, options.min_corners) for n in names}
@@ -379,11 +356,11 @@ def solve_tilt(data: CaptureData, options: SolveOptions) -> MethodResult:
     if no_tilt[ref]:
         res.notes.append(f"reference capture {ref} has no tilt: all NaN")
         return _finish(res, data, {})
-    constrained = {n: _tilt_constrained(data, n, free[n], up, options) for n in free}
+    constrained = {n: tilt_constrained_poses(data, n, free[n], up, options) for n in free}
     return _compose_eq18(res, data, constrained[s], {m: constrained[m] for m in data.moving})
 
 
-def _tilt_constrained(data, name, free: BoardPoses, up, options, captures=None) -> BoardPoses:
+def tilt_constrained_poses(data, name, free: BoardPoses, up, options, captures=None) -> BoardPoses:
     """Board poses with R_i = Rodrigues(rvec(R_ref) + Δr_i) and translation re-solved (Eq. 19/20);
     only at ``captures`` (indices) when given, NaN elsewhere."""
     ref = data.reference

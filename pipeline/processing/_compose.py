@@ -12,8 +12,7 @@ import numpy as np
 import xarray as xr
 
 from pipeline import __version__
-from pipeline.core._measurements import MethodResult
-from pipeline.core._quality import Quality, flag_attrs
+from pipeline.core import MethodResult, Quality, flag_attrs
 
 TIME_ENCODING = {"units": "microseconds since 1970-01-01", "dtype": "int64",
                  "calendar": "proleptic_gregorian"}

@@ -9,6 +9,9 @@ from pathlib import Path
 
 import numpy as np
 
+from pipeline.core import UserError
+from stores import CampaignStore
+
 METHOD_COLORS = {"stationary": "#9e9e9e", "target": "#e07b39", "tilt": "#3a7dc9", "graph": "#2e9e5b"}
 PAPER_RESULTS = Path(__file__).with_name("paper_results.json")
 AXES = ("x", "y", "z")
@@ -190,13 +193,11 @@ def _plot_camera(results, out: Path) -> Path | None:
 def write_report(store_path: str, out_dir: str, truth: str | None = None,
                  paper_case: str | None = None) -> Path:
     """Write PNG plots and index.html for every method in the store; return the HTML path."""
-    from stores.campaign import CampaignStore
 
     store = CampaignStore.open(store_path, mode="r")
     results = {m: store.read_results(m) for m in ("stationary", "target", "tilt", "graph")
                if m in store.methods()}
     if not results:
-        from pipeline.core._errors import UserError
 
         raise UserError(f"{store_path}: no results yet; run `hivbdm process --store {store_path}`")
     out = Path(out_dir)

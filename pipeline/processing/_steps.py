@@ -12,8 +12,10 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from pipeline.config import Campaign, config_hash, parse_campaign
-from pipeline.core._measurements import CaptureData
-from pipeline.core._quality import FrameStatus, Quality
+from pipeline.core import CaptureData, FrameStatus, Quality, UserError
+from pipeline.detection import TargetSpec, Tracker, average_burst
+from pipeline.estimation import SolveOptions, solve
+from pipeline.processing._compose import compose_results
 
 log = logging.getLogger("hivbdm.process")
 
@@ -57,7 +59,6 @@ def load_campaign_for(store, config_path: str | None = None) -> tuple[Campaign, 
     """The campaign of a store: the YAML stored with the data, or an explicit override file."""
     from pathlib import Path
 
-    from pipeline.core._errors import UserError
 
     if config_path:
         text, name = Path(config_path).read_text(), config_path
@@ -69,7 +70,6 @@ def load_campaign_for(store, config_path: str | None = None) -> tuple[Campaign, 
 
 
 def target_specs(campaign: Campaign):
-    from pipeline.detection._search import TargetSpec
 
     roles = campaign.roles()
     return [TargetSpec(name=n, cols=t.cols, rows=t.rows, square_mm=t.square_mm,
@@ -109,7 +109,6 @@ def _seed_tracker(tracker, store, names: list[str]) -> None:
 
 def detect_frames(store, campaign: Campaign, frames: np.ndarray, batch: int = 10) -> dict[str, int]:
     """Detect both targets in the given frames (in order) and append the detections."""
-    from pipeline.detection._search import Tracker
 
     specs = target_specs(campaign)
     names = [s.name for s in specs]
@@ -211,11 +210,9 @@ def _window_means(t_us: np.ndarray, values: dict[str, np.ndarray], t0: np.ndarra
 
 def assemble(store, campaign: Campaign, reference: int | None = None) -> Assembled:
     """Burst-average the detections per capture and synchronize tilt, temperature and LVDT."""
-    from pipeline.detection._search import average_burst
 
     det = store.read_detections()
     if det is None or not len(det["frame"]):
-        from pipeline.core._errors import UserError
 
         raise UserError(f"{store.path}: no detections to solve (no frames imported?)")
     names = list(det["targets"])
@@ -285,12 +282,10 @@ def assemble(store, campaign: Campaign, reference: int | None = None) -> Assembl
     ref = campaign.reference_capture if reference is None else reference
     ref_pos = np.flatnonzero(caps == ref)
     if not len(ref_pos):
-        from pipeline.core._errors import UserError
 
         raise UserError(f"reference capture {ref} is not in the store (captures {caps.min()}–{caps.max()})")
     cam = campaign.camera
     if cam.intrinsics is None:
-        from pipeline.core._errors import UserError
 
         raise UserError("camera.intrinsics missing: calibrate first (docs/estimation.md)")
     tilt_kw = {}
@@ -309,7 +304,6 @@ def solve_method(method: str, assembled: Assembled, campaign: Campaign):
     """Run one method (pure solver) on assembled captures."""
     from dataclasses import replace
 
-    from pipeline.estimation._closed_forms import SolveOptions, solve
 
     options = replace(SolveOptions(), corner_sigma_px=campaign.processing.corner_sigma_px,
                       pier_rotation=campaign.processing.pier_rotation,
@@ -322,7 +316,6 @@ def solve_method(method: str, assembled: Assembled, campaign: Campaign):
 
 
 def store_result(store, method: str, result, assembled: Assembled, yaml_text: str) -> None:
-    from pipeline.processing._compose import compose_results
 
     ds = compose_results(result, capture=assembled.capture, time_us=assembled.data.time_us,
                          synced=assembled.synced,
@@ -335,7 +328,6 @@ def store_result(store, method: str, result, assembled: Assembled, yaml_text: st
 
 def check_methods(methods: list[str], campaign: Campaign, explicit: bool) -> list[str]:
     """Refuse `tilt` without a tilt section (or drop it from `all`), with a clear message."""
-    from pipeline.core._errors import UserError
 
     if campaign.tilt is None and "tilt" in methods:
         if explicit:

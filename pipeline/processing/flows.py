@@ -14,13 +14,13 @@ import numpy as np
 from prefect import flow, get_run_logger, task
 
 from pipeline.processing import _steps as process
+from stores import CampaignStore
 
 DETECT_BATCH_FRAMES = 200   # frames per detection task: bounded memory, visible progress
 
 
 @task(name="load")
 def load_task(store_path: str, config_path: str | None, force: bool) -> dict:
-    from stores.campaign import CampaignStore
 
     store = CampaignStore.open(store_path, mode="a")
     _, text = process.load_campaign_for(store, config_path)   # validates before any work
@@ -32,7 +32,6 @@ def load_task(store_path: str, config_path: str | None, force: bool) -> dict:
 
 @task(name="detect")
 def detect_task(store_path: str, loaded: dict, frames: np.ndarray) -> dict[str, int]:
-    from stores.campaign import CampaignStore
 
     store = CampaignStore.open(store_path, mode="a")
     campaign, _ = process.load_campaign_for(store, loaded["config_path"])
@@ -41,7 +40,6 @@ def detect_task(store_path: str, loaded: dict, frames: np.ndarray) -> dict[str, 
 
 @task(name="solve")
 def solve_task(store_path: str, loaded: dict, method: str, reference: int | None):
-    from stores.campaign import CampaignStore
 
     store = CampaignStore.open(store_path, mode="r")
     campaign, _ = process.load_campaign_for(store, loaded["config_path"])
@@ -51,7 +49,6 @@ def solve_task(store_path: str, loaded: dict, method: str, reference: int | None
 
 @task(name="store")
 def store_task(store_path: str, loaded: dict, method: str, assembled, result) -> str:
-    from stores.campaign import CampaignStore
 
     store = CampaignStore.open(store_path, mode="a")
     process.store_result(store, method, result, assembled, loaded["yaml"])
@@ -84,7 +81,6 @@ def process_flow(store_path: str, methods: list[str], reference: int | None = No
 
 def _log_run(store_path: str, kind: str, message: str) -> None:
     """Record the run in the store's event log (read by `hivbdm campaign status`)."""
-    from stores.campaign import CampaignStore
 
     try:
         CampaignStore.open(store_path, mode="a").log_event("process", kind, message)
@@ -96,7 +92,6 @@ def run_process(store_path: str, *, method: str = "graph", reference: int | None
                 force: bool = False, config: str | None = None) -> str:
     """What `hivbdm process` runs: the flow, and a short summary of what it did."""
     methods = list(process.METHODS) if method == "all" else [method]
-    from stores.campaign import CampaignStore
 
     store = CampaignStore.open(store_path, mode="r")   # a missing store is a user error, before Prefect
     campaign, _ = process.load_campaign_for(store, config)

@@ -1,0 +1,63 @@
+"""The simulator: frame renderer, noise profiles, scenario presets with their truth, the
+archive writer of ``hivbdm simulate`` and exact warp renders for detection tests.
+"""
+
+from pipeline.simulation._archive_writer import (
+    write_archive,
+)
+from pipeline.simulation._noise_profiles import (
+    PROFILES,
+    get_profile,
+)
+from pipeline.simulation._render import (
+    WHITE,
+    background_texture,
+    distortion_jacobian_px,
+    expose,
+    shimmer_field,
+    undistort_normalized,
+    vignette_map,
+)
+from pipeline.simulation._scenarios import (
+    CANTILEVER_MM,
+    SCENARIOS,
+    TABLE_DISPLACEMENTS_MM,
+    burst_tilt_sigma_deg,
+    cx1_reading,
+    lvdt_reading,
+    make_scenario,
+    tilt_deg_many,
+)
+from pipeline.simulation._warp import (
+    SynthBoard,
+    pose_homography,
+    render_radiance,
+    to_uint8,
+    two_board_scene,
+)
+
+__all__ = [
+    "CANTILEVER_MM",
+    "PROFILES",
+    "SCENARIOS",
+    "TABLE_DISPLACEMENTS_MM",
+    "WHITE",
+    "SynthBoard",
+    "background_texture",
+    "burst_tilt_sigma_deg",
+    "cx1_reading",
+    "distortion_jacobian_px",
+    "expose",
+    "get_profile",
+    "lvdt_reading",
+    "make_scenario",
+    "pose_homography",
+    "render_radiance",
+    "shimmer_field",
+    "tilt_deg_many",
+    "to_uint8",
+    "two_board_scene",
+    "undistort_normalized",
+    "vignette_map",
+    "write_archive",
+]

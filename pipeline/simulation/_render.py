@@ -16,7 +16,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from pipeline.core._geometry import Board, Intrinsics, distort_normalized
+from pipeline.core import Board, Intrinsics, distort_normalized
 from pipeline.simulation._noise_profiles import NoiseProfile
 
 BLACK = 0.05        # reflectance of a black square

@@ -14,7 +14,8 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
-from pipeline.core._geometry import (
+from pipeline.core import (
+    DEFAULT_MOUNTING,
     UP_WORLD,
     Board,
     Intrinsics,
@@ -26,7 +27,6 @@ from pipeline.core._geometry import (
     rotation_vector,
     tilt_from_R_wc,
 )
-from pipeline.core._measurements import DEFAULT_MOUNTING
 from pipeline.simulation._noise_profiles import NoiseProfile, get_profile
 from pipeline.simulation._render import (
     BoardInView,

@@ -12,7 +12,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from pipeline.core._geometry import Intrinsics, rot_x, rot_y, rot_z
+from pipeline.core import Intrinsics, rot_x, rot_y, rot_z
 
 LAB_INTRINSICS = Intrinsics(fx=10416.7, fy=10416.7, cx=1296.0, cy=1024.0)
 FRAME_SHAPE = (2048, 2592)  # (H, W) of the paper's camera

@@ -25,7 +25,7 @@ import time
 import tty
 from dataclasses import dataclass
 
-from pipeline.core._signals import relay_signals
+from pipeline.core import relay_signals
 from plugins.base import host_time_us
 from plugins.cx1 import nmea_checksum
 from plugins.emulators.source import SeriesSource, add_playback_args, scenario_playback

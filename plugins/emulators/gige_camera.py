@@ -36,7 +36,7 @@ from pathlib import Path
 
 import numpy as np
 
-from pipeline.core._signals import relay_signals
+from pipeline.core import relay_signals
 
 GVCP_PORT = 3956
 REG_WIDTH = 0x100
@@ -124,7 +124,7 @@ def render_ring(scenario: str, width: int, height: int, captures: int, frames: i
         dtype = np.uint16 if bit_depth == 16 else np.uint8
         return {(c, f): (test_pattern(c * frames + f, height, width) * scale).astype(dtype)
                 for c in range(captures) for f in range(frames)}
-    from pipeline.simulation._scenarios import make_scenario
+    from pipeline.simulation import make_scenario
 
     kwargs = {"captures": captures, "frames_per_capture": frames, "seed": seed}
     if noise is not None:

@@ -69,7 +69,7 @@ def scenario_playback(name: str | None, kind: str, seed: int = 0,
     """The simulator's ``tilt_series()`` / ``lvdt_series()`` of scenario ``name`` (None: none)."""
     if not name:
         return None
-    from pipeline.simulation._scenarios import make_scenario
+    from pipeline.simulation import make_scenario
 
     scenario = make_scenario(name, seed=seed, noise=noise)
     series = scenario.tilt_series() if kind == "tilt" else scenario.lvdt_series()

@@ -13,8 +13,24 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from pipeline.core._geometry import Board, Intrinsics, project_points, rot_x, rot_y, rot_z, tilt_from_R_wc
-from pipeline.core._measurements import DEFAULT_MOUNTING, CaptureData
+from pipeline.core import (
+    DEFAULT_MOUNTING,
+    Board,
+    CaptureData,
+    Intrinsics,
+    project_points,
+    rot_x,
+    rot_y,
+    rot_z,
+    tilt_from_R_wc,
+)
+from pipeline.estimation import SolveOptions
+from pipeline.estimation.graph._solve import (
+    build_graph,
+    initial_values,
+    marginals_with_retry,
+    prepare,
+)
 
 PAPER_INTRINSICS = Intrinsics(10416.7, 10416.7, 1296.0, 1024.0, (0.0, 0.0, 0.0, 0.0, 0.0))
 PAPER_BOARD = Board(5, 4, 31.75)
@@ -105,8 +121,6 @@ def crb_sigma_mm(data: CaptureData, truth: Truth, options=None) -> dict[str, np.
     """
     from dataclasses import replace
 
-    from pipeline.estimation._closed_forms import SolveOptions
-    from pipeline.estimation.graph._solve import build_graph, initial_values, marginals_with_retry, prepare
 
     options = replace(options or SolveOptions(), huber_k=None)
     exact = replace(data, intrinsics=truth.intrinsics)

@@ -10,7 +10,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from pipeline.estimation._closed_forms import (
+from pipeline.core import CaptureData
+from pipeline.estimation import (
     FOCAL_SIGMA_PX,
     K1_SIGMA,
     K2_SIGMA,
@@ -31,7 +32,6 @@ from pipeline.estimation.graph._keys import (
     stat_key,
 )
 from pipeline.estimation.graph._prepare import Prepared, gauge_target
-from pipeline.core._measurements import CaptureData
 
 POINT_SIGMA_M = 1e-6            # board points: known geometry, held by tight priors
 GAUGE_SIGMA = 1e-6              # gauge of the level frame (origin, and yaw about gravity)

@@ -8,13 +8,33 @@ from dataclasses import replace
 
 import numpy as np
 
-from pipeline.estimation._closed_forms import CORNER_SIGMA_PX, SolveOptions, usable_corners
-from pipeline.estimation.graph._factors import add_capture_factors, build_graph, noise_models, optimize
-from pipeline.estimation.graph._keys import MM, _g, _intrinsics, _pose, cal_key, cam_key, mov_key, stat_key
+from pipeline.core import CaptureData, rotation_matrix, up_camera_from_tilt
+from pipeline.estimation import (
+    CORNER_SIGMA_PX,
+    SolveOptions,
+    solve_translation,
+    tilt_increment_rvec,
+    usable_corners,
+)
+from pipeline.estimation.graph._factors import (
+    add_capture_factors,
+    build_graph,
+    noise_models,
+    optimize,
+)
+from pipeline.estimation.graph._keys import (
+    MM,
+    _g,
+    _intrinsics,
+    _pose,
+    cal_key,
+    cam_key,
+    mov_key,
+    stat_key,
+)
 from pipeline.estimation.graph._marginals import displacement_jacobian
 from pipeline.estimation.graph._prepare import _fold_k3, _four_term, gauge_target, prepare
 from pipeline.estimation.graph._start import initial_values
-from pipeline.core._measurements import CaptureData
 
 RELINEARIZE_THRESHOLD = 1e-2  # iSAM2: tangent-space change (m, rad) that triggers relinearization
 RELINEARIZE_SKIP = 10
@@ -103,8 +123,6 @@ class IncrementalGraph:
     def _pose(self, name: str, bTl, W_guess):
         """Pose of board ``name`` in the newest capture for the initial values: rotation from the
         current estimate turned by the tilt increment (yaw unchanged), translation re-solved."""
-        from pipeline.estimation._closed_forms import solve_translation, tilt_increment_rvec
-        from pipeline.core._geometry import rotation_matrix
 
         p, i, ref = self.prep, self.n_captures - 1, self.prep.data.reference
         W_ref = self.values.atPose3(cam_key(ref))
@@ -120,7 +138,6 @@ class IncrementalGraph:
 
     def _extend(self, corners_px, tilt_deg, time_us, corner_sigma_px) -> int:
         """Append one capture's measurements to the prepared arrays; returns its index."""
-        from pipeline.core._geometry import up_camera_from_tilt
 
         p, data = self.prep, self.prep.data
         i = data.n_captures

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from pipeline.core._geometry import Intrinsics
+from pipeline.core import Intrinsics
 
 MM = 1e-3                       # metres per millimetre
 UP_L = np.array([0.0, -1.0, 0.0])

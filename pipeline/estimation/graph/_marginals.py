@@ -11,12 +11,12 @@ from dataclasses import replace
 
 import numpy as np
 
-from pipeline.estimation._closed_forms import SolveOptions
+from pipeline.core import CaptureData
+from pipeline.estimation import SolveOptions
 from pipeline.estimation.graph._conditioning import CalibrationSchurMarginals, EquilibratedMarginals
 from pipeline.estimation.graph._factors import ASPECT_SIGMA_PX, build_graph, cal_prior_information
 from pipeline.estimation.graph._keys import MM, _g, mov_key
 from pipeline.estimation.graph._prepare import Prepared, gauge_target
-from pipeline.core._measurements import CaptureData
 
 MARGINAL_RETRY_TIGHTEN = (0.3, 0.1)   # calibration-prior sigma factors tried when Marginals fail
 

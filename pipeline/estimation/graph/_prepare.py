@@ -11,18 +11,16 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
-from pipeline.estimation._closed_forms import (
+from pipeline.core import CaptureData, Intrinsics, Quality, distort_normalized
+from pipeline.estimation import (
     CORNER_SIGMA_PX,
     BoardPoses,
     SolveOptions,
-    _tilt_constrained,
     board_pose_candidates,
     board_poses,
+    tilt_constrained_poses,
     tilt_up_vectors,
 )
-from pipeline.core._geometry import Intrinsics, distort_normalized
-from pipeline.core._measurements import CaptureData
-from pipeline.core._quality import Quality
 
 COARSE_CAPTURES = 64            # batch: solve about this many captures first (coarse_start)
 
@@ -129,7 +127,7 @@ def campaign_tilt_constrained(data: CaptureData, name: str, free: BoardPoses, up
     """
     ref = data.reference
     if not free.ok(ref):
-        return _tilt_constrained(data, name, free, up, options)
+        return tilt_constrained_poses(data, name, free, up, options)
     mask = free.used[ref]
     pts = data.boards[name].points_mm
     C = data.n_captures
@@ -139,11 +137,11 @@ def campaign_tilt_constrained(data: CaptureData, name: str, free: BoardPoses, up
         R_cb, t_cb = free.R_cb.copy(), free.t_cb_mm.copy()
         R_cb[ref], t_cb[ref] = R, t
         candidate = replace(free, R_cb=R_cb, t_cb_mm=t_cb)
-        tc = _tilt_constrained(data, name, candidate, up, options, captures=sample)
+        tc = tilt_constrained_poses(data, name, candidate, up, options, captures=sample)
         cost = float(np.nansum(tc.rms_px**2 * free.n_used))
         if cost < best_cost:
             best, best_cost = candidate, cost
-    return _tilt_constrained(data, name, best, up, options)
+    return tilt_constrained_poses(data, name, best, up, options)
 
 
 def gauge_target(prep: Prepared) -> int | None:

@@ -31,8 +31,15 @@ from __future__ import annotations
 
 import numpy as np
 
-from pipeline.estimation._closed_forms import SolveOptions, level_basis
-from pipeline.core._geometry import Intrinsics, rotation_vector
+from pipeline.core import (
+    CaptureData,
+    Intrinsics,
+    MethodResult,
+    Quality,
+    project_points,
+    rotation_vector,
+)
+from pipeline.estimation import SolveOptions, empty_result, level_basis
 from pipeline.estimation.graph._factors import (
     NoiseModels,
     add_capture_factors,
@@ -59,10 +66,13 @@ from pipeline.estimation.graph._marginals import (
     marginals_with_retry,
     tightened_calibration,
 )
-from pipeline.estimation.graph._prepare import Prepared, campaign_tilt_constrained, gauge_target, prepare
+from pipeline.estimation.graph._prepare import (
+    Prepared,
+    campaign_tilt_constrained,
+    gauge_target,
+    prepare,
+)
 from pipeline.estimation.graph._start import coarse_start, initial_values, level_rotation_in_board
-from pipeline.core._measurements import CaptureData, MethodResult
-from pipeline.core._quality import Quality
 
 __all__ = [
     "MM",
@@ -97,10 +107,9 @@ __all__ = [
 
 def solve_graph(data: CaptureData, options: SolveOptions | None = None) -> MethodResult:
     """Batch solve (LS, then Huber) with marginal sigmas; failures become NaN with a note."""
-    from pipeline.estimation._closed_forms import _empty_result
 
     options = options or SolveOptions()
-    res = _empty_result("graph", data)
+    res = empty_result("graph", data)
     prep = prepare(data, options)
     res.notes.extend(prep.notes)
     res.quality[:] = prep.quality
@@ -176,7 +185,6 @@ def _R_cm(W_ref, values, j: int, ref: int) -> np.ndarray:
 
 def reprojection_rms(prep: Prepared, values) -> np.ndarray:
     """RMS (px) over every corner of every board used in each capture."""
-    from pipeline.core._geometry import project_points
 
     data = prep.data
     cal = values.atCal3DS2(cal_key()) if values.exists(cal_key()) else _cal3ds2(data.intrinsics)

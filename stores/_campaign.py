@@ -18,7 +18,7 @@ import numpy as np
 import zarr
 from zarr.storage import LocalStore
 
-from pipeline.core._quality import FrameStatus, flag_attrs
+from pipeline.core import FrameStatus, flag_attrs, host_time_us
 from stores import _layout as L
 from stores import _protocol as P
 from stores._locks import GroupLocks
@@ -446,7 +446,6 @@ class CampaignStore:
     def log_event(self, section: str, kind: str, message: str, time_us: int | None = None) -> None:
         """Record a fault, a drop or a repair; counted per section and kind."""
         self._writable()
-        from plugins.base import host_time_us
 
         with self._locks.hold("events"):
             group = self._group("events", write=True) or self._create_events()

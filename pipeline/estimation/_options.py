@@ -1,0 +1,36 @@
+"""Solver options and default noise levels: each constant carries its unit and its reason."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+CORNER_SIGMA_PX = 0.05          # default one-sigma of a burst-averaged corner coordinate
+MIN_CORNERS = 6                 # fewest corners of one board for a pose
+MAX_RMS_PX = 2.0                # a closed-form pose with a worse reprojection RMS is rejected
+HUBER_K = 3.0                   # Huber threshold in sigmas: 1.345 cost 9% RMSE in depth here (measured)
+PRINCIPAL_POINT_SIGMA_PX = 5.0  # calibration prior when the campaign gives no sigmas
+FOCAL_SIGMA_PX = 1.0            # cap: at 9.75 m the frames add no information on f (see graph)
+K1_SIGMA, K2_SIGMA, P_SIGMA = 0.02, 0.2, 2e-4
+TILT_GATE_DEG = 0.5             # a reading this far from its neighbours' median is an outlier
+TILT_GATE_WINDOW = 2            # neighbours on each side for that median
+CORNER_OUTLIER_PX = 1.0         # a corner this far (and 5x the median) from its pose is dropped
+YAW_SIGMA_DEG = 0.01            # camera yaw about gravity vs the reference (the tilt cannot see it)
+PIER_ROTATION_SIGMA_DEG = 1.0   # moving-target rotation freedom when pier_rotation is on
+
+
+@dataclass(frozen=True)
+class SolveOptions:
+    """Noise levels and switches of the solvers; None means 'from the data, else the default'."""
+
+    corner_sigma_px: float | None = None
+    tilt_sigma_deg: float | None = None
+    intrinsics_sigma: dict[str, float] | None = None
+    huber_k: float | None = HUBER_K          # None: plain least squares only
+    pier_rotation: bool = False              # graph: let the moving target rotate too
+    use_tilt: bool = True                    # graph: attitude factors from the CX-1
+    yaw_sigma_deg: float | None = YAW_SIGMA_DEG  # graph, with tilt: yaw prior vs reference
+    drift_sigma_mm: float | None = None      # graph: between-factor on consecutive camera poses
+    refine_intrinsics: bool = True           # graph: Cal3DS2 variable on its prior
+    marginals: bool = True                   # graph: compute sigmas
+    window_captures: int | None = None       # graph: solve windows of this many captures
+    min_corners: int = MIN_CORNERS
