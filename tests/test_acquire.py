@@ -454,12 +454,19 @@ def test_hivbdm_acquire_stops_cleanly_on_sigterm(tmp_path, devices):
 
 
 def test_engine_import_stays_light():
-    code = ("import sys, pipeline.acquisition._engine, plugins.emulators.cx1, plugins.emulators.modbus_lvdt; "
-            "heavy = {'serial', 'pymodbus', 'zarr', 'gi', 'cv2', 'prefect'} & set(sys.modules); "
-            "print(', '.join(sorted(heavy))); sys.exit(bool(heavy))")
-    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
-                          check=False)
-    assert done.returncode == 0, f"imported at module load: {done.stdout.strip()}"
+    """The emulators start light (no store, no OpenCV, no optional stack); the acquisition
+    room loads no optional heavy stack (it does load the store and OpenCV, for the import)."""
+    emulators = ("import sys, plugins.emulators.cx1, plugins.emulators.modbus_lvdt, "
+                 "plugins.emulators.gige_camera; "
+                 "heavy = {'serial', 'pymodbus', 'zarr', 'gi', 'cv2', 'prefect'} & set(sys.modules); "
+                 "print(', '.join(sorted(heavy))); sys.exit(bool(heavy))")
+    engine = ("import sys, pipeline.acquisition; "
+              "heavy = {'serial', 'pymodbus', 'gi', 'prefect', 'gtsam'} & set(sys.modules); "
+              "print(', '.join(sorted(heavy))); sys.exit(bool(heavy))")
+    for code in (emulators, engine):
+        done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                              check=False)
+        assert done.returncode == 0, f"imported at module load: {done.stdout.strip()} {done.stderr}"
 
 
 class StreamingCamera(ClockedCamera):

@@ -2,6 +2,10 @@
 burst averaging, with corners in the contract's canonical order.
 """
 
+from pipeline.detection._board import (
+    canonical_order,
+    fit_homography,
+)
 from pipeline.detection._burst import (
     BurstAverage,
     affine_basis,
@@ -12,9 +16,7 @@ from pipeline.detection._search import (
     TargetDetection,
     TargetSpec,
     box_around,
-    canonical_order,
     detect_target,
-    fit_homography,
 )
 from pipeline.detection._track import (
     Tracker,

@@ -5,7 +5,8 @@ Pure functions on arrays (no I/O). ``detect_target`` finds one board in one wind
 seen from the camera, the ``cols`` direction points right and the ``rows`` direction down
 (index = row * cols + col), drops corners that disagree with the board's homography, and
 recovers a partly hidden board's visible corners when a position prediction names them.
-Tracking over frames is in :mod:`pipeline.detection._track`, burst averaging in
+Board geometry (canonical order, homography) is in :mod:`pipeline.detection._board`, tracking
+over frames in :mod:`pipeline.detection._track`, burst averaging in
 :mod:`pipeline.detection._burst`; see docs/detection.md.
 """
 
@@ -17,13 +18,20 @@ import cv2
 import numpy as np
 
 from pipeline.core import FrameStatus, Window
+from pipeline.detection._board import (
+    apply_homography,
+    canonical_grid,
+    fill_grid,
+    fit_homography,
+    grid_indices,
+    square_size_px,
+)
 from pipeline.detection._refine import refine_grid
 
 SB_FLAGS = cv2.CALIB_CB_ACCURACY   # SB's own sub-pixel mode (2× upsampling): used without refine
 SB_LOCATE_FLAGS = 0                # fast SB, then refine_grid (more accurate than ACCURACY)
 SB_RETRY_FLAGS = cv2.CALIB_CB_ACCURACY | cv2.CALIB_CB_EXHAUSTIVE | cv2.CALIB_CB_NORMALIZE_IMAGE
 MIN_RANGE_DN = 16.0     # a window whose 1st–99th percentile spread is below this holds no board
-OUTLIER_PX = 0.35       # RANSAC's second, tighter inlier threshold for the homography fit
 DROP_MIN_PX = 0.1       # a corner is dropped beyond max(this, DROP_K_MAD robust sigmas) ...
 DROP_K_MAD = 5.0        # ... of the board's homography residuals (SB extrapolates hidden corners)
 MIN_PARTIAL_CORNERS = 6  # fewer trustworthy corners than this: the target is missing
@@ -62,7 +70,7 @@ class TargetDetection:
         """All K corners through the board's homography (for prediction and masks, not output)."""
         if self.H_px_sq is None:
             return fill_grid(self.corners_px, cols, rows)
-        return _apply(self.H_px_sq, grid_indices(cols, rows))
+        return apply_homography(self.H_px_sq, grid_indices(cols, rows))
 
     @property
     def n_found(self) -> int:
@@ -91,15 +99,6 @@ def box_around(points_px: np.ndarray, pad_px: float, image_shape: tuple[int, ...
     lo, hi = p.min(0) - pad_px, p.max(0) + pad_px
     return clip_window((np.floor(lo[0]), np.floor(lo[1]), np.ceil(hi[0]) + 1, np.ceil(hi[1]) + 1),
                        image_shape)
-
-
-def square_size_px(corners_px: np.ndarray, cols: int, rows: int) -> float:
-    """Median distance between neighbouring found corners (pixels per square)."""
-    g = corners_px.reshape(rows, cols, 2)
-    d = np.concatenate([np.linalg.norm(np.diff(g, axis=1), axis=2).ravel(),
-                        np.linalg.norm(np.diff(g, axis=0), axis=2).ravel()])
-    d = d[np.isfinite(d)]
-    return float(np.median(d)) if d.size else float("nan")
 
 
 def has_contrast(patch: np.ndarray) -> bool:
@@ -161,74 +160,6 @@ def find_grid(
     return (grid + 0.5) / scale - 0.5 + [x0, y0]           # pixel centres at integers
 
 
-def canonical_grid(grid: np.ndarray, *, allow_transpose: bool) -> np.ndarray:
-    """Reorder a grid (r, c, 2) so the column direction points right and the row direction down.
-
-    Of the grid's symmetric relabelings (flips, 180°, and transposes when allowed or when the grid
-    is square) keep the right-handed ones (x right, y down: a board seen from its front) and pick
-    the one whose axes are closest to the image's x and y axes.
-    """
-    candidates = [grid, grid[::-1, ::-1], grid[:, ::-1], grid[::-1, :]]
-    if allow_transpose or grid.shape[0] == grid.shape[1]:
-        gt = grid.transpose(1, 0, 2)
-        candidates += [gt, gt[::-1, ::-1], gt[:, ::-1], gt[::-1, :]]
-    best, best_score = grid, -np.inf
-    for g in candidates:
-        u = np.nanmean(np.diff(g, axis=1).reshape(-1, 2), axis=0) if g.shape[1] > 1 else np.zeros(2)
-        v = np.nanmean(np.diff(g, axis=0).reshape(-1, 2), axis=0) if g.shape[0] > 1 else np.zeros(2)
-        if u[0] * v[1] - u[1] * v[0] <= 0:
-            continue
-        score = u[0] / np.linalg.norm(u) + v[1] / np.linalg.norm(v)
-        if score > best_score:
-            best, best_score = g, score
-    return np.ascontiguousarray(best)
-
-
-def canonical_order(corners_px: np.ndarray, cols: int, rows: int) -> np.ndarray:
-    """Corners (K, 2) in any order SB returns them (rows of ``cols``) -> canonical order."""
-    return canonical_grid(np.asarray(corners_px, float).reshape(rows, cols, 2),
-                          allow_transpose=False).reshape(-1, 2)
-
-
-def grid_indices(cols: int, rows: int) -> np.ndarray:
-    """Board coordinates in squares (K, 2) of the canonical corners: (col, row)."""
-    rr, cc = np.mgrid[0:rows, 0:cols]
-    return np.stack([cc.ravel(), rr.ravel()], 1).astype(np.float64)
-
-
-def fit_homography(corners_px: np.ndarray, cols: int, rows: int) -> tuple[np.ndarray | None, np.ndarray]:
-    """Robust homography squares -> px from the found corners; (H, per-corner residual px)."""
-    idx = grid_indices(cols, rows)
-    ok = np.isfinite(corners_px[:, 0])
-    res = np.full(len(idx), np.nan)
-    if ok.sum() < 5:
-        return None, res
-    src, dst = idx[ok].astype(np.float32), corners_px[ok].astype(np.float32)
-    H, _ = cv2.findHomography(src, dst, cv2.RANSAC, 1.0)
-    for threshold_px in (1.0, OUTLIER_PX):           # least squares on the inliers, then tighter
-        if H is None:
-            return None, res
-        keep = np.linalg.norm(_apply(H, src) - dst, axis=1) < threshold_px
-        if keep.sum() < 5:
-            return None, res
-        H, _ = cv2.findHomography(src[keep], dst[keep], 0)
-    if H is None:
-        return None, res
-    res[ok] = np.linalg.norm(_apply(H, src) - dst, axis=1)
-    return H, res
-
-
-def _apply(H: np.ndarray, xy: np.ndarray) -> np.ndarray:
-    p = np.c_[xy, np.ones(len(xy))] @ H.T
-    return p[:, :2] / p[:, 2:3]
-
-
-def fill_grid(corners_px: np.ndarray, cols: int, rows: int) -> np.ndarray | None:
-    """All K corners predicted from the found ones through their homography (for search, not output)."""
-    H, _ = fit_homography(corners_px, cols, rows)
-    return None if H is None else _apply(H, grid_indices(cols, rows))
-
-
 def drop_threshold_px(residual_px: np.ndarray) -> float:
     """Residual beyond which a corner is not trusted: robust to the board's own noise level."""
     r = residual_px[np.isfinite(residual_px)]
@@ -252,7 +183,7 @@ def validated(corners_px: np.ndarray, spec: TargetSpec, window: Window) -> Targe
         H_wo, res_wo = fit_homography(without, spec.cols, spec.rows)
         if H_wo is None:
             break
-        loo = float(np.linalg.norm(_apply(H_wo, grid_indices(spec.cols, spec.rows)[[worst]])
+        loo = float(np.linalg.norm(apply_homography(H_wo, grid_indices(spec.cols, spec.rows)[[worst]])
                                    - out[worst]))
         if loo <= drop_threshold_px(res_wo):
             break
