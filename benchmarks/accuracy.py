@@ -28,13 +28,14 @@ import numpy as np
 
 from pipeline.core import CaptureData
 from pipeline.detection import TargetSpec, average_burst, detect_target
-from pipeline.estimation import SolveOptions, solve
+from pipeline.estimation import SolveOptions, method_names, solve
 from pipeline.estimation.graph import IncrementalGraph, Truth, crb_sigma_mm
 from pipeline.simulation import burst_tilt_sigma_deg, make_scenario
 
 PAPER = Path(__file__).resolve().parents[1] / "pipeline" / "processing" / "paper_results.json"
-METHODS = ("stationary", "target", "tilt", "graph", "graph+drift")
 DRIFT_SIGMA_MM = 1.0   # graph+drift: camera translation between consecutive captures (cantilever)
+VARIANTS = ("graph+drift",)   # benchmark-local: a registered method with other options
+METHODS = (*method_names(), *VARIANTS)
 
 
 def run_method(m: str, data: CaptureData):

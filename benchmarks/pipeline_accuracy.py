@@ -24,12 +24,13 @@ import numpy as np
 
 from pipeline.acquisition import import_archive
 from pipeline.demo import paper_rows as rows
+from pipeline.estimation import method_names
 from pipeline.processing import read_truth
 from pipeline.processing.flows import run_process
 from pipeline.simulation import make_scenario, write_archive
 from stores import CampaignStore
 
-METHODS = ("stationary", "target", "tilt", "graph")
+METHODS = method_names()
 
 
 def run_once(preset: str, seed: int, frames: int, captures: int | None, noise: str, work: Path):

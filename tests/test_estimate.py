@@ -8,14 +8,15 @@ import pytest
 from pipeline.core import (
     DEFAULT_MOUNTING,
     Quality,
+    UserError,
     rot_x,
     rotation_matrix,
     tilt_from_R_wc,
     up_camera_from_tilt,
 )
 from pipeline.estimation import (
-    METHODS,
     level_basis,
+    method_names,
     solve,
     tilt_increment_rvec,
     tilt_outliers,
@@ -36,8 +37,8 @@ def table4_x():
 
 
 def test_methods_listed():
-    assert METHODS == ("stationary", "target", "tilt", "graph")
-    with pytest.raises(ValueError, match="known: stationary"):
+    assert method_names() == ("stationary", "target", "tilt", "graph")
+    with pytest.raises(UserError, match="known: stationary, target, tilt, graph"):
         solve("nope", capture_data(table4_truth(0), corner_sigma_px=0, tilt_sigma_deg=0))
 
 

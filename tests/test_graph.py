@@ -12,7 +12,6 @@ from pipeline.estimation import (
     SolveOptions,
     board_pose_candidates,
     board_poses,
-    capture_windows,
     solve,
     tilt_constrained_poses,
     tilt_up_vectors,
@@ -20,7 +19,13 @@ from pipeline.estimation import (
 from pipeline.estimation.graph import _conditioning as GC
 from pipeline.estimation.graph import _marginals as GM
 from pipeline.estimation.graph import _solve as G
-from pipeline.estimation.graph import capture_data, crb_sigma_mm, lab_truth, table4_truth
+from pipeline.estimation.graph import (
+    capture_data,
+    capture_windows,
+    crb_sigma_mm,
+    lab_truth,
+    table4_truth,
+)
 from pipeline.estimation.graph._solve import (
     IncrementalGraph,
     build_graph,

@@ -1,6 +1,7 @@
 """Estimation: solver options and default sigmas, the paper's closed forms (``stationary``,
-``target``, ``tilt``), the method dispatch and intrinsic calibration. The factor graph is
-the ``pipeline.estimation.graph`` subpackage (it needs gtsam).
+``target``, ``tilt``), the method registry and dispatch, and intrinsic calibration. The factor
+graph is the ``pipeline.estimation.graph`` subpackage (it needs gtsam; importing this package
+does not import it).
 """
 
 from pipeline.estimation._calibrate import (
@@ -8,14 +9,11 @@ from pipeline.estimation._calibrate import (
     calibrate_images,
 )
 from pipeline.estimation._closed_forms import (
-    METHODS,
     BoardPoses,
     board_pose_candidates,
     board_poses,
-    capture_windows,
     empty_result,
     level_basis,
-    solve,
     solve_translation,
     tilt_constrained_poses,
     tilt_increment_rvec,
@@ -33,30 +31,45 @@ from pipeline.estimation._options import (
     PRINCIPAL_POINT_SIGMA_PX,
     SolveOptions,
 )
+from pipeline.estimation._registry import (
+    Method,
+    MissingDependencyError,
+    UnknownMethodError,
+    get_method,
+    method_names,
+    register_method,
+    solve,
+    unregister_method,
+)
 
 __all__ = [
     "CORNER_SIGMA_PX",
     "FOCAL_SIGMA_PX",
     "K1_SIGMA",
     "K2_SIGMA",
-    "METHODS",
     "PIER_ROTATION_SIGMA_DEG",
     "PRINCIPAL_POINT_SIGMA_PX",
     "P_SIGMA",
     "BoardPoses",
+    "Method",
+    "MissingDependencyError",
     "SolveOptions",
+    "UnknownMethodError",
     "board_pose_candidates",
     "board_poses",
     "calibrate_corners",
     "calibrate_images",
-    "capture_windows",
     "empty_result",
+    "get_method",
     "level_basis",
+    "method_names",
+    "register_method",
     "solve",
     "solve_translation",
     "tilt_constrained_poses",
     "tilt_increment_rvec",
     "tilt_outliers",
     "tilt_up_vectors",
+    "unregister_method",
     "usable_corners",
 ]

@@ -1,10 +1,10 @@
-"""Displacement estimators: the paper's closed forms (Eqs. 8, 9–18, 19–21) and the dispatch.
+"""Displacement estimators: the paper's closed forms (Eqs. 8, 9–18, 19–21).
 
 ``stationary`` assumes a fixed camera (Eq. 8); ``target`` composes per-capture poses of both
 boards (Eq. 18); ``tilt`` is the paper's HIVBDM as written (Eqs. 19–21); ``graph`` (the default,
-``pipeline/graph.py``) solves every capture jointly. All are pure: ``CaptureData`` in,
-``MethodResult`` out; a bad capture gets NaN and a quality flag, never an exception.
-See docs/estimation.md for the frames and the choices made where the paper is silent.
+``pipeline/estimation/graph/``) solves every capture jointly; ``_registry.py`` dispatches by
+name. All are pure: ``CaptureData`` in, ``MethodResult`` out; a bad capture gets NaN and a
+quality flag, never an exception. See docs/estimation.md for the frames and the choices made where the paper is silent.
 """
 
 from __future__ import annotations
@@ -20,7 +20,6 @@ from pipeline.core import (
     MethodResult,
     Quality,
     displacement_eq18,
-    merge_windows,
     project_points,
     rotation_matrix,
     rotation_vector,
@@ -34,49 +33,6 @@ from pipeline.estimation._options import (
     TILT_GATE_WINDOW,
     SolveOptions,
 )
-
-METHODS = ("stationary", "target", "tilt", "graph")
-
-def solve(method: str, data: CaptureData, options: SolveOptions | None = None) -> MethodResult:
-    """Run one method on a campaign (or a window of it)."""
-    options = options or SolveOptions()
-    if method == "stationary":
-        return solve_stationary(data, options)
-    if method == "target":
-        return solve_target(data, options)
-    if method == "tilt":
-        return solve_tilt(data, options)
-    if method == "graph":
-        return solve_graph_windows(data, options)
-    raise ValueError(f"unknown method {method!r}; known: {', '.join(METHODS)}")
-
-
-def capture_windows(n_captures: int, reference: int, size: int) -> list[np.ndarray]:
-    """Consecutive windows of at most ``size`` captures, as even as possible, covering the
-    campaign; each gets the reference capture too (sorted row indices)."""
-    others = np.delete(np.arange(n_captures), reference)
-    count = max(1, -(-len(others) // size))
-    return [np.union1d(part, [reference]) for part in np.array_split(others, count)]
-
-
-def solve_graph_windows(data: CaptureData, options: SolveOptions) -> MethodResult:
-    """The graph over the whole campaign, or window by window past ``window_captures``: time
-    and memory grow with a window (864 captures: ~4 s, ~250 MiB), not with the campaign. Every
-    window holds the reference capture, so all displacements share its frame and origin; each
-    window estimates the common variables (boards, intrinsics) anew, so a window boundary can
-    step by a fraction of the sigmas."""
-    from pipeline.estimation.graph import solve_graph
-
-    size = options.window_captures
-    if size is None or data.n_captures <= size + 1:
-        return solve_graph(data, options)
-    parts = [(rows, solve_graph(data.select(rows), options))
-             for rows in capture_windows(data.n_captures, data.reference, size)]
-    res = merge_windows(parts, data.n_captures, data.reference)
-    res.notes.insert(0, f"graph: {data.n_captures} captures solved in {len(parts)} windows of at most "
-                        f"{size}, each with the reference capture")
-    return res
-
 
 # --- single-board poses ----------------------------------------------------------------------
 

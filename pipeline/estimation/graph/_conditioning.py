@@ -18,10 +18,11 @@ from __future__ import annotations
 
 from dataclasses import replace
 
+import gtsam
 import numpy as np
 
 from pipeline.estimation.graph._factors import build_graph
-from pipeline.estimation.graph._keys import _g, _intrinsics, cal_key
+from pipeline.estimation.graph._keys import cal_key, intrinsics
 from pipeline.estimation.graph._prepare import Prepared
 
 
@@ -112,7 +113,7 @@ class EquilibratedMarginals:
 def _with_fixed_calibration(prep: Prepared, values) -> Prepared:
     """``prep`` with K held at its estimate in ``values`` (OpenCV's k3, folded into the
     corners at preparation, is kept), as ``IncrementalGraph`` does."""
-    intr = _intrinsics(values.atCal3DS2(cal_key()), prep.data.intrinsics.dist[4])
+    intr = intrinsics(values.atCal3DS2(cal_key()), prep.data.intrinsics.dist[4])
     return replace(prep, data=replace(prep.data, intrinsics=intr),
                    options=replace(prep.options, refine_intrinsics=False))
 
@@ -121,7 +122,6 @@ class CalibrationSchurMarginals:
     """GTSAM's marginals with K fixed, plus K's share by the block inverse (see the module)."""
 
     def __init__(self, prep: Prepared, graph, values, robust: bool):
-        gtsam = _g()[0]
         if not values.exists(cal_key()):
             raise RuntimeError("no calibration variable to eliminate")
         fixed_values = gtsam.Values(values)

@@ -8,6 +8,8 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import gtsam
+import gtsam_unstable
 import numpy as np
 
 from pipeline.core import CaptureData
@@ -23,8 +25,7 @@ from pipeline.estimation import (
 from pipeline.estimation.graph._keys import (
     MM,
     UP_L,
-    _cal3ds2,
-    _g,
+    cal3ds2,
     cal_key,
     cam_key,
     mov_key,
@@ -83,7 +84,6 @@ class NoiseModels:
 
 def noise_models(prep: Prepared, values, robust: bool) -> NoiseModels:
     """Isotropic pixel noise per sigma, rigid-rotation link, attitude, yaw prior, drift."""
-    gtsam = _g()[0]
     data, opts = prep.data, prep.options
     noise = gtsam.noiseModel
     huber = (noise.mEstimator.Huber.Create(opts.huber_k) if robust and opts.huber_k else None)
@@ -105,18 +105,17 @@ def noise_models(prep: Prepared, values, robust: bool) -> NoiseModels:
     yaw = _yaw_model(values, data.reference, opts) if prep.use_tilt else None
     drift = (noise.Diagonal.Sigmas(np.array([1.0] * 3 + [opts.drift_sigma_mm * MM] * 3))
              if opts.drift_sigma_mm else None)
-    cal = None if opts.refine_intrinsics else _cal3ds2(data.intrinsics)
+    cal = None if opts.refine_intrinsics else cal3ds2(data.intrinsics)
     return NoiseModels(pixel, rigid, tilt, yaw, drift, cal)
 
 
 def build_graph(prep: Prepared, values, robust: bool):
     """The factor graph; ``values`` gives the keys present and the yaw-prior gravity axis."""
-    gtsam = _g()[0]
     data, ref = prep.data, prep.data.reference
     noise = gtsam.noiseModel
     g = gtsam.NonlinearFactorGraph()
     if prep.options.refine_intrinsics:
-        g.add(gtsam.PriorFactorCal3DS2(cal_key(), _cal3ds2(data.intrinsics), noise.Gaussian.Information(
+        g.add(gtsam.PriorFactorCal3DS2(cal_key(), cal3ds2(data.intrinsics), noise.Gaussian.Information(
             cal_prior_information(data, prep.options))))
     point_model = noise.Isotropic.Sigma(3, POINT_SIGMA_M)
     for b, n in enumerate(prep.boards):
@@ -138,7 +137,6 @@ def _yaw_model(values, ref: int, opts: SolveOptions):
     """Information only on rotation about gravity (in the reference camera's axes)."""
     if opts.yaw_sigma_deg is None or not values.exists(cam_key(ref)):
         return None
-    gtsam = _g()[0]
     R_lc = values.atPose3(cam_key(ref)).rotation().matrix()
     gc = R_lc.T @ np.array([0.0, 1.0, 0.0])
     info = np.zeros((6, 6))
@@ -150,7 +148,6 @@ def _yaw_model(values, ref: int, opts: SolveOptions):
 def add_capture_factors(g, prep: Prepared, values, i: int, models: NoiseModels,
                         previous: int | None = None) -> None:
     """Reprojection of every board, rigid-rotation link, attitude, yaw and drift of capture i."""
-    gtsam, gtsam_u = _g()
     data, ref = prep.data, prep.data.reference
     W = cam_key(i)
     n_stat = len(data.stationary)
@@ -164,10 +161,10 @@ def add_capture_factors(g, prep: Prepared, values, i: int, models: NoiseModels,
         model = models.pixel(prep.sigma_px[n][i])
         for k in np.flatnonzero(prep.masks[n][i]):
             if models.cal is None:
-                g.add(gtsam_u.ProjectionFactorPPPCCal3DS2(
+                g.add(gtsam_unstable.ProjectionFactorPPPCCal3DS2(
                     prep.corners[n][i, k], model, pose_key, W, point_key(b, k), cal_key()))
             else:
-                g.add(gtsam_u.ProjectionFactorPPPCal3DS2(
+                g.add(gtsam_unstable.ProjectionFactorPPPCal3DS2(
                     prep.corners[n][i, k], model, pose_key, W, point_key(b, k), models.cal))
         if b >= n_stat and i != ref and values.exists(mov_key(b - n_stat, ref)):
             g.add(gtsam.BetweenFactorPose3(mov_key(b - n_stat, ref), pose_key, gtsam.Pose3(),
@@ -184,7 +181,6 @@ def optimize(graph, values):
     """Batch Powell's dogleg: LM crawled (40-80 iterations) along the weak common mode of the
     camera's yaw about the boards coupled with the intrinsics; dogleg needs ~15 (measured).
     Dogleg does not damp: on a nearly singular system it throws, and damped LM takes over."""
-    gtsam = _g()[0]
     params = gtsam.DoglegParams()
     params.setMaxIterations(100)
     params.setRelativeErrorTol(1e-6)

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 from dataclasses import replace
 
+import gtsam
 import numpy as np
 
 from pipeline.core import CaptureData, rotation_matrix, up_camera_from_tilt
@@ -24,16 +25,15 @@ from pipeline.estimation.graph._factors import (
 )
 from pipeline.estimation.graph._keys import (
     MM,
-    _g,
-    _intrinsics,
-    _pose,
     cal_key,
     cam_key,
+    intrinsics,
     mov_key,
+    pose,
     stat_key,
 )
 from pipeline.estimation.graph._marginals import displacement_jacobian
-from pipeline.estimation.graph._prepare import _fold_k3, _four_term, gauge_target, prepare
+from pipeline.estimation.graph._prepare import fold_k3, four_term, gauge_target, prepare
 from pipeline.estimation.graph._start import initial_values
 
 RELINEARIZE_THRESHOLD = 1e-2  # iSAM2: tangent-space change (m, rad) that triggers relinearization
@@ -49,7 +49,6 @@ class IncrementalGraph:
     """
 
     def __init__(self, data: CaptureData, options: SolveOptions | None = None):
-        gtsam = _g()[0]
         options = options or SolveOptions()
         self.prep = prepare(data, options)
         if gauge_target(self.prep) is None:
@@ -60,7 +59,7 @@ class IncrementalGraph:
         if robust:
             values = optimize(build_graph(self.prep, values, robust=True), values)
         if values.exists(cal_key()):
-            intr = _intrinsics(values.atCal3DS2(cal_key()), data.intrinsics.dist[4])
+            intr = intrinsics(values.atCal3DS2(cal_key()), data.intrinsics.dist[4])
             values.erase(cal_key())
             self.prep.data = replace(self.prep.data, intrinsics=intr)
         self.options = replace(options, refine_intrinsics=False)
@@ -82,7 +81,6 @@ class IncrementalGraph:
     def append(self, corners_px: dict[str, np.ndarray], tilt_deg=None, time_us: int = 0,
                corner_sigma_px: dict[str, float] | None = None):
         """Add one capture; returns ({target: d (3,) mm}, {target: sigma (3,) mm}), NaN if unusable."""
-        gtsam = _g()[0]
         i = self._extend(corners_px, tilt_deg, time_us, corner_sigma_px or {})
         nan = {m: np.full(3, np.nan) for m in self.prep.data.moving}
         if not self.prep.included[i]:
@@ -92,14 +90,14 @@ class IncrementalGraph:
         s0 = self.prep.data.stationary[0]
         W = self.values.atPose3(cam_key(self.last))
         R_cs, t_cs = self._pose(s0, self.values.atPose3(stat_key(0)), W)
-        W = self.values.atPose3(stat_key(0)).inverse().compose(_pose(R_cs, t_cs).inverse())
+        W = self.values.atPose3(stat_key(0)).inverse().compose(pose(R_cs, t_cs).inverse())
         new.insert(cam_key(i), W)
         for j, m in enumerate(self.prep.data.moving):
             if not (self.prep.masks[m][i].any() and self.values.exists(mov_key(j, ref))):
                 continue
             N_ref = self.values.atPose3(mov_key(j, ref))
             R, t = self._pose(m, N_ref, W)
-            M_i = W.compose(_pose(R, t))
+            M_i = W.compose(pose(R, t))
             new.insert(mov_key(j, i), gtsam.Pose3(N_ref.inverse().rotation(), M_i.translation()).inverse())
         g = gtsam.NonlinearFactorGraph()
         both = gtsam.Values(self.values)
@@ -133,7 +131,7 @@ class IncrementalGraph:
         t0 = bTl.compose(W_guess).inverse().translation() / MM
         mask = p.masks[name][i]
         t, _ = solve_translation(p.data.boards[name].points_mm[mask], p.corners[name][i][mask],
-                                 R_cb, t0, _four_term(p.data.intrinsics))
+                                 R_cb, t0, four_term(p.data.intrinsics))
         return R_cb, t
 
     def _extend(self, corners_px, tilt_deg, time_us, corner_sigma_px) -> int:
@@ -152,7 +150,7 @@ class IncrementalGraph:
             if why:
                 mask = np.zeros_like(mask)
             p.masks[n] = np.concatenate([p.masks[n], mask[None]])
-            p.corners[n] = np.concatenate([p.corners[n], _fold_k3(corners[n][i:], data.intrinsics)])
+            p.corners[n] = np.concatenate([p.corners[n], fold_k3(corners[n][i:], data.intrinsics)])
             default = self.options.corner_sigma_px or CORNER_SIGMA_PX
             p.sigma_px[n] = np.append(p.sigma_px[n], corner_sigma_px.get(n, default))
         up = np.full(3, np.nan)

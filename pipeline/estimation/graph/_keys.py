@@ -1,61 +1,61 @@
 """The graph's variables: their keys, the mm-to-metre unit, the level frame's up, and the
-gtsam values built from the pipeline's arrays.
+gtsam values built from the pipeline's arrays. Every other module of the graph builds on these.
 
-Everything else in ``pipeline/graph*.py`` builds on these; gtsam is imported on first use
-(:func:`_g`), so ``import pipeline.estimation.graph._solve`` stays light.
+Keys are GTSAM's symbol shorthands: ``C`` camera poses W_i, ``N`` the moving boards' poses
+N_i, ``H`` the stationary boards' poses, ``P`` board points, ``K`` the calibration.
 """
 
 from __future__ import annotations
 
+import gtsam
 import numpy as np
+from gtsam.symbol_shorthand import C, H, K, N, P
 
 from pipeline.core import Intrinsics
 
 MM = 1e-3                       # metres per millimetre
 UP_L = np.array([0.0, -1.0, 0.0])
-
-
-def _g():
-    import gtsam
-    import gtsam_unstable
-
-    return gtsam, gtsam_unstable
-
-
-def cam_key(i: int) -> int:
-    return _g()[0].symbol("c", i)
-
-
-def mov_key(j: int, i: int) -> int:
-    return _g()[0].symbol("n", j * 1_000_000 + i)
-
-
-def stat_key(b: int) -> int:
-    return _g()[0].symbol("h", b)
-
-
-def point_key(b: int, k: int) -> int:
-    return _g()[0].symbol("p", b * 1000 + k)
-
-
+CAPTURES_PER_TARGET = 1_000_000  # moving-board keys: N(target * this + capture)
+CORNERS_PER_BOARD = 1000         # point keys: P(board * this + corner)
 CAL_KEY_INDEX = 0
 
 
+def cam_key(i: int) -> int:
+    """W_i, the camera pose at capture i."""
+    return C(i)
+
+
+def mov_key(j: int, i: int) -> int:
+    """N_i of moving target j: its pose at capture i, inverted."""
+    return N(j * CAPTURES_PER_TARGET + i)
+
+
+def stat_key(b: int) -> int:
+    """H_b, stationary board b's constant pose seen from the level frame."""
+    return H(b)
+
+
+def point_key(b: int, k: int) -> int:
+    """Corner k of board b (stationary boards first), on a tight prior."""
+    return P(b * CORNERS_PER_BOARD + k)
+
+
 def cal_key() -> int:
-    return _g()[0].symbol("k", CAL_KEY_INDEX)
+    """The shared Cal3DS2 calibration."""
+    return K(CAL_KEY_INDEX)
 
 
-def _pose(R: np.ndarray, t_mm: np.ndarray):
-    gtsam = _g()[0]
+def pose(R: np.ndarray, t_mm: np.ndarray) -> gtsam.Pose3:
+    """A Pose3 from a rotation and a translation in mm."""
     return gtsam.Pose3(gtsam.Rot3(np.asarray(R, dtype=float)), np.asarray(t_mm, dtype=float) * MM)
 
 
-def _cal3ds2(intr: Intrinsics):
-    gtsam = _g()[0]
+def cal3ds2(intr: Intrinsics) -> gtsam.Cal3DS2:
+    """Intrinsics as GTSAM's Cal3DS2 (no skew; OpenCV's k3 is folded into the corners)."""
     return gtsam.Cal3DS2(intr.fx, intr.fy, 0.0, intr.cx, intr.cy, *intr.dist[:4])
 
 
-def _intrinsics(cal, k3: float) -> Intrinsics:
+def intrinsics(cal: gtsam.Cal3DS2, k3: float) -> Intrinsics:
     """A Cal3DS2 back to Intrinsics; OpenCV's k3 (Cal3DS2 has none) is carried over."""
     k = cal.k()
     return Intrinsics(cal.fx(), cal.fy(), cal.px(), cal.py(), (k[0], k[1], k[2], k[3], k3))

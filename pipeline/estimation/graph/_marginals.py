@@ -9,13 +9,14 @@ from __future__ import annotations
 
 from dataclasses import replace
 
+import gtsam
 import numpy as np
 
 from pipeline.core import CaptureData
 from pipeline.estimation import SolveOptions
 from pipeline.estimation.graph._conditioning import CalibrationSchurMarginals, EquilibratedMarginals
 from pipeline.estimation.graph._factors import ASPECT_SIGMA_PX, build_graph, cal_prior_information
-from pipeline.estimation.graph._keys import MM, _g, mov_key
+from pipeline.estimation.graph._keys import MM, mov_key
 from pipeline.estimation.graph._prepare import Prepared, gauge_target
 
 MARGINAL_RETRY_TIGHTEN = (0.3, 0.1)   # calibration-prior sigma factors tried when Marginals fail
@@ -35,10 +36,9 @@ def displacement_jacobian(N_ref, N_i) -> tuple[np.ndarray, np.ndarray]:
 def displacement_covariances(prep: Prepared, graph, values, marginals=None):
     """Displacement (C,3) mm and covariance (C,3,3) mm² per moving target from the marginals
     (GTSAM's unless ``marginals`` gives others with the same interface)."""
-    gtsam = _g()[0]
     marginals = marginals if marginals is not None else gtsam.Marginals(graph, values)
     blocks = _marginal_blocks(marginals, prep, values)
-    return _read_displacements(prep, values, blocks.__getitem__,
+    return read_displacements(prep, values, blocks.__getitem__,
                                lambda keys: marginals.jointMarginalCovariance(keys).fullMatrix())
 
 
@@ -59,7 +59,7 @@ def _marginal_blocks(marginals, prep: Prepared, values) -> dict[int, np.ndarray]
     return out
 
 
-def _read_displacements(prep: Prepared, values, marginal_cov=None, joint_cov=None):
+def read_displacements(prep: Prepared, values, marginal_cov=None, joint_cov=None):
     """d_i = t(N_ref · N_i⁻¹). For the gauge target N_ref's translation is fixed and its rotation
     equals N_i's (rigid), so Σ_d = R Σ_tt Rᵀ from one marginal; other targets use joint ones."""
     C, ref = prep.data.n_captures, prep.data.reference

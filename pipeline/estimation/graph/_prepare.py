@@ -47,7 +47,7 @@ class Prepared:
         return bool(np.isfinite(self.up_cam).all(axis=1).any())
 
 
-def _fold_k3(corners: np.ndarray, intr: Intrinsics) -> np.ndarray:
+def fold_k3(corners: np.ndarray, intr: Intrinsics) -> np.ndarray:
     """Cal3DS2 has no k3: re-express pixels as if distorted by (k1,k2,p1,p2) only."""
     if intr.dist[4] == 0.0:
         return corners
@@ -62,7 +62,7 @@ def _fold_k3(corners: np.ndarray, intr: Intrinsics) -> np.ndarray:
     return out.reshape(corners.shape)
 
 
-def _four_term(intr: Intrinsics) -> Intrinsics:
+def four_term(intr: Intrinsics) -> Intrinsics:
     """The intrinsics the graph uses (k3 folded into the measurements)."""
     return Intrinsics(intr.fx, intr.fy, intr.cx, intr.cy, (*intr.dist[:4], 0.0))
 
@@ -82,7 +82,7 @@ def prepare(data: CaptureData, options: SolveOptions) -> Prepared:
         for i in range(C):
             if closed[n].ok(i):
                 masks[n][i] = closed[n].used[i]
-        corners[n] = _fold_k3(np.asarray(data.corners_px[n], dtype=float), data.intrinsics)
+        corners[n] = fold_k3(np.asarray(data.corners_px[n], dtype=float), data.intrinsics)
         given = np.asarray(data.corner_sigma_px.get(n, np.full(C, np.nan)), dtype=float)
         default = options.corner_sigma_px or CORNER_SIGMA_PX
         known = np.isfinite(given) & (given > 0)

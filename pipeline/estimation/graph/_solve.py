@@ -19,12 +19,13 @@ sensor is absorbed by the boards' tilts w.r.t. L (L is "the frame in which the s
 level"). See
 docs/estimation.md.
 
-The parts, each importing only those before it: ``graph_keys`` (variables, units, gtsam
-values), ``graph_prepare`` (measurements and closed-form start poses), ``graph_factors``
-(factors, noise models, optimizer), ``graph_start`` (initial values, coarse start),
-``graph_conditioning`` (exact marginals where GTSAM's Cholesky gives up), ``graph_marginals``
-(covariances), ``graph_incremental`` (iSAM2). This module runs the batch
-solve and reads the result out; it re-exports the parts' public names.
+The parts, each importing only those before it (the ``graph-order`` import contract in
+pyproject.toml): ``_keys`` (variables, units, gtsam values), ``_prepare`` (measurements and
+closed-form start poses), ``_factors`` (factors, noise models, optimizer), ``_start`` (initial
+values, coarse start), ``_conditioning`` (exact marginals where GTSAM's Cholesky gives up),
+``_marginals`` (covariances), ``_incremental`` (iSAM2). This module runs the batch solve and
+reads the result out; it re-exports the parts' public names. ``_windows`` splits long campaigns
+into windows of this solve (the registry's entry point) and ``_crb`` builds on it.
 """
 
 from __future__ import annotations
@@ -52,7 +53,7 @@ from pipeline.estimation.graph._incremental import IncrementalGraph
 from pipeline.estimation.graph._keys import (
     MM,
     UP_L,
-    _cal3ds2,
+    cal3ds2,
     cal_key,
     cam_key,
     mov_key,
@@ -60,10 +61,10 @@ from pipeline.estimation.graph._keys import (
     stat_key,
 )
 from pipeline.estimation.graph._marginals import (
-    _read_displacements,
     displacement_covariances,
     displacement_jacobian,
     marginals_with_retry,
+    read_displacements,
     tightened_calibration,
 )
 from pipeline.estimation.graph._prepare import (
@@ -137,7 +138,7 @@ def solve_graph(data: CaptureData, options: SolveOptions | None = None) -> Metho
         res.notes.append(f"graph: optimizer failed ({exc}): all NaN")
         res.quality[:] = np.maximum(res.quality, int(Quality.SOLVER_FAILED))
         return res
-    disp, cov = _read_displacements(prep, values)
+    disp, cov = read_displacements(prep, values)
     if options.marginals:
         disp, cov = marginals_with_retry(prep, values, graph, res.notes) or (disp, cov)
     return fill_result(res, prep, values, disp, cov)
@@ -187,7 +188,7 @@ def reprojection_rms(prep: Prepared, values) -> np.ndarray:
     """RMS (px) over every corner of every board used in each capture."""
 
     data = prep.data
-    cal = values.atCal3DS2(cal_key()) if values.exists(cal_key()) else _cal3ds2(data.intrinsics)
+    cal = values.atCal3DS2(cal_key()) if values.exists(cal_key()) else cal3ds2(data.intrinsics)
     k = cal.k()
     intr = Intrinsics(cal.fx(), cal.fy(), cal.px(), cal.py(), (k[0], k[1], k[2], k[3], 0.0))
     n_stat = len(data.stationary)

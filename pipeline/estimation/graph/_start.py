@@ -7,18 +7,18 @@ from __future__ import annotations
 
 from dataclasses import replace
 
+import gtsam
 import numpy as np
 
 from pipeline.estimation.graph._factors import build_graph, optimize
 from pipeline.estimation.graph._keys import (
     MM,
-    _cal3ds2,
-    _g,
-    _pose,
+    cal3ds2,
     cal_key,
     cam_key,
     mov_key,
     point_key,
+    pose,
     stat_key,
 )
 from pipeline.estimation.graph._prepare import COARSE_CAPTURES, Prepared, gauge_target
@@ -38,7 +38,6 @@ def initial_values(prep: Prepared, poses: dict[str, tuple[np.ndarray, np.ndarray
     The level frame L has its origin at the gauge target's origin at the reference capture and
     its x axis along that target's x made horizontal (L is that target's frame without tilt).
     """
-    gtsam = _g()[0]
     data, ref = prep.data, prep.data.reference
     j0 = gauge_target(prep)
     m0 = data.moving[j0]
@@ -46,35 +45,35 @@ def initial_values(prep: Prepared, poses: dict[str, tuple[np.ndarray, np.ndarray
     R_ml = (level_rotation_in_board(R_cm[ref], prep.up_cam[ref])
             if np.isfinite(prep.up_cam[ref]).all() else np.eye(3))
     N0 = gtsam.Pose3(gtsam.Rot3(R_ml), np.zeros(3))
-    W_ref = N0.inverse().compose(_pose(R_cm[ref], t_cm[ref]).inverse())
+    W_ref = N0.inverse().compose(pose(R_cm[ref], t_cm[ref]).inverse())
     v = gtsam.Values()
     s0 = data.stationary[0]
     R_cs, t_cs = poses[s0]
-    H0 = W_ref.compose(_pose(R_cs[ref], t_cs[ref])).inverse()
+    H0 = W_ref.compose(pose(R_cs[ref], t_cs[ref])).inverse()
     v.insert(stat_key(0), H0)
     W = {}
     for i in np.flatnonzero(prep.included):
-        W[i] = H0.inverse().compose(_pose(R_cs[i], t_cs[i]).inverse())
+        W[i] = H0.inverse().compose(pose(R_cs[i], t_cs[i]).inverse())
         v.insert(cam_key(i), W[i])
     for b, n in enumerate(data.stationary[1:], start=1):
         R, t = poses[n]
         first = next((i for i in [ref, *W] if i in W and prep.masks[n][i].any()), None)
         if first is not None:
-            v.insert(stat_key(b), W[first].compose(_pose(R[first], t[first])).inverse())
+            v.insert(stat_key(b), W[first].compose(pose(R[first], t[first])).inverse())
     for j, m in enumerate(data.moving):
         R, t = poses[m]
         if not prep.masks[m][ref].any():
             continue
-        M_ref = W[ref].compose(_pose(R[ref], t[ref])) if j != j0 else N0.inverse()
+        M_ref = W[ref].compose(pose(R[ref], t[ref])) if j != j0 else N0.inverse()
         for i, W_i in W.items():
             if not prep.masks[m][i].any():
                 continue
-            M_i = W_i.compose(_pose(R[i], t[i])) if i != ref else M_ref
+            M_i = W_i.compose(pose(R[i], t[i])) if i != ref else M_ref
             if not prep.options.pier_rotation:
                 M_i = gtsam.Pose3(M_ref.rotation(), M_i.translation())
             v.insert(mov_key(j, i), M_i.inverse())
     if prep.options.refine_intrinsics:
-        v.insert(cal_key(), _cal3ds2(data.intrinsics))
+        v.insert(cal_key(), cal3ds2(data.intrinsics))
     for b, n in enumerate(prep.boards):
         for k, p in enumerate(data.boards[n].points_mm):
             v.insert(point_key(b, k), p * MM)
@@ -83,7 +82,7 @@ def initial_values(prep: Prepared, poses: dict[str, tuple[np.ndarray, np.ndarray
 
 def _copy_value(dst, src, key: int) -> None:
     """Insert src's value at key into dst (the graph's variables: poses, points, Cal3DS2)."""
-    kind = chr(_g()[0].Symbol(key).chr())
+    kind = chr(gtsam.Symbol(key).chr())
     read = {"p": src.atPoint3, "k": src.atCal3DS2}.get(kind, src.atPose3)
     dst.insert(key, read(key))
 
@@ -114,7 +113,6 @@ def coarse_start(prep: Prepared, values):
     sub_prep = replace(prep, included=included, options=replace(prep.options, drift_sigma_mm=None))
     per_capture = {k for i in idx for k in _capture_keys(prep, i)}
     kept = {k for i in subset for k in _capture_keys(prep, i)}
-    gtsam = _g()[0]
     every_key = list(values.keys())
     sub_values = gtsam.Values()
     for k in every_key:
