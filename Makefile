@@ -70,9 +70,10 @@ lock:
 demo: setup
 	$(VENV)/bin/hivbdm demo --out out/demo
 
-# test and lint: the import-linter contract check goes here, as a line of its own after
-# pytest in `test` and after ruff in `lint`.
+# test and lint check the import contracts of pyproject.toml (docs/architecture.md) first:
+# a broken layer fails in seconds, before the suite.
 test: setup
+	$(VENV)/bin/lint-imports --no-cache
 	$(VENV)/bin/pytest -q
 
 bench: setup
@@ -80,6 +81,7 @@ bench: setup
 
 lint: setup
 	$(VENV)/bin/ruff check pipeline plugins stores tests benchmarks tools
+	$(VENV)/bin/lint-imports --no-cache
 
 clean:
 	rm -rf out .pytest_cache
