@@ -1,9 +1,9 @@
 """Accuracy of the four methods on the simulator's presets, beside the paper and the Cramér–Rao bound.
 
-Corner-level Monte Carlo: each preset's true poses (pipeline/scenarios.py) are projected through
+Corner-level Monte Carlo: each preset's true poses (pipeline/simulation/_scenarios.py) are projected through
 the true camera and a burst-mean corner error field is added, drawn (random sign) from the
-errors of the product's detector (pipeline/detect.py) on frames rendered with the same noise
-profile (pipeline/render.py), so shimmer's spatial correlation is kept (table 0);
+errors of the product's detector (pipeline/detection/_search.py) on frames rendered with the same noise
+profile (pipeline/simulation/_render.py), so shimmer's spatial correlation is kept (table 0);
 the CX-1 readings are the simulator's (offset, temperature drift, noise, quantum), averaged over
 each burst; the intrinsics are the profile's imperfect calibration. Rendering every frame of
 every preset would take hours on this machine, hence the corner-level draw. Table 2 prints RMSE

@@ -1,7 +1,7 @@
 """How much of a burst's error no burst averages: the slow-shimmer ratio ρ, measured on renders.
 
 The product path gives each burst-mean board the corner sigma s·√(1/n + ρ²), s the per-frame
-board-scale scatter of the burst (pipeline/detect_burst.py), n its frames. ρ is the part of the
+board-scale scatter of the burst (pipeline/detection/_burst.py), n its frames. ρ is the part of the
 shimmer common to a burst's frames (invisible in its scatter) over s. This renders table4-x
 bursts per noise profile, detects every frame with the product's detector, and compares the
 burst mean's error against truth in the same four linear modes with s/√F, for F = 2, 3, 5, 10

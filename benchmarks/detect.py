@@ -1,6 +1,6 @@
 """Detection speed and accuracy on a rendered sequence with camera motion, against full-frame SB.
 
-Frames come from the project's simulator (pipeline/scenarios.py, ray-cast renderer with lens
+Frames come from the project's simulator (pipeline/simulation/_scenarios.py, ray-cast renderer with lens
 distortion, blur, shot/read noise, per-frame shimmer) on a moving-camera preset; all frames are
 rendered first, then every method runs over the same frames on one core
 (``cv2.setNumThreads(1)``). Methods:

@@ -1,7 +1,7 @@
 """Accuracy and honesty of the sigmas through the product path: simulate → import → process.
 
-Each run renders a scenario into an archive (pipeline/simulate.py), imports it into a fresh
-store (pipeline/archive.py) and runs the Prefect flow (`hivbdm process --method all`), then
+Each run renders a scenario into an archive (pipeline/simulation/_archive_writer.py), imports it into a fresh
+store (pipeline/acquisition/_archive.py) and runs the Prefect flow (`hivbdm process --method all`), then
 compares every solved non-reference capture with truth.csv: RMSE per axis per method, and for
 `graph` the mean one-sigma, RMSE/σ and the share of errors inside ±1.96σ (95% coverage).
 

@@ -1,6 +1,6 @@
 """Named noise profiles of the simulator: sensor, optics, atmosphere and auxiliary sensors.
 
-A profile is data only; ``pipeline/render.py`` and ``pipeline/scenarios.py`` apply it.
+A profile is data only; ``pipeline/simulation/_render.py`` and ``pipeline/simulation/_scenarios.py`` apply it.
 ``clean`` has no randomness at all (exactness tests), ``default`` is a good lab day and
 ``paper`` is tuned so that the paper's own methods land near its Table 4 (only the numbers of
 the ``paper`` entry should change). Its shimmer is short (100 px, about a board's size): that

@@ -5,7 +5,7 @@ centre at rest is its origin. Boards only translate (the paper's static target m
 camera sits on a cantilever of length L: a rotation theta about its own x axis comes with a
 drop of 2/3 * theta * L (paper Eq. 24; theta < 0 pitches the camera down and drops it).
 
-A :class:`Scenario` holds all truth and no I/O; ``pipeline/simulate.py`` writes it as an archive.
+A :class:`Scenario` holds all truth and no I/O; ``pipeline/simulation/_archive_writer.py`` writes it as an archive.
 """
 
 from __future__ import annotations

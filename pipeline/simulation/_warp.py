@@ -1,6 +1,6 @@
 """Quick exact renders of checkerboards through a homography, with corner truth, for detection tests.
 
-Independent of the full simulator (pipeline/render.py): each output pixel is the mean of
+Independent of the full simulator (pipeline/simulation/_render.py): each output pixel is the mean of
 ``ss`` × ``ss`` samples of an analytic checkerboard mapped through the inverse homography, so
 corner truth is exact (pixel centres at integer coordinates, OpenCV convention).
 """
