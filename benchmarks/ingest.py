@@ -48,7 +48,7 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
 from pipeline.acquisition import Acquisition, fit_camera_clock
-from pipeline.core import FrameStatus
+from pipeline.core import FrameStatus, Series
 from plugins.base import SensorContext
 from plugins.cx1 import CX1Tilt
 from plugins.emulators.rig import stop
@@ -331,13 +331,13 @@ def run_engine(args, lost_ratio: float, workdir: Path, mode: str = "engine") -> 
     finish(run, mon, store, truth, path, mapped=True)
     tilt, lvdt = store.read_series("tilt"), store.read_series("lvdt")
     span_s = mon.wall_s
-    run.tilt_hz = len(tilt["time_us"]) / span_s
-    run.lvdt_hz = len(lvdt["time_us"]) / span_s
+    run.tilt_hz = len(tilt) / span_s
+    run.lvdt_hz = len(lvdt) / span_s
     run.tilt_lag_ms = tilt_lag_ms(tilt, tilt_truth)
     return run
 
 
-def tilt_lag_ms(stored: dict, truth_csv: Path) -> list[float]:
+def tilt_lag_ms(stored: Series, truth_csv: Path) -> list[float]:
     """Stored tilt time minus the emulator's send time of the same sentence (matched by value)."""
     sent: dict[tuple[float, float], list[int]] = {}
     with open(truth_csv) as fh:
@@ -346,7 +346,7 @@ def tilt_lag_ms(stored: dict, truth_csv: Path) -> list[float]:
                 key = (round(float(row["tilt_x_deg"]), 4), round(float(row["tilt_y_deg"]), 4))
                 sent.setdefault(key, []).append(int(row["time_us"]))
     lags = []
-    for x, y, t in zip(stored["tilt_x_deg"], stored["tilt_y_deg"], stored["time_us"]):
+    for x, y, t in zip(stored.variables["tilt_x_deg"], stored.variables["tilt_y_deg"], stored.time_us):
         times = sent.get((round(float(x), 4), round(float(y), 4)))
         if times:
             lags.append((int(t) - min(times, key=lambda s: abs(s - int(t)))) / 1e3)

@@ -33,6 +33,7 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
 from pipeline.acquisition import Acquisition
+from pipeline.core import Series
 from plugins.base import SensorContext
 from plugins.cx1 import CX1Tilt
 from plugins.lvdt_modbus import ModbusLvdt
@@ -49,7 +50,7 @@ def quantiles_us(error_us: np.ndarray) -> str:
     return f"{np.median(e):.0f} / {np.quantile(e, 0.95):.0f} / {e.max():.0f}"
 
 
-def match_lines(stored: dict, truth: list) -> list:
+def match_lines(stored: Series, truth: list) -> list:
     """The truth line of each stored tilt sample: the next one in order with equal printed values.
 
     Matching in order (not by nearest time) keeps a slowly varying signal, whose printed
@@ -57,7 +58,7 @@ def match_lines(stored: dict, truth: list) -> list:
     """
     key = [(round(t.tilt_x_deg, 4), round(t.tilt_y_deg, 4)) for t in truth]
     out, j = [], 0
-    for x, y in zip(stored["tilt_x_deg"], stored["tilt_y_deg"]):
+    for x, y in zip(stored.variables["tilt_x_deg"], stored.variables["tilt_y_deg"]):
         want = (round(float(x), 4), round(float(y), 4))
         k = j
         while k < len(truth) and key[k] != want:
@@ -141,10 +142,10 @@ def cx1_run(transport: str, faulty: bool, seconds: float, workdir: Path) -> dict
     counts = store.event_counts().get("tilt", {})
     injected = sum(t.status in ("garbage", "bad_checksum") for t in window)
     counted = counts.get("garbled", 0) + counts.get("checksum", 0)
-    error = np.array([s - t.sample_us for s, t in zip(stored["time_us"], matched) if t])
+    error = np.array([s - t.sample_us for s, t in zip(stored.time_us, matched) if t])
     return {
         "run": f"cx1 {transport} {'faults' if faulty else 'clean'}",
-        "rate": rate_hz(stored["time_us"]),
+        "rate": rate_hz(stored.time_us),
         "lost": f"{len(lost)} ({near_cut} while reconnecting, {in_flight} in flight at an unplug)",
         "dup": len(known) - len(got) + (len(matched) - len(known)),
         "faults": f"{injected} / {counted} (+{counts.get('disconnect', 0)} disconnects of "
@@ -175,20 +176,20 @@ def lvdt_run(transport: str, faulty: bool, seconds: float, workdir: Path) -> dic
     injected = sum(r.status != "ok" for r in truth)
     counted = counts.get("timeout", 0) + counts.get("modbus_exception", 0)
     index, j = [], 0
-    for value in stored["displacement_mm"]:       # each stored value answers a later request
+    for value in stored.variables["displacement_mm"]:       # each stored value answers a later request
         while j < len(good) and abs(good[j].displacement_mm - value) > 1e-5:
             j += 1
         index.append(j)
         j += 1
     alien = sum(i >= len(good) for i in index)
-    error = np.array([t - good[i].time_us for t, i in zip(stored["time_us"], index)
+    error = np.array([t - good[i].time_us for t, i in zip(stored.time_us, index)
                       if i < len(good)])
     return {
         "run": f"lvdt {transport} {'faults' if faulty else 'clean'}",
-        "rate": rate_hz(stored["time_us"]),
-        "lost": f"{len(good) - len(stored['time_us']) + alien}"
+        "rate": rate_hz(stored.time_us),
+        "lost": f"{len(good) - len(stored) + alien}"
                 + (f" ({alien} VALUES NOT SENT)" if alien else ""),
-        "dup": len(stored["time_us"]) - len(np.unique(stored["time_us"])),
+        "dup": len(stored) - len(np.unique(stored.time_us)),
         "faults": f"{injected} / {counted}",
         "error": quantiles_us(error),
     }

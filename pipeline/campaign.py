@@ -129,10 +129,10 @@ def status_lines(store, campaign) -> list[str]:
     now_us = time.time_ns() // 1000
     index = store.frame_index("camera") if "camera" in store.sections() else None
     span_days, n_captures = None, 0
-    if index is not None and len(index["time_us"]):
-        t = index["time_us"]
-        caps = np.unique(index["capture"])
-        bad = int(np.sum(index["status"] != 0))
+    if index is not None and len(index):
+        t = index.time_us
+        caps = index.captures()
+        bad = int(np.sum(index.status != 0))
         span_days = max((t[-1] - t[0]) / 86400e6, 1e-9)
         n_captures = len(caps)
         lines.append(f"camera: {len(t)} frames in {len(caps)} captures, {bad} flagged; "
@@ -140,8 +140,7 @@ def status_lines(store, campaign) -> list[str]:
     for section in store.sections():
         if section == "camera":
             continue
-        s = store.read_series(section)
-        t = s["time_us"]
+        t = store.read_series(section).time_us
         if len(t) > 1:
             recent = t[t > t[-1] - 3600e6]
             rate = (len(recent) - 1) / max((recent[-1] - recent[0]) / 1e6, 1e-9) if len(recent) > 1 else 0

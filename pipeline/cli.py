@@ -13,22 +13,23 @@ import sys
 from pathlib import Path
 
 from pipeline import campaign
-from pipeline.acquisition import ArchiveError, acquire_command, check_archive, import_archive
-from pipeline.config import ConfigError, load_campaign
+from pipeline.acquisition import acquire_command, check_archive, import_archive
+from pipeline.config import load_campaign
 from pipeline.core import UserError
 from pipeline.demo import run_demo
+from pipeline.estimation import get_method, method_names
 from pipeline.processing import export_csv, export_netcdf, write_report
 from pipeline.simulation import PROFILES, SCENARIOS, make_scenario, write_archive
-from plugins.registry import PluginError, describe_plugins
-from stores import CampaignStore, StoreError
-
-METHOD_CHOICES = ("stationary", "target", "tilt", "graph", "all")
+from plugins.registry import describe_plugins
+from stores import CampaignStore
 
 
-
-def _user_error_types() -> tuple[type[BaseException], ...]:
-
-    return (UserError, ConfigError, PluginError, ArchiveError, StoreError, FileNotFoundError)
+def _methods_epilog() -> str:
+    """The registered methods with their one-line summaries, for ``process --help``."""
+    names = method_names()
+    width = max(len(n) for n in (*names, "all"))
+    rows = [f"  {n:<{width}}  {get_method(n).summary}" for n in names]
+    return "\n".join(["methods:", *rows, f"  {'all':<{width}}  every method the campaign can run"])
 
 
 # --- commands --------------------------------------------------------------------------------
@@ -190,9 +191,10 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--store", required=True)
     s.set_defaults(func=cmd_import)
 
-    s = sub.add_parser("process", help="detection, solve and composition")
+    s = sub.add_parser("process", help="detection, solve and composition", epilog=_methods_epilog(),
+                       formatter_class=argparse.RawDescriptionHelpFormatter)
     s.add_argument("--store", required=True)
-    s.add_argument("--method", default="graph", choices=METHOD_CHOICES)
+    s.add_argument("--method", default="graph", choices=(*method_names(), "all"))
     s.add_argument("--reference", type=int, help="reference capture (default: campaign's)")
     s.add_argument("--force", action="store_true", help="redo detection and solving")
     s.add_argument("--config", help="campaign YAML overriding the one stored with the data")
@@ -200,7 +202,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     s = sub.add_parser("export", help="write results as CSV or NetCDF")
     s.add_argument("--store", required=True)
-    s.add_argument("--method", default="graph", choices=METHOD_CHOICES[:-1])
+    s.add_argument("--method", default="graph", choices=method_names())
     s.add_argument("--csv")
     s.add_argument("--netcdf")
     s.set_defaults(func=cmd_export)
@@ -231,10 +233,10 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         print("interrupted", file=sys.stderr)
         return 130
+    except UserError as exc:         # ConfigError, StoreError, PluginError, ArchiveError, ...
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
     except Exception as exc:
-        if isinstance(exc, _user_error_types()):
-            print(f"error: {exc}", file=sys.stderr)
-            return 2
         if args.debug:
             raise
         print(f"error: {type(exc).__name__}: {exc} (run with --debug for details)", file=sys.stderr)

@@ -7,7 +7,6 @@ mapping with a ``plugin`` key is a third-party sensor section; any other unknown
 
 from __future__ import annotations
 
-import hashlib
 import re
 from pathlib import Path
 from typing import Any, Literal
@@ -23,11 +22,12 @@ from pydantic import (
     model_validator,
 )
 
-from pipeline.core import Board, Intrinsics, PixelBox
+from pipeline.core import Board, Intrinsics, PixelBox, UserError
+from pipeline.estimation import get_method
 from plugins.registry import PluginError, get_plugin
 
 
-class ConfigError(ValueError):
+class ConfigError(UserError, ValueError):
     """A user error in a campaign file: ``file:line: field: what was expected``."""
 
     def __init__(self, file: str, field: str, message: str, line: int | None = None):
@@ -157,15 +157,29 @@ class ScheduleModel(_Strict):
         return parse_duration_s(self.process_every or self.every)
 
 
+# The slow part of shimmer (common to a burst's frames, so no burst averages it) relative to the
+# per-frame board-scale scatter: the default of processing.slow_shimmer_ratio. Measured on
+# rendered bursts by benchmarks/burst_sigma.py: ~0.5 on the `default` profile (long waves),
+# ~0.3 on `paper` (short waves); a site property (docs/estimation.md).
+SLOW_SHIMMER_RATIO = 0.5
+
+
 class ProcessingModel(_Strict):
     """Optional processing settings (documented extension of the contract)."""
 
-    methods: list[Literal["stationary", "target", "tilt", "graph"]] = ["graph"]
+    methods: list[str] = ["graph"]                            # names in the method registry
     corner_sigma_px: float | None = Field(None, gt=0)
     pier_rotation: bool = False
     camera_drift_sigma_mm: float | None = Field(None, gt=0)   # graph: camera between-factor
-    slow_shimmer_ratio: float = Field(0.5, ge=0, le=5)        # burst-common / per-frame shimmer
+    slow_shimmer_ratio: float = Field(SLOW_SHIMMER_RATIO, ge=0, le=5)   # burst-common / per-frame
     window_captures: int | None = Field(1000, ge=10)          # graph: captures per solved window
+
+    @field_validator("methods")
+    @classmethod
+    def _registered(cls, v: list[str]) -> list[str]:
+        for name in v:
+            get_method(name)          # an unknown name: "unknown method 'x'; known: ..."
+        return v
 
 
 class Campaign(_Strict):
@@ -317,8 +331,3 @@ def load_campaign(path: str | Path, validate_plugins: bool = True) -> Campaign:
     except OSError as exc:
         raise ConfigError(str(path), "", f"cannot read: {exc.strerror or exc}") from None
     return parse_campaign(text, str(path), path.parent, validate_plugins)
-
-
-def config_hash(text: str) -> str:
-    """Stable short hash of a campaign's YAML text, for provenance."""
-    return hashlib.sha256(text.encode()).hexdigest()[:16]

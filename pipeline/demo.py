@@ -16,6 +16,7 @@ import numpy as np
 
 from pipeline.acquisition import import_archive
 from pipeline.demo_live import acquire_with_emulators
+from pipeline.estimation import method_names
 from pipeline.processing import PAPER_RESULTS, export_csv, read_truth, rmse_table, write_report
 from pipeline.simulation import make_scenario, write_archive
 from stores import CampaignStore
@@ -66,8 +67,7 @@ def run_demo(out: str, quick: bool = False, emulators: bool = True) -> int:
 
     store = CampaignStore.open(str(store_path), mode="r")
 
-    results = {m: store.read_results(m) for m in ("stationary", "target", "tilt", "graph")
-               if m in store.methods()}
+    results = {m: store.read_results(m) for m in method_names() if m in store.methods()}
     for m, ds in results.items():
         export_csv(ds, out_dir / f"results-{m}.csv")
     table = rmse_table(results, read_truth(truth_path))

@@ -46,8 +46,8 @@ def write_truth_for_store(store, scenario, camera_truth: Path, path: Path) -> Pa
     served = served_captures(camera_truth)
     index = store.frame_index("camera")
     rows = []
-    for cap in np.unique(index["capture"]):
-        cams = index["camera_time_us"][index["capture"] == cap]
+    for cap in index.captures():
+        cams = index.camera_time_us[index.capture == cap]
         hits = [served[int(t)] for t in cams if int(t) in served]
         if not hits:
             continue

@@ -20,7 +20,7 @@ from typing import ClassVar, Literal
 import numpy as np
 from pydantic import Field
 
-from pipeline.core import FrameStatus, PixelBox
+from pipeline.core import FrameStatus, PixelBox, UserError
 from plugins.base import CameraPlugin, Frame, PluginConfig, SensorFault
 
 INSTALL_HINT = (
@@ -39,11 +39,11 @@ STOP_SETTLE_PERIODS = 1.5   # after a stop, wait this many frame periods for fra
 FAULT_FLUSH_S = 5.0     # per-frame faults reach the engine at a burst's end or this often
 
 
-class AravisMissing(ImportError):
+class AravisMissing(UserError, ImportError):
     """Aravis or PyGObject is not installed; the message says what to install."""
 
 
-class GigEConfigError(ValueError):
+class GigEConfigError(UserError, ValueError):
     """The camera cannot be set as configured (unknown pixel format, ROI off the sensor...)."""
 
 

@@ -12,10 +12,12 @@ import importlib.metadata
 import warnings
 from dataclasses import dataclass
 
+from pipeline.core import UserError
+
 GROUP = "hivbdm.sensors"
 
 
-class PluginError(ValueError):
+class PluginError(UserError, ValueError):
     """An unknown plugin name, or a plugin that cannot be loaded."""
 
 

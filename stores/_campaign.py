@@ -18,14 +18,27 @@ import numpy as np
 import zarr
 from zarr.storage import LocalStore
 
-from pipeline.core import FrameStatus, flag_attrs, host_time_us
+from pipeline.core import (
+    Detections,
+    FrameIndex,
+    FrameStatus,
+    Series,
+    UserError,
+    config_hash,
+    flag_attrs,
+    host_time_us,
+)
 from stores import _layout as L
 from stores import _protocol as P
 from stores._locks import GroupLocks
 
 
-class StoreError(ValueError):
+class StoreError(UserError, ValueError):
     """A path that is not a usable campaign store (a user error: one line, exit 2)."""
+
+
+class StoreNotFoundError(StoreError, FileNotFoundError):
+    """No campaign store at the path given."""
 
 
 class CampaignStore:
@@ -72,7 +85,7 @@ class CampaignStore:
         store = P.make_store(path, read_only=(mode == "r"))
         root = P.open_group(store)
         if root is None:
-            raise FileNotFoundError(f"{path}: no campaign store there")
+            raise StoreNotFoundError(f"{path}: no campaign store there")
         if root.attrs.get("hivbdm", {}).get("format") != L.FORMAT:
             raise StoreError(f"{path}: a Zarr group but not a hivbdm campaign store")
         self = cls(path, store, mode)
@@ -139,7 +152,7 @@ class CampaignStore:
             root = P.open_group(self._store, "", "r+")
             meta = dict(root.attrs["hivbdm"])
             changed = meta.get("campaign_yaml") not in (None, text)
-            meta.update(campaign_yaml=text, config_hash=L.config_hash(text))
+            meta.update(campaign_yaml=text, config_hash=config_hash(text))
             root.update_attributes({"hivbdm": meta})
         if changed:
             self.log_event("store", "config_changed", f"campaign YAML replaced ({meta['config_hash']})")
@@ -208,17 +221,16 @@ class CampaignStore:
         group.update_attributes({"committed": 0})
         return group
 
-    def frame_index(self, section: str = "camera") -> dict[str, np.ndarray]:
-        """Committed per-frame ``time_us, capture, status, camera_time_us, source`` arrays."""
+    def frame_index(self, section: str = "camera") -> FrameIndex:
+        """The committed frames' index: ``time_us, capture, status, camera_time_us, source``."""
         group = self._group(f"raw/{section}")
         if group is None:
-            empty = np.zeros(0, np.int64)
-            return {"time_us": empty, "capture": empty, "status": np.zeros(0, np.int8),
-                    "camera_time_us": empty, "source": np.zeros(0, str)}
+            return FrameIndex.empty(section)
         cols = P.read_rows(group, ("time", "capture", "status", "camera_time", "source"),
                           slice(0, P.committed_rows(group)))
-        return {"time_us": cols["time"], "capture": cols["capture"], "status": cols["status"],
-                "camera_time_us": cols["camera_time"], "source": P.strings(cols["source"])}
+        return FrameIndex(section, time_us=cols["time"], capture=cols["capture"],
+                          status=cols["status"], camera_time_us=cols["camera_time"],
+                          source=P.strings(cols["source"]))
 
     def read_frame(self, section: str, index: int) -> np.ndarray:
         """One committed frame (H, W); IndexError past the committed rows."""
@@ -291,8 +303,9 @@ class CampaignStore:
                        chunks=(L.SERIES_CHUNK,), fill_value=fill)
 
     def read_series(self, section: str, t0_us: int | None = None,
-                    t1_us: int | None = None) -> dict[str, np.ndarray]:
-        """Committed samples with ``t0_us <= time_us < t1_us``: ``time_us`` and each variable."""
+                    t1_us: int | None = None) -> Series:
+        """Committed samples with ``t0_us <= time_us < t1_us``: ``time_us``, each variable and
+        its units."""
         group = self._group(f"raw/{section}")
         if group is None:
             raise KeyError(f"no series section raw/{section}")
@@ -311,8 +324,9 @@ class CampaignStore:
             keep = np.flatnonzero(mask)
         lo, hi = (int(keep[0]), int(keep[-1]) + 1) if len(keep) else (0, 0)
         names = [k for k in group.array_keys() if k != "time"]
-        cols = P.read_rows(group, names, slice(lo, hi))
-        return {"time_us": t[keep], **{k: v[keep - lo] for k, v in cols.items()}}
+        cols, attrs = P.read_rows_and_attrs(group, names, slice(lo, hi))
+        return Series(section, time_us=t[keep], variables={k: v[keep - lo] for k, v in cols.items()},
+                      units={k: str(a.get("units", "")) for k, a in attrs.items()})
 
     def series_variables(self, section: str) -> dict[str, tuple[str, str]]:
         """(units, long_name) of each variable of ``raw/<section>``."""
@@ -374,16 +388,17 @@ class CampaignStore:
         group.update_attributes({"committed": 0})
         return group
 
-    def read_detections(self) -> dict[str, np.ndarray] | None:
+    def read_detections(self) -> Detections | None:
         """Committed detections, or None when there are none."""
         group = self._group("detections")
         if group is None:
             return None
-        out = P.read_rows(group, ("frame", "capture", "corners_px", "status", "residual_px", "time"),
-                         slice(0, P.committed_rows(group)))
-        out["time_us"] = out.pop("time")
-        out["targets"] = list(group.attrs["targets"])
-        return out
+        cols = P.read_rows(group, ("frame", "capture", "corners_px", "status", "residual_px", "time"),
+                          slice(0, P.committed_rows(group)))
+        return Detections(tuple(group.attrs["targets"]), frame=cols["frame"], time_us=cols["time"],
+                          capture=cols["capture"], corners_px=cols["corners_px"],
+                          status=cols["status"], residual_px=cols["residual_px"],
+                          camera_section=str(group.attrs.get("camera_section", "camera")))
 
     def clear_detections(self) -> None:
         """Delete all detections (before reprocessing with ``--force``)."""

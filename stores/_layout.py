@@ -2,12 +2,13 @@
 
 from __future__ import annotations
 
-import hashlib
 import importlib.metadata
 from datetime import UTC, datetime
 
 import numpy as np
 from zarr.codecs import BloscCodec, ZstdCodec
+
+from pipeline.core import config_hash
 
 FORMAT = "hivbdm-campaign"
 FORMAT_VERSION = 1
@@ -51,13 +52,6 @@ def package_version() -> str:
         return importlib.metadata.version("hivbdm")
     except importlib.metadata.PackageNotFoundError:
         return "0+unknown"
-
-
-def config_hash(campaign_yaml: str | None) -> str:
-    """First 16 hex digits of the SHA-256 of the YAML text (as pipeline.config.config_hash)."""
-    if campaign_yaml is None:
-        return ""
-    return hashlib.sha256(campaign_yaml.encode("utf-8")).hexdigest()[:16]
 
 
 def utc_now_iso() -> str:

@@ -92,15 +92,23 @@ def append_rows(group, rows: dict[str, np.ndarray], attrs: dict | None = None) -
 
 def read_rows(group, names, rows) -> dict[str, np.ndarray]:
     """``array[rows]`` of each named array of ``group``, read concurrently in one trip."""
+    return read_rows_and_attrs(group, names, rows)[0]
+
+
+def read_rows_and_attrs(group, names, rows) -> tuple[dict[str, np.ndarray], dict[str, dict]]:
+    """``array[rows]`` and the attributes of each named array, read concurrently in one trip
+    (the attributes come with the array metadata the read opens anyway)."""
 
     async def read(name: str):
         arr = await group._async_group.getitem(name)
-        return await arr.getitem(rows)
+        return await arr.getitem(rows), dict(arr.metadata.attributes)
 
     async def read_all():
         return await asyncio.gather(*(read(k) for k in names))
 
-    return dict(zip(names, zarr_sync(read_all())))
+    got = zarr_sync(read_all())
+    return ({k: data for k, (data, _) in zip(names, got)},
+            {k: attrs for k, (_, attrs) in zip(names, got)})
 
 
 def require_kind(group, gpath: str, kind: str) -> None:

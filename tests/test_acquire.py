@@ -17,7 +17,7 @@ import xarray as xr
 
 from pipeline.acquisition import Acquisition, continuous_mode, fit_camera_clock, run_acquisition
 from pipeline.config import load_campaign
-from pipeline.core import FrameStatus
+from pipeline.core import FrameStatus, Series
 from plugins.base import CameraPlugin, Frame, SensorContext, SensorFault, host_time_us
 from plugins.cx1 import CX1Tilt
 from plugins.emulators.cx1 import CX1Emulator, Faults, PtyTransport
@@ -140,14 +140,14 @@ def devices():
         yield cx1, lvdt
 
 
-def match_tilt(stored: dict, truth: list) -> list:
+def match_tilt(stored: Series, truth: list) -> list:
     """The truth line of each stored tilt sample (equal values, nearest in time)."""
     by_value: dict[tuple, list] = {}
     for t in truth:
         by_value.setdefault((round(t.tilt_x_deg, 4), round(t.tilt_y_deg, 4)), []).append(t)
     return [min(by_value[(round(float(x), 4), round(float(y), 4))],
                 key=lambda t, s=s: abs(t.time_us - s))
-            for x, y, s in zip(stored["tilt_x_deg"], stored["tilt_y_deg"], stored["time_us"])]
+            for x, y, s in zip(stored.variables["tilt_x_deg"], stored.variables["tilt_y_deg"], stored.time_us)]
 
 
 def series_plugins(cx1, lvdt) -> dict:
@@ -171,11 +171,11 @@ def test_bursts_series_faults_and_time_alignment_into_the_store(tmp_path, device
     # camera: every frame stored, the failed one flagged, capture numbers 0..2
     index = store.frame_index("camera")
     assert report.captures == 3 and report.frames_stored == 15 and report.frames_dropped == 0
-    assert list(index["capture"]) == [c for c in range(3) for _ in range(5)]
-    assert int(np.sum(index["status"] == FrameStatus.UNREADABLE)) == 1
-    assert index["status"][7] == FrameStatus.UNREADABLE and not store.read_frame("camera", 7).any()
+    assert list(index.capture) == [c for c in range(3) for _ in range(5)]
+    assert int(np.sum(index.status == FrameStatus.UNREADABLE)) == 1
+    assert index.status[7] == FrameStatus.UNREADABLE and not store.read_frame("camera", 7).any()
     # camera timestamps mapped to host time within 1 ms of the exposure truth
-    error_us = index["time_us"] - np.array(camera.truth_us)
+    error_us = index.time_us - np.array(camera.truth_us)
     assert np.max(np.abs(error_us)) <= 1000, error_us
     ds = xr.open_zarr(store.path, group="raw/camera", consolidated=False)
     clock = ds.attrs["clock_map"]
@@ -188,7 +188,7 @@ def test_bursts_series_faults_and_time_alignment_into_the_store(tmp_path, device
     assert len({t.time_us for t in matched}) == len(matched) == report.series["tilt"].samples
     sent = [t for t in cx1.truth if matched[0].time_us <= t.time_us <= matched[-1].time_us]
     assert len(matched) == sum(t.status == "ok" for t in sent), "a good line was lost"
-    lag_us = tilt["time_us"] - np.array([t.sample_us for t in matched])
+    lag_us = tilt.time_us - np.array([t.sample_us for t in matched])
     assert np.median(lag_us) <= 1000
     # lvdt: one sample per good reply; the injected faults are all in the event log
     # (a reply the emulator sent after the client's 0.3 s timeout, on a stalled machine, is a
@@ -197,8 +197,8 @@ def test_bursts_series_faults_and_time_alignment_into_the_store(tmp_path, device
     good = [r for r in lvdt.truth if r.status == "ok"]
     counts = store.event_counts()
     late = counts["lvdt"].get("timeout", 0) - sum(r.status == "timeout" for r in lvdt.truth)
-    assert 0 <= late <= 1 and len(lvdt_store["time_us"]) == len(good) - late
-    stored_mm = list(lvdt_store["displacement_mm"])
+    assert 0 <= late <= 1 and len(lvdt_store) == len(good) - late
+    stored_mm = list(lvdt_store.variables["displacement_mm"])
     assert all(min(abs(v - r.displacement_mm) for r in good) < 1e-5 for v in stored_mm)
     if not late:
         np.testing.assert_allclose(stored_mm, [r.displacement_mm for r in good], atol=1e-5)
@@ -231,7 +231,7 @@ def test_a_camera_clock_reset_is_detected_and_refitted(tmp_path):
     camera = RebootingCamera(reboot_at=2)
     Acquisition(camera, {}, store, burst_frames=4, burst_fps=20, every_s=0.0,
                 captures=4).run()
-    error_us = store.frame_index()["time_us"] - np.array(camera.truth_us)
+    error_us = store.frame_index().time_us - np.array(camera.truth_us)
     # without the refit the frames after the reboot are off by the camera clock's jump (>= 0.1 s);
     # with it, by the host's receive latency: 0.4-1.0 ms measured, 2 ms of room for a loaded CI host
     assert np.max(np.abs(error_us)) <= 2000, error_us
@@ -246,7 +246,7 @@ def test_full_queue_drops_and_counts_frames_and_never_grows(tmp_path):
     report = engine.run()
     assert report.frames_dropped >= 5
     assert report.frames_stored + report.frames_dropped == 20
-    assert len(store.frame_index("camera")["time_us"]) == report.frames_stored
+    assert len(store.frame_index("camera")) == report.frames_stored
     assert store.event_counts()["camera"]["dropped"] == report.frames_dropped
 
 
@@ -264,9 +264,9 @@ def test_stop_event_ends_an_open_ended_run_and_commits_what_arrived(tmp_path, de
     assert time.monotonic() - t0 < 4.0
     assert not report.interrupted and report.captures >= 3
     reopened = CampaignStore.open(store.path)
-    assert len(reopened.read_series("tilt")["time_us"]) == report.series["tilt"].samples > 100
-    assert len(reopened.read_series("lvdt")["time_us"]) == report.series["lvdt"].samples > 5
-    assert len(reopened.frame_index("camera")["time_us"]) == 3 * report.captures
+    assert len(reopened.read_series("tilt")) == report.series["tilt"].samples > 100
+    assert len(reopened.read_series("lvdt")) == report.series["lvdt"].samples > 5
+    assert len(reopened.frame_index("camera")) == 3 * report.captures
     assert snapshots[-1]["series"]["tilt"]["rate_hz"] == pytest.approx(100, rel=0.15)
 
 
@@ -278,11 +278,11 @@ def test_camera_dropping_off_is_logged_and_acquisition_goes_on(tmp_path, devices
                          every_s=0.4, captures=5).run()
     index = store.frame_index("camera")
     assert report.captures == 5 and report.frames_stored == 9       # 3 good bursts of 3
-    assert list(np.unique(index["capture"])) == [0, 3, 4]          # numbers are not reused
+    assert list(np.unique(index.capture)) == [0, 3, 4]          # numbers are not reused
     counts = store.event_counts()["camera"]
     assert counts["disconnect"] == 2 and counts["short_burst"] == 2
     assert camera.opens == 3                                        # reopened after each loss
-    tilt = store.read_series("tilt")["time_us"]
+    tilt = store.read_series("tilt").time_us
     assert np.all(np.diff(tilt) > 0) and len(tilt) > 150          # tilt went on meanwhile
 
 
@@ -312,12 +312,12 @@ def test_a_killed_acquisition_keeps_every_committed_row(tmp_path):
     proc.stdout.close()
     store = CampaignStore.open(path, mode="a")          # recovery truncates uncommitted tails
     index = store.frame_index("camera")
-    n = len(index["time_us"])
-    assert n >= 5 and np.all(index["time_us"] > 1_700_000_000_000_000)
+    n = len(index)
+    assert n >= 5 and np.all(index.time_us > 1_700_000_000_000_000)
     assert [int(store.read_frame("camera", i)[0, 0]) for i in range(n)] == list(range(n))
     tilt = store.read_series("tilt")
-    assert len(tilt["time_us"]) > 100 and np.all(np.isfinite(tilt["tilt_x_deg"]))
-    assert np.all(np.diff(tilt["time_us"]) > 0)
+    assert len(tilt) > 100 and np.all(np.isfinite(tilt.variables["tilt_x_deg"]))
+    assert np.all(np.diff(tilt.time_us) > 0)
 
 
 def test_schedule_spaces_bursts_unless_back_to_back(tmp_path):
@@ -330,7 +330,7 @@ def test_schedule_spaces_bursts_unless_back_to_back(tmp_path):
     camera = ClockedCamera()
     Acquisition(camera, {}, store, burst_frames=2, burst_fps=20, every_s=600, captures=3).run()
     assert (camera.truth_us[-1] - camera.truth_us[0]) / 1e6 < 1.0   # captures given: no 10 min wait
-    assert list(np.unique(store.frame_index("camera")["capture"])) == list(range(6))
+    assert list(np.unique(store.frame_index("camera").capture)) == list(range(6))
 
 
 def test_ctrl_c_is_a_clean_stop(tmp_path):
@@ -355,7 +355,7 @@ def test_ctrl_c_is_a_clean_stop(tmp_path):
     assert proc.returncode == 0, err
     _, flag, stored = out.split()
     assert flag == "True" and int(stored) >= 4
-    assert len(CampaignStore.open(tmp_path / "int.zarr").frame_index()["time_us"]) == int(stored)
+    assert len(CampaignStore.open(tmp_path / "int.zarr").frame_index()) == int(stored)
 
 
 def write_rehearsal(tmp_path, cx1, lvdt):
@@ -422,7 +422,7 @@ def test_hivbdm_acquire_checks_the_link_with_one_capture(tmp_path, devices):
     assert done.returncode == 0, done.stderr
     assert "camera: 1 captures, 2 frames stored" in done.stdout
     assert "tilt:" in done.stdout and "lvdt:" in done.stdout and "air:" in done.stdout
-    assert len(CampaignStore.open(tmp_path / "cli.zarr").frame_index()["time_us"]) == 2
+    assert len(CampaignStore.open(tmp_path / "cli.zarr").frame_index()) == 2
     assert "stopped" not in done.stdout
     bad = run_cli("acquire", str(tmp_path / "missing.yaml"), "--captures", "1")
     assert bad.returncode == 2 and "Traceback" not in bad.stderr
@@ -449,8 +449,8 @@ def test_hivbdm_acquire_stops_cleanly_on_sigterm(tmp_path, devices):
     assert proc.returncode == 0, err
     assert "stopped; everything that arrived is committed" in out
     reopened = CampaignStore.open(store)
-    assert len(reopened.frame_index()["time_us"]) == 2
-    assert len(reopened.read_series("tilt")["time_us"]) > 50
+    assert len(reopened.frame_index()) == 2
+    assert len(reopened.read_series("tilt")) > 50
 
 
 def test_engine_import_stays_light():
@@ -518,11 +518,11 @@ def test_continuous_back_to_back_cuts_one_stream_and_never_drops_a_long_burst(tm
     assert report.continuous and camera.starts == 1
     assert report.frames_dropped == 0 and report.frames_stored == 36   # bursts of 12 > queue 6
     index = store.frame_index("camera")
-    assert list(index["capture"]) == [0] * 12 + [1] * 12 + [2] * 12
-    error_us = index["time_us"] - np.array(camera.truth_us)
+    assert list(index.capture) == [0] * 12 + [1] * 12 + [2] * 12
+    error_us = index.time_us - np.array(camera.truth_us)
     assert np.max(np.abs(error_us)) <= 1000, error_us        # mapped camera time, not arrival
-    assert np.all(np.diff(index["time_us"]) > 0)
-    assert np.all(index["camera_time_us"] >= 0)
+    assert np.all(np.diff(index.time_us) > 0)
+    assert np.all(index.camera_time_us >= 0)
 
 
 def test_continuous_with_a_short_gap_keeps_the_schedule(tmp_path):
@@ -532,8 +532,8 @@ def test_continuous_with_a_short_gap_keeps_the_schedule(tmp_path):
                          captures=3, back_to_back=False).run()
     assert report.continuous and camera.starts == 1
     index = store.frame_index("camera")
-    assert list(index["capture"]) == [0, 0, 1, 1, 2, 2]
-    starts_s = index["time_us"][::2] / 1e6
+    assert list(index.capture) == [0, 0, 1, 1, 2, 2]
+    starts_s = index.time_us[::2] / 1e6
     np.testing.assert_allclose(np.diff(starts_s), 0.5, atol=0.15)  # back to back: 0.1 s
     assert report.frames_between >= 8                  # ~0.4 s of 20 fps between captures
     assert "schedule" not in store.event_counts().get("camera", {})
@@ -544,7 +544,7 @@ def test_continuous_clock_reset_is_detected_and_refitted(tmp_path):
     camera = StreamingCamera(reboot_at=9)
     Acquisition(camera, {}, store, burst_frames=4, burst_fps=20, every_s=0.0,
                 captures=5, back_to_back=True).run()
-    error_us = store.frame_index()["time_us"] - np.array(camera.truth_us)
+    error_us = store.frame_index().time_us - np.array(camera.truth_us)
     # without the refit the frames after the reboot are off by the camera clock's jump (>= 0.1 s);
     # with it, by the host's receive latency: 0.4-1.0 ms measured, 2 ms of room for a loaded CI host
     assert np.max(np.abs(error_us)) <= 2000, error_us
@@ -558,7 +558,7 @@ def test_continuous_stream_failure_is_logged_reopened_and_goes_on(tmp_path):
                          captures=4, back_to_back=True).run()
     index = store.frame_index("camera")
     assert report.captures == 4 and report.frames_stored == 14     # capture 1 cut at 2 frames
-    assert list(np.unique(index["capture"], return_counts=True)[1]) == [4, 2, 4, 4]
+    assert list(np.unique(index.capture, return_counts=True)[1]) == [4, 2, 4, 4]
     counts = store.event_counts()["camera"]
     assert counts["disconnected"] == 1 and counts["short_burst"] == 1
     assert camera.opens == 2 and camera.starts == 2

@@ -85,15 +85,15 @@ def test_import_round_trips_pixels_times_and_series(archive, store):
     assert (report.frames_added, report.unreadable, report.duplicates_dropped) == (6, 0, 0)
     assert (report.tilt_added, report.lvdt_added) == (12, 6)
     index = store.frame_index("camera")
-    np.testing.assert_array_equal(index["time_us"], T0_US + np.arange(6) * 100_000 + 7)
-    np.testing.assert_array_equal(index["capture"], [0, 0, 0, 1, 1, 1])
-    assert index["source"][4] == "frames/0004.png"
+    np.testing.assert_array_equal(index.time_us, T0_US + np.arange(6) * 100_000 + 7)
+    np.testing.assert_array_equal(index.capture, [0, 0, 0, 1, 1, 1])
+    assert index.source[4] == "frames/0004.png"
     np.testing.assert_array_equal(store.read_frame("camera", 4), frame_pixels(4))
     tilt = store.read_series("tilt")
-    np.testing.assert_allclose(tilt["tilt_x_deg"], 0.01 * np.arange(12))
-    np.testing.assert_array_equal(tilt["time_us"], T0_US + np.arange(12) * 50_000)
+    np.testing.assert_allclose(tilt.variables["tilt_x_deg"], 0.01 * np.arange(12))
+    np.testing.assert_array_equal(tilt.time_us, T0_US + np.arange(12) * 50_000)
     assert store.series_variables("tilt")["tilt_x_deg"][0] == "deg"
-    np.testing.assert_allclose(store.read_series("lvdt")["displacement_mm"], 0.1 * np.arange(6))
+    np.testing.assert_allclose(store.read_series("lvdt").variables["displacement_mm"], 0.1 * np.arange(6))
     assert store.campaign_yaml() == CAMPAIGN
     assert "6 frames added" in report.summary()
 
@@ -106,7 +106,7 @@ def test_unsorted_and_duplicated_rows_are_sorted_and_counted(tmp_path, store):
     assert report.duplicates_dropped == 2 and report.frames_added == 6
     assert any(f.endswith("frames.csv") for f in report.unsorted_files)
     index = store.frame_index("camera")
-    np.testing.assert_array_equal(index["time_us"], T0_US + np.arange(6) * 100_000)
+    np.testing.assert_array_equal(index.time_us, T0_US + np.arange(6) * 100_000)
     np.testing.assert_array_equal(store.read_frame("camera", 1), frame_pixels(1))
     assert store.event_counts()["import"]["duplicates"] == 1
 
@@ -128,7 +128,7 @@ def test_unreadable_and_missing_frames_are_recorded_and_skipped(tmp_path, store)
     report = import_archive(archive, store)
     assert report.frames_added == 6 and report.unreadable == 2
     index = store.frame_index("camera")
-    assert index["status"].tolist() == [0, FrameStatus.UNREADABLE, 0, 0, FrameStatus.UNREADABLE, 0]
+    assert index.status.tolist() == [0, FrameStatus.UNREADABLE, 0, 0, FrameStatus.UNREADABLE, 0]
     assert not store.read_frame("camera", 1).any()                     # no pixels for it
     np.testing.assert_array_equal(store.read_frame("camera", 2), frame_pixels(2))
     messages = [e["message"] for e in store.events() if e["kind"] == "unreadable"]
@@ -141,8 +141,8 @@ def test_importing_twice_adds_nothing(archive, store):
     again = import_archive(archive, CampaignStore.open(store.path, "a"))
     assert (again.frames_added, again.tilt_added, again.lvdt_added) == (0, 0, 0)
     assert again.frames_skipped_existing == 6 and again.samples_skipped_existing == 18
-    assert len(store.frame_index("camera")["time_us"]) == 6
-    assert len(store.read_series("tilt")["time_us"]) == 12
+    assert len(store.frame_index("camera")) == 6
+    assert len(store.read_series("tilt")) == 12
     assert store.disk_bytes() - bytes_before < 20_000        # only the events log grew
 
 
@@ -208,11 +208,11 @@ def test_interrupted_import_leaves_whole_rows_and_resumes(tmp_path, store):
     with pytest.raises(KeyboardInterrupt):
         import_archive(archive, store, progress=stop_after_8)
     index = store.frame_index("camera")
-    assert len(index["time_us"]) == 8
+    assert len(index) == 8
     np.testing.assert_array_equal(store.read_frame("camera", 7), frame_pixels(7))
     report = import_archive(archive, CampaignStore.open(store.path, "a"))
     assert report.frames_added == 4 and report.frames_skipped_existing == 8
-    assert store.frame_index("camera")["source"].tolist() == [f"frames/{i:04d}.png" for i in range(12)]
+    assert store.frame_index("camera").source.tolist() == [f"frames/{i:04d}.png" for i in range(12)]
 
 
 IMPORTER = """
@@ -231,12 +231,12 @@ def test_sigkilled_import_resumes_to_the_same_store(tmp_path):
     path = str(tmp_path / "killed.zarr")
     sigkill_after(["-c", IMPORTER, str(archive), path], rows=12)
     store = CampaignStore.open(path, "a")
-    n = len(store.frame_index("camera")["time_us"])
+    n = len(store.frame_index("camera"))
     assert 12 <= n < 40
     for i in range(n):
         np.testing.assert_array_equal(store.read_frame("camera", i), frame_pixels(i))
     report = import_archive(archive, store)
     assert report.frames_added == 40 - n and report.frames_skipped_existing == n
     index = store.frame_index("camera")
-    np.testing.assert_array_equal(index["time_us"], T0_US + np.arange(40) * 100_000 + 7)
+    np.testing.assert_array_equal(index.time_us, T0_US + np.arange(40) * 100_000 + 7)
     np.testing.assert_array_equal(store.read_frame("camera", 39), frame_pixels(39))

@@ -74,3 +74,14 @@ def test_tilt_method_refused_without_tilt(archive, tmp_path):
     out = run_cli("import", str(no_tilt), "--store", str(store))
     assert out.returncode == 0, out.stderr
     _one_line_error(run_cli("process", "--store", str(store), "--method", "tilt"), "needs a tilt sensor")
+
+
+def test_process_without_a_store(tmp_path):
+    _one_line_error(run_cli("process", "--store", str(tmp_path / "absent.zarr")), "no campaign store there")
+
+
+def test_process_with_a_missing_config_override(archive, tmp_path):
+    store = tmp_path / "s.zarr"
+    assert run_cli("import", str(archive), "--store", str(store)).returncode == 0
+    _one_line_error(run_cli("process", "--store", str(store), "--config", str(tmp_path / "none.yaml")),
+                    "none.yaml", "cannot read")

@@ -5,10 +5,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from pipeline import processing as process
 from pipeline.acquisition import import_archive
 from pipeline.config import ConfigError, parse_campaign
 from pipeline.core import UserError
-from pipeline.processing import _steps as process
 from pipeline.processing import burst_scatter_sigma_deg, tilt_sigma_note
 from pipeline.processing.flows import process_flow
 from pipeline.simulation import make_scenario, write_archive
@@ -35,7 +35,7 @@ def test_flow_detects_once_and_solves(prefect_harness, small_store):
     assert set(store.methods()) >= {"stationary", "graph"}
     assert len(process.pending_detection(store)) == 0
     det = store.read_detections()
-    assert len(det["frame"]) == 8 and list(det["targets"]) == ["moving", "stationary"]
+    assert len(det) == 8 and list(det.targets) == ["moving", "stationary"]
     ds = store.read_results("graph")
     assert ds.sizes["capture"] == 4 and np.all(ds["quality"].values <= 1)
     # y moves on a fixed camera: 0, 0, 1.588, 3.175 mm down
@@ -47,7 +47,7 @@ def test_flow_detects_once_and_solves(prefect_harness, small_store):
     before = ds["dy_mm"].values.copy()
     process_flow(small_store, ["graph"])
     store = CampaignStore.open(small_store)
-    assert len(store.read_detections()["frame"]) == 8
+    assert len(store.read_detections()) == 8
     np.testing.assert_allclose(store.read_results("graph")["dy_mm"].values, before, atol=1e-9)
 
 
@@ -55,7 +55,7 @@ def test_flow_force_redoes_detection(prefect_harness, small_store):
 
     process_flow(small_store, ["target"], force=True)
     store = CampaignStore.open(small_store)
-    assert len(store.read_detections()["frame"]) == 8
+    assert len(store.read_detections()) == 8
     assert "target" in store.methods()
 
 
@@ -138,3 +138,52 @@ def test_slow_shimmer_ratio_sets_the_corner_sigma_floor(small_store):
         c = parse_campaign(yaml.safe_dump(raw), "rho.yaml", validate_plugins=False)
         sig[rho] = process.assemble(store, c).data.corner_sigma_px["moving"]
     np.testing.assert_allclose(sig[0.3] / sig[0.5], np.sqrt((0.5 + 0.09) / (0.5 + 0.25)), rtol=1e-9)
+
+
+def test_assembly_is_a_pure_function_of_the_store_records(small_store):
+    """assemble_captures takes the records the store returns and nothing else: the same
+    captures as the store-reading shell; without the tilt series no tilt is synchronised."""
+    store = CampaignStore.open(small_store, mode="a")
+    campaign, _ = process.load_campaign_for(store)
+    process.detect_frames(store, campaign, process.pending_detection(store))
+    det, tilt, lvdt = store.read_detections(), store.read_series("tilt"), store.read_series("lvdt")
+    pure = process.assemble_captures(det, campaign, tilt=tilt, lvdt=lvdt)
+    shell = process.assemble(store, campaign)
+    assert isinstance(pure, process.AssembledCaptures) and isinstance(pure.notes, tuple)
+    np.testing.assert_array_equal(pure.capture, shell.capture)
+    for name in det.targets:
+        np.testing.assert_array_equal(pure.data.corners_px[name], shell.data.corners_px[name])
+    assert list(pure.synced) == ["frames_used", "frames_rejected", "tilt_x_deg", "tilt_y_deg",
+                                 "temperature_c", "lvdt_mm"]
+    assert list(pure.synced) == list(shell.synced)
+    bare = process.assemble_captures(det, campaign)
+    assert list(bare.synced) == ["frames_used", "frames_rejected"]
+    assert campaign.tilt is not None and bare.data.tilt_deg is None and pure.data.tilt_deg.shape == (4, 2)
+    bursts = process.average_bursts(det, {n: campaign.targets[n].board() for n in det.targets},
+                                    campaign.camera.burst.fps)
+    assert np.all(bursts.window_us[:, 0] < bursts.time_us) and np.all(bursts.time_us < bursts.window_us[:, 1])
+    with pytest.raises(UserError, match="reference capture 7"):
+        process.assemble_captures(det, campaign, reference=7)
+
+
+def test_one_flow_run_opens_the_store_once_and_parses_the_campaign_once(prefect_harness, small_store,
+                                                                        monkeypatch):
+    from collections import Counter
+
+    counts = Counter()
+    real_open = CampaignStore.open.__func__
+
+    def counting_open(cls, *args, **kwargs):
+        counts["open"] += 1
+        return real_open(cls, *args, **kwargs)
+
+    real_parse = parse_campaign
+
+    def counting_parse(*args, **kwargs):
+        counts["parse"] += 1
+        return real_parse(*args, **kwargs)
+
+    monkeypatch.setattr(CampaignStore, "open", classmethod(counting_open))
+    monkeypatch.setattr("pipeline.processing._steps.parse_campaign", counting_parse)
+    process_flow(small_store, ["stationary", "target"], force=True)
+    assert counts == {"open": 1, "parse": 1}

@@ -315,11 +315,11 @@ def test_engine_continuous_mode_cuts_one_stream_into_captures(emulator, tmp_path
     assert report.continuous and report.frames_dropped == 0 and report.frames_stored == 18
     served = emu.served()
     index = store.frame_index("camera")
-    records = [served[int(c)] for c in index["camera_time_us"]]
+    records = [served[int(c)] for c in index.camera_time_us]
     assert {r["burst"] for r in records} == {0}           # one AcquisitionStart for 3 captures
     ids = [r["frame_id"] for r in records]
     assert np.all(np.diff(ids) == 1), ids                 # nothing lost where the stream is cut
-    assert list(index["capture"]) == [0] * 6 + [1] * 6 + [2] * 6
-    assert set(index["status"]) == {FrameStatus.OK}
-    error_us = index["time_us"] - np.array([r["host_time_ns"] // 1000 for r in records])
+    assert list(index.capture) == [0] * 6 + [1] * 6 + [2] * 6
+    assert set(index.status) == {FrameStatus.OK}
+    error_us = index.time_us - np.array([r["host_time_ns"] // 1000 for r in records])
     assert np.max(np.abs(error_us)) < 20_000              # camera clock mapped to the host's

@@ -12,8 +12,8 @@ import pytest
 import xarray as xr
 import zarr
 
-from pipeline.core import FrameStatus
-from stores import CampaignStore, StoreError
+from pipeline.core import Detections, FrameIndex, FrameStatus, Series, UserError, config_hash
+from stores import CampaignStore, StoreError, StoreNotFoundError
 from tests.conftest import sigkill_after
 
 T0_US = 1_780_300_800_000_000          # 2026-06-01T08:00:00Z
@@ -45,10 +45,13 @@ def test_frames_round_trip_and_index(store):
     np.testing.assert_array_equal(store.read_frame("camera", 4), frames[4])
     np.testing.assert_array_equal(store.read_frames("camera", [1, 3]), frames[[1, 3]])
     index = store.frame_index("camera")
-    np.testing.assert_array_equal(index["time_us"], times)
-    np.testing.assert_array_equal(index["capture"], [0, 0, 0, 1, 1])
-    np.testing.assert_array_equal(index["status"], [0, 0, 0, 0, FrameStatus.UNREADABLE])
-    np.testing.assert_array_equal(index["camera_time_us"], [-1, -1, -1, times[3] - 5, times[4] - 5])
+    assert isinstance(index, FrameIndex) and index.section == "camera" and len(index) == 5
+    np.testing.assert_array_equal(index.time_us, times)
+    np.testing.assert_array_equal(index.capture, [0, 0, 0, 1, 1])
+    np.testing.assert_array_equal(index.status, [0, 0, 0, 0, FrameStatus.UNREADABLE])
+    np.testing.assert_array_equal(index.camera_time_us, [-1, -1, -1, times[3] - 5, times[4] - 5])
+    np.testing.assert_array_equal(index.captures(), [0, 1])
+    assert index.source.tolist() == [""] * 5
     with pytest.raises(IndexError):
         store.read_frame("camera", 5)
 
@@ -124,14 +127,19 @@ def test_series_window_missing_and_new_variables(store):
                                         "temperature_c": np.full(5, 20.0)})
     store.append_series("tilt", t[5:], {"tilt_x_deg": np.arange(5.0, 10.0), "tilt_y_deg": np.zeros(5)})
     got = store.read_series("tilt", t[3], t[7])
-    np.testing.assert_array_equal(got["time_us"], t[3:7])                   # half-open window
-    np.testing.assert_array_equal(got["tilt_x_deg"], [3, 4, 5, 6])
-    np.testing.assert_array_equal(np.isnan(got["temperature_c"]), [False, False, True, True])
+    assert isinstance(got, Series) and got.section == "tilt" and len(got) == 4
+    assert got.units == {"tilt_x_deg": "deg", "tilt_y_deg": "deg", "temperature_c": "degC"}
+    assert "tilt_x_deg" in got and "wind" not in got
+    np.testing.assert_array_equal(got.time_us, t[3:7])                   # half-open window
+    np.testing.assert_array_equal(got.variables["tilt_x_deg"], [3, 4, 5, 6])
+    np.testing.assert_array_equal(np.isnan(got.variables["temperature_c"]), [False, False, True, True])
     store.append_series("thermo", t[:2], {"air_c": [20.5, 20.6]})
     store.append_series("thermo", t[2:4], {"air_c": [20.7, 20.8], "wind": [1.0, 2.0]},
                         variables={"wind": ("m s-1", "wind speed")})
     thermo = store.read_series("thermo")
-    np.testing.assert_array_equal(np.isnan(thermo["wind"]), [True, True, False, False])
+    np.testing.assert_array_equal(np.isnan(thermo.variables["wind"]), [True, True, False, False])
+    assert thermo.units == {"air_c": "degC", "wind": "m s-1"}
+    assert len(store.read_series("thermo", t[9], t[9] + 1)) == 0
     assert store.series_variables("thermo")["wind"] == ("m s-1", "wind speed")
     assert store.series_variables("thermo")["air_c"][0] == "degC"
     with pytest.raises(ValueError, match="units"):
@@ -142,15 +150,15 @@ def test_unsorted_series_window_still_correct(store):
     t = T0_US + np.array([5, 1, 3, 9])
     store.append_series("lvdt", t, {"displacement_mm": [5.0, 1.0, 3.0, 9.0]})
     got = store.read_series("lvdt", T0_US + 2, T0_US + 6)
-    assert sorted(got["displacement_mm"].tolist()) == [3.0, 5.0]
+    assert sorted(got.variables["displacement_mm"].tolist()) == [3.0, 5.0]
 
 
 def test_reader_sees_rows_appended_after_it_opened(store):
     reader = CampaignStore.open(store.path, "r")
     store.append_frames("camera", noisy_frames(2), T0_US + np.arange(2), 0, 0)
-    assert len(reader.frame_index()["time_us"]) == 2
+    assert len(reader.frame_index()) == 2
     store.append_frames("camera", noisy_frames(3, seed=1), T0_US + 10 + np.arange(3), 1, 0)
-    assert len(reader.frame_index()["time_us"]) == 5
+    assert len(reader.frame_index()) == 5
     np.testing.assert_array_equal(reader.read_frame("camera", 4), noisy_frames(3, seed=1)[2])
     with pytest.raises(PermissionError):
         reader.append_frames("camera", noisy_frames(1), T0_US, 0, 0)
@@ -164,7 +172,7 @@ def test_reader_ignores_uncommitted_rows_and_append_open_truncates(store):
         arr = group[name]
         arr.resize((3,) + arr.shape[1:])
     group["frames"][2] = 7
-    assert len(CampaignStore.open(store.path, "r").frame_index()["time_us"]) == 2
+    assert len(CampaignStore.open(store.path, "r").frame_index()) == 2
     assert open_group(store, "raw/camera").sizes["frame"] == 3                # plain xarray: the tail
     assert CampaignStore.open(store.path, "r").dataset("raw/camera").sizes["frame"] == 2
     reopened = CampaignStore.open(store.path, "a")
@@ -197,15 +205,15 @@ def test_sigkilled_writer_leaves_only_whole_committed_frames(tmp_path, delay_s):
     sigkill_after(["-c", WRITER, path], rows=6, delay_s=delay_s)
     store = CampaignStore.open(path, "a")
     index = store.frame_index()
-    n = len(index["time_us"])
+    n = len(index)
     assert n >= 6
-    np.testing.assert_array_equal(index["time_us"], 1_780_300_800_000_000 + np.arange(n))
+    np.testing.assert_array_equal(index.time_us, 1_780_300_800_000_000 + np.arange(n))
     frames = store.read_frames("camera", range(n))
     for i in range(n):
         expected = np.random.default_rng(i).integers(1, 256, (240, 320), dtype=np.uint8)
         np.testing.assert_array_equal(frames[i], expected)       # never fill values (zeros)
     tilt = store.read_series("tilt")
-    np.testing.assert_array_equal(tilt["tilt_x_deg"], np.arange(len(tilt["time_us"])))
+    np.testing.assert_array_equal(tilt.variables["tilt_x_deg"], np.arange(len(tilt)))
     raw = zarr.open_group(path, mode="r")
     assert raw["raw/camera/frames"].shape[0] == n == raw["raw/camera/time"].shape[0]
     assert xr.open_zarr(path, group="raw/camera", consolidated=False).sizes["frame"] == n
@@ -217,10 +225,14 @@ def test_detections_append_read_clear(store):
     store.append_detections([4, 5, 6], T0_US + np.arange(3), [1, 1, 1], ["moving", "stationary"],
                             corners, [[0, 0], [FrameStatus.PARTIAL, 0], [0, 0]], np.full((3, 2), 0.02))
     det = store.read_detections()
-    assert det["targets"] == ["moving", "stationary"]
-    np.testing.assert_array_equal(det["frame"], [4, 5, 6])
-    np.testing.assert_allclose(det["corners_px"], corners.astype(np.float32), equal_nan=True)
-    assert det["status"][1, 0] == FrameStatus.PARTIAL and det["corners_px"].dtype == np.float32
+    assert isinstance(det, Detections) and len(det) == 3
+    assert det.targets == ("moving", "stationary") and det.camera_section == "camera"
+    np.testing.assert_array_equal(det.time_us, T0_US + np.arange(3))
+    np.testing.assert_array_equal(det.capture, [1, 1, 1])
+    assert det.residual_px.shape == (3, 2) and det.residual_px.dtype == np.float32
+    np.testing.assert_array_equal(det.frame, [4, 5, 6])
+    np.testing.assert_allclose(det.corners_px, corners.astype(np.float32), equal_nan=True)
+    assert det.status[1, 0] == FrameStatus.PARTIAL and det.corners_px.dtype == np.float32
     with pytest.raises(ValueError, match="targets"):
         store.append_detections([7], T0_US, 2, ["stationary", "moving"], corners[:1], [[0, 0]], [[0, 0]])
     store.clear_detections()
@@ -293,8 +305,12 @@ def test_campaign_yaml_provenance_and_reopen(tmp_path):
     assert again.campaign_yaml().endswith("reference_capture: 1\n")
     assert again.config_hash() != first_hash and store.config_hash() == again.config_hash()
     assert again.event_counts()["store"]["config_changed"] == 1
+    assert again.config_hash() == config_hash(again.campaign_yaml())
     with pytest.raises(FileNotFoundError):
         CampaignStore.open(tmp_path / "absent.zarr")
+    with pytest.raises(StoreNotFoundError):         # a user error, one line in the CLI
+        CampaignStore.open(tmp_path / "absent.zarr")
+    assert issubclass(StoreNotFoundError, UserError) and issubclass(StoreError, UserError)
     zarr.open_group(str(tmp_path / "plain.zarr"), mode="w")
     with pytest.raises(StoreError, match="not a hivbdm"):
         CampaignStore.open(tmp_path / "plain.zarr")
@@ -373,14 +389,14 @@ def test_processes_logging_events_concurrently_lose_nothing(store):
     assert store.event_counts() == {"a": {"tick": 25}, "b": {"tick": 25}}
     for name in ("a", "b"):
         assert [e["message"] for e in events if e["section"] == name] == [f"{name} {i}" for i in range(25)]
-        np.testing.assert_array_equal(store.read_series(name)["value_mm"], np.arange(25.0))
+        np.testing.assert_array_equal(store.read_series(name).variables["value_mm"], np.arange(25.0))
 
 
 def test_group_half_created_by_a_crash_is_ignored_then_recreated(store):
     half = zarr.open_group(store.path, path="raw/camera", mode="w",
                            attributes={"row_dim": "frame", "kind": "camera"})
     half.create_array("time", shape=(0,), dtype="int64", dimension_names=["frame"])
-    assert store.sections() == [] and len(store.frame_index()["time_us"]) == 0
+    assert store.sections() == [] and len(store.frame_index()) == 0
     assert list(store.append_frames("camera", noisy_frames(2), T0_US + np.arange(2), 0, 0)) == [0, 1]
     assert store.sections() == ["camera"]
     np.testing.assert_array_equal(store.read_frame("camera", 1), noisy_frames(2)[1])
@@ -393,4 +409,4 @@ def test_bad_new_variable_writes_nothing(store):
     store.append_series("thermo", [T0_US], {"air_c": [20.0]})
     with pytest.raises(ValueError, match="mystery"):
         store.append_series("thermo", [T0_US + 1], {"air_c": [21.0], "mystery": [1.0]})
-    np.testing.assert_array_equal(store.read_series("thermo")["air_c"], [20.0])
+    np.testing.assert_array_equal(store.read_series("thermo").variables["air_c"], [20.0])

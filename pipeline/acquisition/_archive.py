@@ -18,7 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
-from pipeline.core import FrameStatus
+from pipeline.core import FrameStatus, UserError
 from pipeline.estimation import calibrate_images
 from stores import variable_attrs
 
@@ -33,7 +33,7 @@ _TYPECODES = {float: "d", int: "q"}
 _NUMPY = {float: np.float64, int: np.int64}
 
 
-class ArchiveError(ValueError):
+class ArchiveError(UserError, ValueError):
     """A missing or malformed archive: ``ARCHIVE/frames.csv:7: bad time '...'``."""
 
 
@@ -294,7 +294,7 @@ def _frame_format(plan: ArchivePlan, store) -> tuple[tuple[int, int], np.dtype]:
     A first image whose size disagrees with campaign.yaml's camera width/height is an error:
     the intrinsics would describe another sensor.
     """
-    if len(store.frame_index("camera")["time_us"]):
+    if len(store.frame_index("camera")):
         frame = store.read_frame("camera", 0)
         return frame.shape, frame.dtype
     import yaml
@@ -403,7 +403,7 @@ def _record_table_repairs(plan: ArchivePlan, store, report: ImportReport) -> Non
 def _import_series(store, section: str, table: ArchiveTable, report: ImportReport) -> int:
     """Append the samples whose time is not yet in ``raw/<section>``; return how many."""
     if section in store.sections():
-        new = ~np.isin(table.time_us, store.read_series(section)["time_us"])
+        new = ~np.isin(table.time_us, store.read_series(section).time_us)
     else:
         new = np.ones(len(table), bool)
     report.samples_skipped_existing += int((~new).sum())
@@ -429,7 +429,7 @@ def _import_frames(plan, store, shape, dtype, report: ImportReport, progress) ->
     """Stream frames in committed batches of FRAME_BATCH, skipping those already stored."""
     table = plan.frames
     index = store.frame_index("camera")
-    existing = set(zip(index["time_us"].tolist(), index["source"].tolist()))
+    existing = set(zip(index.time_us.tolist(), index.source.tolist()))
     todo = [i for i in range(len(table))
             if (int(table.time_us[i]), str(table.columns["file"][i])) not in existing]
     report.frames_skipped_existing = len(table) - len(todo)

@@ -366,7 +366,7 @@ class Acquisition:
 
     def _next_capture(self) -> int:
         index = self.store.frame_index(self.camera_section)
-        return int(index["capture"].max()) + 1 if len(index["capture"]) else 0
+        return int(index.capture.max()) + 1 if len(index) else 0
 
     def _open_camera(self) -> bool:
         try:

@@ -1,5 +1,6 @@
-"""The leaf of the pipeline: frames and geometry, quality codes, measurement records,
-user errors, signal handling and small shared types. It imports nothing else of the project.
+"""The leaf of the pipeline: frames and geometry, quality codes, measurement records, the
+store's records, user errors, signal handling and small shared types. It imports nothing
+else of the project.
 """
 
 from pipeline.core._errors import (
@@ -32,12 +33,18 @@ from pipeline.core._quality import (
     Quality,
     flag_attrs,
 )
+from pipeline.core._records import (
+    Detections,
+    FrameIndex,
+    Series,
+)
 from pipeline.core._signals import (
     relay_signals,
 )
 from pipeline.core._types import (
     PixelBox,
     Window,
+    config_hash,
     host_time_us,
 )
 
@@ -46,14 +53,18 @@ __all__ = [
     "UP_WORLD",
     "Board",
     "CaptureData",
+    "Detections",
+    "FrameIndex",
     "FrameStatus",
     "Intrinsics",
     "MethodResult",
     "PixelBox",
     "Quality",
+    "Series",
     "UserError",
     "Window",
     "board_points_mm",
+    "config_hash",
     "displacement_eq18",
     "distort_normalized",
     "flag_attrs",

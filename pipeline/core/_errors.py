@@ -1,4 +1,9 @@
-"""User errors: what the command line prints as one line with exit code 2."""
+"""User errors: what the command line prints as one line with exit code 2.
+
+Every user-facing error class of the project subclasses ``UserError`` (``ConfigError``,
+``ArchiveError``, ``StoreError``, ``PluginError``...), most also ``ValueError`` for callers
+that catch that; the command line catches this one type.
+"""
 
 
 class UserError(Exception):

@@ -1,7 +1,8 @@
-"""Small shared types: pixel boxes and detection windows, and the host clock."""
+"""Small shared types: pixel boxes and detection windows, the host clock, the config hash."""
 
 from __future__ import annotations
 
+import hashlib
 import time
 from typing import Annotated
 
@@ -23,3 +24,11 @@ PixelBox = Annotated[tuple[int, int, int, int], AfterValidator(_check_box)]
 def host_time_us() -> int:
     """The acquisition clock: host wall time, int64 microseconds since the Unix epoch."""
     return time.time_ns() // 1000
+
+
+def config_hash(campaign_yaml: str | None) -> str:
+    """First 16 hex digits of the SHA-256 of the campaign YAML text ('' when there is none):
+    the ``config_hash`` provenance of every store group and result."""
+    if campaign_yaml is None:
+        return ""
+    return hashlib.sha256(campaign_yaml.encode("utf-8")).hexdigest()[:16]

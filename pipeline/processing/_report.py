@@ -10,19 +10,31 @@ from pathlib import Path
 import numpy as np
 
 from pipeline.core import UserError
+from pipeline.estimation import method_names
 from stores import CampaignStore
 
-METHOD_COLORS = {"stationary": "#9e9e9e", "target": "#e07b39", "tilt": "#3a7dc9", "graph": "#2e9e5b"}
+# Plot colours in the registry's order (stationary, target, tilt, graph, then any added method).
+METHOD_PALETTE = ("#9e9e9e", "#e07b39", "#3a7dc9", "#2e9e5b", "#8e44ad", "#c0392b", "#16a085")
+FIXED_CAMERA_METHOD = "stationary"    # assumes the camera did not move: no camera motion to plot
 PAPER_RESULTS = Path(__file__).with_name("paper_results.json")
 AXES = ("x", "y", "z")
 
 
+def method_color(method: str) -> str | None:
+    """The plot colour of a registered method (None, matplotlib's next, for others)."""
+    names = method_names()
+    return METHOD_PALETTE[names.index(method) % len(METHOD_PALETTE)] if method in names else None
+
+
 def read_truth(path: str | Path) -> dict[int, np.ndarray]:
-    """truth.csv (capture,dx_mm,dy_mm,dz_mm) → {capture: (3,)}."""
+    """truth.csv (capture,dx_mm,dy_mm,dz_mm) → {capture: (3,)}; an unreadable file is a UserError."""
     out = {}
-    with open(path, newline="") as fh:
-        for row in csv.DictReader(fh):
-            out[int(row["capture"])] = np.array([float(row[f"d{a}_mm"]) for a in AXES])
+    try:
+        with open(path, newline="") as fh:
+            for row in csv.DictReader(fh):
+                out[int(row["capture"])] = np.array([float(row[f"d{a}_mm"]) for a in AXES])
+    except OSError as exc:
+        raise UserError(f"{path}: cannot read: {exc.strerror or exc}") from None
     return out
 
 
@@ -62,7 +74,7 @@ def _plot_displacements(results, truth, out: Path) -> Path:
             d = ds[f"d{a}_mm"].values
             s = ds[f"s{a}_mm"].values
             d, s = (d[:, 0], s[:, 0]) if d.ndim == 2 else (d, s)
-            color = METHOD_COLORS.get(method, None)
+            color = method_color(method)
             ax.plot(t, d, "o-", ms=3, lw=1, color=color, label=method)
             if np.isfinite(s).any():
                 ax.fill_between(t, d - 2 * s, d + 2 * s, color=color, alpha=0.2, lw=0)
@@ -101,16 +113,16 @@ def _plot_error_series(results, truth, out: Path) -> Path:
             s = ds[f"s{a}_mm"].values
             d, s = (d[:, 0], s[:, 0]) if d.ndim == 2 else (d, s)
             err = d - np.array([truth.get(int(c), np.full(3, np.nan))[k] for c in caps])
-            color = METHOD_COLORS.get(method)
+            color = method_color(method)
             ax.plot(caps, err, "o-", ms=3, lw=1, color=color, label=method)
             if np.isfinite(s).any():
                 ax.fill_between(caps, -2 * s, 2 * s, color=color, alpha=0.15, lw=0)
-            if method != "stationary" or len(results) == 1:
+            if method != FIXED_CAMERA_METHOD or len(results) == 1:
                 spans.append(np.nanmax(np.abs(np.concatenate([err, 2 * np.nan_to_num(s)]))))
         if spans and np.isfinite(max(spans)):
             lim = 1.15 * max(max(spans), 1e-3)
             ax.set_ylim(-lim, lim)
-            if "stationary" in results and len(results) > 1:
+            if FIXED_CAMERA_METHOD in results and len(results) > 1:
                 off_scale.append(a)
         ax.axhline(0, color="black", lw=0.8)
         ax.set_ylabel(f"error d{a} (mm)")
@@ -136,7 +148,7 @@ def _plot_errors(table, paper: dict | None, out: Path) -> Path:
     width = 0.8 / (len(methods) + (1 if paper else 0))
     x = np.arange(3)
     for i, m in enumerate(methods):
-        ax.bar(x + i * width, table[m]["rmse"], width, color=METHOD_COLORS.get(m), label=m)
+        ax.bar(x + i * width, table[m]["rmse"], width, color=method_color(m), label=m)
         for j, v in enumerate(table[m]["rmse"]):
             if np.isfinite(v):
                 ax.text(x[j] + i * width, v, f"{v:.2f}", ha="center", va="bottom", fontsize=7)
@@ -162,9 +174,10 @@ def _plot_camera(results, out: Path) -> Path | None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    ds = results.get("graph") or results.get("tilt") or results.get("target")
-    if ds is None:
+    moving = [m for m in reversed(method_names()) if m in results and m != FIXED_CAMERA_METHOD]
+    if not moving:
         return None
+    ds = results[moving[0]]
     fig, axes = plt.subplots(3, 1, figsize=(11, 7), sharex=True, constrained_layout=True)
     t = ds["time"].values
     for a in AXES:
@@ -193,12 +206,9 @@ def _plot_camera(results, out: Path) -> Path | None:
 def write_report(store_path: str, out_dir: str, truth: str | None = None,
                  paper_case: str | None = None) -> Path:
     """Write PNG plots and index.html for every method in the store; return the HTML path."""
-
     store = CampaignStore.open(store_path, mode="r")
-    results = {m: store.read_results(m) for m in ("stationary", "target", "tilt", "graph")
-               if m in store.methods()}
+    results = {m: store.read_results(m) for m in method_names() if m in store.methods()}
     if not results:
-
         raise UserError(f"{store_path}: no results yet; run `hivbdm process --store {store_path}`")
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)

@@ -1,7 +1,11 @@
-"""Prefect flows: thin tasks around pipeline/process.py (load → detect → solve → compose → store).
+"""Prefect flows: thin tasks around the processing steps (load → detect → assemble → solve →
+store), passing typed values.
 
-Prefect is imported here only. Without ``PREFECT_API_URL`` Prefect starts its temporary local
-server (with analytics off: otherwise SQLite 'database is locked' errors appear).
+One flow run opens the store once and parses the campaign once (``open_run``, the ``load``
+task); the tasks run in the flow's process and receive those objects, so they do not hash
+their inputs (``NO_CACHE``: a store handle is not a cache key). Prefect is imported here only.
+Without ``PREFECT_API_URL`` Prefect starts its temporary local server (with analytics off:
+otherwise SQLite 'database is locked' errors appear).
 """
 
 from __future__ import annotations
@@ -12,47 +16,52 @@ os.environ.setdefault("PREFECT_SERVER_ANALYTICS_ENABLED", "false")
 
 import numpy as np
 from prefect import flow, get_run_logger, task
+from prefect.cache_policies import NO_CACHE
 
-from pipeline.processing import _steps as process
+from pipeline.core import MethodResult
+from pipeline.estimation import method_names
+from pipeline.processing import (
+    AssembledCaptures,
+    LoadedRun,
+    assemble,
+    check_methods,
+    detect_frames,
+    load_campaign_for,
+    open_run,
+    solve_method,
+    store_result,
+    summarize,
+)
 from stores import CampaignStore
 
 DETECT_BATCH_FRAMES = 200   # frames per detection task: bounded memory, visible progress
 
 
-@task(name="load")
-def load_task(store_path: str, config_path: str | None, force: bool) -> dict:
-
-    store = CampaignStore.open(store_path, mode="a")
-    _, text = process.load_campaign_for(store, config_path)   # validates before any work
-    if force:
-        store.clear_detections()
-    return {"yaml": text, "pending": process.pending_detection(store),
-            "config_path": config_path}
+@task(name="load", cache_policy=NO_CACHE)
+def load_task(store_path: str, config_path: str | None, force: bool) -> LoadedRun:
+    return open_run(store_path, config_path, force)
 
 
-@task(name="detect")
-def detect_task(store_path: str, loaded: dict, frames: np.ndarray) -> dict[str, int]:
-
-    store = CampaignStore.open(store_path, mode="a")
-    campaign, _ = process.load_campaign_for(store, loaded["config_path"])
-    return process.detect_frames(store, campaign, frames)
+@task(name="detect", cache_policy=NO_CACHE)
+def detect_task(run: LoadedRun, frames: np.ndarray) -> dict[str, int]:
+    return detect_frames(run.store, run.campaign, frames)
 
 
-@task(name="solve")
-def solve_task(store_path: str, loaded: dict, method: str, reference: int | None):
-
-    store = CampaignStore.open(store_path, mode="r")
-    campaign, _ = process.load_campaign_for(store, loaded["config_path"])
-    assembled = process.assemble(store, campaign, reference)
-    return assembled, process.solve_method(method, assembled, campaign)
+@task(name="assemble", cache_policy=NO_CACHE)
+def assemble_task(run: LoadedRun, reference: int | None) -> AssembledCaptures:
+    return assemble(run.store, run.campaign, reference)
 
 
-@task(name="store")
-def store_task(store_path: str, loaded: dict, method: str, assembled, result) -> str:
+@task(name="solve", cache_policy=NO_CACHE)
+def solve_task(run: LoadedRun, method: str, assembled: AssembledCaptures) -> MethodResult:
+    return solve_method(method, assembled, run.campaign)
 
-    store = CampaignStore.open(store_path, mode="a")
-    process.store_result(store, method, result, assembled, loaded["yaml"])
-    return process.summarize(method, result)
+
+@task(name="store", cache_policy=NO_CACHE)
+def store_task(run: LoadedRun, method: str, assembled: AssembledCaptures,
+               result: MethodResult) -> str:
+    store_result(run.store, method, result, assembled, run.campaign_yaml)
+    return summarize(method, result)
 
 
 @flow(name="hivbdm-process", log_prints=True)
@@ -60,40 +69,45 @@ def process_flow(store_path: str, methods: list[str], reference: int | None = No
                  force: bool = False, config_path: str | None = None) -> list[str]:
     """Detect every frame not yet detected, then solve and store each method."""
     logger = get_run_logger()
+    run = None
     try:
-        loaded = load_task(store_path, config_path, force)
-        pending = loaded["pending"]
-        logger.info("%d frames to detect", len(pending))
-        for start in range(0, len(pending), DETECT_BATCH_FRAMES):
-            batch = pending[start: start + DETECT_BATCH_FRAMES]
-            counts = detect_task(store_path, loaded, batch)
+        run = load_task(store_path, config_path, force)
+        logger.info("%d frames to detect", len(run.pending))
+        for start in range(0, len(run.pending), DETECT_BATCH_FRAMES):
+            batch = run.pending[start: start + DETECT_BATCH_FRAMES]
+            counts = detect_task(run, batch)
             logger.info("detected frames %d–%d: %s", batch[0], batch[-1], counts)
         lines = []
-        for method in methods:
-            assembled, result = solve_task(store_path, loaded, method, reference)
-            lines.append(store_task(store_path, loaded, method, assembled, result))
+        if methods:
+            assembled = assemble_task(run, reference)
+            for method in methods:
+                result = solve_task(run, method, assembled)
+                lines.append(store_task(run, method, assembled, result))
     except Exception as exc:
-        _log_run(store_path, "failed", f"{type(exc).__name__}: {exc}")
+        _log_run(store_path, run, "failed", f"{type(exc).__name__}: {exc}")
         raise
-    _log_run(store_path, "completed", "; ".join(lines))
+    _log_run(store_path, run, "completed", "; ".join(lines))
     return lines
 
 
-def _log_run(store_path: str, kind: str, message: str) -> None:
-    """Record the run in the store's event log (read by `hivbdm campaign status`)."""
-
+def _log_run(store_path: str, run: LoadedRun | None, kind: str, message: str) -> None:
+    """Record the run in the store's event log (read by `hivbdm campaign status`); the run's
+    store when it was opened, else an attempt to open it."""
     try:
-        CampaignStore.open(store_path, mode="a").log_event("process", kind, message)
+        store = run.store if run is not None else CampaignStore.open(store_path, mode="a")
+        store.log_event("process", kind, message)
     except Exception:  # noqa: BLE001 - the store may be what failed; the flow state says so
         get_run_logger().warning("could not record the run in %s", store_path)
 
 
 def run_process(store_path: str, *, method: str = "graph", reference: int | None = None,
                 force: bool = False, config: str | None = None) -> str:
-    """What `hivbdm process` runs: the flow, and a short summary of what it did."""
-    methods = list(process.METHODS) if method == "all" else [method]
+    """What `hivbdm process` runs: the flow, and a short summary of what it did.
 
-    store = CampaignStore.open(store_path, mode="r")   # a missing store is a user error, before Prefect
-    campaign, _ = process.load_campaign_for(store, config)
-    methods = process.check_methods(methods, campaign, explicit=method != "all")
+    A missing store, a bad campaign or a method the campaign cannot run is a user error
+    here, before Prefect starts its server (the flow then opens and parses once more)."""
+    methods = list(method_names()) if method == "all" else [method]
+    store = CampaignStore.open(store_path, mode="r")
+    campaign, _ = load_campaign_for(store, config)
+    methods = check_methods(methods, campaign, explicit=method != "all")
     return "\n".join(process_flow(store_path, methods, reference, force, config))
