@@ -160,3 +160,15 @@ def test_registered_method_runs_end_to_end(prefect_harness, zero_method, small_s
     ds = store.read_results("zero")
     assert ds.attrs["method"] == "zero" and ds.sizes["capture"] == 3
     np.testing.assert_array_equal(np.stack([ds[f"d{a}_mm"].values for a in "xyz"]), 0.0)
+
+
+def test_process_without_gtsam_is_one_line_before_any_flow(small_store):
+    """`hivbdm process --method graph` without gtsam: exit 2 and the install hint, checked
+    before Prefect starts (no task traceback)."""
+    code = ("import sys; sys.modules['gtsam'] = None\n"
+            "from pipeline.cli import main\n"
+            f"sys.exit(main(['process', '--store', {small_store!r}, '--method', 'graph']))")
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                          check=False, timeout=120)
+    assert done.returncode == 2, done.stderr
+    assert done.stderr.strip() == "error: method 'graph' needs gtsam: install hivbdm[graph]"

@@ -39,6 +39,7 @@ from pipeline.estimation._registry import (
     method_names,
     register_method,
     solve,
+    solve_function,
     unregister_method,
 )
 
@@ -65,6 +66,7 @@ __all__ = [
     "method_names",
     "register_method",
     "solve",
+    "solve_function",
     "solve_translation",
     "tilt_constrained_poses",
     "tilt_increment_rvec",

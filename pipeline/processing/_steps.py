@@ -17,7 +17,13 @@ import numpy as np
 from pipeline.config import Campaign, ConfigError, parse_campaign
 from pipeline.core import FrameStatus, MethodResult, Quality, UserError, config_hash
 from pipeline.detection import TargetSpec, Tracker
-from pipeline.estimation import SolveOptions, get_method, solve
+from pipeline.estimation import (
+    MissingDependencyError,
+    SolveOptions,
+    get_method,
+    solve,
+    solve_function,
+)
 from pipeline.processing._assemble import AssembledCaptures, assemble_captures
 from pipeline.processing._compose import compose_results
 from stores import CampaignStore
@@ -177,19 +183,26 @@ def store_result(store, method: str, result: MethodResult, assembled: AssembledC
 
 
 def check_methods(methods: list[str], campaign: Campaign, explicit: bool) -> list[str]:
-    """Refuse a method that needs tilt without a tilt section (or drop it from `all`), with a
-    clear message; an unknown name is the registry's UserError."""
-    if campaign.tilt is not None:
-        return list(methods)
+    """Refuse a method that needs tilt without a tilt section, or an optional library that is
+    not installed (``all`` drops it with a warning instead), before any flow starts; an
+    unknown name is the registry's UserError."""
     keep = []
     for name in methods:
-        if not get_method(name).needs_tilt:
-            keep.append(name)
-        elif explicit:
-            raise UserError(f"method {name!r} needs a tilt sensor: the campaign has no tilt section")
-        else:
-            log.warning("no tilt section: skipping method %r; the others run without tilt factors",
-                        name)
+        if get_method(name).needs_tilt and campaign.tilt is None:
+            if explicit:
+                raise UserError(f"method {name!r} needs a tilt sensor: the campaign has no tilt "
+                                "section")
+            log.warning("no tilt section: skipping method %r; the others run without tilt "
+                        "factors", name)
+            continue
+        try:
+            solve_function(name)
+        except MissingDependencyError as err:
+            if explicit:
+                raise
+            log.warning("skipping method %r: %s", name, err)
+            continue
+        keep.append(name)
     return keep
 
 
