@@ -17,7 +17,9 @@ from datetime import UTC, datetime
 from pathlib import Path
 
 import numpy as np
+import yaml
 
+from pipeline.config import ConfigError, load_campaign
 from pipeline.core import FrameStatus, UserError
 from pipeline.estimation import calibrate_images
 from stores import variable_attrs
@@ -209,23 +211,16 @@ def _sorted_unique(path, time_us, values, columns, lines, key) -> ArchiveTable:
 # ---- archive ------------------------------------------------------------------------------
 
 def _campaign(root: Path) -> tuple[str, dict]:
-    """The campaign YAML text and its top-level mapping, validated by pipeline.config if present."""
+    """The campaign YAML text and its top-level mapping, validated by pipeline.config."""
     path = root / "campaign.yaml"
     try:
         text = path.read_text(encoding="utf-8")
     except OSError as exc:
         raise ArchiveError(f"{path}: cannot read ({exc.strerror or exc})") from None
     try:
-        from pipeline.config import ConfigError, load_campaign
-    except ImportError:
-        load_campaign = None
-    if load_campaign is not None:
-        try:
-            load_campaign(path, validate_plugins=False)
-        except ConfigError as exc:
-            raise ArchiveError(str(exc)) from None
-    import yaml
-
+        load_campaign(path, validate_plugins=False)
+    except ConfigError as exc:
+        raise ArchiveError(str(exc)) from None
     try:
         raw = yaml.safe_load(text)
     except yaml.YAMLError as exc:
