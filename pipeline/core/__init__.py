@@ -42,13 +42,16 @@ from pipeline.core._signals import (
     relay_signals,
 )
 from pipeline.core._types import (
+    COLOR_FILTERS,
     PixelBox,
     Window,
+    color_filter_of,
     config_hash,
     host_time_us,
 )
 
 __all__ = [
+    "COLOR_FILTERS",
     "DEFAULT_MOUNTING",
     "UP_WORLD",
     "Board",
@@ -64,6 +67,7 @@ __all__ = [
     "UserError",
     "Window",
     "board_points_mm",
+    "color_filter_of",
     "config_hash",
     "displacement_eq18",
     "distort_normalized",

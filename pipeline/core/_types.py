@@ -32,3 +32,24 @@ def config_hash(campaign_yaml: str | None) -> str:
     if campaign_yaml is None:
         return ""
     return hashlib.sha256(campaign_yaml.encode("utf-8")).hexdigest()[:16]
+
+
+# Colour cameras deliver a Bayer mosaic. `camera.color` in the campaign names it; the store
+# records the 2×2 pattern of the mosaic's top-left pixels (the ``color_filter`` attribute of
+# raw/<camera>), read row by row: "RGGB" is R G on row 0, G B on row 1.
+COLOR_FILTERS: dict[str, str | None] = {
+    "mono": None,
+    "bayer_rg": "RGGB",
+    "bayer_gr": "GRBG",
+    "bayer_gb": "GBRG",
+    "bayer_bg": "BGGR",
+}
+
+
+def color_filter_of(color: str) -> str | None:
+    """The 2×2 pattern ("RGGB", ...) of a ``camera.color`` value; None for a mono camera."""
+    try:
+        return COLOR_FILTERS[color]
+    except KeyError:
+        known = ", ".join(COLOR_FILTERS)
+        raise ValueError(f"unknown camera colour {color!r}; known: {known}") from None
