@@ -2,9 +2,12 @@
 
     python benchmarks/ingest.py [--quick] [--seconds S] [--fps F] [--lost-ratio R ...]
                                 [--mode engine|direct|grab ...] [--outage S]
+                                [--pixel-format Mono8 BayerRG8 ...]
 
-Streams 2592×2048 Mono8 frames (the simulator's renders of ``--scenario``) over GigE Vision on
-loopback for ``--seconds`` (60; ``--quick`` 10) per packet-loss ratio (0 and 0.001) and mode:
+Streams 2592×2048 frames (the simulator's renders of ``--scenario``) over GigE Vision on
+loopback for ``--seconds`` (60; ``--quick`` 10) per pixel format (Mono8 from a mono camera and
+BayerRG8 from a colour one, whose frames are the scenario's RGGB mosaics), packet-loss ratio
+(0 and 0.001) and mode:
 
 - ``engine``: through the acquisition engine (pipeline.acquisition._engine.Acquisition) in back-to-back
   captures of ``--burst`` frames cut from one continuous camera stream, with the CX-1 emulator
@@ -48,11 +51,11 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
 from pipeline.acquisition import Acquisition, fit_camera_clock
-from pipeline.core import FrameStatus, Series
+from pipeline.core import COLOR_FILTERS, FrameStatus, Series
 from plugins.base import SensorContext
 from plugins.cx1 import CX1Tilt
 from plugins.emulators.rig import stop
-from plugins.gige import GigECamera, GigEConfig
+from plugins.gige import DTYPES, GigECamera, GigEConfig, format_color_filter
 from plugins.lvdt_modbus import ModbusLvdt
 from stores import CampaignStore
 
@@ -68,6 +71,7 @@ class Run:
 
     mode: str
     lost_ratio: float
+    pixel_format: str = "Mono8"
     outage_s: float = 0.0
     seconds: float = 0.0
     served: int = 0
@@ -142,12 +146,20 @@ def camera_ready(line: str) -> bool:
     return line.startswith("{") and json.loads(line).get("event") == "ready"
 
 
-def start_camera(args, lost_ratio: float, truth: Path, cache: Path,
+def camera_color(pixel_format: str) -> str:
+    """The ``camera.color`` of a camera sending ``pixel_format`` (BayerRG8 → bayer_rg)."""
+    pattern = format_color_filter(pixel_format)
+    return next(color for color, filt in COLOR_FILTERS.items() if filt == pattern)
+
+
+def start_camera(args, pixel_format: str, lost_ratio: float, truth: Path, cache: Path,
                  *extra: str) -> subprocess.Popen:
+    """The emulated camera: a mono one, or a colour one of ``pixel_format``'s pattern."""
     return spawn(["plugins.emulators.gige_camera", "--scenario", args.scenario,
                   "--width", str(args.width), "--height", str(args.height), "--fps", str(args.fps),
                   "--frames-per-capture", str(args.ring), "--lost-ratio", str(lost_ratio),
-                  "--cache", str(cache), "--truth", str(truth), *extra], camera_ready)
+                  "--color", camera_color(pixel_format), "--cache", str(cache),
+                  "--truth", str(truth), *extra], camera_ready)
 
 
 def camera_outage(procs: list, restart, at_s: float, for_s: float, truth: Path,
@@ -162,10 +174,10 @@ def camera_outage(procs: list, restart, at_s: float, for_s: float, truth: Path,
     procs[0] = restart("--boot-ns", str(start["boot_ns"]))
 
 
-def make_camera(args) -> tuple[GigECamera, SensorContext]:
+def make_camera(args, pixel_format: str) -> tuple[GigECamera, SensorContext]:
     context = SensorContext("camera")
-    config = GigEConfig(device="127.0.0.1", packet_size=args.packet_size, buffers=args.buffers,
-                        frame_timeout_ms=1000)
+    config = GigEConfig(device="127.0.0.1", pixel_format=pixel_format,
+                        packet_size=args.packet_size, buffers=args.buffers, frame_timeout_ms=1000)
     return GigECamera(config, context), context
 
 
@@ -216,9 +228,10 @@ def grab(camera: GigECamera, fps: float, seconds: float, frames_q: queue.Queue, 
     frames_q.put(None)
 
 
-def write(store, frames_q: queue.Queue, batch: int, shape: tuple[int, int]) -> None:
+def write(store, frames_q: queue.Queue, batch: int, shape: tuple[int, int],
+          dtype: np.dtype) -> None:
     """Direct mode, writer thread: append up to ``batch`` queued frames per commit."""
-    blank = np.zeros(shape, np.uint8)
+    blank = np.zeros(shape, dtype)
     done = False
     while not done:
         items = [frames_q.get()]
@@ -253,23 +266,26 @@ def fresh(*paths: Path) -> None:
             path.unlink()
 
 
-def run_direct(args, lost_ratio: float, workdir: Path, *, keep: bool = True) -> Run:
+def run_direct(args, pixel_format: str, lost_ratio: float, workdir: Path, *,
+               keep: bool = True) -> Run:
     """Camera → bounded queue → batched appends (or nothing), for ``--seconds``."""
     mode = "direct" if keep else "grab"
-    run = Run(mode, lost_ratio)
-    truth = workdir / f"truth-{mode}-{lost_ratio}.jsonl"
-    fresh(truth, workdir / f"{mode}-{lost_ratio}.zarr")
-    emulator = start_camera(args, lost_ratio, truth, workdir / "renders")
+    run = Run(mode, lost_ratio, pixel_format)
+    name = f"{mode}-{pixel_format}-{lost_ratio}"
+    truth = workdir / f"truth-{name}.jsonl"
+    fresh(truth, workdir / f"{name}.zarr")
+    emulator = start_camera(args, pixel_format, lost_ratio, truth, workdir / "renders")
     try:
-        camera, context = make_camera(args)
-        path = workdir / f"{mode}-{lost_ratio}.zarr"
+        camera, context = make_camera(args, pixel_format)
+        path = workdir / f"{name}.zarr"
         store = CommitTimes(CampaignStore.create(path, codec=args.codec) if keep else NoStore())
         frames_q: queue.Queue = queue.Queue(maxsize=args.queue)
         with camera, Monitor({"ingest": os.getpid(), "camera emulator": emulator.pid}) as mon:
             threads = [threading.Thread(target=grab, args=(camera, args.fps, args.seconds,
                                                             frames_q, run)),
                        threading.Thread(target=write, args=(store, frames_q, args.batch,
-                                                             (args.height, args.width)))]
+                                                             (args.height, args.width),
+                                                             DTYPES[pixel_format]))]
             for t in threads:
                 t.start()
             for t in threads:
@@ -282,24 +298,27 @@ def run_direct(args, lost_ratio: float, workdir: Path, *, keep: bool = True) -> 
     return run
 
 
-def run_engine(args, lost_ratio: float, workdir: Path, mode: str = "engine") -> Run:
+def run_engine(args, pixel_format: str, lost_ratio: float, workdir: Path,
+               mode: str = "engine") -> Run:
     """The acquisition engine with camera, CX-1 at 100 Hz and LVDT at 10 Hz, for ``--seconds``."""
-    run = Run(mode, lost_ratio, outage_s=args.outage)
-    truth = workdir / f"truth-{mode}-{lost_ratio}.jsonl"
+    run = Run(mode, lost_ratio, pixel_format, outage_s=args.outage)
+    name = f"{mode}-{pixel_format}-{lost_ratio}"
+    truth = workdir / f"truth-{name}.jsonl"
     tilt_truth, lvdt_truth = workdir / "cx1-truth.csv", workdir / "lvdt-truth.csv"
-    fresh(truth, tilt_truth, lvdt_truth, workdir / f"{mode}-{lost_ratio}.zarr")
-    procs = [start_camera(args, lost_ratio, truth, workdir / "renders")]
+    fresh(truth, tilt_truth, lvdt_truth, workdir / f"{name}.zarr")
+    procs = [start_camera(args, pixel_format, lost_ratio, truth, workdir / "renders")]
     continuous = mode == "engine"
     done = threading.Event()
     outage = threading.Thread(target=camera_outage, args=(
-        procs, lambda *extra: start_camera(args, lost_ratio, truth, workdir / "renders", *extra),
+        procs, lambda *extra: start_camera(args, pixel_format, lost_ratio, truth,
+                                           workdir / "renders", *extra),
         args.seconds / 3, args.outage, truth, done))
     try:
         procs.append(spawn(["plugins.emulators.cx1", "--tcp", "0", "--rate", "100",
                             "--truth", str(tilt_truth)], lambda line: "://" in line))
         procs.append(spawn(["plugins.emulators.modbus_lvdt", "--tcp", "0",
                             "--truth", str(lvdt_truth)], str.isdigit))
-        camera, _ = make_camera(args)
+        camera, _ = make_camera(args, pixel_format)
         series = {
             "tilt": CX1Tilt(CX1Tilt.Config(port=procs[1].first_line, rate_hz=100),
                             SensorContext("tilt")),
@@ -307,7 +326,7 @@ def run_engine(args, lost_ratio: float, workdir: Path, mode: str = "engine") -> 
                                                  register=LVDT_REGISTER, datatype=LVDT_DATATYPE,
                                                  rate_hz=10), SensorContext("lvdt")),
         }
-        path = workdir / f"{mode}-{lost_ratio}.zarr"
+        path = workdir / f"{name}.zarr"
         store = CommitTimes(CampaignStore.create(path, codec=args.codec))
         bursts = max(1, round(args.seconds * args.fps / args.burst))
         engine = Acquisition(camera, series, store, burst_frames=args.burst, burst_fps=args.fps,
@@ -414,6 +433,7 @@ def table(runs: list[Run], args) -> str:
     pixels = args.width * args.height
     rows = [
         ("mode", lambda r: r.mode),
+        ("pixel format", lambda r: r.pixel_format),
         ("injected packet loss", lambda r: f"{100 * r.lost_ratio:g} %"),
         ("camera off the network, s", lambda r: f"{r.outage_s:g}"),
         ("seconds", lambda r: f"{r.seconds:.1f}"),
@@ -434,8 +454,8 @@ def table(runs: list[Run], args) -> str:
         ("CPU, % of one core", lambda r: ", ".join(f"{k} {v:.0f}" for k, v in r.cpu.items())),
         ("peak RSS ingest, MiB", lambda r: f"{r.rss_peak_mib:.0f}"),
         ("RSS growth 2nd half vs 1st, MiB", lambda r: f"{r.rss_growth_mib:+.0f}"),
-        ("bytes per frame on disk", lambda r: f"{r.bytes_per_frame / 1e6:.2f} MB "
-                                              f"({pixels / max(r.bytes_per_frame, 1):.2f}:1)"),
+        ("bytes per frame on disk", lambda r: f"{r.bytes_per_frame / 1e6:.2f} MB ("
+         f"{pixels * DTYPES[r.pixel_format].itemsize / max(r.bytes_per_frame, 1):.2f}:1)"),
         ("tilt samples/s stored", lambda r: f"{r.tilt_hz:.1f}"),
         ("tilt time − sent, median |ms|", lambda r: fmt_q(r.tilt_lag_ms, -0.5, 2)),
         ("LVDT samples/s stored", lambda r: f"{r.lvdt_hz:.1f}"),
@@ -456,6 +476,9 @@ def parse_args(argv):
     parser.add_argument("--lost-ratio", type=float, nargs="+", default=[0.0, 0.001])
     parser.add_argument("--mode", nargs="+", choices=("engine", "bursts", "direct", "grab"),
                         default=["engine"], help="grab: the camera side alone, frames discarded")
+    parser.add_argument("--pixel-format", nargs="+", default=["Mono8", "BayerRG8"],
+                        choices=tuple(DTYPES), help="one run each: Mono* from a mono camera, "
+                        "Bayer* from a colour camera of that pattern")
     parser.add_argument("--scenario", default="table4-x")
     parser.add_argument("--width", type=int, default=2592)
     parser.add_argument("--height", type=int, default=2048)
@@ -487,10 +510,12 @@ def main(argv=None) -> int:
     with tempfile.TemporaryDirectory(prefix="hivbdm-ingest-") as tmp:
         workdir = args.workdir or Path(tmp)
         workdir.mkdir(parents=True, exist_ok=True)
-        runs = [runners[mode](args, ratio, workdir) for mode in args.mode
+        runs = [runners[mode](args, pixel_format, ratio, workdir)
+                for pixel_format in args.pixel_format for mode in args.mode
                 for ratio in args.lost_ratio]
-    print(f"GigE ingest: {args.width}x{args.height} Mono8 at {args.fps:g} fps from the emulated "
-          f"camera, scenario {args.scenario} ({args.ring} distinct renders), packets of "
+    formats = " and ".join(args.pixel_format)
+    print(f"GigE ingest: {args.width}x{args.height} {formats} at {args.fps:g} fps from the "
+          f"emulated camera, scenario {args.scenario} ({args.ring} distinct renders), packets of "
           f"{args.packet_size} B, {args.buffers} stream buffers, queue {args.queue} frames, "
           f"engine captures of {args.burst}, direct appends of ≤ {args.batch}, codec {args.codec}, "
           f"{os.cpu_count()} cores, load average {os.getloadavg()[0]:.1f}")

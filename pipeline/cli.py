@@ -15,7 +15,7 @@ from pathlib import Path
 from pipeline import campaign
 from pipeline.acquisition import acquire_command, check_archive, import_archive
 from pipeline.config import load_campaign
-from pipeline.core import UserError
+from pipeline.core import COLOR_FILTERS, UserError
 from pipeline.demo import run_demo
 from pipeline.estimation import get_method, method_names
 from pipeline.processing import export_csv, export_netcdf, write_report
@@ -67,7 +67,8 @@ def cmd_simulate(args) -> int:
         raise UserError(f"unknown scenario {args.scenario!r}; choose one of {', '.join(SCENARIOS)}")
     try:
         scenario = make_scenario(args.scenario, captures=args.captures,
-                                 frames_per_capture=args.frames, seed=args.seed, noise=args.noise)
+                                 frames_per_capture=args.frames, seed=args.seed, noise=args.noise,
+                                 color=args.color)
     except (KeyError, ValueError) as exc:
         raise UserError(f"simulate {args.scenario}: {exc}") from None
     out = write_archive(scenario, args.out, progress=_progress("rendering"))
@@ -137,7 +138,8 @@ def cmd_campaign(args) -> int:
 
 def cmd_demo(args) -> int:
 
-    return run_demo(args.out, quick=args.quick, emulators=not args.no_emulators)
+    return run_demo(args.out, quick=args.quick, emulators=not args.no_emulators,
+                    camera=args.camera)
 
 
 # --- parser ----------------------------------------------------------------------------------
@@ -162,6 +164,9 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--out", default="out/demo")
     s.add_argument("--quick", action="store_true", help="fewer frames per capture")
     s.add_argument("--no-emulators", action="store_true", help="synthetic plugins instead of emulated devices")
+    s.add_argument("--camera", choices=("mono", "colour", "both"), default="mono",
+                   help="mono camera, the paper's colour camera (BayerRG8 mosaics), or both "
+                        "side by side")
     s.set_defaults(func=cmd_demo)
 
     s = sub.add_parser("validate", help="check a campaign YAML")
@@ -178,6 +183,9 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--frames", type=int, help="frames per capture")
     s.add_argument("--seed", type=int, default=0)
     s.add_argument("--noise", default="default", help=f"noise profile: {', '.join(PROFILES)}")
+    s.add_argument("--color", default="mono", choices=tuple(COLOR_FILTERS),
+                   help="camera: mono, or a colour camera's Bayer mosaic (bayer_rg: the paper's "
+                        "Genie Nano C2590)")
     s.set_defaults(func=cmd_simulate)
 
     s = sub.add_parser("acquire", help="run the campaign's ingest plugins into its store")

@@ -82,6 +82,8 @@ class CameraSection(_Section):
     intrinsics_sigma: dict[str, float] | None = None
     calibration: str | None = None        # folder of calibration images (archive: calibration/)
     burst: BurstModel = BurstModel()
+    # mono, or a colour camera's Bayer mosaic (bayer_rg = RGGB from the top-left pixel, ...)
+    color: Literal["mono", "bayer_rg", "bayer_gr", "bayer_gb", "bayer_bg"] = "mono"
 
 
 class TiltSection(_Section):

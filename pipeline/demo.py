@@ -9,6 +9,7 @@ every method and the table against truth and the paper is printed, and a report 
 from __future__ import annotations
 
 import json
+import shutil
 import time
 from pathlib import Path
 
@@ -46,21 +47,43 @@ def format_table(table: dict[str, dict], paper: dict[str, np.ndarray], title: st
     return "\n".join(lines).replace(" nan", "   —")
 
 
-def run_demo(out: str, quick: bool = False, emulators: bool = True) -> int:
+CAMERAS = {"mono": "mono", "colour": "bayer_rg"}   # --camera → camera.color (the paper's C2590)
+PIXEL_FORMATS = {"mono": "Mono8", "bayer_rg": "BayerRG8"}
+
+
+def run_demo(out: str, quick: bool = False, emulators: bool = True, camera: str = "mono") -> int:
+    """The demo with a mono camera, the paper's colour camera (Bayer mosaics), or both; with both,
+    each runs in its own folder and the two tables are printed one above the other."""
+    t0 = time.monotonic()
+    runs = ("mono", "colour") if camera == "both" else (camera,)
+    tables = []
+    for name in runs:
+        out_dir = Path(out) / name if camera == "both" else Path(out)
+        tables.append(_run_one(out_dir, quick, emulators, CAMERAS[name], t0))
+    if camera == "both":
+        print()
+        for text in tables:
+            print(text)
+            print()
+    print(f"[{time.monotonic() - t0:5.1f} s] done")
+    return 0
+
+
+def _run_one(out_dir: Path, quick: bool, emulators: bool, color: str, t0: float) -> str:
+    """One demo campaign with a ``color`` camera: acquire or import, process, table, report."""
     from pipeline.processing.flows import run_process
 
-    out_dir = Path(out)
     out_dir.mkdir(parents=True, exist_ok=True)
     store_path = out_dir / "demo.zarr"
     frames = 3 if quick else 10
-    t0 = time.monotonic()
+    camera = "mono camera" if color == "mono" else f"colour camera ({PIXEL_FORMATS[color]} mosaics)"
     if emulators:
-
-        truth_path = acquire_with_emulators(SCENARIO, out_dir, store_path, frames_per_capture=frames)
-        how = "acquired from emulated GigE camera, CX-1 and Modbus LVDT"
+        truth_path = acquire_with_emulators(SCENARIO, out_dir, store_path, frames_per_capture=frames,
+                                            color=color, pixel_format=PIXEL_FORMATS[color])
+        how = f"acquired from emulated GigE {camera}, CX-1 and Modbus LVDT"
     else:
-        truth_path = _simulate_and_import(out_dir, store_path, frames)
-        how = "simulated archive imported"
+        truth_path = _simulate_and_import(out_dir, store_path, frames, color)
+        how = f"simulated archive ({camera}) imported"
     print(f"[{time.monotonic() - t0:5.1f} s] {how}: {store_path}")
     print(run_process(str(store_path), method="all", force=True))
     print(f"[{time.monotonic() - t0:5.1f} s] processed with every method")
@@ -71,9 +94,11 @@ def run_demo(out: str, quick: bool = False, emulators: bool = True) -> int:
     for m, ds in results.items():
         export_csv(ds, out_dir / f"results-{m}.csv")
     table = rmse_table(results, read_truth(truth_path))
+    text = format_table(table, paper_rows(), f"{SCENARIO}: paper lab geometry, 9.75 m, moving camera, "
+                                             f"{camera} ({frames} frames/capture); simulated, RMSE "
+                                             "in mm against truth; paper: its laboratory")
     print()
-    print(format_table(table, paper_rows(), f"{SCENARIO}: paper lab geometry, 9.75 m, moving camera "
-                                            f"({frames} frames/capture); RMSE in mm against truth"))
+    print(text)
     print("One campaign: its captures share the reference capture's error, so the order of the "
           "methods\ncan change with the seed; benchmarks/accuracy.py pools hundreds of campaigns "
           "(docs/estimation.md).")
@@ -82,18 +107,14 @@ def run_demo(out: str, quick: bool = False, emulators: bool = True) -> int:
     print(f"store:   {store_path}")
     print(f"csv:     {out_dir}/results-<method>.csv")
     print(f"report:  {index}")
-    print(f"[{time.monotonic() - t0:5.1f} s] done")
-    return 0
+    return text
 
 
-def _simulate_and_import(out_dir: Path, store_path: Path, frames: int) -> Path:
-    import shutil
-
-
+def _simulate_and_import(out_dir: Path, store_path: Path, frames: int, color: str = "mono") -> Path:
     archive = out_dir / "archive"
     shutil.rmtree(archive, ignore_errors=True)
     shutil.rmtree(store_path, ignore_errors=True)
-    write_archive(make_scenario(SCENARIO, frames_per_capture=frames, seed=1), archive)
+    write_archive(make_scenario(SCENARIO, frames_per_capture=frames, seed=1, color=color), archive)
     store = CampaignStore.create(str(store_path), campaign_yaml=(archive / "campaign.yaml").read_text())
     import_archive(archive, store)
     return archive / "truth.csv"

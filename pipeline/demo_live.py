@@ -24,13 +24,13 @@ CAPTURE_PERIOD_MARGIN_S = 2.0     # slot length beyond the burst itself
 LVDT_RANGE_MM = (0.0, 50.0)       # emulated analog-input module: raw 0–65535 over this range
 
 
-def live_campaign(scenario, rig, store_path: Path) -> dict:
+def live_campaign(scenario, rig, store_path: Path, pixel_format: str = "Mono8") -> dict:
     """The scenario's campaign with the real plugins pointed at the rig's emulators."""
     campaign = scenario.campaign_dict()
     campaign["name"] = f"{scenario.name}-live"
     campaign["store"] = str(store_path)
-    campaign["camera"].update({"plugin": "gige", "device": rig.camera_address, "pixel_format": "Mono8",
-                               "packet_size": 8192})
+    campaign["camera"].update({"plugin": "gige", "device": rig.camera_address,
+                               "pixel_format": pixel_format, "packet_size": 8192})
     campaign["tilt"].update({"plugin": "cx1", "port": rig.cx1_url, "rate_hz": 100, "units": "deg"})
     low, high = LVDT_RANGE_MM
     campaign["lvdt"] = {"plugin": "lvdt-modbus", "transport": "tcp", "host": "127.0.0.1",
@@ -62,19 +62,23 @@ def write_truth_for_store(store, scenario, camera_truth: Path, path: Path) -> Pa
 
 
 def acquire_with_emulators(scenario_name: str, out_dir: Path, store_path: Path, *,
-                           frames_per_capture: int, seed: int = 1) -> Path:
-    """Run the rig, acquire every capture of the scenario into ``store_path``; return truth.csv."""
+                           frames_per_capture: int, seed: int = 1, color: str = "mono",
+                           pixel_format: str = "Mono8") -> Path:
+    """Run the rig, acquire every capture of the scenario into ``store_path``; return truth.csv.
+    A ``color`` camera (``bayer_rg``) serves ``pixel_format`` mosaics (``BayerRG8``)."""
 
-    scenario = make_scenario(scenario_name, frames_per_capture=frames_per_capture, seed=seed)
+    scenario = make_scenario(scenario_name, frames_per_capture=frames_per_capture, seed=seed,
+                             color=color)
     captures = len(scenario.capture_time_us)
     period = frames_per_capture / 10.0 + CAPTURE_PERIOD_MARGIN_S
     shutil.rmtree(store_path, ignore_errors=True)
     print(f"starting emulators (GigE camera renders {captures}×{frames_per_capture} frames once; "
           f"cached in {out_dir / 'rig' / 'renders'})", flush=True)
     with start_rig(scenario_name, out_dir / "rig", captures=captures, frames_per_capture=frames_per_capture,
-                   capture_period_s=period, seed=seed) as rig:
+                   capture_period_s=period, seed=seed, color=color) as rig:
         config_path = out_dir / "campaign.yaml"
-        config_path.write_text(yaml.safe_dump(live_campaign(scenario, rig, store_path), sort_keys=False))
+        config_path.write_text(yaml.safe_dump(live_campaign(scenario, rig, store_path, pixel_format),
+                                              sort_keys=False))
         campaign = load_campaign(config_path)
         store = CampaignStore.create(str(store_path), campaign_yaml=config_path.read_text())
         time.sleep(max(0.0, rig.start_us / 1e6 - time.time()))

@@ -112,6 +112,8 @@ class CameraPlugin(SensorPlugin):
     """A camera delivering bursts of frames."""
 
     kind: ClassVar[str] = "camera"
+    color_filter: str | None = None
+    """After open: the frames' 2×2 Bayer pattern ("RGGB", "GRBG", "GBRG", "BGGR"); None if mono."""
 
     def grab_burst(self, frames: int, fps: float) -> list[Frame]:
         """Acquire ``frames`` frames at ``fps``; failed frames come back with a status and no image."""

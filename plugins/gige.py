@@ -1,7 +1,9 @@
 """GigE Vision camera on Aravis 0.8 (PyGObject): bursts of frames with camera and host timestamps.
 
 Opens a camera by Aravis device id or IP address, sets pixel format, ROI, exposure, gain, frame
-rate and GVSP packet size, and streams into a ring of pre-allocated buffers. A frame that
+rate and GVSP packet size, and streams into a ring of pre-allocated buffers. Mono and Bayer
+formats come back as they were sent: (H, W) uint8 for the 8-bit ones, uint16 for the others; a
+colour camera's frames are its raw mosaic, whose 2×2 pattern is ``color_filter``. A frame that
 arrives incomplete (missing packets, size mismatch) or not at all (timeout) comes back flagged
 ``UNREADABLE`` with no image, and is counted; when the camera stops answering, the plugin
 reconnects with backoff and counts that too. :meth:`GigECamera.grab_burst` starts and stops
@@ -20,7 +22,7 @@ from typing import ClassVar, Literal
 import numpy as np
 from pydantic import Field
 
-from pipeline.core import FrameStatus, PixelBox, UserError
+from pipeline.core import COLOR_FILTERS, FrameStatus, PixelBox, UserError, color_filter_of
 from plugins.base import CameraPlugin, Frame, PluginConfig, SensorFault
 
 INSTALL_HINT = (
@@ -29,8 +31,15 @@ INSTALL_HINT = (
     "libgirepository1.0-dev, libcairo2-dev and pkg-config: `apt install libgirepository1.0-dev "
     "libcairo2-dev pkg-config`)"
 )
-DTYPES = {"Mono8": np.dtype(np.uint8), "Mono12": np.dtype("<u2"), "Mono16": np.dtype("<u2")}
-PFNC = {"Mono8": 0x01080001, "Mono12": 0x01100005, "Mono16": 0x01100007}   # GenICam codes
+PFNC = {                            # GenICam PFNC codes (Aravis' ARV_PIXEL_FORMAT_*)
+    "Mono8": 0x01080001, "Mono12": 0x01100005, "Mono16": 0x01100007,
+    "BayerGR8": 0x01080008, "BayerRG8": 0x01080009, "BayerGB8": 0x0108000A, "BayerBG8": 0x0108000B,
+    "BayerGR12": 0x01100010, "BayerRG12": 0x01100011, "BayerGB12": 0x01100012,
+    "BayerBG12": 0x01100013,
+}
+PixelFormat = Literal["Mono8", "Mono12", "Mono16", "BayerRG8", "BayerGR8", "BayerGB8", "BayerBG8",
+                      "BayerRG12", "BayerGR12", "BayerGB12", "BayerBG12"]
+DTYPES = {name: np.dtype(np.uint8 if name.endswith("8") else "<u2") for name in PFNC}
 GVCP_CCP = 0x0A00                   # bootstrap Control Channel Privilege register
 CCP_HELD = 0x3                      # exclusive or control access: some controller holds it
 BLOCK_ID_MAX = 0xFFFF               # GVSP 1.x block ids are 16 bits and skip 0 when they wrap
@@ -51,7 +60,7 @@ class GigEConfig(PluginConfig):
     """Keys of the campaign's ``camera`` section for the ``gige`` plugin."""
 
     device: str | None = None             # Aravis device id or IP address; None: the first found
-    pixel_format: Literal["Mono8", "Mono12", "Mono16"] = "Mono8"
+    pixel_format: PixelFormat = "Mono8"
     packet_size: int | None = Field(None, ge=576, le=65000)   # bytes; None: negotiate
     exposure_us: float | None = Field(None, gt=0)
     gain_db: float | None = Field(None, ge=0)
@@ -64,6 +73,42 @@ class GigEConfig(PluginConfig):
     reconnect_timeout_s: float = Field(30.0, ge=0)
     connect_attempts: int = Field(3, ge=1)         # at open: a GVCP reply lost under load
 
+
+
+def format_color_filter(pixel_format: str) -> str | None:
+    """The 2×2 pattern a Bayer pixel format sends from its top-left pixel (BayerRG12 → RGGB)."""
+    if not pixel_format.startswith("Bayer"):
+        return None
+    return COLOR_FILTERS["bayer_" + pixel_format[5:7].lower()]
+
+
+def check_color(pixel_format: str, color: str) -> None:
+    """GigEConfigError when ``pixel_format`` does not send what the campaign's camera.color says."""
+    sent, expected = format_color_filter(pixel_format), color_filter_of(color)
+    if sent == expected:
+        return
+    order = expected[:2] if expected else None              # RGGB → RG, as in BayerRG8
+    fix = f"Bayer{order}8 or Bayer{order}12" if order else "Mono8, Mono12 or Mono16"
+    key = next(k for k, v in COLOR_FILTERS.items() if v == sent)
+    raise GigEConfigError(f"pixel_format {pixel_format!r} sends {sent or 'mono'} pixels but "
+                          f"camera.color is {color!r}: set camera.color: {key}, or pixel_format "
+                          f"to {fix}")
+
+
+def shifted_pattern(pattern: str, x: int, y: int) -> str:
+    """The 2×2 pattern seen from pixel (x, y) of a mosaic whose (0, 0) starts ``pattern``."""
+    rows = [pattern[:2], pattern[2:]][::-1 if y % 2 else 1]
+    return "".join(row[::-1 if x % 2 else 1] for row in rows)
+
+
+def check_bayer_offset(region: tuple[int, int, int, int], pixel_format: str) -> None:
+    """GigEConfigError when a Bayer region starts on an odd pixel (its pattern would shift)."""
+    pattern = format_color_filter(pixel_format)
+    x, y = region[:2]
+    if pattern is not None and (x % 2 or y % 2):
+        raise GigEConfigError(f"roi starts at x={x} y={y}: with {pixel_format} it must start on "
+                              f"even x and y (from there the {pattern} mosaic reads as "
+                              f"{shifted_pattern(pattern, x, y)})")
 
 
 def import_aravis():
@@ -137,6 +182,22 @@ def region_from(roi: tuple[int, int, int, int] | None, campaign_size: tuple[int,
     return region
 
 
+def release_control(camera) -> None:
+    """Leave a camera's control channel after a failed setup.
+
+    The traceback keeps the Aravis camera (and so its control privilege) alive, which would lock
+    out the next open until it is collected.
+    """
+    from gi.repository import GLib
+
+    if not camera.is_gv_device():
+        return
+    try:
+        camera.get_device().leave_control()
+    except GLib.Error:      # the camera is unreachable: it drops the privilege on its own
+        return
+
+
 class GigECamera(CameraPlugin):
     """A GigE Vision camera (e.g. Teledyne DALSA Genie Nano) through Aravis."""
 
@@ -160,7 +221,13 @@ class GigECamera(CameraPlugin):
         self.region: tuple[int, int, int, int] | None = None
 
     def open(self) -> None:
-        """Connect and configure the camera (AravisMissing, GigEConfigError or SensorFault)."""
+        """Connect and configure the camera (AravisMissing, GigEConfigError or SensorFault).
+
+        A pixel format at odds with the campaign's ``camera.color`` fails first, without Aravis.
+        """
+        section = getattr(self.context.campaign, "camera", None)
+        if section is not None:
+            check_color(self.config.pixel_format, getattr(section, "color", "mono"))
         self._aravis = import_aravis()
         for attempt in range(self.config.connect_attempts):
             try:
@@ -283,8 +350,12 @@ class GigECamera(CameraPlugin):
             self._configure(camera)
             self._stream = self._make_stream(camera)
         except GLib.Error as exc:
+            release_control(camera)
             message = f"configuring {self.config.device}: {exc.message}"
             raise SensorFault("connect", message) from exc
+        except GigEConfigError:
+            release_control(camera)
+            raise
         self._camera = camera
         self._last_block_id = None
         self._last_stamp_ns = 0
@@ -292,8 +363,9 @@ class GigECamera(CameraPlugin):
     def _configure(self, camera) -> None:
         """Free-run, pixel format, region, exposure, gain, packet size; read back where it matters.
 
-        A region or pixel format the camera will not take is a GigEConfigError; exposure or gain
-        quantized by the camera is reported as a ``config`` fault and acquisition goes on.
+        A region or pixel format the camera will not take is a GigEConfigError, and so is a Bayer
+        region starting on an odd pixel; exposure or gain quantized by the camera is reported as a
+        ``config`` fault and acquisition goes on.
         """
         from gi.repository import GLib
 
@@ -308,10 +380,16 @@ class GigECamera(CameraPlugin):
         except GLib.Error as exc:
             self.context.report("config", f"cannot switch triggers off: {exc.message}")
         camera.set_pixel_format_from_string(cfg.pixel_format)
+        got_format = camera.get_pixel_format_as_string()
+        if got_format != cfg.pixel_format:
+            raise GigEConfigError(f"camera set pixel format {got_format} instead of "
+                                  f"{cfg.pixel_format}")
+        self.color_filter = format_color_filter(cfg.pixel_format)
         sensor = camera.get_sensor_size()
         section = getattr(self.context.campaign, "camera", None)
         size = (section.width, section.height) if getattr(section, "width", None) else None
         region = region_from(cfg.roi, size, (sensor.width, sensor.height))
+        check_bayer_offset(region, cfg.pixel_format)
         camera.set_region(*region)
         got = camera.get_region()
         if (got.x, got.y, got.width, got.height) != region:

@@ -12,6 +12,7 @@ import functools
 import time
 from typing import ClassVar, Literal
 
+from pipeline.core import color_filter_of
 from plugins.base import CameraPlugin, Frame, PluginConfig, SensorFault
 
 
@@ -25,7 +26,7 @@ class SyntheticConfig(PluginConfig):
 
 class SyntheticCameraConfig(SyntheticConfig):
     pace: bool = True               # wait 1/fps between frames like a real camera
-    bit_depth: Literal[8, 16] = 8   # Mono8 or Mono16
+    bit_depth: Literal[8, 16] = 8   # Mono8 or Mono16 (BayerRG8 or a 16-bit mosaic in colour)
 
 
 class Stage:
@@ -43,11 +44,14 @@ def stage(scenario: str, seed: int) -> Stage:
 
 
 @functools.lru_cache(maxsize=8)
-def world(scenario: str, seed: int, noise: str):
-    """The Scenario of (scenario, seed, noise), built once per process."""
+def world(scenario: str, seed: int, noise: str, color: str = "mono"):
+    """The Scenario of (scenario, seed, noise) rendered by a ``color`` camera, built once per
+    process (the poses do not depend on noise or colour)."""
     from pipeline.simulation import make_scenario
 
-    return make_scenario(scenario, seed=seed, noise=noise)
+    if color == "mono":
+        return make_scenario(scenario, seed=seed, noise=noise)
+    return make_scenario(scenario, seed=seed, noise=noise, color=color)
 
 
 def reset() -> None:
@@ -56,10 +60,10 @@ def reset() -> None:
     world.cache_clear()
 
 
-def open_world(config: SyntheticConfig):
+def open_world(config: SyntheticConfig, color: str = "mono"):
     """(Scenario, Stage) of a plugin config, or a SensorFault naming the bad value."""
     try:
-        scenario = world(config.scenario, config.seed, config.noise)
+        scenario = world(config.scenario, config.seed, config.noise, color)
     except ValueError as exc:
         raise SensorFault("config", str(exc)) from None
     return scenario, stage(config.scenario, config.seed)
@@ -71,7 +75,10 @@ class SyntheticCamera(CameraPlugin):
     Config: ClassVar[type[PluginConfig]] = SyntheticCameraConfig
 
     def open(self) -> None:
-        self._scenario, self._stage = open_world(self.config)
+        # a colour camera (campaign camera.color) renders the raw Bayer mosaic
+        color = getattr(getattr(self.context.campaign, "camera", None), "color", "mono")
+        self.color_filter = color_filter_of(color)
+        self._scenario, self._stage = open_world(self.config, color)
         self._boot_us = int(self.context.clock_us())     # the camera's own clock starts here
 
     def grab_burst(self, frames: int, fps: float) -> list[Frame]:

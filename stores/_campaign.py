@@ -19,6 +19,7 @@ import zarr
 from zarr.storage import LocalStore
 
 from pipeline.core import (
+    COLOR_FILTERS,
     Detections,
     FrameIndex,
     FrameStatus,
@@ -168,11 +169,14 @@ class CampaignStore:
     # ---- camera frames -------------------------------------------------------------------
 
     def append_frames(self, section: str, frames: np.ndarray, time_us, capture, status,
-                      camera_time_us=None, source=None) -> range:
+                      camera_time_us=None, source=None, color_filter: str | None = None) -> range:
         """Append a batch of (n, H, W) uint8|uint16 frames, one chunk each; commit; return indices.
 
         ``time_us``, ``capture``, ``status`` (FrameStatus), ``camera_time_us`` (-1 unknown) and
         ``source`` (file it came from, '' when live) are scalars or (n,) sequences.
+        ``color_filter`` ("RGGB", "GRBG", "GBRG", "BGGR"; None for mono) is the Bayer pattern of
+        a colour camera's raw mosaic, recorded when the group is created; a later batch with
+        another pattern is refused.
         """
         self._writable()
         frames = np.asarray(frames)
@@ -191,8 +195,13 @@ class CampaignStore:
         }
         gpath = f"raw/{section}"
         with self._locks.hold(gpath):
-            group = self._group(gpath, write=True) or self._create_camera(gpath, frames)
+            group = (self._group(gpath, write=True)
+                     or self._create_camera(gpath, frames, color_filter))
             P.require_kind(group, gpath, "camera")
+            stored_filter = group.attrs.get("color_filter") or None
+            if (color_filter or None) != stored_filter:
+                raise ValueError(f"{gpath}: frames are {stored_filter or 'mono'}, got "
+                                 f"{color_filter or 'mono'}")
             stored = group["frames"]
             shape, dtype = stored.shape[1:], stored.dtype
             if frames.shape[1:] != shape or frames.dtype != dtype:
@@ -200,11 +209,13 @@ class CampaignStore:
             start = P.append_rows(group, rows)
         return range(start, start + n)
 
-    def _create_camera(self, gpath: str, frames: np.ndarray):
+    def _create_camera(self, gpath: str, frames: np.ndarray, color_filter: str | None = None):
         """The ``raw/<camera>`` group: frames one chunk per frame, per-frame index arrays."""
         height, width = frames.shape[1:]
         codec = self.codec()
-        group = self._new_group(gpath, "camera", {"codec": codec})
+        if color_filter not in COLOR_FILTERS.values():
+            raise ValueError(f"{gpath}: unknown colour filter {color_filter!r}")
+        group = self._new_group(gpath, "camera", {"codec": codec, "color_filter": color_filter or ""})
         P.create(group, "frames", (0, height, width), frames.dtype,
                 {"units": "1", "long_name": "pixel intensity (digital number)"},
                 ["frame", "y", "x"], chunks=(1, height, width), compressors=L.CODECS[codec]())
@@ -231,6 +242,12 @@ class CampaignStore:
         return FrameIndex(section, time_us=cols["time"], capture=cols["capture"],
                           status=cols["status"], camera_time_us=cols["camera_time"],
                           source=P.strings(cols["source"]))
+
+    def color_filter(self, section: str = "camera") -> str | None:
+        """The Bayer pattern of ``raw/<section>``'s frames ("RGGB", ...), None for mono (or no
+        frames yet)."""
+        group = self._group(f"raw/{section}")
+        return None if group is None else (group.attrs.get("color_filter") or None)
 
     def read_frame(self, section: str, index: int) -> np.ndarray:
         """One committed frame (H, W); IndexError past the committed rows."""

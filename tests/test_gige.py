@@ -2,12 +2,15 @@
 
 from __future__ import annotations
 
+import inspect
 import json
+import re
 import subprocess
 import sys
 import threading
 import time
 from pathlib import Path
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
@@ -16,16 +19,27 @@ from pipeline.acquisition import Acquisition
 from pipeline.core import FrameStatus
 from pipeline.simulation import make_scenario
 from plugins.base import SensorContext, SensorFault
-from plugins.emulators.gige_camera import crop_roi, to_pixel_format
-from plugins.emulators.gige_camera import test_pattern as ramp
+from plugins.emulators import gige_camera as emulated
+from plugins.emulators.gige_camera import (
+    color_test_pattern,
+    crop_roi,
+    pattern_frame,
+    to_pixel_format,
+)
 from plugins.gige import (
+    DTYPES,
+    PFNC,
     AravisMissing,
     GigECamera,
     GigEConfig,
     GigEConfigError,
+    check_bayer_offset,
+    check_color,
+    format_color_filter,
     frames_skipped,
     fresh_stamp_ns,
     region_from,
+    shifted_pattern,
 )
 from stores import CampaignStore
 
@@ -86,17 +100,20 @@ def emulator(tmp_path):
         emu.stop()
 
 
-def make_camera(**keys) -> tuple[GigECamera, SensorContext]:
-    context = SensorContext("camera")
+def make_camera(color: str | None = None, **keys) -> tuple[GigECamera, SensorContext]:
+    """The plugin on the emulator; ``color`` gives it a campaign whose camera.color is that."""
+    campaign = None if color is None else SimpleNamespace(camera=SimpleNamespace(color=color))
+    context = SensorContext("camera", campaign=campaign)
     keys.setdefault("device", "127.0.0.1")
     keys.setdefault("packet_size", 8192)
     return GigECamera(GigEConfig(**keys), context), context
 
 
-def expected_image(record: dict, pixel_format: str) -> np.ndarray:
+def expected_image(record: dict, pixel_format: str, color: str = "mono",
+                   bit_depth: int = 8) -> np.ndarray:
     """What the emulator put in this frame: its pattern cropped to the ROI it was set to."""
     index = record["capture"] * 10 + record["frame"]
-    full = to_pixel_format(ramp(index, HEIGHT, WIDTH), pixel_format)
+    full = to_pixel_format(pattern_frame(index, HEIGHT, WIDTH, bit_depth, color), pixel_format)
     return crop_roi(full, record["x"], record["y"], record["width"], record["height"])
 
 
@@ -134,6 +151,60 @@ def test_region_from_roi_campaign_or_sensor():
     assert region_from(None, None, (640, 512)) == (0, 0, 640, 512)
     with pytest.raises(GigEConfigError, match="runs off"):
         region_from((100, 0, 700, 100), None, (640, 512))
+
+
+def test_bayer_formats_name_their_pattern_and_mono_none():
+    assert [format_color_filter(f"Bayer{o}8") for o in ("RG", "GR", "GB", "BG")] == \
+        ["RGGB", "GRBG", "GBRG", "BGGR"]
+    assert format_color_filter("BayerBG12") == "BGGR"
+    assert format_color_filter("Mono8") is None and format_color_filter("Mono12") is None
+    assert DTYPES["BayerRG8"] == np.uint8 and DTYPES["BayerGB12"] == np.dtype("<u2")
+    assert GigEConfig(pixel_format="BayerGR12").pixel_format == "BayerGR12"
+
+
+def test_pfnc_codes_are_aravis_own():
+    gi = pytest.importorskip("gi")
+    gi.require_version("Aravis", "0.8")
+    from gi.repository import Aravis
+
+    assert PFNC == emulated.PFNC
+    for name, code in PFNC.items():                       # BayerRG12 → PIXEL_FORMAT_BAYER_RG_12
+        kind, order, bits = re.fullmatch(r"(Mono|Bayer)(RG|GR|GB|BG)?(\d+)", name).groups()
+        constant = "_".join(filter(None, ("PIXEL_FORMAT", kind.upper(), order, bits)))
+        assert getattr(Aravis, constant) == code, name
+
+
+def test_an_odd_offset_shifts_the_pattern_and_the_plugin_refuses_it():
+    assert shifted_pattern("RGGB", 1, 0) == "GRBG"
+    assert shifted_pattern("RGGB", 0, 1) == "GBRG"
+    assert shifted_pattern("RGGB", 3, 5) == "BGGR"
+    assert shifted_pattern("GBRG", 2, 4) == "GBRG"
+    mosaic = emulated.sample_cfa(color_test_pattern(0, 8, 8), "RGGB")
+    for x, y in ((1, 0), (0, 1), (1, 1)):             # what a client would see from (x, y)
+        rgb = color_test_pattern(0, 8, 8)[y:, x:]
+        expected = emulated.sample_cfa(rgb, shifted_pattern("RGGB", x, y))
+        np.testing.assert_array_equal(mosaic[y:, x:][:6, :6], expected[:6, :6])
+    check_bayer_offset((8, 4, 320, 240), "BayerRG8")
+    check_bayer_offset((7, 3, 320, 240), "Mono8")
+    with pytest.raises(GigEConfigError, match=r"x=7 y=4: .* even x and y .*RGGB.* GRBG"):
+        check_bayer_offset((7, 4, 320, 240), "BayerRG8")
+
+
+def test_pixel_format_at_odds_with_camera_color_is_one_line_at_open():
+    check_color("BayerRG8", "bayer_rg")
+    check_color("Mono12", "mono")
+    with pytest.raises(GigEConfigError) as err:
+        check_color("BayerRG8", "bayer_bg")
+    assert str(err.value) == ("pixel_format 'BayerRG8' sends RGGB pixels but camera.color is "
+                              "'bayer_bg': set camera.color: bayer_rg, or pixel_format to "
+                              "BayerBG8 or BayerBG12")
+    with pytest.raises(GigEConfigError, match="camera.color: mono, or pixel_format to BayerGR8"):
+        check_color("Mono8", "bayer_gr")
+    camera, _ = make_camera(color="mono", pixel_format="BayerRG12", connect_attempts=1)
+    with pytest.raises(GigEConfigError, match="sends RGGB pixels but camera.color is 'mono'") \
+            as err:
+        camera.open()                                     # before any camera is needed
+    assert "\n" not in str(err.value)
 
 
 def test_config_rejects_unknown_keys_and_formats():
@@ -181,6 +252,88 @@ def test_16_bit_formats(emulator, pixel_format, top):
         assert frame.image.shape == (HEIGHT, WIDTH) and int(frame.image.max()) <= top
         np.testing.assert_array_equal(frame.image,
                                       expected_image(served[frame.camera_time_us], pixel_format))
+
+
+@pytest.mark.camera
+def test_bayer_rg8_frames_are_the_mosaic_the_camera_served(emulator):
+    emu = emulator("--color", "bayer_rg")
+    camera, context = make_camera(color="bayer_rg", pixel_format="BayerRG8", roi=(8, 4, 328, 244))
+    with camera:
+        assert camera.color_filter == "RGGB"
+        frames = camera.grab_burst(4, 20.0)
+    served = emu.served()
+    assert [f.status for f in frames] == [FrameStatus.OK] * 4 and context.counters == {}
+    for frame in frames:
+        record = served[frame.camera_time_us]
+        assert record["pixel_format"] == "BayerRG8"          # the camera's register when sent
+        assert frame.image.shape == (240, 320) and frame.image.dtype == np.uint8
+        np.testing.assert_array_equal(frame.image, expected_image(record, "BayerRG8", "bayer_rg"))
+        index = record["capture"] * 10 + record["frame"]
+        rgb = color_test_pattern(index, HEIGHT, WIDTH)[4:244, 8:328]
+        for k, channel in enumerate(camera.color_filter):     # each site holds its filter's colour
+            dy, dx = divmod(k, 2)
+            np.testing.assert_array_equal(frame.image[dy::2, dx::2],
+                                          rgb[dy::2, dx::2, "RGB".index(channel)])
+
+
+@pytest.mark.camera
+def test_bayer_rg12_is_uint16_with_12_bit_values(emulator):
+    emu = emulator("--color", "bayer_rg", "--bit-depth", "16")
+    camera, _ = make_camera(pixel_format="BayerRG12")
+    with camera:
+        assert camera.color_filter == "RGGB"
+        frames = camera.grab_burst(2, 20.0)
+    served = emu.served()
+    for frame in frames:
+        record = served[frame.camera_time_us]
+        assert frame.status == FrameStatus.OK and record["pixel_format"] == "BayerRG12"
+        assert frame.image.dtype == np.dtype("<u2") and frame.image.shape == (HEIGHT, WIDTH)
+        assert int(frame.image.max()) <= 4095 and len(np.unique(frame.image & 0xF)) == 16
+        np.testing.assert_array_equal(
+            frame.image, expected_image(record, "BayerRG12", "bayer_rg", bit_depth=16))
+        np.testing.assert_array_equal(frame.image[0::2, 0::2] >> 4,          # R sites: R values
+                                      color_test_pattern(record["capture"] * 10 + record["frame"],
+                                                         HEIGHT, WIDTH)[0::2, 0::2, 0])
+
+
+@pytest.mark.camera
+def test_a_bayer_order_the_camera_lacks_is_one_line_naming_what_it_offers(emulator):
+    emulator("--color", "bayer_rg")
+    camera, _ = make_camera(pixel_format="BayerBG8")
+    with pytest.raises(GigEConfigError) as err:
+        camera.open()
+    assert str(err.value) == ("pixel_format 'BayerBG8' not offered by the camera "
+                              "(it offers BayerRG8, BayerRG12)")
+    odd, _ = make_camera(pixel_format="BayerRG8", roi=(5, 4, 325, 244))
+    with pytest.raises(GigEConfigError, match="x=5 y=4: .* reads as GRBG"):
+        odd.open()
+    odd.close()
+
+
+@pytest.mark.camera
+def test_a_mono_camera_offers_no_bayer_format(emulator):
+    emulator()
+    camera, _ = make_camera(pixel_format="BayerRG8")
+    with pytest.raises(GigEConfigError, match=r"it offers Mono8, Mono12, Mono16\)$"):
+        camera.open()
+    mono, _ = make_camera(color="mono")
+    with mono:
+        assert mono.color_filter is None
+        assert mono.grab_burst(1, 20.0)[0].image.dtype == np.uint8
+
+
+@pytest.mark.camera
+@pytest.mark.skipif("color" not in inspect.signature(make_scenario).parameters,
+                    reason="the simulator renders no colour scenarios yet")
+def test_bayer_frames_are_the_simulators_mosaics(emulator):
+    scene = make_scenario("table4-x", captures=1, frames_per_capture=1, seed=3, color="bayer_rg")
+    emulator("--scenario", "table4-x", "--frames-per-capture", "1", "--seed", "3", "--color",
+             "bayer_rg", "--width", str(scene.width), "--height", str(scene.height))
+    camera, _ = make_camera(color="bayer_rg", pixel_format="BayerRG8")
+    with camera:
+        frame = camera.grab_burst(1, 10.0)[0]
+    assert camera.color_filter == "RGGB"
+    np.testing.assert_array_equal(frame.image, scene.render(0, 0))
 
 
 @pytest.mark.camera

@@ -410,3 +410,23 @@ def test_bad_new_variable_writes_nothing(store):
     with pytest.raises(ValueError, match="mystery"):
         store.append_series("thermo", [T0_US + 1], {"air_c": [21.0], "mystery": [1.0]})
     np.testing.assert_array_equal(store.read_series("thermo").variables["air_c"], [20.0])
+
+
+def test_colour_frames_record_their_bayer_pattern(tmp_path):
+    """A colour camera's mosaics keep their pattern (attrs, as xarray sees it); mono stays
+    None; a batch of another pattern is refused, never mixed into one group."""
+    store = CampaignStore.create(tmp_path / "c.zarr")
+    store.append_frames("camera", noisy_frames(2), [1, 2], 0, 0, color_filter="RGGB")
+    store.append_frames("camera", noisy_frames(1), [3], 1, 0, color_filter="RGGB")
+    assert store.color_filter("camera") == "RGGB"
+    assert CampaignStore.open(tmp_path / "c.zarr").color_filter("camera") == "RGGB"
+    with pytest.raises(ValueError, match="RGGB, got mono"):
+        store.append_frames("camera", noisy_frames(1), [4], 2, 0)
+    with pytest.raises(ValueError, match="RGGB, got BGGR"):
+        store.append_frames("camera", noisy_frames(1), [4], 2, 0, color_filter="BGGR")
+    assert len(store.frame_index("camera")) == 3
+    assert open_group(store, "raw/camera").attrs["color_filter"] == "RGGB"
+    store.append_frames("mono", noisy_frames(1), [1], 0, 0)
+    assert store.color_filter("mono") is None and store.color_filter("absent") is None
+    with pytest.raises(ValueError, match="unknown colour filter"):
+        store.append_frames("bad", noisy_frames(1), [1], 0, 0, color_filter="RGB")

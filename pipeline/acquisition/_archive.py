@@ -14,13 +14,16 @@ from array import array
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from datetime import UTC, datetime
+from functools import partial
 from pathlib import Path
 
+import cv2
 import numpy as np
 import yaml
 
 from pipeline.config import ConfigError, load_campaign
-from pipeline.core import FrameStatus, UserError
+from pipeline.core import FrameStatus, UserError, color_filter_of
+from pipeline.detection import luminance
 from pipeline.estimation import calibrate_images
 from stores import variable_attrs
 
@@ -355,10 +358,6 @@ def calibrate_at_import(root: Path, campaign_yaml: str) -> tuple[str, str] | Non
     (pipeline/calibrate.py, k3 fixed at 0: monitoring lenses are narrow) and return the YAML with
     camera.intrinsics and camera.intrinsics_sigma set, and a one-line message; None when there is
     nothing to do."""
-    import cv2
-    import yaml
-
-
     campaign = yaml.safe_load(campaign_yaml) or {}
     camera = campaign.get("camera") or {}
     folder = Path(root) / CALIBRATION_DIR
@@ -366,7 +365,10 @@ def calibrate_at_import(root: Path, campaign_yaml: str) -> tuple[str, str] | Non
         return None
     cols, rows, square_mm = calibration_board(campaign)
     try:
-        cal = calibrate_images(folder, cols, rows, square_mm, flags=cv2.CALIB_FIX_K3)
+        pattern = archive_color_filter(campaign_yaml)
+        cal = calibrate_images(folder, cols, rows, square_mm, flags=cv2.CALIB_FIX_K3,
+                               prepare=None if pattern is None else partial(luminance,
+                                                                            color_filter=pattern))
     except ValueError as exc:
         raise ArchiveError(f"{folder}: calibration failed: {exc}") from None
     i = cal.intrinsics
@@ -420,6 +422,13 @@ def _declared_units(name: str) -> tuple[str, str]:
     return attrs["units"], attrs["long_name"]
 
 
+def archive_color_filter(campaign_yaml: str) -> str | None:
+    """The Bayer pattern of an archive's frames from its (validated) ``camera.color``; None for
+    mono: a colour camera's PNG/TIFF frames are its raw mosaic, stored as they are."""
+    camera = (yaml.safe_load(campaign_yaml) or {}).get("camera") or {}
+    return color_filter_of(camera.get("color", "mono"))
+
+
 def _import_frames(plan, store, shape, dtype, report: ImportReport, progress) -> None:
     """Stream frames in committed batches of FRAME_BATCH, skipping those already stored."""
     table = plan.frames
@@ -429,6 +438,7 @@ def _import_frames(plan, store, shape, dtype, report: ImportReport, progress) ->
             if (int(table.time_us[i]), str(table.columns["file"][i])) not in existing]
     report.frames_skipped_existing = len(table) - len(todo)
     buffer = np.zeros((FRAME_BATCH, *shape), dtype)
+    color_filter = archive_color_filter(plan.campaign_yaml)
     for start in range(0, len(todo), FRAME_BATCH):
         rows = todo[start:start + FRAME_BATCH]
         status = np.zeros(len(rows), np.int8)
@@ -447,7 +457,7 @@ def _import_frames(plan, store, shape, dtype, report: ImportReport, progress) ->
                 buffer[k] = image
         store.append_frames("camera", buffer[:len(rows)], table.time_us[rows],
                             table.columns["capture"][rows], status,
-                            source=table.columns["file"][rows])
+                            source=table.columns["file"][rows], color_filter=color_filter)
         report.frames_added += len(rows)
         if progress is not None:
             progress(report.frames_added, len(todo))

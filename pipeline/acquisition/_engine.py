@@ -452,7 +452,8 @@ class Acquisition:
         images, t_us, capture, status, camera_us = zip(*rows)
         try:
             self.store.append_frames(self.camera_section, np.stack(images), list(t_us),
-                                     list(capture), list(status), camera_time_us=list(camera_us))
+                                     list(capture), list(status), camera_time_us=list(camera_us),
+                                     color_filter=getattr(self.camera, "color_filter", None))
         except Exception as exc:         # noqa: BLE001 - a full disk must not hang the engine
             self.log(self.camera_section, "write_failed",
                      f"{len(rows)} frames lost: {type(exc).__name__}: {exc}")

@@ -1,5 +1,6 @@
-"""Two-target checkerboard detection: target search, the tracker, corner refinement and
-burst averaging, with corners in the contract's canonical order.
+"""Two-target checkerboard detection: target search, the tracker, corner refinement, burst
+averaging and the luminance of a colour camera's mosaic, with corners in the contract's
+canonical order.
 """
 
 from pipeline.detection._board import (
@@ -12,6 +13,11 @@ from pipeline.detection._burst import (
     average_burst,
     board_scale_sigma_px,
 )
+from pipeline.detection._mosaic import (
+    DEFAULT_LUMINANCE,
+    LUMINANCE_METHODS,
+    luminance,
+)
 from pipeline.detection._search import (
     TargetDetection,
     TargetSpec,
@@ -23,6 +29,8 @@ from pipeline.detection._track import (
 )
 
 __all__ = [
+    "DEFAULT_LUMINANCE",
+    "LUMINANCE_METHODS",
     "BurstAverage",
     "TargetDetection",
     "TargetSpec",
@@ -34,4 +42,5 @@ __all__ = [
     "canonical_order",
     "detect_target",
     "fit_homography",
+    "luminance",
 ]

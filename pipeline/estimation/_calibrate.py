@@ -8,6 +8,7 @@ focal length and principal point, refine them only within what the calibration a
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -68,11 +69,14 @@ def calibrate_corners(
 
 
 def calibrate_images(folder: str | Path, cols: int, rows: int, square_mm: float = 1.0,
-                     flags: int = 0) -> Calibration:
+                     flags: int = 0,
+                     prepare: Callable[[np.ndarray], np.ndarray] | None = None) -> Calibration:
     """Calibrate from every image in ``folder``; images without the board are listed as rejected.
 
     ``flags`` go to OpenCV (``cv2.CALIB_FIX_K3`` for a narrow lens: there k3 only trades off
-    against k2, e.g. k3 = 367 with k2 = -4.8 on the simulator's 14° field of view)."""
+    against k2, e.g. k3 = 367 with k2 = -4.8 on the simulator's 14° field of view). ``prepare``
+    turns each image into the one corners are found on (a colour camera's mosaic into its
+    luminance, same size)."""
     paths = sorted(p for p in Path(folder).iterdir() if p.suffix.lower() in IMAGE_SUFFIXES)
     corners, used, rejected, size = [], [], [], None
     for path in paths:
@@ -81,6 +85,8 @@ def calibrate_images(folder: str | Path, cols: int, rows: int, square_mm: float 
             rejected.append(path.name)
             continue
         size = size or (gray.shape[1], gray.shape[0])
+        if prepare is not None:
+            gray = np.clip(prepare(gray), 0, 255).astype(np.uint8)
         pts = find_corners(gray, cols, rows)
         if pts is None or (gray.shape[1], gray.shape[0]) != size:
             rejected.append(path.name)

@@ -15,8 +15,15 @@ from pathlib import Path
 import numpy as np
 
 from pipeline.config import Campaign, ConfigError, parse_campaign
-from pipeline.core import FrameStatus, MethodResult, Quality, UserError, config_hash
-from pipeline.detection import TargetSpec, Tracker
+from pipeline.core import (
+    FrameStatus,
+    MethodResult,
+    Quality,
+    UserError,
+    color_filter_of,
+    config_hash,
+)
+from pipeline.detection import TargetSpec, Tracker, luminance
 from pipeline.estimation import (
     MissingDependencyError,
     SolveOptions,
@@ -96,6 +103,16 @@ def _seed_tracker(tracker, store, names: list[str]) -> None:
             tracker.seed(name, det.corners_px[ok[-1], j])
 
 
+def frames_color_filter(store, campaign: Campaign) -> str | None:
+    """The Bayer pattern of the stored frames (None: mono), as the store recorded it when the
+    frames were written (stores from before colour cameras hold mono frames)."""
+    stored = store.color_filter("camera")
+    if stored != color_filter_of(campaign.camera.color):
+        log.warning("camera.color is %s but the store's frames are %s: using the store's",
+                    campaign.camera.color, stored or "mono")
+    return stored
+
+
 def detect_frames(store, campaign: Campaign, frames: np.ndarray, batch: int = 10) -> dict[str, int]:
     """Detect both targets in the given frames (in order) and append the detections."""
     specs = target_specs(campaign)
@@ -103,6 +120,7 @@ def detect_frames(store, campaign: Campaign, frames: np.ndarray, batch: int = 10
     tracker = Tracker(specs, (campaign.camera.height, campaign.camera.width))
     _seed_tracker(tracker, store, names)
     index = store.frame_index("camera")
+    pattern = frames_color_filter(store, campaign)
     kmax = max(s.cols * s.rows for s in specs)
     counts = {s.name: 0 for s in FrameStatus}
     rows: list[tuple] = []
@@ -123,7 +141,7 @@ def detect_frames(store, campaign: Campaign, frames: np.ndarray, batch: int = 10
         status = np.full(len(names), FrameStatus.UNREADABLE, dtype=np.int8)
         resid = np.full(len(names), np.nan, dtype=np.float32)
         if index.status[i] == FrameStatus.OK:
-            found = tracker.detect(store.read_frame("camera", i))
+            found = tracker.detect(luminance(store.read_frame("camera", i), pattern))
             for j, name in enumerate(names):
                 d = found[name]
                 corners[j, : len(d.corners_px)] = d.corners_px

@@ -1,15 +1,23 @@
-"""The simulator: frame renderer, noise profiles, scenario presets with their truth, the
-archive writer of ``hivbdm simulate`` and exact warp renders for detection tests.
+"""The simulator: frame renderer, colour filter array, noise profiles, scenario presets with
+their truth, the archive writer of ``hivbdm simulate`` and exact warp renders for detection tests.
 """
 
 from pipeline.simulation._archive_writer import (
     write_archive,
+)
+from pipeline.simulation._cfa import (
+    INK_RGB,
+    PAPER_RGB,
+    RESPONSE_RGB,
+    channel_maps,
+    mosaic,
 )
 from pipeline.simulation._noise_profiles import (
     PROFILES,
     get_profile,
 )
 from pipeline.simulation._render import (
+    BLACK,
     WHITE,
     background_texture,
     distortion_jacobian_px,
@@ -37,20 +45,26 @@ from pipeline.simulation._warp import (
 )
 
 __all__ = [
+    "BLACK",
     "CANTILEVER_MM",
+    "INK_RGB",
+    "PAPER_RGB",
     "PROFILES",
+    "RESPONSE_RGB",
     "SCENARIOS",
     "TABLE_DISPLACEMENTS_MM",
     "WHITE",
     "SynthBoard",
     "background_texture",
     "burst_tilt_sigma_deg",
+    "channel_maps",
     "cx1_reading",
     "distortion_jacobian_px",
     "expose",
     "get_profile",
     "lvdt_reading",
     "make_scenario",
+    "mosaic",
     "pose_homography",
     "render_radiance",
     "shimmer_field",

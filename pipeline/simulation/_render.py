@@ -275,13 +275,16 @@ def expose(reflectance: np.ndarray, light: np.ndarray, profile: NoiseProfile,
     return np.rint(dn).astype(np.uint16)
 
 
-def render_frame(views: Sequence[BoardInView], intr: Intrinsics, background: np.ndarray,
-                 light: np.ndarray, profile: NoiseProfile, rng: np.random.Generator,
-                 bit_depth: int = 8, capture_rng: np.random.Generator | None = None) -> np.ndarray:
-    """One frame (H, W) of the boards over the background, with shimmer, blur and noise.
+def reflectance_frame(views: Sequence[BoardInView], intr: Intrinsics, background: np.ndarray,
+                      profile: NoiseProfile, rng: np.random.Generator,
+                      capture_rng: np.random.Generator | None = None) -> np.ndarray:
+    """The grey reflectance (H, W) float32 each pixel sees: the boards over the background, with
+    shimmer and blur; :func:`expose` then adds light and noise (a colour camera's filter array
+    comes between, pipeline/simulation/_cfa.py).
 
-    ``rng`` draws this frame's noise and shimmer; ``capture_rng``, made afresh from the same
-    seed for every frame of a capture, draws the slow shimmer common to the whole burst.
+    ``rng`` draws this frame's shimmer (and then, in :func:`expose`, its noise); ``capture_rng``,
+    made afresh from the same seed for every frame of a capture, draws the slow shimmer common
+    to the whole burst.
     """
     height, width = background.shape
     reflectance = background.copy()
@@ -303,4 +306,4 @@ def render_frame(views: Sequence[BoardInView], intr: Intrinsics, background: np.
         if blur > 0:
             patch = cv2.GaussianBlur(patch, (0, 0), blur, borderType=cv2.BORDER_REPLICATE)
         reflectance[y0:y1, x0:x1] = patch
-    return expose(reflectance, light, profile, rng, bit_depth)
+    return reflectance

@@ -19,6 +19,7 @@ from pipeline.core import (
     UP_WORLD,
     Board,
     Intrinsics,
+    color_filter_of,
     project_points,
     rot_x,
     rot_y,
@@ -27,12 +28,14 @@ from pipeline.core import (
     rotation_vector,
     tilt_from_R_wc,
 )
+from pipeline.simulation._cfa import mosaic
 from pipeline.simulation._noise_profiles import NoiseProfile, get_profile
 from pipeline.simulation._render import (
     BoardInView,
     background_texture,
     board_box_px,
-    render_frame,
+    expose,
+    reflectance_frame,
     vignette_map,
 )
 
@@ -166,6 +169,7 @@ class Scenario:
     t_wc_mm: np.ndarray                 # (C, 3)
     temperature_c: np.ndarray           # (C,)
     seed: int = 0
+    color: str = "mono"                 # camera.color: "mono" or a Bayer mosaic (COLOR_FILTERS)
     R_wb: dict[str, np.ndarray] = field(default_factory=dict)      # board orientation in W
     t_wb0_mm: dict[str, np.ndarray] = field(default_factory=dict)  # board origin in W, capture 0
     R_wc_rest: np.ndarray = field(default_factory=lambda: np.eye(3))
@@ -182,6 +186,11 @@ class Scenario:
     @property
     def frames_per_capture(self) -> int:
         return int(self.frame_time_us.shape[1])
+
+    @property
+    def color_filter(self) -> str | None:
+        """The mosaic's 2×2 pattern ("RGGB", ...), None for a mono camera."""
+        return color_filter_of(self.color)
 
     def board_pose(self, capture: int, name: str) -> tuple[np.ndarray, np.ndarray]:
         """True (R_cb, t_cb_mm) of board ``name`` at ``capture``."""
@@ -218,8 +227,7 @@ class Scenario:
         board_view = BoardInView(self.boards["moving"], *self.calibration_pose(view), MARGIN_MM)
         profile = replace(self.noise, supersample=min(self.noise.supersample, 2), shimmer_px=0.0,
                           shimmer_capture_px=0.0)
-        return render_frame([board_view], self.intrinsics_true, background, vignette, profile,
-                            rng, bit_depth)
+        return self._exposed([board_view], background, vignette, profile, rng, bit_depth)
 
     def _static_maps(self) -> tuple[np.ndarray, np.ndarray]:
         if "background" not in self._cache:
@@ -229,14 +237,24 @@ class Scenario:
         return self._cache["background"], self._cache["vignette"]
 
     def render(self, capture: int, frame: int, bit_depth: int = 8) -> np.ndarray:
-        """Frame ``frame`` of ``capture``: uint8 (or uint16) (H, W), deterministic."""
+        """Frame ``frame`` of ``capture``: uint8 (or uint16) (H, W), deterministic.
+
+        A colour camera's frame is its raw Bayer mosaic (same shape and dtype)."""
         background, vignette = self._static_maps()
         rng = np.random.default_rng([self.seed, capture, frame, 1])
         flicker = 1.0 + self.noise.light_frame_flicker * rng.normal()
         light = vignette * np.float32(self.light[capture] * flicker)
         capture_rng = np.random.default_rng([self.seed, capture, 2])
-        return render_frame(self.views(capture), self.intrinsics_true, background, light,
-                            self.noise, rng, bit_depth, capture_rng)
+        return self._exposed(self.views(capture), background, light, self.noise, rng, bit_depth,
+                             capture_rng)
+
+    def _exposed(self, views, background, light, profile, rng, bit_depth, capture_rng=None):
+        """Ray cast, through the colour filter array if any, then the sensor."""
+        reflectance = reflectance_frame(views, self.intrinsics_true, background, profile, rng,
+                                        capture_rng)
+        if self.color_filter is not None:
+            reflectance = mosaic(reflectance, self.color_filter)
+        return expose(reflectance, light, profile, rng, bit_depth)
 
     def camera_motion_truth(self, reference: int = 0) -> tuple[np.ndarray, np.ndarray]:
         """True camera motion as results report it: (camera_t_mm (C,3), camera_r_deg (C,3)).
@@ -296,6 +314,7 @@ class Scenario:
             "name": self.name,
             "camera": {
                 "plugin": "replay", "width": self.width, "height": self.height,
+                **({"color": self.color} if self.color != "mono" else {}),
                 "intrinsics": {"fx": float(ic.fx), "fy": float(ic.fy), "cx": float(ic.cx),
                                "cy": float(ic.cy), "dist": [float(d) for d in ic.dist]},
                 "intrinsics_sigma": calibration_sigma(self.noise, ic),
@@ -459,10 +478,15 @@ def _rois(scn: Scenario) -> dict[str, tuple[int, int, int, int]]:
 
 
 def make_scenario(name: str, *, captures: int | None = None, frames_per_capture: int | None = None,
-                  seed: int = 0, noise: str = "default") -> Scenario:
-    """Build the preset ``name`` (see SCENARIOS) with its truth; nothing is rendered here."""
+                  seed: int = 0, noise: str = "default", color: str = "mono") -> Scenario:
+    """Build the preset ``name`` (see SCENARIOS) with its truth; nothing is rendered here.
+
+    ``color`` is the camera's ``camera.color`` (a key of ``pipeline.core.COLOR_FILTERS``): a
+    Bayer value renders raw mosaics (pipeline/simulation/_cfa.py), with the same truth.
+    """
     if name not in SCENARIOS:
         raise ValueError(f"unknown scenario {name!r}; known: {', '.join(SCENARIOS)}")
+    color_filter_of(color)                                  # ValueError naming the known ones
     profile = get_profile(noise)
     longterm = name == "longterm-6d"
     n = captures if captures is not None else (864 if longterm else 1 + len(TABLE_DISPLACEMENTS_MM))
@@ -506,7 +530,7 @@ def make_scenario(name: str, *, captures: int | None = None, frames_per_capture:
         R_cs=misalign @ DEFAULT_MOUNTING, frame_time_us=frame_time, capture_time_us=capture_time,
         truth_displacement_mm=displacement, R_wc=R_wc,
         t_wc_mm=t_wc, temperature_c=np.asarray(temp, dtype=float),
-        seed=seed, R_wb=R_wb, t_wb0_mm=t_wb, R_wc_rest=R_wc_rest, motion=motion, light=light,
+        seed=seed, color=color, R_wb=R_wb, t_wb0_mm=t_wb, R_wc_rest=R_wc_rest, motion=motion, light=light,
         schedule_every="10min" if longterm else None,
     )
     scn.rois = _rois(scn)

@@ -74,8 +74,12 @@ class Rig:
 
 def start_rig(scenario: str, workdir: Path, *, captures: int, frames_per_capture: int,
               capture_period_s: float, seed: int = 0, noise: str | None = None,
-              lead_s: float = 3.0) -> Rig:
-    """Start the three emulators; the series slots begin ``lead_s`` after they are all ready."""
+              lead_s: float = 3.0, color: str = "mono") -> Rig:
+    """Start the three emulators; the series slots begin ``lead_s`` after they are all ready.
+
+    ``color`` (a ``camera.color`` value: ``mono``, ``bayer_rg``...) makes the camera a colour one
+    serving the scenario's Bayer mosaics in that pattern's BayerXX8/BayerXX12 formats.
+    """
     workdir.mkdir(parents=True, exist_ok=True)
     common = ["--scenario", scenario, "--seed", str(seed)]
     procs: list[subprocess.Popen] = []
@@ -85,6 +89,8 @@ def start_rig(scenario: str, workdir: Path, *, captures: int, frames_per_capture
                     "--truth", str(workdir / "camera-truth.jsonl")]
         if noise:
             cam_args += ["--noise", noise]
+        if color != "mono":
+            cam_args += ["--color", color]
         cam, line = _spawn(cam_args, lambda s: s.startswith("{") and json.loads(s).get("event") == "ready",
                            workdir / "gige-emulator.log")
         procs.append(cam)
