@@ -106,7 +106,10 @@ def test_stream_with_garbage_and_drops_loses_nothing_and_counts_every_fault(tran
     # back-dated one period apart, so a stamp may precede its send, not its sample)
     error_us = got["time_us"] - np.array([truth[i].sample_us for i in index])
     assert np.all(error_us >= -1000), "stamped before the value was measured"
-    assert np.median(error_us) <= 1000, f"median error {np.median(error_us)} µs"
+    # a stamp taken at the wrong line or a period late is off by >= 10 ms at 100 Hz; a quarter
+    # period leaves room for a loaded machine's loopback latency (medians of 1.0-1.1 ms seen
+    # with the suite running beside benchmarks)
+    assert np.median(error_us) <= 2500, f"median error {np.median(error_us)} µs"
     assert np.all(np.diff(got["time_us"]) > 0)
     np.testing.assert_allclose(got["temperature_c"],
                                [truth[i].temperature_c for i in index], atol=0.006)
