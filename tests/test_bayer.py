@@ -5,16 +5,31 @@ from __future__ import annotations
 import hashlib
 import subprocess
 import sys
+from dataclasses import replace
 from pathlib import Path
 
 import cv2
 import numpy as np
 import pytest
 
-from pipeline.core import COLOR_FILTERS
+from pipeline.core import COLOR_FILTERS, FrameStatus
 from pipeline.detection import LUMINANCE_METHODS, TargetSpec, detect_target, luminance
+from pipeline.detection._board import outer_ring_alternates
 from pipeline.detection._mosaic import CV_BAYER, estimate_gains, site_offsets
-from pipeline.simulation import INK_RGB, PAPER_RGB, RESPONSE_RGB, WHITE, make_scenario, mosaic
+from pipeline.simulation import (
+    BLACK,
+    INK_RGB,
+    PAPER_RGB,
+    RESPONSE_RGB,
+    WHITE,
+    SynthBoard,
+    expose,
+    get_profile,
+    make_scenario,
+    mosaic,
+    pose_homography,
+    render_radiance,
+)
 from pipeline.simulation._cfa import site_channels
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -118,6 +133,41 @@ def test_corners_on_a_bayer_render_are_within_a_hundredth_of_a_pixel(clean_pair)
     half = cv2.warpAffine(lum, np.float32([[1, 0, 0.5], [0, 1, 0]]), lum.shape[::-1],
                           flags=cv2.INTER_LINEAR)
     assert corner_rms(np.rint(half).astype(np.uint8), rggb) > 0.4            # half-pixel shift
+
+
+def steep_board(phase_px=(0.25, 0.75)):
+    """benchmarks/bayer.py's scene 39: the 5×4 board rolled 30° and yawed 10°, lens blur 0.7 px,
+    in a 320 px window, noise-free; (reflectance, its true homography, true corners)."""
+    crop = 320
+    H = pose_homography((1100 + phase_px[0], 1000 + phase_px[1]), roll_deg=30.0, yaw_deg=10.0)
+    H = np.array([[1, 0, 160 - 1100], [0, 1, 160 - 1000], [0, 0, 1.0]]) @ H
+    board = SynthBoard(H)
+    grey = render_radiance((crop, crop), [board], black=BLACK, white=WHITE, background=0.35)
+    return cv2.GaussianBlur(grey, (0, 0), 0.7, borderType=cv2.BORDER_REPLICATE), H, board.corners_px()
+
+
+def test_a_grid_shifted_onto_the_board_edge_is_never_returned():
+    """On this RGGB mosaic fast SB returns a grid transposed and shifted by a row (one side on
+    the board's edge, ~140 px off), which the homography check cannot see: the outer-ring check
+    rejects it and SB's slow mode then finds the board, every corner at its own index."""
+    grey, _, truth = steep_board()
+    clean = replace(get_profile("default"), shot_noise=False, read_noise_e=0.0)
+    raw = expose(mosaic(grey, "RGGB"), np.ones_like(grey, np.float32), clean,
+                 np.random.default_rng(39))
+    det = detect_target(luminance(raw, "RGGB"), TargetSpec("board", 5, 4, 31.75), (0, 0, 320, 320))
+    assert det.status == FrameStatus.OK
+    assert np.max(np.linalg.norm(det.corners_px - truth, axis=1)) < 0.05
+
+
+def test_the_outer_ring_is_checked_on_every_side():
+    """The true grid's outer squares alternate; the same grid shifted by a row or a column, in
+    either direction, has one side on the white margin."""
+    grey, H, _ = steep_board()
+    image = np.rint(grey * 255 / WHITE).clip(0, 255).astype(np.uint8)
+    assert outer_ring_alternates(image, H, 5, 4)
+    for shift in ((1, 0), (-1, 0), (0, 1), (0, -1)):
+        shifted = H @ np.array([[1, 0, shift[0]], [0, 1, shift[1]], [0, 0, 1.0]])
+        assert not outer_ring_alternates(image, shifted, 5, 4), shift
 
 
 # (scenario table4-x, 2 captures × 2 frames, seed 3): render(1, 1) and render_calibration(2),

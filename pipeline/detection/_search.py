@@ -24,6 +24,7 @@ from pipeline.detection._board import (
     fill_grid,
     fit_homography,
     grid_indices,
+    outer_ring_alternates,
     square_size_px,
 )
 from pipeline.detection._refine import refine_grid
@@ -235,28 +236,35 @@ def detect_target(
 
     The full pattern first: fast SB then :func:`refine_grid` (or, with ``refine=False``, SB with
     CALIB_CB_ACCURACY), with ``retry`` again with EXHAUSTIVE and NORMALIZE (slow on failure);
-    corners off the board's homography are dropped (PARTIAL). If the full pattern is not found
-    and ``predicted_px`` (K, 2) gives the expected corners, the largest visible sub-grid is
-    placed at the indices the prediction names (PARTIAL); otherwise MISSING. ``locate_scale``
-    < 1 first locates the board on a downscaled copy (the refinement needs only ~0.1 px).
+    corners off the board's homography are dropped (PARTIAL). A grid whose outer ring of squares
+    is not a checker pattern on every side is not the board (SB shifted it by a row onto the
+    board's edge): SB's slow modes are tried once (a board is there, so they are not slow),
+    and if they fail too the full pattern counts as not found. If the full pattern is not found and ``predicted_px`` (K, 2) gives the expected
+    corners, the largest visible sub-grid is placed at the indices the prediction names
+    (PARTIAL); otherwise MISSING. ``locate_scale`` < 1 first locates the board on a downscaled
+    copy (the refinement needs only ~0.1 px).
     """
     gray = as_gray8(image)
     window = clip_window(window, gray.shape)
     pattern = (spec.cols, spec.rows)
     first = SB_LOCATE_FLAGS if refine else SB_FLAGS
-    grid = None
-    if refine and locate_scale < 1.0:
-        grid = find_grid(gray, window, pattern, mask_boxes, flags=first, scale=locate_scale)
-    if grid is None:
-        grid = find_grid(gray, window, pattern, mask_boxes, flags=first)
-    if grid is None and retry:
-        grid = find_grid(gray, window, pattern, mask_boxes, flags=SB_RETRY_FLAGS)
-    if grid is not None:
+    attempts = [(first, locate_scale)] if refine and locate_scale < 1.0 else []
+    attempts += [(first, 1.0)] + ([(SB_RETRY_FLAGS, 1.0)] if retry else [])
+    det = None
+    while attempts:
+        flags, scale = attempts.pop(0)
+        grid = find_grid(gray, window, pattern, mask_boxes, flags=flags, scale=scale)
+        if grid is None:
+            continue
         grid = canonical_grid(grid, allow_transpose=False)
         fine = refine_grid(image, grid) if refine else grid     # full bit depth for the fit
         det = validated(fine.reshape(-1, 2), spec, window)
-        if det.usable or predicted_px is None:
-            return det
+        if not det.usable or outer_ring_alternates(gray, det.H_px_sq, spec.cols, spec.rows):
+            break
+        det = missing(spec, window)     # a grid on the board's edge, not its inner corners: ...
+        attempts = [] if flags == SB_RETRY_FLAGS else [(SB_RETRY_FLAGS, 1.0)]   # ... slow SB
+    if det is not None and (det.usable or predicted_px is None):
+        return det
     if predicted_px is None or not np.isfinite(predicted_px).all():
         return missing(spec, window)
     sub = find_grid(gray, window, (3, 3), mask_boxes, flags=first, larger=True)
