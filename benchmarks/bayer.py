@@ -10,8 +10,10 @@ image ``detect_target`` (fast SB + edge-line refinement) runs on; "balanced, tru
 by the simulator's own channel gains (an upper bound for "balanced"). A last table runs the
 full simulator (lens distortion, vignetting, noise, no atmosphere) through the Tracker.
 
-Printed per method: mean corner error (x, y) and RMS, max (px) against truth (boards where SB
-returned a wrong grid, a corner more than 5 px off, are counted apart); the board scale
+Printed per method: mean corner error (x, y) and RMS, max (px) against truth (boards that
+detect_target returned with a wrong grid, a corner more than 5 px off, are counted apart: SB
+shifted its grid onto the board's edge on up to 3 % of the steepest mosaics before
+detect_target checked the board's outer ring of squares; none since); the board scale
 error of a similarity fit of found to true corners (ppm; mean ± its standard error over scenes)
 and what it means in depth at 9.75 m (mm, scale error × 9750 mm); RMS relative to mono.
 
@@ -130,7 +132,7 @@ class Tally:
             self.misses += 1
             return
         if np.nanmax(np.linalg.norm(det.corners_px - truth, axis=1)) > WRONG_INDEX_PX:
-            self.wrong += 1                 # SB found a shifted or transposed grid: not a corner error
+            self.wrong += 1                 # a shifted or transposed grid: not a corner error
             return
         self.errors.append(det.corners_px - truth)
         self.scales[key] = similarity_scale(det.corners_px, truth)
