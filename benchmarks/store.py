@@ -91,7 +91,7 @@ def codec_table(n_frames: int, repeats: int, batch: int) -> None:
 # VmHWM, not ru_maxrss: Linux carries ru_maxrss of the forking parent across exec.
 CHILD = """
 import json, sys
-from pipeline.acquisition._archive import import_archive
+from pipeline.acquisition import import_archive
 from stores import CampaignStore
 def status_kb(key):
     with open("/proc/self/status") as fh:

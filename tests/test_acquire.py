@@ -292,7 +292,7 @@ def test_a_killed_acquisition_keeps_every_committed_row(tmp_path):
         import sys
         sys.path.insert(0, {str(tmp_path.parent.parent)!r})
         from tests.test_acquire import ClockedCamera
-        from pipeline.acquisition._engine import Acquisition
+        from pipeline.acquisition import Acquisition
         from plugins.base import SensorContext
         from plugins.emulators.cx1 import CX1Emulator, TcpTransport
         from plugins.cx1 import CX1Tilt
@@ -338,7 +338,7 @@ def test_ctrl_c_is_a_clean_stop(tmp_path):
         import sys
         sys.path.insert(0, {str(tmp_path.parent.parent)!r})
         from tests.test_acquire import ClockedCamera
-        from pipeline.acquisition._engine import Acquisition
+        from pipeline.acquisition import Acquisition
         from stores import CampaignStore
         store = CampaignStore.create({str(tmp_path / 'int.zarr')!r})
         print("started", flush=True)

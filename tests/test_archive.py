@@ -217,7 +217,7 @@ def test_interrupted_import_leaves_whole_rows_and_resumes(tmp_path, store):
 
 IMPORTER = """
 import sys
-from pipeline.acquisition._archive import import_archive
+from pipeline.acquisition import import_archive
 from stores import CampaignStore
 store = CampaignStore.create(sys.argv[2])
 import_archive(sys.argv[1], store, progress=lambda done, total: print(done, flush=True))
