@@ -14,7 +14,7 @@ from tests.conftest import run_cli
 pytestmark = [pytest.mark.camera, pytest.mark.slow]
 
 ROW = re.compile(r"^(stationary|target|tilt|graph)\s+(\d+)/(\d+)\s+([\d.]+)\s+([\d.]+)\s+([\d.]+)",
-                 re.M)
+                 re.MULTILINE)
 
 
 def _tables(stdout: str) -> dict[str, dict[str, np.ndarray]]:
