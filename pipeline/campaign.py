@@ -25,16 +25,23 @@ import numpy as np
 
 from pipeline.acquisition import run_acquisition
 from pipeline.config import load_campaign, parse_duration_s
-from pipeline.core import UserError
+from pipeline.core import UserError, redact
 from stores import CampaignStore
 
+LOOPBACK = "127.0.0.1"
 PREFECT_HOME = Path(os.environ.get("HIVBDM_HOME", Path.home() / ".hivbdm")) / "prefect"
 
 
 def _free_port() -> int:
     with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
+        s.bind((LOOPBACK, 0))
         return s.getsockname()[1]
+
+
+def prefect_server_command(port: int) -> list[str]:
+    """``prefect server start`` on loopback only: ``--host`` wins over a PREFECT_SERVER_API_HOST
+    in the environment. To expose a server, run your own and set PREFECT_API_URL (docs/security.md)."""
+    return [sys.executable, "-m", "prefect", "server", "start", "--host", LOOPBACK, "--port", str(port)]
 
 
 @contextlib.contextmanager
@@ -46,10 +53,9 @@ def standing_prefect_server(timeout_s: float = 90.0):
     port = _free_port()
     PREFECT_HOME.mkdir(parents=True, exist_ok=True)
     env = {**os.environ, "PREFECT_HOME": str(PREFECT_HOME), "PREFECT_SERVER_ANALYTICS_ENABLED": "false"}
-    proc = subprocess.Popen([sys.executable, "-m", "prefect", "server", "start", "--host", "127.0.0.1",
-                             "--port", str(port)], env=env, stdout=subprocess.DEVNULL,
+    proc = subprocess.Popen(prefect_server_command(port), env=env, stdout=subprocess.DEVNULL,
                             stderr=subprocess.DEVNULL, start_new_session=True)
-    url = f"http://127.0.0.1:{port}/api"
+    url = f"http://{LOOPBACK}:{port}/api"
     try:
         deadline = time.monotonic() + timeout_s
         while True:
@@ -125,7 +131,7 @@ def _iso(t_us: int) -> str:
 
 def status_lines(store, campaign) -> list[str]:
     """What ran and failed, rates and drops per sensor, last result, disk use and days left."""
-    lines = [f"campaign {campaign.name!r}, store {store.path}"]
+    lines = [f"campaign {campaign.name!r}, store {redact(store.path)}"]
     now_us = time.time_ns() // 1000
     index = store.frame_index("camera") if "camera" in store.sections() else None
     span_days, n_captures = None, 0

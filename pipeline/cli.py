@@ -15,7 +15,7 @@ from pathlib import Path
 from pipeline import campaign
 from pipeline.acquisition import acquire_command, check_archive, import_archive
 from pipeline.config import load_campaign
-from pipeline.core import COLOR_FILTERS, UserError
+from pipeline.core import COLOR_FILTERS, RedactingFilter, UserError, redact_urls
 from pipeline.demo import run_demo
 from pipeline.estimation import get_method, method_names
 from pipeline.processing import export_csv, export_netcdf, write_report
@@ -236,18 +236,21 @@ def main(argv: list[str] | None = None) -> int:
     os.environ.setdefault("PREFECT_LOGGING_LEVEL", "INFO" if args.verbose or args.debug else "WARNING")
     logging.basicConfig(level=logging.DEBUG if args.debug else logging.WARNING,
                         format="%(levelname)s %(name)s: %(message)s")
+    for handler in logging.getLogger().handlers:
+        handler.addFilter(RedactingFilter())
     try:
         return int(args.func(args) or 0)
     except KeyboardInterrupt:
         print("interrupted", file=sys.stderr)
         return 130
     except UserError as exc:         # ConfigError, StoreError, PluginError, ArchiveError, ...
-        print(f"error: {exc}", file=sys.stderr)
+        print(f"error: {redact_urls(str(exc))}", file=sys.stderr)
         return 2
     except Exception as exc:
         if args.debug:
             raise
-        print(f"error: {type(exc).__name__}: {exc} (run with --debug for details)", file=sys.stderr)
+        print(f"error: {type(exc).__name__}: {redact_urls(str(exc))} (run with --debug for details)",
+              file=sys.stderr)
         return 1
 
 

@@ -22,7 +22,7 @@ from pydantic import (
     model_validator,
 )
 
-from pipeline.core import Board, Intrinsics, PixelBox, UserError
+from pipeline.core import Board, Intrinsics, PixelBox, UserError, is_secret_key
 from pipeline.estimation import get_method
 from plugins.registry import PluginError, get_plugin
 
@@ -257,7 +257,8 @@ def _explain(err: dict) -> str:
     if err["type"] == "missing":
         return "required key is missing"
     got = err.get("input")
-    if err["type"] not in ("value_error",) and not isinstance(got, (dict, list)):
+    secret = any(is_secret_key(str(part)) for part in err.get("loc", ()))
+    if err["type"] not in ("value_error",) and not isinstance(got, (dict, list)) and not secret:
         msg += f" (got {got!r})"
     return msg.removeprefix("Value error, ")
 
@@ -266,7 +267,7 @@ def parse_campaign(text: str, file: str = "<campaign>", base_dir: Path | None = 
                    validate_plugins: bool = True) -> Campaign:
     """Validate campaign YAML text; raise ConfigError naming file, line and field."""
     try:
-        root = yaml.compose(text)
+        root = yaml.compose(text, Loader=yaml.SafeLoader)
         raw = yaml.safe_load(text)
     except yaml.YAMLError as exc:
         mark = getattr(exc, "problem_mark", None)

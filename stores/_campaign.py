@@ -28,6 +28,7 @@ from pipeline.core import (
     config_hash,
     flag_attrs,
     host_time_us,
+    redact,
 )
 from stores import _layout as L
 from stores import _protocol as P
@@ -59,6 +60,7 @@ class CampaignStore:
                codec: str = L.DEFAULT_CODEC) -> CampaignStore:
         """Create an empty store (or open an existing one for append when ``exist_ok``)."""
         path = os.fspath(path)
+        campaign_yaml = redact(campaign_yaml)         # secrets never reach the attrs
         if codec not in L.CODECS:
             raise ValueError(f"unknown codec {codec!r}; known: {', '.join(L.CODECS)}")
         store = P.make_store(path, read_only=False)
@@ -149,6 +151,7 @@ class CampaignStore:
     def set_campaign_yaml(self, text: str) -> None:
         """Replace the stored campaign YAML (and its hash); logged as an event when it changes."""
         self._writable()
+        text = redact(text)
         with self._locks.hold(""):
             root = P.open_group(self._store, "", "r+")
             meta = dict(root.attrs["hivbdm"])
@@ -486,7 +489,7 @@ class CampaignStore:
             counts[section][kind] = counts[section].get(kind, 0) + 1
             rows = {"time": L.as_time_us(host_time_us() if time_us is None else time_us, 1),
                     "section": np.array([section]), "kind": np.array([kind]),
-                    "message": np.array([message])}
+                    "message": np.array([redact(message)])}
             P.append_rows(group, rows, {"counts": counts})
 
     def _create_events(self):
@@ -555,4 +558,4 @@ class CampaignStore:
         return int(fs.du(root))
 
     def __repr__(self) -> str:
-        return f"CampaignStore({self.path!r}, mode={self.mode!r})"
+        return f"CampaignStore({redact(self.path)!r}, mode={self.mode!r})"

@@ -22,7 +22,7 @@ import numpy as np
 import yaml
 
 from pipeline.config import ConfigError, load_campaign
-from pipeline.core import FrameStatus, UserError, color_filter_of
+from pipeline.core import FrameStatus, UserError, color_filter_of, redact
 from pipeline.detection import luminance
 from pipeline.estimation import calibrate_images
 from stores import variable_attrs
@@ -319,7 +319,7 @@ def import_archive(archive_dir, store, *, progress: Callable[[int, int], None] |
     shape, dtype = _frame_format(plan, store)
     report = ImportReport(archive=str(plan.root))
     _record_table_repairs(plan, store, report)
-    if store.campaign_yaml() in (None, plan.campaign_yaml):
+    if store.campaign_yaml() in (None, redact(plan.campaign_yaml)):   # the store keeps it redacted
         calibrated = calibrate_at_import(plan.root, plan.campaign_yaml)
         if calibrated is not None:
             store.set_campaign_yaml(calibrated[0])
@@ -327,7 +327,7 @@ def import_archive(archive_dir, store, *, progress: Callable[[int, int], None] |
             store.log_event("import", "calibrated", calibrated[1])
         elif store.campaign_yaml() is None:
             store.set_campaign_yaml(plan.campaign_yaml)
-    elif store.campaign_yaml() != plan.campaign_yaml:
+    elif store.campaign_yaml() != redact(plan.campaign_yaml):
         store.log_event("import", "config_differs",
                         f"{plan.root}/campaign.yaml differs from the store's campaign YAML (kept the store's)")
     for section, table in plan.series.items():

@@ -38,6 +38,12 @@ from pipeline.core._records import (
     FrameIndex,
     Series,
 )
+from pipeline.core._redact import (
+    RedactingFilter,
+    is_secret_key,
+    redact,
+    redact_urls,
+)
 from pipeline.core._signals import (
     relay_signals,
 )
@@ -63,6 +69,7 @@ __all__ = [
     "MethodResult",
     "PixelBox",
     "Quality",
+    "RedactingFilter",
     "Series",
     "UserError",
     "Window",
@@ -73,8 +80,11 @@ __all__ = [
     "distort_normalized",
     "flag_attrs",
     "host_time_us",
+    "is_secret_key",
     "merge_windows",
     "project_points",
+    "redact",
+    "redact_urls",
     "relay_signals",
     "rot_x",
     "rot_y",

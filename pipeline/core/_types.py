@@ -8,6 +8,8 @@ from typing import Annotated
 
 from pydantic import AfterValidator
 
+from pipeline.core._redact import redact
+
 Window = tuple[int, int, int, int]  # (x0, y0, x1, y1) pixels, end exclusive
 
 
@@ -31,7 +33,8 @@ def config_hash(campaign_yaml: str | None) -> str:
     the ``config_hash`` provenance of every store group and result."""
     if campaign_yaml is None:
         return ""
-    return hashlib.sha256(campaign_yaml.encode("utf-8")).hexdigest()[:16]
+    # of the redacted text: the same for a file and for the store's copy, and no secret's digest
+    return hashlib.sha256(redact(campaign_yaml).encode("utf-8")).hexdigest()[:16]
 
 
 # Colour cameras deliver a Bayer mosaic. `camera.color` in the campaign names it; the store

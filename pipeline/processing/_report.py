@@ -9,7 +9,7 @@ from pathlib import Path
 
 import numpy as np
 
-from pipeline.core import UserError
+from pipeline.core import UserError, redact
 from pipeline.estimation import method_names
 from stores import CampaignStore
 
@@ -245,7 +245,7 @@ def _html(store, results, rows, images, paper_case) -> str:
             "<style>body{font-family:sans-serif;margin:2em}td,th{padding:4px 10px;text-align:right}"
             "table{border-collapse:collapse}tr:nth-child(even){background:#f3f3f3}</style></head><body>")
     parts = [head,
-             f"<h1>hivbdm report</h1><p>store: <code>{html.escape(str(store.path))}</code></p>"]
+             f"<h1>hivbdm report</h1><p>store: <code>{html.escape(redact(str(store.path)))}</code></p>"]
     if rows:
         parts.append("<h2>Accuracy against truth (mm)</h2><table><tr><th>method</th><th>solved</th>"
                      "<th>captures</th><th>RMSE x</th><th>RMSE y</th><th>RMSE z</th>"

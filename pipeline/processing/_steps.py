@@ -22,6 +22,7 @@ from pipeline.core import (
     UserError,
     color_filter_of,
     config_hash,
+    redact,
 )
 from pipeline.detection import TargetSpec, Tracker, luminance
 from pipeline.estimation import (
@@ -70,7 +71,7 @@ def load_campaign_for(store, config_path: str | None = None) -> tuple[Campaign, 
         text, name = store.campaign_yaml(), f"{store.path} (stored campaign.yaml)"
         if not text:
             raise UserError(f"{store.path}: no campaign configuration stored; pass --config")
-    return parse_campaign(text, name, validate_plugins=False), text
+    return parse_campaign(text, name, validate_plugins=False), redact(text)
 
 
 def target_specs(campaign: Campaign) -> list[TargetSpec]:

@@ -11,7 +11,7 @@ import time
 from typing import ClassVar
 
 import numpy as np
-from pydantic import Field
+from pydantic import Field, SecretStr
 
 from plugins.base import PluginConfig, Samples, SeriesPlugin
 
@@ -20,6 +20,9 @@ class ThermometerConfig(PluginConfig):
     rate_hz: float = Field(5.0, gt=0, le=1000)
     mean_c: float = 20.0
     amplitude_c: float = Field(3.0, ge=0)
+    # a networked thermometer's credential: SecretStr keeps it out of reprs; hivbdm redacts the
+    # campaign text it is written in (docs/security.md); better, read it from the environment
+    api_token: SecretStr | None = None
 
 
 class Thermometer(SeriesPlugin):
