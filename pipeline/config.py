@@ -33,7 +33,9 @@ class ConfigError(UserError, ValueError):
     def __init__(self, file: str, field: str, message: str, line: int | None = None):
         self.file, self.field, self.line = file, field, line
         where = f"{file}:{line}" if line else file
-        super().__init__(f"{where}: {field}: {message}" if field else f"{where}: {message}")
+        text = f"{where}: {field}: {message}" if field else f"{where}: {message}"
+        # user text (a key, a value) may hold line breaks: the message stays one line
+        super().__init__(text.replace("\r", "\\r").replace("\n", "\\n"))
 
 
 class _Strict(BaseModel):
@@ -262,16 +264,64 @@ def _explain(err: dict) -> str:
     return msg.removeprefix("Value error, ")
 
 
+MAX_NODES = 100_000        # YAML nodes after expanding aliases: far above any campaign
+
+
+def _check_nodes(root: yaml.Node | None, file: str) -> None:
+    """Refuse duplicate keys, recursive aliases and alias bombs (billion laughs) before
+    anything walks the loaded data, which would expand every alias."""
+    sizes: dict[int, int] = {}
+
+    def size(node: yaml.Node) -> int:
+        if id(node) in sizes:
+            if sizes[id(node)] < 0:
+                raise ConfigError(file, "", "recursive YAML alias", node.start_mark.line + 1)
+            return sizes[id(node)]
+        sizes[id(node)] = -1
+        total = 1
+        if isinstance(node, yaml.MappingNode):
+            seen = set()
+            for key, value in node.value:
+                if isinstance(key, yaml.ScalarNode) and key.tag != "tag:yaml.org,2002:merge":
+                    if (key.tag, key.value) in seen:
+                        raise ConfigError(file, str(key.value), "duplicate key",
+                                          key.start_mark.line + 1)
+                    seen.add((key.tag, key.value))
+                total += size(key) + size(value)
+        elif isinstance(node, yaml.SequenceNode):
+            total += sum(size(item) for item in node.value)
+        if total > MAX_NODES:
+            raise ConfigError(file, "", f"YAML expands to over {MAX_NODES} nodes (an alias bomb?)",
+                              node.start_mark.line + 1)
+        sizes[id(node)] = total
+        return total
+
+    if root is not None:
+        size(root)
+
+
+def _load_yaml(text: str, file: str):
+    """(composed node tree, loaded data); ConfigError on invalid, hostile or too deep YAML."""
+    try:
+        root = yaml.compose(text)
+        _check_nodes(root, file)
+        return root, yaml.safe_load(text)
+    except yaml.YAMLError as exc:
+        mark = getattr(exc, "problem_mark", None)
+        problem = getattr(exc, "problem", None) or str(exc).splitlines()[0]
+        raise ConfigError(file, "", f"not valid YAML: {problem}", mark.line + 1 if mark else None) from None
+    except RecursionError:
+        raise ConfigError(file, "", "YAML nested too deeply") from None
+    except ConfigError:
+        raise
+    except (ValueError, TypeError) as exc:       # PyYAML's constructors: `!!float abc`
+        raise ConfigError(file, "", f"not valid YAML: {exc}") from None
+
+
 def parse_campaign(text: str, file: str = "<campaign>", base_dir: Path | None = None,
                    validate_plugins: bool = True) -> Campaign:
     """Validate campaign YAML text; raise ConfigError naming file, line and field."""
-    try:
-        root = yaml.compose(text)
-        raw = yaml.safe_load(text)
-    except yaml.YAMLError as exc:
-        mark = getattr(exc, "problem_mark", None)
-        raise ConfigError(file, "", f"not valid YAML: {getattr(exc, 'problem', exc)}",
-                          mark.line + 1 if mark else None) from None
+    root, raw = _load_yaml(text, file)
     if not isinstance(raw, dict):
         raise ConfigError(file, "", "expected a mapping of campaign keys")
     raw = dict(raw)
@@ -329,7 +379,9 @@ def load_campaign(path: str | Path, validate_plugins: bool = True) -> Campaign:
     """Read and validate a campaign YAML file."""
     path = Path(path)
     try:
-        text = path.read_text()
+        text = path.read_text(encoding="utf-8")
     except OSError as exc:
         raise ConfigError(str(path), "", f"cannot read: {exc.strerror or exc}") from None
+    except UnicodeDecodeError as exc:
+        raise ConfigError(str(path), "", f"not UTF-8 text (byte {exc.start})") from None
     return parse_campaign(text, str(path), path.parent, validate_plugins)
