@@ -17,7 +17,7 @@ from datetime import datetime
 from typing import ClassVar, Literal
 
 import numpy as np
-from pydantic import field_validator
+from pydantic import Field, field_validator
 
 from plugins.base import PluginConfig, Samples, SensorFault, SeriesPlugin
 
@@ -84,7 +84,7 @@ def parse_line(
             if groups.get("temperature_c") is not None else math.nan,
         }
         time_us = parse_time_us(groups["time"]) if groups.get("time") else None
-    except ValueError as exc:
+    except (ValueError, OverflowError, OSError) as exc:      # OverflowError: time 1e400
         raise LineError("garbled", f"unparsable field in {line[:60]!r}: {exc}") from exc
     for axis in ("tilt_x_deg", "tilt_y_deg"):
         if not abs(values[axis]) <= range_deg:
@@ -112,12 +112,12 @@ class CX1Tilt(SeriesPlugin):
 
         port: str | None = None                    # needed only to acquire (archives omit it)
         baudrate: int = 115200
-        rate_hz: float = 100.0
+        rate_hz: float = Field(100.0, gt=0)
         format: str = DEFAULT_FORMAT
         request: bytes | None = None
         units: Literal["deg", "mrad"] = "deg"
         checksum: bool = True                      # verify a `checksum` group when present
-        range_deg: float = 30.0                    # |tilt| above this is a fault, not a sample
+        range_deg: float = Field(30.0, gt=0)       # |tilt| above this is a fault, not a sample
         temperature_range_c: tuple[float, float] = (-40.0, 85.0)
         reconnect_max_s: float = 5.0
 
@@ -139,6 +139,7 @@ class CX1Tilt(SeriesPlugin):
         self._port = None
         self._buffer = b""
         self._synced = False          # the first fragment after (re)connecting may be a tail
+        self._discarding = False      # dropping the rest of an over-long line, up to its end
         self._backoff_s = 0.1
         self._next_attempt = 0.0
         self._next_poll = 0.0
@@ -229,14 +230,23 @@ class CX1Tilt(SeriesPlugin):
 
     def _take(self, chunk: bytes, arrival_us: int, stamps: list, rows: list) -> None:
         """Split complete lines out of the buffer and parse them; faults are counted."""
+        if self._discarding:
+            end = chunk.find(b"\n")
+            if end < 0:
+                return
+            chunk, self._discarding = chunk[end + 1:], False
         self._buffer += chunk
         *lines, self._buffer = self._buffer.split(b"\n")
         if len(self._buffer) > MAX_LINE_BYTES:
-            self.context.report("garbled", f"{len(self._buffer)} bytes without a line end")
-            self._buffer = b""
+            # one fault per over-long line, however long: drop the rest of it as it comes
+            self.context.report("garbled", f"over {MAX_LINE_BYTES} bytes without a line end")
+            self._buffer, self._discarding, self._synced = b"", True, True
         period_us = 1e6 / self.config.rate_hz
         for j, raw in enumerate(lines):
             first, self._synced = not self._synced, True
+            if len(raw) > MAX_LINE_BYTES:
+                self.context.report("garbled", f"a line of {len(raw)} bytes (over {MAX_LINE_BYTES})")
+                continue
             text = raw.rstrip(b"\r").decode("ascii", errors="replace")
             if not text.strip():
                 continue
