@@ -21,7 +21,7 @@ import cv2
 import numpy as np
 import yaml
 
-from pipeline.config import ConfigError, load_campaign
+from pipeline.config import ConfigError, _line_of, load_campaign
 from pipeline.core import FrameStatus, UserError, color_filter_of
 from pipeline.detection import luminance
 from pipeline.estimation import calibrate_images
@@ -218,8 +218,8 @@ def _campaign(root: Path) -> tuple[str, dict]:
     path = root / "campaign.yaml"
     try:
         text = path.read_text(encoding="utf-8")
-    except OSError as exc:
-        raise ArchiveError(f"{path}: cannot read ({exc.strerror or exc})") from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise ArchiveError(f"{path}: cannot read ({getattr(exc, 'strerror', None) or exc})") from None
     try:
         load_campaign(path, validate_plugins=False)
     except ConfigError as exc:
@@ -230,7 +230,27 @@ def _campaign(root: Path) -> tuple[str, dict]:
         raise ArchiveError(f"{path}: not valid YAML ({exc})") from None
     if not isinstance(raw, dict):
         raise ArchiveError(f"{path}:1: expected a mapping of campaign keys")
+    calibration = (raw.get("camera") or {}).get("calibration")
+    if isinstance(calibration, str) and not _inside(root, calibration):
+        line = _line_of(yaml.compose(text), ("camera", "calibration"))
+        raise ArchiveError(f"{path}:{line}: camera.calibration: {calibration!r} leaves the archive folder")
     return text, raw
+
+
+def _inside(root: Path, relative: str) -> bool:
+    """Whether ``root/relative`` (symlinks followed) stays in ``root``: archive paths may not
+    point at ``../``, absolute paths or links out of the archive folder."""
+    try:
+        return (root / relative).resolve().is_relative_to(root.resolve())
+    except (OSError, ValueError):            # a NUL byte, a name too long, a link loop
+        return False
+
+
+def _check_frame_paths(root: Path, frames: ArchiveTable) -> None:
+    for file, line in zip(frames.columns["file"], frames.lines):
+        if not _inside(root, str(file)):
+            raise ArchiveError(f"{frames.file}:{line}: file {str(file)!r} leaves the archive folder "
+                               "(or is not a usable path)")
 
 
 def _series_columns(path: Path) -> dict[str, type]:
@@ -247,6 +267,7 @@ def plan_archive(archive_dir) -> ArchivePlan:
         raise ArchiveError(f"{root}: not a folder")
     text, raw = _campaign(root)
     frames = read_archive_table(root / "frames.csv", FRAME_COLUMNS, key=("time", "file"))
+    _check_frame_paths(root, frames)
     series = {}
     for section, columns in (("tilt", TILT_COLUMNS), ("lvdt", LVDT_COLUMNS)):
         path = root / f"{section}.csv"
@@ -277,7 +298,10 @@ def read_image(path: Path) -> tuple[np.ndarray | None, str]:
     except cv2.error as exc:
         return None, f"cannot decode ({exc})"
     if image is None:
-        return None, "cannot read image" if path.is_file() else "file not found"
+        try:
+            return None, "cannot read image" if path.is_file() else "file not found"
+        except OSError as exc:                 # a name too long for the file system
+            return None, f"cannot read ({exc.strerror or exc})"
     if image.ndim == 3:
         code = cv2.COLOR_BGRA2GRAY if image.shape[2] == 4 else cv2.COLOR_BGR2GRAY
         image = cv2.cvtColor(image, code)
