@@ -2,7 +2,9 @@
 
 Every appendable group (``raw/<section>``, ``detections``, ``events``) carries an attribute
 ``committed``: the number of whole rows. Writers write the data, then advance ``committed``
-(one metadata write, atomic per key on LocalStore); readers read only ``[:committed]``;
+in the group's commit record (its zarr.json with consolidated metadata cut to ``committed``
+rows: one write, atomic per key on LocalStore, so plain xarray/zarr readers of the group see
+exactly the committed rows; stores/_protocol.py); readers read only ``[:committed]``;
 opening with mode ``"a"`` truncates arrays to ``committed``, dropping the tail a crash
 left. Readers reopen groups on every call because an open zarr array handle does not see
 appends. Each write holds its group's writer lock (stores/_locks.py), so threads and local
@@ -229,7 +231,7 @@ class CampaignStore:
         P.create(group, "source", (0,), str,
                 {"units": "1", "long_name": "file the frame was imported from ('' when acquired)"},
                 ["frame"])
-        group.update_attributes({"committed": 0})
+        P.commit(group, {"committed": 0})
         return group
 
     def frame_index(self, section: str = "camera") -> FrameIndex:
@@ -402,7 +404,7 @@ class CampaignStore:
         names = group.create_array("target", shape=(n_t,), dtype=str, dimension_names=["target"],
                                    attributes={"units": "1", "long_name": "target name"})
         names[:] = np.asarray(targets, dtype=str)
-        group.update_attributes({"committed": 0})
+        P.commit(group, {"committed": 0})
         return group
 
     def read_detections(self) -> Detections | None:
@@ -433,7 +435,8 @@ class CampaignStore:
         Every numeric variable must carry ``units`` and ``long_name`` (an integer index
         coordinate without units gets ``"1"``); datetime64 variables are written as int64 µs
         so they decode exactly. Readers see the group only once
-        its ``committed`` attribute is set, after the data.
+        its ``committed`` attribute is set, after the data, in its commit record (consolidated
+        metadata for plain xarray readers).
         """
         self._writable()
         ds = ds.copy()
@@ -455,7 +458,7 @@ class CampaignStore:
                 del root[gpath]
             ds.to_zarr(self._store, group=gpath, mode="w", zarr_format=3, consolidated=False)
             rows = int(ds.sizes.get("capture", 0))
-            P.open_group(self._store, gpath, "r+").update_attributes({"committed": rows})
+            P.commit(P.open_group(self._store, gpath, "r+"), {"committed": rows})
 
     def read_results(self, method: str):
         """``results/<method>`` loaded into memory, or None if absent or not fully written."""
@@ -495,7 +498,7 @@ class CampaignStore:
         for name, long_name in (("section", "section the event concerns"),
                                 ("kind", "kind of event"), ("message", "what happened")):
             P.create(group, name, (0,), str, {"units": "1", "long_name": long_name}, ["event"])
-        group.update_attributes({"committed": 0})
+        P.commit(group, {"committed": 0})
         return group
 
     def events(self, section: str | None = None, kind: str | None = None,

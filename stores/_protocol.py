@@ -1,16 +1,27 @@
-"""The commit protocol on zarr groups: write rows, then advance ``committed``; truncate tails.
+"""The commit protocol on zarr groups: write rows, then one commit record; truncate tails.
 
 Plain functions on ``zarr.Group`` objects, used by :class:`stores.CampaignStore`.
 Multi-array writes and reads go to zarr's event loop in one trip (``asyncio.gather``).
+
+The commit record of a group is its own ``zarr.json``, written once per commit (one atomic
+key replace on LocalStore): the group attributes (``committed`` and the writer's others) and
+consolidated metadata holding every child array's metadata, row arrays cut to ``committed``
+rows. Plain readers (``xarray.open_zarr(..., group=g)``, ``zarr.open_group(..., path=g)``) use
+that consolidated metadata, so they see exactly the committed rows whatever the arrays' own
+``zarr.json`` (grown before the commit) say. hivbdm itself opens groups without consolidated
+metadata (it must see arrays created since the last commit) and reads ``[:committed]``.
 """
 
 from __future__ import annotations
 
 import asyncio
+import dataclasses
 
 import numpy as np
 import zarr
 import zarr.errors
+from zarr.core.group import ConsolidatedMetadata
+from zarr.core.metadata.io import save_metadata
 from zarr.core.sync import sync as zarr_sync
 from zarr.storage import FsspecStore, LocalStore
 
@@ -30,7 +41,8 @@ def make_store(path: str, read_only: bool):
 def open_group(store, path: str = "", mode: str = "r"):
     """The group at ``path``, or None when it does not exist."""
     try:
-        return zarr.open_group(store=store, path=path, mode=mode, zarr_format=3)
+        return zarr.open_group(store=store, path=path, mode=mode, zarr_format=3,
+                               use_consolidated=False)
     except (FileNotFoundError, zarr.errors.NodeNotFoundError, KeyError):
         return None
 
@@ -52,11 +64,42 @@ def row_arrays(group):
             yield name, arr
 
 
+async def _save_commit(agroup, attrs: dict, arrays: dict, committed: int | None) -> None:
+    """Write ``agroup``'s zarr.json once: ``attrs`` merged into its attributes and consolidated
+    metadata of ``arrays`` (name → AsyncArray), row arrays shown with ``committed`` rows."""
+    row_dim = agroup.metadata.attributes.get("row_dim")
+    members = {}
+    for name, arr in sorted(arrays.items()):
+        meta = arr.metadata
+        dims = meta.dimension_names
+        if committed is not None and dims and dims[0] == row_dim:
+            meta = meta.update_shape((committed,) + tuple(meta.shape[1:]))
+        members[name] = meta
+    agroup.metadata.attributes.update(attrs)      # the caller's group handle sees the commit too
+    record = dataclasses.replace(agroup.metadata,
+                                 consolidated_metadata=ConsolidatedMetadata(metadata=members))
+    await save_metadata(agroup.store_path, record)
+
+
+def commit(group, attrs: dict | None = None) -> None:
+    """Write the commit record of ``group`` for its arrays as they stand (``committed`` from
+    ``attrs`` or the group's attributes); used at creation, after truncation and for results."""
+    agroup = group._async_group
+
+    async def run() -> None:
+        arrays = {k: a async for k, a in agroup.arrays()}
+        committed = (attrs or {}).get("committed", agroup.metadata.attributes.get("committed"))
+        await _save_commit(agroup, attrs or {}, arrays, None if committed is None else int(committed))
+
+    zarr_sync(run())
+
+
 def truncate(group) -> int:
     """Cut every row array of ``group`` back to its committed length; return rows dropped.
 
     An array shorter than ``committed`` cannot come from the protocol; it is grown with its
-    fill value rather than cutting the other arrays' committed rows.
+    fill value rather than cutting the other arrays' committed rows. The commit record is
+    rewritten (a store written before commit records existed gets one).
     """
     committed = committed_rows(group)
     dropped = 0
@@ -64,6 +107,7 @@ def truncate(group) -> int:
         if arr.shape[0] != committed:
             dropped = max(dropped, arr.shape[0] - committed)
             arr.resize((committed,) + arr.shape[1:])
+    commit(group)
     return dropped
 
 
@@ -71,22 +115,27 @@ def append_rows(group, rows: dict[str, np.ndarray], attrs: dict | None = None) -
     """Write ``rows`` after the committed rows of ``group``, then commit; return the first row.
 
     All arrays are resized and written concurrently in one trip to zarr's event loop;
-    the commit (one attribute write) follows only once every write has finished. Resizing to
-    ``committed + n`` also cuts or overwrites any uncommitted tail.
+    the commit (the group's zarr.json: ``committed`` and consolidated metadata, one write)
+    follows only once every write has finished. Resizing to ``committed + n`` also cuts or
+    overwrites any uncommitted tail.
     """
     start = committed_rows(group)
     n = len(next(iter(rows.values())))
+    agroup = group._async_group
 
-    async def grow_and_write(name: str, data: np.ndarray) -> None:
-        arr = await group._async_group.getitem(name)
+    async def grow_and_write(arr, data: np.ndarray) -> None:
         await arr.resize((start + n,) + arr.shape[1:])
         await arr.setitem(slice(start, start + n), data)
 
     async def write_all() -> None:
-        await asyncio.gather(*(grow_and_write(k, v) for k, v in rows.items()))
+        arrays = {k: a async for k, a in agroup.arrays()}
+        missing = rows.keys() - arrays.keys()
+        if missing:
+            raise KeyError(f"{group.path}: no arrays {sorted(missing)}")
+        await asyncio.gather(*(grow_and_write(arrays[k], v) for k, v in rows.items()))
+        await _save_commit(agroup, {"committed": start + n, **(attrs or {})}, arrays, start + n)
 
     zarr_sync(write_all())
-    group.update_attributes({"committed": start + n, **(attrs or {})})
     return start
 
 

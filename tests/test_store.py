@@ -167,13 +167,15 @@ def test_reader_sees_rows_appended_after_it_opened(store):
 def test_reader_ignores_uncommitted_rows_and_append_open_truncates(store):
     store.append_frames("camera", noisy_frames(2), T0_US + np.arange(2), 0, 0)
     # a writer that died after writing data but before committing:
-    group = zarr.open_group(store.path, path="raw/camera", mode="r+")
+    group = zarr.open_group(store.path, path="raw/camera", mode="r+", use_consolidated=False)
     for name in ("frames", "time", "capture", "status", "camera_time", "source"):
         arr = group[name]
         arr.resize((3,) + arr.shape[1:])
     group["frames"][2] = 7
     assert len(CampaignStore.open(store.path, "r").frame_index()) == 2
-    assert open_group(store, "raw/camera").sizes["frame"] == 3                # plain xarray: the tail
+    assert open_group(store, "raw/camera").sizes["frame"] == 3    # xarray, consolidated=False: the tail
+    with pytest.warns(RuntimeWarning, match="consolidated"):     # the root is not consolidated
+        assert xr.open_zarr(store.path, group="raw/camera").sizes["frame"] == 2    # plain: the record
     assert CampaignStore.open(store.path, "r").dataset("raw/camera").sizes["frame"] == 2
     reopened = CampaignStore.open(store.path, "a")
     assert zarr.open_group(store.path, mode="r")["raw/camera/frames"].shape[0] == 2
@@ -355,7 +357,7 @@ HOLDER = textwrap.dedent("""
 
 def test_recovery_spares_a_group_whose_writer_is_alive(store):
     store.append_frames("camera", noisy_frames(2), T0_US + np.arange(2), 0, 0)
-    group = zarr.open_group(store.path, path="raw/camera", mode="r+")
+    group = zarr.open_group(store.path, path="raw/camera", mode="r+", use_consolidated=False)
     group["time"].resize((3,))                       # a tail being written right now
     holder = subprocess.Popen([sys.executable, "-c", HOLDER, store.path, "30"],
                               stdout=subprocess.PIPE, text=True)
@@ -430,3 +432,166 @@ def test_colour_frames_record_their_bayer_pattern(tmp_path):
     assert store.color_filter("mono") is None and store.color_filter("absent") is None
     with pytest.raises(ValueError, match="unknown colour filter"):
         store.append_frames("bad", noisy_frames(1), [1], 0, 0, color_filter="RGB")
+
+
+# ---- plain readers (issue 12): consolidated metadata of each group is its commit record ----
+
+PLAIN_WRITER = textwrap.dedent("""
+    import sys, numpy as np
+    from stores import CampaignStore
+    T0 = 1_780_300_800_000_000
+    store = CampaignStore.create(sys.argv[1])
+    tilt = len(store.read_series("tilt")) if "tilt" in store.sections() else 0
+    cam = len(store.frame_index("camera"))
+    det = 0 if store.read_detections() is None else len(store.read_detections().frame)
+    print(tilt, cam, det, flush=True)
+    while True:
+        n = 7
+        store.append_series("tilt", T0 + np.arange(tilt, tilt + n),
+                            {"tilt_x_deg": np.arange(tilt, tilt + n) * 1.0, "tilt_y_deg": np.zeros(n)})
+        tilt += n
+        print(tilt, cam, det, flush=True)
+        frames = (np.arange(cam, cam + 2) % 251).astype(np.uint8)[:, None, None] * np.ones((1, 48, 64), np.uint8)
+        store.append_frames("camera", frames, T0 + np.arange(cam, cam + 2), 0, 0)
+        cam += 2
+        print(tilt, cam, det, flush=True)
+        store.append_detections(np.arange(det, det + 3), T0 + np.arange(det, det + 3), 0, ["a", "b"],
+                                np.full((3, 2, 4, 2), 1.5), np.zeros((3, 2)), np.zeros((3, 2)))
+        det += 3
+        print(tilt, cam, det, flush=True)
+""")
+T0_PLAIN = 1_780_300_800_000_000
+PLAIN_GROUPS = {"raw/tilt": ("time", 7), "raw/camera": ("frame", 2), "detections": ("frame", 3)}
+
+
+def plain_rows(path: str, group: str) -> int:
+    """Open ``group`` with plain xarray and plain zarr (default options, no hivbdm); check every
+    row variable has the committed length and the rows the writer wrote; return that length."""
+    import warnings
+
+    row_dim, _ = PLAIN_GROUPS[group]
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)   # the root has no consolidated metadata
+        ds = xr.open_zarr(path, group=group)
+    n = int(ds.attrs["committed"])
+    lengths = {k: v.sizes[row_dim] for k, v in ds.variables.items() if row_dim in v.dims}
+    assert set(lengths.values()) == {n}, (group, n, lengths)
+    zg = zarr.open_group(path, path=group, mode="r")            # a later open: a live writer
+    nz = int(zg.attrs["committed"])                               # may have committed since
+    assert nz >= n
+    assert {k: a.shape[0] for k, a in zg.arrays() if a.metadata.dimension_names[0] == row_dim} \
+        == {k: nz for k in lengths}
+    want_t = (T0_PLAIN + np.arange(n)).astype("datetime64[us]")
+    np.testing.assert_array_equal(ds["time"].values.astype("datetime64[us]"), want_t)
+    if group == "raw/tilt":
+        np.testing.assert_array_equal(ds["tilt_x_deg"].values, np.arange(n))
+    elif group == "raw/camera":
+        np.testing.assert_array_equal(ds["frames"].values[:, 0, 0], np.arange(n) % 251)
+        assert (ds["frames"].values == ds["frames"].values[:, :1, :1]).all()
+    else:
+        np.testing.assert_array_equal(ds["frame"].values, np.arange(n))
+        assert not np.isnan(ds["corners_px"].values).any()
+    return n
+
+
+@pytest.mark.slow
+def test_plain_readers_see_exactly_the_committed_rows_after_each_sigkill(tmp_path):
+    import random
+    import signal
+    import time
+
+    path = str(tmp_path / "plain.zarr")
+    rng = random.Random(12)
+    for kill in range(18):
+        proc = subprocess.Popen([sys.executable, "-c", PLAIN_WRITER, path], stdout=subprocess.PIPE,
+                                text=True)
+        try:
+            proc.stdout.readline()                   # started: the store is open
+            time.sleep(rng.uniform(0.0, 0.4))
+            proc.send_signal(signal.SIGKILL)
+            proc.wait(timeout=10)
+            lines = proc.stdout.read().split("\n")
+        finally:
+            proc.kill()
+            proc.wait()
+            proc.stdout.close()
+        reported = [tuple(map(int, ln.split())) for ln in lines if ln.strip()]
+        if not reported:
+            continue
+        for group, done in zip(PLAIN_GROUPS, reported[-1]):
+            if done == 0 and not (tmp_path / "plain.zarr" / group).exists():
+                continue
+            n = plain_rows(path, group)                  # no hivbdm open before this
+            batch = PLAIN_GROUPS[group][1]
+            assert n in (done, done + batch), (kill, group, n, done)   # + the batch in flight
+
+
+@pytest.mark.slow
+def test_plain_reader_polling_while_a_writer_appends_never_fails(tmp_path):
+    import time
+
+    path = str(tmp_path / "plain.zarr")
+    proc = subprocess.Popen([sys.executable, "-c", PLAIN_WRITER, path], stdout=subprocess.PIPE,
+                            text=True)
+    failures, polls = [], 0
+    try:
+        while proc.stdout.readline().split()[1] == "0":   # until raw/camera has frames
+            pass
+        deadline = time.monotonic() + 20
+        while polls < 150 and time.monotonic() < deadline:
+            for group in ("raw/tilt", "raw/camera"):
+                polls += 1
+                try:
+                    plain_rows(path, group)
+                except Exception as exc:                     # noqa: BLE001 - counted
+                    failures.append(f"{group}: {type(exc).__name__}: {str(exc)[:200]}")
+    finally:
+        proc.kill()
+        proc.wait()
+        proc.stdout.close()
+    assert polls >= 100 and not failures, (polls, len(failures), failures[:3])
+
+
+def test_every_group_carries_a_commit_record_plain_readers_use(store):
+    import json
+    from pathlib import Path
+
+    store.append_frames("camera", noisy_frames(2), T0_US + np.arange(2), 0, 0)
+    store.append_series("tilt", T0_US + np.arange(3), {"tilt_x_deg": np.zeros(3)})
+    store.append_detections([0, 1], T0_US + np.arange(2), 0, ["a"], np.zeros((2, 1, 4, 2)),
+                            np.zeros((2, 1)), np.zeros((2, 1)))
+    store.log_event("tilt", "timeout", "no line")
+    store.write_results("graph", results_dataset(3))
+    import warnings
+
+    rows = {"raw/camera": ("frame", 2), "raw/tilt": ("time", 3), "detections": ("frame", 2),
+            "events": ("event", len(store.events())), "results/graph": ("capture", 3)}
+    for group, (dim, n) in rows.items():
+        record = json.loads((Path(store.path) / group / "zarr.json").read_text())
+        assert record["attributes"]["committed"] == n, group
+        members = record["consolidated_metadata"]["metadata"]
+        assert {k: m["shape"][0] for k, m in members.items() if m["dimension_names"][0] == dim} \
+            == {k: n for k, m in members.items() if m["dimension_names"][0] == dim} != {}, group
+        zg = zarr.open_group(store.path, path=group, mode="r", use_consolidated=True)  # required
+        assert zg.attrs["committed"] == n and zg.metadata.consolidated_metadata is not None
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)     # the root is not consolidated
+            assert xr.open_zarr(store.path, group=group).attrs["committed"] == n
+    assert zarr.open_group(store.path, path="events", mode="r").attrs["counts"] == {"tilt": {"timeout": 1}}
+
+
+def test_store_without_commit_records_still_reads_and_gets_them_on_append_open(store):
+    import json
+    from pathlib import Path
+
+    store.append_series("tilt", T0_US + np.arange(3), {"tilt_x_deg": np.arange(3.0)})
+    old = zarr.open_group(store.path, path="raw/tilt", mode="r+", use_consolidated=False)
+    old.update_attributes({"note": "written before commit records"})    # drops the record
+    zarr_json = Path(store.path) / "raw/tilt/zarr.json"
+    assert "consolidated_metadata" not in json.loads(zarr_json.read_text())
+    np.testing.assert_array_equal(CampaignStore.open(store.path).read_series("tilt")
+                                  .variables["tilt_x_deg"], np.arange(3.0))
+    CampaignStore.open(store.path, "a")
+    record = json.loads(zarr_json.read_text())
+    assert record["consolidated_metadata"]["metadata"]["tilt_x_deg"]["shape"] == [3]
+    assert record["attributes"]["committed"] == 3 and record["attributes"]["note"]
