@@ -97,16 +97,19 @@ def estimate_gains(image: np.ndarray, pattern: str) -> np.ndarray:
     the cells' green mean is its channel's response to white.
     """
     h, w = (image.shape[0] // 2) * 2, (image.shape[1] // 2) * 2
-    sites = np.stack([image[dy:h:2, dx:w:2].astype(np.float64).ravel()
-                      for dy, dx in ((0, 0), (0, 1), (1, 0), (1, 1))])
-    full = np.iinfo(image.dtype).max if np.issubdtype(image.dtype, np.integer) else sites.max()
+    # sites in their own dtype (a float64 copy of a 5 MP frame is most of the cost): integer
+    # frames compare and sum exactly, and twice the green level has the same order statistics
+    sites = np.stack([image[dy:h:2, dx:w:2].ravel() for dy, dx in ((0, 0), (0, 1), (1, 0), (1, 1))])
+    integer = np.issubdtype(image.dtype, np.integer)
+    full = np.iinfo(image.dtype).max if integer else sites.max()
     green = [i for i, c in enumerate(_check(pattern)) if c == "G"]
-    level = sites[green].mean(0)
+    level2 = sites[green].astype(np.int64 if integer else np.float64).sum(0)   # 2 × green level
     ok = (sites < SATURATED_FRACTION * full).all(0)
     if ok.sum() < 16:
         return np.ones(4)
-    bright = ok & (level >= np.quantile(level[ok], 1.0 - GAIN_BRIGHT_FRACTION))
-    gains = sites[:, bright].mean(1) / max(level[bright].mean(), 1e-9)
+    bright = ok & (level2 >= np.quantile(level2[ok], 1.0 - GAIN_BRIGHT_FRACTION))
+    gains = (sites[:, bright].astype(np.float64).mean(1)
+             / max(level2[bright].astype(np.float64).mean() / 2, 1e-9))
     return np.where(gains > 0, gains, 1.0)
 
 
