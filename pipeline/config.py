@@ -22,7 +22,7 @@ from pydantic import (
     model_validator,
 )
 
-from pipeline.core import Board, Intrinsics, PixelBox, UserError, is_secret_key
+from pipeline.core import Board, Intrinsics, PixelBox, UserError, color_filter_of, is_secret_key
 from pipeline.estimation import get_method
 from plugins.registry import PluginError, get_plugin
 
@@ -84,8 +84,15 @@ class CameraSection(_Section):
     intrinsics_sigma: dict[str, float] | None = None
     calibration: str | None = None        # folder of calibration images (archive: calibration/)
     burst: BurstModel = BurstModel()
-    # mono, or a colour camera's Bayer mosaic (bayer_rg = RGGB from the top-left pixel, ...)
-    color: Literal["mono", "bayer_rg", "bayer_gr", "bayer_gb", "bayer_bg"] = "mono"
+    # mono, or a colour camera's Bayer mosaic (bayer_rg = RGGB from the top-left pixel, ...):
+    # a key of pipeline.core.COLOR_FILTERS, the one table of camera colours
+    color: str = "mono"
+
+    @field_validator("color")
+    @classmethod
+    def _known_color(cls, v: str) -> str:
+        color_filter_of(v)                        # ValueError naming the known colours
+        return v
 
 
 class TiltSection(_Section):
