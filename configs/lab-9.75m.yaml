@@ -8,7 +8,7 @@ store: data/lab-9.75m.zarr
 camera:
   plugin: gige
   device: 127.0.0.1
-  pixel_format: Mono8
+  pixel_format: Mono8              # the C2590 is a colour camera: BayerRG8 with color: bayer_rg
   packet_size: 8192
   exposure_us: 5000
   gain_db: 0
