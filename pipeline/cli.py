@@ -13,7 +13,7 @@ import sys
 from pathlib import Path
 
 from pipeline import campaign
-from pipeline.acquisition import acquire_command, check_archive, import_archive
+from pipeline.acquisition import acquire_command, check_archive, check_camera, import_archive
 from pipeline.config import load_campaign
 from pipeline.core import COLOR_FILTERS, RedactingFilter, UserError, redact_urls
 from pipeline.demo import run_demo
@@ -37,9 +37,12 @@ def _methods_epilog() -> str:
 def cmd_validate(args) -> int:
 
     campaign = load_campaign(args.config)
+    note = check_camera(campaign, args.config)     # the section against what the camera delivers
     sections = ", ".join(f"{k} ({v.plugin})" for k, v in campaign.sensor_sections().items())
     print(f"{args.config}: ok — campaign {campaign.name!r}, targets {', '.join(campaign.targets)}, "
           f"sensors {sections}")
+    if note:
+        print(f"note: {note}", file=sys.stderr)
     return 0
 
 

@@ -15,7 +15,7 @@ from typing import ClassVar
 import numpy as np
 from pydantic import BaseModel, ConfigDict
 
-from pipeline.core import host_time_us
+from pipeline.core import UserError, host_time_us
 
 
 class PluginConfig(BaseModel):
@@ -31,6 +31,33 @@ class SensorFault(Exception):
         super().__init__(f"{kind}: {message}")
         self.kind = kind
         self.message = message
+
+
+class CameraFormatError(UserError, ValueError):
+    """The camera cannot deliver what its plugin keys ask (a pixel format it does not offer, a
+    region off its sensor); ``field`` is the plugin key of the camera section to fix."""
+
+    def __init__(self, field: str, message: str):
+        super().__init__(message)
+        self.field = field
+
+
+@dataclass(frozen=True)
+class DeliveredFormat:
+    """What a camera will deliver as configured: frame size and colour, None where it cannot tell.
+
+    ``color`` is a ``camera.color`` value (a key of ``pipeline.core.COLOR_FILTERS``: ``mono``,
+    ``bayer_rg``...); ``pixel_format`` names the format as the device does (``Mono8``,
+    ``BayerRG8``); ``source`` says where the answer came from (a scenario, an archive file, a
+    device address) for messages; ``unchecked`` says why the device could not be asked.
+    """
+
+    width_px: int | None = None
+    height_px: int | None = None
+    color: str | None = None
+    pixel_format: str | None = None
+    source: str = ""
+    unchecked: str | None = None
 
 
 @dataclass
@@ -118,3 +145,11 @@ class CameraPlugin(SensorPlugin):
     def grab_burst(self, frames: int, fps: float) -> list[Frame]:
         """Acquire ``frames`` frames at ``fps``; failed frames come back with a status and no image."""
         raise NotImplementedError
+
+    def delivered_format(self) -> DeliveredFormat:
+        """The size and colour of the frames this camera will deliver as configured, before
+        ``open()`` and without acquiring (``hivbdm validate`` and the start of ``acquire`` compare
+        them with the camera section). Optional: the default tells nothing. May ask the device;
+        an unreachable one is a ``DeliveredFormat(unchecked=why)``, not an error; a device that
+        cannot do what the plugin keys ask raises CameraFormatError."""
+        return DeliveredFormat()

@@ -15,6 +15,7 @@ Aravis.
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from collections.abc import Iterator
 from typing import ClassVar, Literal
@@ -23,7 +24,14 @@ import numpy as np
 from pydantic import Field
 
 from pipeline.core import COLOR_FILTERS, FrameStatus, PixelBox, UserError, color_filter_of
-from plugins.base import CameraPlugin, Frame, PluginConfig, SensorFault
+from plugins.base import (
+    CameraFormatError,
+    CameraPlugin,
+    DeliveredFormat,
+    Frame,
+    PluginConfig,
+    SensorFault,
+)
 
 INSTALL_HINT = (
     "the gige plugin needs Aravis 0.8 and PyGObject: `apt install gir1.2-aravis-0.8` "
@@ -82,6 +90,12 @@ def format_color_filter(pixel_format: str) -> str | None:
     return COLOR_FILTERS["bayer_" + pixel_format[5:7].lower()]
 
 
+def color_of_format(pixel_format: str) -> str:
+    """The ``camera.color`` value of what a pixel format sends (BayerRG8 → bayer_rg, Mono12 → mono)."""
+    sent = format_color_filter(pixel_format)
+    return next(k for k, v in COLOR_FILTERS.items() if v == sent)
+
+
 def check_color(pixel_format: str, color: str) -> None:
     """GigEConfigError when ``pixel_format`` does not send what the campaign's camera.color says."""
     sent, expected = format_color_filter(pixel_format), color_filter_of(color)
@@ -89,7 +103,7 @@ def check_color(pixel_format: str, color: str) -> None:
         return
     order = expected[:2] if expected else None              # RGGB → RG, as in BayerRG8
     fix = f"Bayer{order}8 or Bayer{order}12" if order else "Mono8, Mono12 or Mono16"
-    key = next(k for k, v in COLOR_FILTERS.items() if v == sent)
+    key = color_of_format(pixel_format)
     raise GigEConfigError(f"pixel_format {pixel_format!r} sends {sent or 'mono'} pixels but "
                           f"camera.color is {color!r}: set camera.color: {key}, or pixel_format "
                           f"to {fix}")
@@ -182,6 +196,33 @@ def region_from(roi: tuple[int, int, int, int] | None, campaign_size: tuple[int,
     return region
 
 
+def probe_camera(device: str | None) -> tuple[tuple[int, int], list[str]]:
+    """(sensor width, height) and the pixel formats a camera offers, read without configuring
+    it (AravisMissing, or SensorFault when nothing answers at ``device``).
+
+    Control is left only if this probe took it: a camera held by a running acquisition stays
+    held (reading registers needs no control).
+    """
+    Aravis = import_aravis()
+    from gi.repository import GLib
+
+    try:
+        camera = Aravis.Camera.new(resolve_device(Aravis, device))
+    except GLib.Error as exc:
+        raise SensorFault("connect", exc.message) from None
+    if camera is None:
+        raise SensorFault("connect", "no camera found")
+    try:
+        sensor = camera.get_sensor_size()
+        offered = list(camera.dup_available_pixel_formats_as_strings())
+    except GLib.Error as exc:
+        raise SensorFault("connect", f"reading the camera: {exc.message}") from None
+    finally:
+        if camera.is_gv_device() and camera.get_device().is_controller():
+            release_control(camera)
+    return (sensor.width, sensor.height), offered
+
+
 def release_control(camera) -> None:
     """Leave a camera's control channel after a failed setup.
 
@@ -196,6 +237,16 @@ def release_control(camera) -> None:
         camera.get_device().leave_control()
     except GLib.Error:      # the camera is unreachable: it drops the privilege on its own
         return
+
+
+def _not_offered(pixel_format: str, offered: list[str], where: str) -> str:
+    """One line: the format asked, what the camera offers, and the settings of a colour camera."""
+    message = f"{pixel_format!r} is not offered by the {where} (it offers {', '.join(offered)})"
+    bayer = [f for f in offered if f.startswith("Bayer")]
+    if bayer and len(bayer) == len(offered):
+        message += (f": a colour camera; set pixel_format: {bayer[0]} and camera.color: "
+                    f"{color_of_format(bayer[0])}")
+    return message
 
 
 class GigECamera(CameraPlugin):
@@ -219,6 +270,46 @@ class GigECamera(CameraPlugin):
         self._flushed_at = 0.0
         self.reconnects = 0
         self.region: tuple[int, int, int, int] | None = None
+
+    def delivered_format(self) -> DeliveredFormat:
+        """The pixel format and region :meth:`open` will set, checked against the device.
+
+        The colour follows from ``pixel_format``, the size from ``roi`` (else the section's width
+        and height, which open sets at offset 0). The device is read, never configured: a format
+        it does not offer or a region off its sensor is a CameraFormatError; an unreachable
+        device (or no Aravis) leaves the configured answer with ``unchecked`` saying why.
+        """
+        cfg = self.config
+        section = getattr(self.context.campaign, "camera", None)
+        size = (section.width, section.height) if getattr(section, "width", None) else None
+        where = f"camera at {cfg.device}" if cfg.device else "first camera found"
+        source = f"pixel_format {cfg.pixel_format!r}"
+        if cfg.roi is not None:
+            x0, y0, x1, y1 = cfg.roi
+            size, source = (x1 - x0, y1 - y0), f"{source}, roi {list(cfg.roi)}"
+        known = DeliveredFormat(width_px=size[0] if size else None,
+                                height_px=size[1] if size else None,
+                                color=color_of_format(cfg.pixel_format),
+                                pixel_format=cfg.pixel_format, source=source)
+        try:
+            sensor, offered = probe_camera(cfg.device)
+        except (AravisMissing, SensorFault) as exc:
+            reason = exc.message if isinstance(exc, SensorFault) else str(exc)
+            return dataclasses.replace(known, unchecked=f"the {where} did not answer ({reason})")
+        if cfg.pixel_format not in offered:
+            raise CameraFormatError("pixel_format", _not_offered(cfg.pixel_format, offered, where))
+        if cfg.roi is None and size is not None and (size[0] > sensor[0] or size[1] > sensor[1]):
+            field = "width" if size[0] > sensor[0] else "height"
+            raise CameraFormatError(field, f"{size[0]}x{size[1]} is larger than the "
+                                           f"{sensor[0]}x{sensor[1]} sensor of the {where}: set "
+                                           "camera.width and camera.height within it")
+        try:
+            region = region_from(cfg.roi, size, sensor)
+            check_bayer_offset(region, cfg.pixel_format)
+        except GigEConfigError as exc:
+            raise CameraFormatError("roi" if cfg.roi else "width", f"{exc} ({where})") from None
+        return dataclasses.replace(known, width_px=region[2], height_px=region[3],
+                                   source=f"{source}, {where}")
 
     def open(self) -> None:
         """Connect and configure the camera (AravisMissing, GigEConfigError or SensorFault).

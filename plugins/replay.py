@@ -12,7 +12,16 @@ from typing import ClassVar
 
 import cv2
 
-from plugins.base import CameraPlugin, Frame, PluginConfig, SensorFault
+from plugins.base import (
+    CameraFormatError,
+    CameraPlugin,
+    DeliveredFormat,
+    Frame,
+    PluginConfig,
+    SensorFault,
+)
+
+FORMAT_PROBE_FRAMES = 5     # frames tried for the archive's size before giving up
 
 
 class ReplayConfig(PluginConfig):
@@ -23,6 +32,28 @@ class ReplayCamera(CameraPlugin):
     name: ClassVar[str] = "replay"
     description: ClassVar[str] = "plays back the frames of an archive folder (frames.csv + frames/)"
     Config: ClassVar[type[PluginConfig]] = ReplayConfig
+
+    def delivered_format(self) -> DeliveredFormat:
+        """Size and bit depth of the archive's first readable frame; the colour cannot be told
+        (a Bayer mosaic is stored as one grey value a pixel)."""
+        if not self.config.archive:
+            return DeliveredFormat()
+        root = Path(self.config.archive)
+        try:
+            with open(root / "frames.csv", newline="") as fh:
+                files = [row.get("file") or "" for _, row in zip(range(FORMAT_PROBE_FRAMES),
+                                                                 csv.DictReader(fh))]
+        except OSError as exc:
+            raise CameraFormatError("archive", f"{root}: no frames.csv "
+                                               f"({exc.strerror or exc})") from None
+        for file in files:
+            image = cv2.imread(str(root / file), cv2.IMREAD_UNCHANGED)
+            if image is not None:
+                bits = 8 * image.dtype.itemsize
+                return DeliveredFormat(width_px=image.shape[1], height_px=image.shape[0],
+                                       pixel_format=f"{bits}-bit", source=f"{root / file}")
+        return DeliveredFormat(unchecked=f"none of the first {len(files)} frames of {root} "
+                                         "could be read")
 
     def open(self) -> None:
         if not self.config.archive:

@@ -13,7 +13,14 @@ import time
 from typing import ClassVar, Literal
 
 from pipeline.core import color_filter_of
-from plugins.base import CameraPlugin, Frame, PluginConfig, SensorFault
+from plugins.base import (
+    CameraFormatError,
+    CameraPlugin,
+    DeliveredFormat,
+    Frame,
+    PluginConfig,
+    SensorFault,
+)
 
 
 class SyntheticConfig(PluginConfig):
@@ -74,9 +81,26 @@ class SyntheticCamera(CameraPlugin):
     description: ClassVar[str] = "renders the captures of a simulator scenario in turn"
     Config: ClassVar[type[PluginConfig]] = SyntheticCameraConfig
 
+    def delivered_format(self) -> DeliveredFormat:
+        """The scenario's sensor size; the colour is the campaign's (it renders what is asked)."""
+        color = self._campaign_color()
+        try:
+            scenario = world(self.config.scenario, self.config.seed, self.config.noise, color)
+        except ValueError as exc:
+            raise CameraFormatError("scenario", str(exc)) from None
+        bits = self.config.bit_depth
+        pattern = color_filter_of(color)
+        pixel_format = f"Bayer{pattern[:2]}{bits}" if pattern else f"Mono{bits}"
+        return DeliveredFormat(width_px=scenario.width, height_px=scenario.height, color=color,
+                               pixel_format=pixel_format,
+                               source=f"scenario {self.config.scenario!r}")
+
+    def _campaign_color(self) -> str:
+        return getattr(getattr(self.context.campaign, "camera", None), "color", "mono")
+
     def open(self) -> None:
         # a colour camera (campaign camera.color) renders the raw Bayer mosaic
-        color = getattr(getattr(self.context.campaign, "camera", None), "color", "mono")
+        color = self._campaign_color()
         self.color_filter = color_filter_of(color)
         self._scenario, self._stage = open_world(self.config, color)
         self._boot_us = int(self.context.clock_us())     # the camera's own clock starts here

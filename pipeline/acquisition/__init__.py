@@ -1,5 +1,6 @@
 """Acquisition: the engine (bursts on schedule, series threads, one clock), its run report,
-``hivbdm acquire``, the camera clock fit and the archive import.
+``hivbdm acquire``, the camera section checked against the camera, the camera clock fit and the
+archive import.
 """
 
 from pipeline.acquisition._archive import (
@@ -18,6 +19,10 @@ from pipeline.acquisition._command import (
     print_progress,
     run_acquisition,
 )
+from pipeline.acquisition._devices import (
+    check_camera,
+    format_mismatches,
+)
 from pipeline.acquisition._engine import (
     Acquisition,
     continuous_mode,
@@ -28,8 +33,10 @@ __all__ = [
     "ArchiveError",
     "acquire_command",
     "check_archive",
+    "check_camera",
     "continuous_mode",
     "fit_camera_clock",
+    "format_mismatches",
     "format_time_us",
     "import_archive",
     "parse_time_us",

@@ -1,6 +1,7 @@
 """The command edge of acquisition: plugins from a campaign, one engine run, `hivbdm acquire`.
 
-No acquisition logic here: ``run_acquisition`` builds the plugins and hands them to
+No acquisition logic here: ``run_acquisition`` builds the plugins, checks that the camera
+section matches what the camera delivers (``_devices.check_camera``) and hands them to
 ``pipeline.acquisition._engine.Acquisition``; ``acquire_command`` adds the store, progress lines and a
 SIGTERM that stops as cleanly as Ctrl-C.
 """
@@ -12,6 +13,7 @@ import sys
 import threading
 from collections.abc import Callable
 
+from pipeline.acquisition._devices import check_camera
 from pipeline.acquisition._engine import Acquisition
 from pipeline.acquisition._report import AcquisitionReport
 from pipeline.config import load_campaign
@@ -41,9 +43,18 @@ def build_plugins(campaign, log: Callable[[str, str, str], None] | None = None):
 
 def run_acquisition(campaign, store, *, captures: int | None, stop_event=None, progress=None,
                     back_to_back: bool | None = None, continuous: bool | None = None,
-                    queue_frames: int = 24) -> AcquisitionReport:
-    """Acquire the campaign's sensors into ``store``: N captures (None: until stopped)."""
+                    queue_frames: int = 24, config_path: str | None = None,
+                    check_format: bool = True) -> AcquisitionReport:
+    """Acquire the campaign's sensors into ``store``: N captures (None: until stopped).
+
+    Before any capture, a camera section at odds with what the camera delivers is a ConfigError
+    naming ``config_path`` (``check_format=False``: the caller has checked already).
+    """
     camera, series = build_plugins(campaign)
+    if check_format and camera is not None:
+        note = check_camera(campaign, config_path, camera=camera)
+        if note:
+            print(f"note: {note}", file=sys.stderr)
     burst = campaign.camera.burst
     engine = Acquisition(
         camera, series, store, burst_frames=burst.frames, burst_fps=burst.fps,
@@ -73,11 +84,13 @@ def acquire_command(config_path: str, *, captures: int | None = None,
     """`hivbdm acquire CONFIG [--captures N] [--store S]`: until N captures, Ctrl-C or SIGTERM."""
     from pathlib import Path
 
-
     campaign = load_campaign(config_path)
     path = store or campaign.store
     if not path:
         raise UserError(f"{config_path}: store: not set; pass --store")
+    note = check_camera(campaign, config_path)           # before the store is created
+    if note:
+        print(f"note: {note} (checked again when it connects)", file=sys.stderr)
     target = CampaignStore.create(path, campaign_yaml=Path(config_path).read_text())
     what = f"{captures} captures" if captures is not None else "until Ctrl-C"
     print(f"acquiring {campaign.name!r} into {path}: {what}, bursts of "
@@ -91,7 +104,7 @@ def acquire_command(config_path: str, *, captures: int | None = None,
 
     with relay_signals({signal.SIGTERM: on_sigterm}):
         report = run_acquisition(campaign, target, captures=captures, stop_event=stop,
-                                 progress=print_progress)
+                                 progress=print_progress, check_format=False)
     for line in report.lines():
         print(line)
     if report.interrupted or terminated.is_set():
