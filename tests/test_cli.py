@@ -85,3 +85,57 @@ def test_process_with_a_missing_config_override(archive, tmp_path):
     assert run_cli("import", str(archive), "--store", str(store)).returncode == 0
     _one_line_error(run_cli("process", "--store", str(store), "--config", str(tmp_path / "none.yaml")),
                     "none.yaml", "cannot read")
+
+
+SYNTHETIC = """\
+name: rehearsal
+store: {store}
+camera:
+  plugin: synthetic
+  scenario: table4-y
+  width: {width}
+  height: {height}
+  intrinsics: {{fx: 10416.7, fy: 10416.7, cx: 1296, cy: 1024}}
+  burst: {{frames: 1, fps: 10}}
+targets:
+  moving:     {{cols: 5, rows: 4, square_mm: 31.75, roi: [660, 846, 1096, 1234]}}
+  stationary: {{cols: 5, rows: 4, square_mm: 31.75, roi: [1549, 782, 1928, 1170]}}
+schedule: {{every: 1s}}
+"""
+
+
+def test_a_camera_section_smaller_than_the_synthetic_renders_is_refused(tmp_path):
+    """640x480 against the synthetic camera's 2592x2048: one line at validate and at acquire,
+    before any capture (the store is not even created)."""
+    cfg, store = tmp_path / "c.yaml", tmp_path / "s.zarr"
+    cfg.write_text(SYNTHETIC.format(store=store, width=640, height=480))
+    needles = (f"{cfg}:6: camera.width, camera.height", "640x480", "2592x2048",
+               "set camera.width: 2592 and camera.height: 2048")
+    _one_line_error(run_cli("validate", str(cfg)), *needles)
+    _one_line_error(run_cli("acquire", str(cfg), "--captures", "1"), *needles)
+    assert not store.exists()
+
+
+def test_a_camera_section_matching_the_synthetic_renders_validates_and_acquires(tmp_path):
+    cfg, store = tmp_path / "c.yaml", tmp_path / "s.zarr"
+    cfg.write_text(SYNTHETIC.format(store=store, width=2592, height=2048))
+    out = run_cli("validate", str(cfg))
+    assert out.returncode == 0 and f"{cfg}: ok" in out.stdout and out.stderr == "", out.stderr
+    out = run_cli("acquire", str(cfg), "--captures", "1", timeout=120)
+    assert out.returncode == 0, out.stderr
+    assert "1 frames stored (0 flagged" in out.stdout
+
+
+def test_a_replayed_archive_of_another_size_is_refused_at_validate(archive, tmp_path):
+    from pipeline.config import load_campaign
+
+    text = (archive / "campaign.yaml").read_text()
+    campaign = load_campaign(archive / "campaign.yaml")
+    width, height = campaign.camera.width, campaign.camera.height
+    cfg = tmp_path / "replay.yaml"
+    cfg.write_text(text.replace("plugin: replay", f"plugin: replay\n  archive: {archive}", 1))
+    assert run_cli("validate", str(cfg)).returncode == 0
+    cfg.write_text(cfg.read_text().replace(f"width: {width}", f"width: {width // 2}", 1))
+    _one_line_error(run_cli("validate", str(cfg)), "camera.width:",
+                    f"{width // 2}x{height} but the replay camera delivers {width}x{height}",
+                    str(archive / "frames"))

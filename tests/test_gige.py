@@ -476,3 +476,113 @@ def test_engine_continuous_mode_cuts_one_stream_into_captures(emulator, tmp_path
     assert set(index.status) == {FrameStatus.OK}
     error_us = index.time_us - np.array([r["host_time_ns"] // 1000 for r in records])
     assert np.max(np.abs(error_us)) < 20_000              # camera clock mapped to the host's
+
+
+# --- the camera section against what the camera delivers -----------------------------------
+
+def gige_campaign(tmp_path, *camera_keys: str, width: int = WIDTH, height: int = HEIGHT,
+                  device: str = "127.0.0.1") -> Path:
+    """A campaign file whose camera is the gige plugin at ``device`` (extra keys as lines)."""
+    keys = "".join(f"  {line}\n" for line in camera_keys)
+    path = tmp_path / "gige.yaml"
+    path.write_text(f"name: gige\ncamera:\n  plugin: gige\n  device: {device}\n"
+                    f"  packet_size: 8192\n  width: {width}\n  height: {height}\n{keys}"
+                    "  intrinsics: {fx: 1000, fy: 1000, cx: 320, cy: 256}\n"
+                    "targets:\n"
+                    "  moving:     {cols: 5, rows: 4, square_mm: 31.75, roi: [0, 0, 300, 300]}\n"
+                    "  stationary: {cols: 5, rows: 4, square_mm: 31.75, roi: [320, 0, 640, 300]}\n")
+    return path
+
+
+def one_line_error(out) -> str:
+    assert out.returncode == 2, (out.returncode, out.stdout, out.stderr)
+    lines = out.stderr.strip().splitlines()
+    assert len(lines) == 1 and "Traceback" not in out.stderr, out.stderr
+    return lines[0]
+
+
+def test_an_unreachable_camera_at_validate_is_a_note_and_exit_0(tmp_path):
+    from tests.conftest import run_cli
+
+    cfg = gige_campaign(tmp_path, device="127.0.0.2")
+    out = run_cli("validate", str(cfg), timeout=120)
+    assert out.returncode == 0, out.stderr
+    assert f"{cfg}: ok" in out.stdout
+    assert out.stderr.strip() == ("note: could not check what the gige camera delivers: the "
+                                  "camera at 127.0.0.2 did not answer (Can't connect to device "
+                                  "at address '127.0.0.2')")
+
+
+def test_a_bayer_format_against_a_mono_section_needs_no_camera(tmp_path):
+    """The colour half of the check comes from pixel_format alone: an unreachable camera still
+    gets it."""
+    from pipeline.acquisition import check_camera
+    from pipeline.config import ConfigError, load_campaign
+
+    cfg = gige_campaign(tmp_path, "pixel_format: BayerRG8", device="127.0.0.2")
+    with pytest.raises(ConfigError) as err:
+        check_camera(load_campaign(cfg), cfg)
+    assert str(err.value) == (f"{cfg}:3: camera.color: 'mono' but the gige camera delivers "
+                              "BayerRG8 (an RGGB mosaic) frames (pixel_format 'BayerRG8'): set "
+                              "camera.color: bayer_rg")
+    matching = gige_campaign(tmp_path, "pixel_format: BayerRG8", "color: bayer_rg",
+                             device="127.0.0.2")
+    assert "did not answer" in check_camera(load_campaign(matching), matching)
+
+
+@pytest.mark.camera
+def test_validate_checks_the_section_against_the_camera(emulator, tmp_path):
+    """A colour camera (BayerRG8/12) against a mono section, a size off its sensor, an roi of
+    another size: one line each, exit 2; the matching section is ok, with no note."""
+    from tests.conftest import run_cli
+
+    emulator("--color", "bayer_rg")
+    line = one_line_error(run_cli("validate", str(gige_campaign(tmp_path))))
+    assert line.endswith("camera.pixel_format: 'Mono8' is not offered by the camera at "
+                         "127.0.0.1 (it offers BayerRG8, BayerRG12): a colour camera; set "
+                         "pixel_format: BayerRG8 and camera.color: bayer_rg")
+    line = one_line_error(run_cli("validate", str(gige_campaign(tmp_path,
+                                                                "pixel_format: BayerRG8"))))
+    assert "camera.color: 'mono' but the gige camera delivers BayerRG8 (an RGGB mosaic)" in line
+    line = one_line_error(run_cli("validate", str(gige_campaign(
+        tmp_path, "pixel_format: BayerRG8", "color: bayer_rg", width=2 * WIDTH))))
+    assert line.endswith(f"camera.width: {2 * WIDTH}x{HEIGHT} is larger than the "
+                         f"{WIDTH}x{HEIGHT} sensor of the camera at 127.0.0.1: set camera.width "
+                         "and camera.height within it")
+    line = one_line_error(run_cli("validate", str(gige_campaign(
+        tmp_path, "pixel_format: BayerRG8", "color: bayer_rg", "roi: [0, 0, 320, 256]"))))
+    assert (f"camera.width, camera.height: {WIDTH}x{HEIGHT} but the gige camera delivers "
+            "320x256 frames") in line
+    ok = gige_campaign(tmp_path, "pixel_format: BayerRG8", "color: bayer_rg")
+    out = run_cli("validate", str(ok))
+    assert out.returncode == 0 and out.stderr == "", out.stderr
+
+
+@pytest.mark.camera
+def test_acquire_refuses_a_mono_section_on_a_colour_camera_before_any_capture(emulator,
+                                                                               tmp_path):
+    from tests.conftest import run_cli
+
+    emu = emulator("--color", "bayer_rg")
+    cfg = gige_campaign(tmp_path, "pixel_format: BayerRG8")
+    out = run_cli("acquire", str(cfg), "--captures", "1", "--store", str(tmp_path / "s.zarr"),
+                  timeout=120)
+    assert "camera.color: 'mono'" in one_line_error(out)
+    assert not (tmp_path / "s.zarr").exists() and emu.served() == {}
+
+
+@pytest.mark.camera
+def test_the_probe_reads_a_camera_held_by_an_acquisition_without_taking_it(emulator, tmp_path):
+    """validate while acquisition streams: the probe reads registers only and leaves control
+    with the acquisition, whose next burst is whole."""
+    from pipeline.acquisition import check_camera
+    from pipeline.config import load_campaign
+
+    emulator()
+    camera, _ = make_camera(color="mono")
+    cfg = gige_campaign(tmp_path)
+    with camera:
+        camera.grab_burst(1, 20.0)
+        assert check_camera(load_campaign(cfg), cfg) is None
+        assert camera.link_alive()
+        assert all(f.status == FrameStatus.OK for f in camera.grab_burst(3, 20.0))

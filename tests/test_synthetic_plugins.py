@@ -139,3 +139,90 @@ def test_tilt_follows_the_camera_whatever_their_noise_profiles():
     expected = scn.true_tilt_deg(1)[1] + prof.tilt_offset_deg[1] + drift
     assert y.mean() == pytest.approx(expected, abs=0.002)
     assert abs(y.mean() - scn.true_tilt_deg(0)[1]) > 0.15          # not the rest pose
+
+
+# --- the camera section against what the camera delivers -----------------------------------
+
+SECTION = """\
+name: rehearsal
+camera:
+  plugin: synthetic
+  scenario: table4-y
+  width: {width}
+  height: {height}
+  color: {color}
+  intrinsics: {{fx: 10416.7, fy: 10416.7, cx: 1296, cy: 1024}}
+targets:
+  moving:     {{cols: 5, rows: 4, square_mm: 31.75, roi: [660, 846, 1096, 1234]}}
+  stationary: {{cols: 5, rows: 4, square_mm: 31.75, roi: [1549, 782, 1928, 1170]}}
+"""
+
+
+def campaign_file(tmp_path, width=2592, height=2048, color="mono"):
+    from pipeline.config import load_campaign
+
+    path = tmp_path / "campaign.yaml"
+    path.write_text(SECTION.format(width=width, height=height, color=color))
+    return path, load_campaign(path)
+
+
+def test_synthetic_camera_delivers_the_scenarios_size_in_the_campaigns_colour(tmp_path):
+    _, campaign = campaign_file(tmp_path, color="bayer_rg")
+    cam = SyntheticCamera(SyntheticCamera.Config(scenario="table2-x", bit_depth=16),
+                          SensorContext(section="camera", campaign=campaign))
+    delivered = cam.delivered_format()
+    scn = world("table2-x", 0, "default")
+    assert (delivered.width_px, delivered.height_px) == (scn.width, scn.height) == (2592, 2048)
+    assert delivered.color == "bayer_rg" and delivered.pixel_format == "BayerRG16"
+    assert "table2-x" in delivered.source and delivered.unchecked is None
+    mono = make(SyntheticCamera, FakeClock(), scenario="table2-x").delivered_format()
+    assert mono.color == "mono" and mono.pixel_format == "Mono8"
+
+
+def test_format_mismatches_name_the_fields_and_both_values():
+    from pipeline.acquisition import format_mismatches
+    from plugins.base import DeliveredFormat
+
+    delivered = DeliveredFormat(2592, 2048, "mono", "Mono8", "scenario 'table4-y'")
+    assert format_mismatches(2592, 2048, "mono", delivered, "synthetic") == []
+    assert format_mismatches(640, 480, "bayer_rg", DeliveredFormat(), "mine") == []   # untold
+    [(field, message)] = format_mismatches(640, 480, "mono", delivered, "synthetic")
+    assert field == "camera.width, camera.height"
+    assert message == ("640x480 but the synthetic camera delivers 2592x2048 frames (scenario "
+                       "'table4-y'): set camera.width: 2592 and camera.height: 2048")
+    [(field, message)] = format_mismatches(2592, 1024, "mono", delivered, "synthetic")
+    assert field == "camera.height" and message.endswith("set camera.height: 2048")
+    bayer = DeliveredFormat(2592, 2048, "bayer_rg", "BayerRG8", "pixel_format 'BayerRG8'")
+    [(field, message)] = format_mismatches(2592, 2048, "mono", bayer, "gige")
+    assert field == "camera.color"
+    assert message == ("'mono' but the gige camera delivers BayerRG8 (an RGGB mosaic) frames "
+                       "(pixel_format 'BayerRG8'): set camera.color: bayer_rg")
+    both = format_mismatches(640, 480, "mono", bayer, "gige")
+    assert [f for f, _ in both] == ["camera.width, camera.height", "camera.color"]
+
+
+def test_check_camera_is_one_line_naming_the_file_line_and_values(tmp_path):
+    from pipeline.acquisition import check_camera
+    from pipeline.config import ConfigError, load_campaign
+
+    path, matching = campaign_file(tmp_path)
+    assert check_camera(matching, path) is None
+    path, small = campaign_file(tmp_path, width=640, height=480)
+    with pytest.raises(ConfigError) as err:
+        check_camera(small, path)
+    assert str(err.value) == (f"{path}:5: camera.width, camera.height: 640x480 but the synthetic "
+                              "camera delivers 2592x2048 frames (scenario 'table4-y'): set "
+                              "camera.width: 2592 and camera.height: 2048")
+    with pytest.raises(ConfigError, match=r"^campaign 'rehearsal': camera.width"):
+        check_camera(small)                                    # no file: the campaign's name
+    path.write_text(path.read_text().replace("table4-y", "nowhere"))
+    with pytest.raises(ConfigError, match=r":4: camera.scenario: unknown scenario 'nowhere'"):
+        check_camera(load_campaign(path), path)
+
+
+def test_the_default_camera_plugin_tells_nothing():
+    class Mine(CameraPlugin):
+        name = "mine"
+
+    delivered = Mine(Mine.Config(), SensorContext(section="camera")).delivered_format()
+    assert (delivered.width_px, delivered.height_px, delivered.color) == (None, None, None)
