@@ -13,6 +13,7 @@ from pipeline.config import ConfigError
 from pipeline.core import UserError
 from pipeline.estimation import MissingDependencyError, UnknownMethodError
 from pipeline.processing import read_truth
+from plugins.base import CameraFormatError
 from plugins.gige import AravisMissing, GigEConfigError
 from plugins.registry import PluginError
 from stores import StoreError, StoreNotFoundError
@@ -22,6 +23,7 @@ USER_ERRORS = {
     ConfigError: ValueError, ArchiveError: ValueError, StoreError: ValueError,
     StoreNotFoundError: FileNotFoundError, PluginError: ValueError, GigEConfigError: ValueError,
     AravisMissing: ImportError, UnknownMethodError: ValueError, MissingDependencyError: ImportError,
+    CameraFormatError: ValueError,
 }
 # Errors that never reach the user as such: a sensor fault is logged, counted and retried;
 # a CX-1 line error is one bad sentence.
