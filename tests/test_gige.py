@@ -508,9 +508,9 @@ def test_an_unreachable_camera_at_validate_is_a_note_and_exit_0(tmp_path):
     out = run_cli("validate", str(cfg), timeout=120)
     assert out.returncode == 0, out.stderr
     assert f"{cfg}: ok" in out.stdout
-    assert out.stderr.strip() == ("note: could not check what the gige camera delivers: the "
-                                  "camera at 127.0.0.2 did not answer (Can't connect to device "
-                                  "at address '127.0.0.2')")
+    note = out.stderr.strip()                  # the reason in brackets is Aravis' own words
+    assert "\n" not in note and note.startswith("note: could not check what the gige camera "
+                                                "delivers: the camera at 127.0.0.2 did not answer (")
 
 
 def test_a_bayer_format_against_a_mono_section_needs_no_camera(tmp_path):
