@@ -119,7 +119,7 @@ def cmd_export(args) -> int:
 
 def cmd_report(args) -> int:
 
-    index = write_report(args.store, args.out, truth=args.truth)
+    index = write_report(args.store, args.out, version=args.version, truth=args.truth)
     print(f"wrote {index}")
     return 0
 
@@ -219,6 +219,8 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--store", required=True)
     s.add_argument("--out", required=True)
     s.add_argument("--truth", help="truth.csv of a synthetic archive, to plot errors")
+    s.add_argument("--version", help="a result version (id or name) instead of the current "
+                   "results; needs a store with result versions (`hivbdm results`)")
     s.set_defaults(func=cmd_report)
 
     s = sub.add_parser("campaign", help="scheduled multi-day campaigns")

@@ -25,9 +25,17 @@ from pipeline.processing._compose import (
 )
 from pipeline.processing._report import (
     PAPER_RESULTS,
+    read_report_results,
     read_truth,
     rmse_table,
     write_report,
+)
+from pipeline.processing._report_data import (
+    AlertStatus,
+    Threshold,
+    alert_states,
+    break_at_gaps,
+    thresholds_from_yaml,
 )
 from pipeline.processing._steps import (
     LoadedRun,
@@ -46,12 +54,16 @@ from pipeline.processing._steps import (
 __all__ = [
     "PAPER_RESULTS",
     "SLOW_SHIMMER_RATIO",
+    "AlertStatus",
     "AssembledCaptures",
     "BurstMeans",
     "LoadedRun",
+    "Threshold",
+    "alert_states",
     "assemble",
     "assemble_captures",
     "average_bursts",
+    "break_at_gaps",
     "burst_scatter_sigma_deg",
     "check_methods",
     "compose_results",
@@ -63,6 +75,7 @@ __all__ = [
     "load_campaign_for",
     "open_run",
     "pending_detection",
+    "read_report_results",
     "read_truth",
     "rmse_table",
     "shrunk_sigma_px",
@@ -70,6 +83,7 @@ __all__ = [
     "solve_options",
     "store_result",
     "summarize",
+    "thresholds_from_yaml",
     "tilt_sigma_note",
     "window_means",
     "write_report",

@@ -1,29 +1,46 @@
-"""Plots (PNG) and an HTML summary of a store's results; truth and paper figures when given."""
+"""The field report: PNG plots and an index.html of a store's results, with what a monitoring
+engineer reads first on top (alert state, latest values with σ, gaps); truth and the paper's
+figures when given (synthetic campaigns, the demo).
+
+The figures are ``_report_plots``; what they show is computed in ``_report_data`` (pure).
+"""
 
 from __future__ import annotations
 
 import csv
+import datetime as dt
 import html
+import inspect
 import json
 from pathlib import Path
 
 import numpy as np
 
-from pipeline.core import UserError, redact
+from pipeline.core import Quality, UserError, redact
 from pipeline.estimation import method_names
+from pipeline.processing._report_data import (
+    AlertStatus,
+    Threshold,
+    alert_states,
+    fmt_value,
+    gaps,
+    latest_solved,
+    thresholds_from_yaml,
+)
+from pipeline.processing._report_plots import (
+    AXES,
+    columns,
+    plot_camera,
+    plot_displacement,
+    plot_error_series,
+    plot_errors,
+    plot_lvdt,
+    plot_quality,
+    time_us,
+)
 from stores import CampaignStore
 
-# Plot colours in the registry's order (stationary, target, tilt, graph, then any added method).
-METHOD_PALETTE = ("#9e9e9e", "#e07b39", "#3a7dc9", "#2e9e5b", "#8e44ad", "#c0392b", "#16a085")
-FIXED_CAMERA_METHOD = "stationary"    # assumes the camera did not move: no camera motion to plot
 PAPER_RESULTS = Path(__file__).with_name("paper_results.json")
-AXES = ("x", "y", "z")
-
-
-def method_color(method: str) -> str | None:
-    """The plot colour of a registered method (None, matplotlib's next, for others)."""
-    names = method_names()
-    return METHOD_PALETTE[names.index(method) % len(METHOD_PALETTE)] if method in names else None
 
 
 def read_truth(path: str | Path) -> dict[int, np.ndarray]:
@@ -61,172 +78,64 @@ def rmse_table(results: dict, truth: dict[int, np.ndarray]) -> dict[str, dict]:
     return table
 
 
-def _plot_displacements(results, truth, out: Path) -> Path:
-    import matplotlib
+# --- reading ---------------------------------------------------------------------------------
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, axes = plt.subplots(3, 1, figsize=(11, 8.5), sharex=True, constrained_layout=True)
-    for k, (ax, a) in enumerate(zip(axes, AXES)):
-        for method, ds in results.items():
-            t = ds["time"].values
-            d = ds[f"d{a}_mm"].values
-            s = ds[f"s{a}_mm"].values
-            d, s = (d[:, 0], s[:, 0]) if d.ndim == 2 else (d, s)
-            color = method_color(method)
-            ax.plot(t, d, "o-", ms=3, lw=1, color=color, label=method)
-            if np.isfinite(s).any():
-                ax.fill_between(t, d - 2 * s, d + 2 * s, color=color, alpha=0.2, lw=0)
-            lost = ~np.isfinite(d)
-            if lost.any():
-                ax.plot(t[lost], np.zeros(lost.sum()), "x", color="red", ms=7,
-                        label=f"{method}: no result (flagged)")
-        if truth:
-            ds0 = next(iter(results.values()))
-            tt = [truth.get(int(c), np.full(3, np.nan))[k] for c in ds0["capture"].values]
-            ax.plot(ds0["time"].values, tt, "k--", lw=1.2, label="truth")
-        ax.set_ylabel(f"d{a} (mm)\n{['right', 'down', 'away'][k]}")
-        ax.grid(alpha=0.3)
-    axes[0].legend(loc="upper left", fontsize=8, ncol=3)
-    axes[0].set_title("Displacement of the monitored target (shaded: ±2σ)")
-    path = out / "displacement.png"
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+def _store_versions(store) -> bool:
+    """Whether this store's ``read_results`` takes a ``version`` (result versions)."""
+    return "version" in inspect.signature(store.read_results).parameters
 
 
-def _plot_error_series(results, truth, out: Path) -> Path:
-    """Estimate minus truth per capture and axis, with ±2σ bands: what a reviewer checks first."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, axes = plt.subplots(3, 1, figsize=(11, 8.5), sharex=True, constrained_layout=True)
-    off_scale = []
-    for k, (ax, a) in enumerate(zip(axes, AXES)):
-        spans = []
-        for method, ds in results.items():
-            caps = ds["capture"].values
-            d = ds[f"d{a}_mm"].values
-            s = ds[f"s{a}_mm"].values
-            d, s = (d[:, 0], s[:, 0]) if d.ndim == 2 else (d, s)
-            err = d - np.array([truth.get(int(c), np.full(3, np.nan))[k] for c in caps])
-            color = method_color(method)
-            ax.plot(caps, err, "o-", ms=3, lw=1, color=color, label=method)
-            if np.isfinite(s).any():
-                ax.fill_between(caps, -2 * s, 2 * s, color=color, alpha=0.15, lw=0)
-            if method != FIXED_CAMERA_METHOD or len(results) == 1:
-                spans.append(np.nanmax(np.abs(np.concatenate([err, 2 * np.nan_to_num(s)]))))
-        if spans and np.isfinite(max(spans)):
-            lim = 1.15 * max(max(spans), 1e-3)
-            ax.set_ylim(-lim, lim)
-            if FIXED_CAMERA_METHOD in results and len(results) > 1:
-                off_scale.append(a)
-        ax.axhline(0, color="black", lw=0.8)
-        ax.set_ylabel(f"error d{a} (mm)")
-        ax.grid(alpha=0.3)
-    axes[-1].set_xlabel("capture")
-    axes[0].legend(loc="upper left", fontsize=8, ncol=4)
-    note = " (y range set by the other methods; 'stationary' may run off scale)" if off_scale else ""
-    axes[0].set_title("Error against truth per capture (shaded: ±2σ around zero)" + note, fontsize=10)
-    path = out / "error_series.png"
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+def read_report_results(store, version: str | None = None) -> dict:
+    """{method: dataset} in registry order: the current results, or each method's version
+    ``version`` (its id or its name); a version no method has is a UserError."""
+    current = [m for m in method_names() if m in store.methods()]
+    if version is None:
+        return {m: ds for m in current if (ds := store.read_results(m)) is not None}
+    if not _store_versions(store):
+        raise UserError(f"{store.path}: --version: this store has no result versions "
+                        "(only the current result of each method)")
+    rows = store.result_versions()
+    match = [r for r in rows if version in (str(r.get("version")), str(r.get("name")))]
+    if not match:
+        have = ", ".join(sorted({str(r.get("name") or r.get("version")) for r in rows})) or "none"
+        raise UserError(f"{store.path}: --version {version}: no such result version (have: {have})")
+    order = {m: i for i, m in enumerate(method_names())}
+    match.sort(key=lambda r: order.get(r["method"], len(order)))
+    return {r["method"]: store.read_results(r["method"], version=r["version"]) for r in match}
 
 
-def _plot_errors(table, paper: dict | None, out: Path) -> Path:
-    import matplotlib
+# --- the report ------------------------------------------------------------------------------
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    methods = list(table)
-    fig, ax = plt.subplots(figsize=(9, 4.5), constrained_layout=True)
-    width = 0.8 / (len(methods) + (1 if paper else 0))
-    x = np.arange(3)
-    for i, m in enumerate(methods):
-        ax.bar(x + i * width, table[m]["rmse"], width, color=method_color(m), label=m)
-        for j, v in enumerate(table[m]["rmse"]):
-            if np.isfinite(v):
-                ax.text(x[j] + i * width, v, f"{v:.2f}", ha="center", va="bottom", fontsize=7)
-    if paper:
-        vals = [paper.get(f"rmse_{a}", np.nan) for a in AXES]
-        ax.bar(x + len(methods) * width, vals, width, color="white", edgecolor="black", hatch="//",
-               label="paper HIVBDM (Table 4)")
-    ax.set_xticks(x + width * (len(methods) - (0 if paper else 1)) / 2, ["x (right)", "y (down)", "z (away)"])
-    ax.set_ylabel("RMSE against truth (mm)")
-    ax.set_yscale("log")
-    ax.set_title("Error per axis and method")
-    ax.legend(fontsize=8)
-    ax.grid(alpha=0.3, axis="y")
-    path = out / "errors.png"
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
-
-
-def _plot_camera(results, out: Path) -> Path | None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    moving = [m for m in reversed(method_names()) if m in results and m != FIXED_CAMERA_METHOD]
-    if not moving:
-        return None
-    ds = results[moving[0]]
-    fig, axes = plt.subplots(3, 1, figsize=(11, 7), sharex=True, constrained_layout=True)
-    t = ds["time"].values
-    for a in AXES:
-        axes[0].plot(t, ds[f"camera_t{a}_mm"].values, "o-", ms=3, label=f"t{a}")
-        axes[1].plot(t, ds[f"camera_r{a}_deg"].values * 1e3, "o-", ms=3, label=f"r{a}")
-    axes[0].set_ylabel("camera motion (mm)")
-    axes[1].set_ylabel("camera rotation (mdeg)")
-    for name, label in (("tilt_x_deg", "tilt x"), ("tilt_y_deg", "tilt y")):
-        if name in ds:
-            axes[2].plot(t, (ds[name].values - np.nanmean(ds[name].values)) * 1e3, "o-", ms=3, label=label)
-    axes[2].set_ylabel("CX-1 tilt − mean (mdeg)")
-    if "temperature_c" in ds and np.isfinite(ds["temperature_c"].values).any():
-        ax2 = axes[2].twinx()
-        ax2.plot(t, ds["temperature_c"].values, color="#b03a2e", lw=1, label="temperature")
-        ax2.set_ylabel("°C", color="#b03a2e")
-    for ax in axes:
-        ax.grid(alpha=0.3)
-        ax.legend(loc="center left", bbox_to_anchor=(1.09, 0.5), fontsize=8, frameon=False)
-    axes[0].set_title(f"Camera motion relative to the reference capture ({ds.attrs.get('method')})")
-    path = out / "camera.png"
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
-
-
-def write_report(store_path: str, out_dir: str, truth: str | None = None,
-                 paper_case: str | None = None) -> Path:
-    """Write PNG plots and index.html for every method in the store; return the HTML path."""
-    store = CampaignStore.open(store_path, mode="r")
-    results = {m: store.read_results(m) for m in method_names() if m in store.methods()}
+def write_report(store: str | CampaignStore, out_dir: str, version: str | None = None, *,
+                 truth: str | None = None, paper_case: str | None = None) -> Path:
+    """Write the PNG plots and index.html of the store's current results (or of result
+    version ``version``); return the HTML path."""
+    if not isinstance(store, CampaignStore):
+        store = CampaignStore.open(str(store), mode="r")
+    results = read_report_results(store, version)
     if not results:
-        raise UserError(f"{store_path}: no results yet; run `hivbdm process --store {store_path}`")
+        raise UserError(f"{store.path}: no results yet; run `hivbdm process --store {store.path}`")
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     truth_map = read_truth(truth) if truth else {}
-    images = [_plot_displacements(results, truth_map, out)]
+    thresholds = thresholds_from_yaml(store.campaign_yaml())
+    images = [plot_displacement(results, truth_map, thresholds, out)]
+    if any("level_dx_mm" in ds for ds in results.values()):
+        images.append(plot_displacement(results, {}, thresholds, out, prefix="level_d",
+                                        name="level.png"))
     rows = []
     if truth_map:
         table = rmse_table(results, truth_map)
-        paper = _paper_figures(paper_case)
-        images.append(_plot_error_series(results, truth_map, out))
-        images.append(_plot_errors(table, paper, out))
+        images.append(plot_error_series(results, truth_map, out))
+        images.append(plot_errors(table, _paper_figures(paper_case), out))
         for m, r in table.items():
             rows.append((m, r["n"], r["total"], *r["rmse"], *r["mean_sigma"]))
-    cam = _plot_camera(results, out)
-    if cam:
-        images.append(cam)
+    images += [plot_camera(results, out), plot_lvdt(results, out),
+               plot_quality(results, store.read_detections(), out)]
+    alerts = alert_states(store.events(section="alert"))
     index = out / "index.html"
-    index.write_text(_html(store, results, rows, images, paper_case))
+    index.write_text(_html(store, results, rows, [i for i in images if i], alerts, thresholds,
+                           version))
     return index
 
 
@@ -237,36 +146,182 @@ def _paper_figures(case: str | None) -> dict | None:
     return data.get("table4_moving_camera_stationary_target_plus_tilt", {}).get(case)
 
 
-def _html(store, results, rows, images, paper_case) -> str:
-    def cell(v):
-        return "" if isinstance(v, float) and not np.isfinite(v) else (f"{v:.3f}" if isinstance(v, float) else v)
+# --- HTML ------------------------------------------------------------------------------------
 
-    head = ("<html><head><meta charset='utf-8'><title>hivbdm report</title>"
-            "<style>body{font-family:sans-serif;margin:2em}td,th{padding:4px 10px;text-align:right}"
-            "table{border-collapse:collapse}tr:nth-child(even){background:#f3f3f3}</style></head><body>")
-    parts = [head,
-             f"<h1>hivbdm report</h1><p>store: <code>{html.escape(redact(str(store.path)))}</code></p>"]
+CAPTIONS = {
+    "displacement.png": "Displacement per axis and method; shaded ±2σ, dashed red lines: alert "
+                        "thresholds, grey spans: no captures.",
+    "level.png": "Displacement in the level frame (tilt sensor's gravity): settlement is "
+                 "level_dy.",
+    "error_series.png": "Error against truth per capture.",
+    "errors.png": "RMSE against truth per axis.",
+    "camera.png": "Camera motion, tilt and temperature at each capture (cf. the paper's "
+                  "Figure 5 b–c).",
+    "lvdt.png": "LVDT against the camera's vertical motion.",
+    "quality.png": "Detection quality: corners used, reprojection RMS, frames not fully detected.",
+}
+STYLE = ("body{font-family:sans-serif;margin:2em;max-width:1500px}td,th{padding:4px 10px;"
+         "text-align:right}th{background:#e8e8e8}table{border-collapse:collapse;margin-bottom:1em}"
+         "tr:nth-child(even){background:#f6f6f6}td.l,th.l{text-align:left}.active{color:#b03a2e;"
+         "font-weight:bold}.ok{color:#1e8449}.muted{color:#777}figure{margin:1.5em 0}")
+
+
+def utc(t_us: int) -> str:
+    """'2026-06-01 08:00:00 UTC'."""
+    return dt.datetime.fromtimestamp(t_us / 1e6, dt.UTC).strftime("%Y-%m-%d %H:%M:%S UTC")
+
+
+def _duration(seconds: float) -> str:
+    if seconds >= 86400:
+        return f"{seconds / 86400:.1f} d"
+    if seconds >= 3600:
+        return f"{seconds / 3600:.1f} h"
+    return f"{seconds / 60:.0f} min" if seconds >= 60 else f"{seconds:.0f} s"
+
+
+def _cell(v) -> str:
+    if isinstance(v, (float, np.floating)):
+        return "—" if not np.isfinite(v) else f"{v:.3f}"
+    return html.escape(str(v))
+
+
+def _table(header: list[str], rows: list[list], left: int = 1) -> str:
+    th = "".join(f"<th class='l'>{h}</th>" if i < left else f"<th>{h}</th>"
+                 for i, h in enumerate(header))
+    body = "".join("<tr>" + "".join(f"<td class='l'>{c}</td>" if i < left else f"<td>{c}</td>"
+                                    for i, c in enumerate(r)) + "</tr>" for r in rows)
+    return f"<table><tr>{th}</tr>{body}</table>"
+
+
+def _alerts_html(alerts: list[AlertStatus], thresholds: list[Threshold]) -> str:
+    active = [a for a in alerts if a.active]
+    parts = ["<h2>Alerts</h2>"]
+    if active:
+        parts.append(f"<p class='active'>{len(active)} active alert{'s' * (len(active) > 1)}</p>")
+    elif alerts:
+        parts.append("<p class='ok'>no active alert</p>")
+    else:
+        parts.append("<p class='ok'>no alert events recorded</p>")
+    if alerts:
+        rows = [[html.escape(a.rule),
+                 "<span class='active'>ACTIVE</span>" if a.active else "resolved",
+                 utc(a.since_us), utc(a.last_us), html.escape(a.kind), html.escape(a.message)]
+                for a in alerts]
+        parts.append(_table(["rule", "state", "since", "last event", "last kind", "message"],
+                            rows, left=6))
+    if thresholds:
+        rows = [[html.escape(t.rule), t.axis, html.escape(t.target or "(the monitored target)"),
+                 html.escape(t.label().split(": ", 1)[1])] for t in thresholds]
+        parts.append("<p>Thresholds (the campaign's <code>alerts:</code> rules), drawn on the "
+                     "plots:</p>" + _table(["rule", "axis", "target", "limit"], rows, left=3))
+    return "\n".join(parts)
+
+
+def _latest_html(results: dict) -> str:
+    rows = []
+    for method, ds in results.items():
+        i = latest_solved(ds["quality"].values)
+        if i is None:
+            rows.append([method, "", "no capture solved", "—", "—", "—", "", ""])
+            continue
+        cap, t = int(ds["capture"].values[i]), int(time_us(ds)[i])
+        for target, _ in columns(ds, "dx_mm"):
+            vals = []
+            for a in AXES:
+                d, s = dict(columns(ds, f"d{a}_mm"))[target][i], dict(columns(ds, f"s{a}_mm"))[target][i]
+                vals.append(fmt_value(d, s))
+            level = ""
+            if "level_dy_mm" in ds:
+                ls = dict(columns(ds, "level_sy_mm")).get(target)
+                level = fmt_value(dict(columns(ds, "level_dy_mm"))[target][i],
+                                  np.nan if ls is None else ls[i])
+            rows.append([html.escape(method + (f" ({target})" if target else "")), cap, utc(t),
+                         *vals, level, Quality(int(ds["quality"].values[i])).name.lower()])
+    header = ["method", "capture", "time", "dx (right)", "dy (down)", "dz (away)",
+              "level dy (settlement)", "quality"]
+    parts = ["<h2>Latest values</h2>",
+             "<p>Last solved capture of each method, ± one σ (“no σ”: the method gives none).</p>",
+             _table(header, rows, left=1)]
+    ds = next(iter(results.values()))
+    i = latest_solved(ds["quality"].values)
+    if i is None:
+        i = len(ds["capture"]) - 1
+    sensors = [(n, label, unit) for n, label, unit in
+               (("tilt_x_deg", "tilt x", "deg"), ("tilt_y_deg", "tilt y", "deg"),
+                ("temperature_c", "temperature", "°C"), ("lvdt_mm", "LVDT", "mm")) if n in ds]
+    if sensors:
+        cells = [fmt_value(ds[n].values[i], digits={"deg": 4, "mm": 3}.get(unit, 2), unit=unit,
+                           signed=unit != "°C")
+                 for n, _, unit in sensors]
+        parts.append(f"<p>Sensors at capture {int(ds['capture'].values[i])} (burst means):</p>"
+                     + _table([s[1] for s in sensors], [cells], left=0))
+    return "\n".join(parts)
+
+
+def _captures_html(store, results: dict) -> str:
+    ds = next(iter(results.values()))
+    t = time_us(ds)
+    parts = ["<h2>Captures</h2>"]
+    if not len(t):
+        return parts[0] + "<p>none</p>"
+    step = float(np.median(np.diff(t))) / 1e6 if len(t) > 1 else 0.0
+    q = ds["quality"].values
+    parts.append(f"<p>{len(t)} captures from {utc(int(t[0]))} to {utc(int(t[-1]))}"
+                 + (f", median spacing {_duration(step)}" if step else "")
+                 + f"; {int((q <= Quality.DEGRADED).sum())} solved.</p>")
+    found = gaps(t)
+    if found:
+        rows = [[utc(a), utc(b), _duration((b - a) / 1e6)] for a, b in found]
+        parts.append(f"<p>{len(found)} gap{'s' * (len(found) > 1)} (more than 3× the median "
+                     "spacing between captures), drawn as breaks:</p>"
+                     + _table(["last capture before", "first capture after", "length"], rows, 2))
+    recorded = store.events(section="acquisition", kind="gap")
+    if recorded:
+        rows = [[utc(e["time_us"]), html.escape(e["message"])] for e in recorded[-20:]]
+        parts.append("<p>Acquisition gaps recorded in the store (last 20):</p>"
+                     + _table(["time", "message"], rows, left=2))
+    return "\n".join(parts)
+
+
+def _html(store, results, rows, images, alerts, thresholds, version) -> str:
+    yaml_name = ""
+    try:
+        import yaml
+
+        doc = yaml.safe_load(store.campaign_yaml() or "") or {}
+        yaml_name = str(doc.get("name", "")) if isinstance(doc, dict) else ""
+    except Exception:  # noqa: BLE001 - a title is not worth failing the report for
+        yaml_name = ""
+    title = "hivbdm field report" + (f" — {html.escape(yaml_name)}" if yaml_name else "")
+    now = dt.datetime.now(dt.UTC).strftime("%Y-%m-%d %H:%M:%S UTC")
+    which = f"result version <b>{html.escape(version)}</b>" if version else "current results"
+    head = (f"<html><head><meta charset='utf-8'><title>{title}</title><style>{STYLE}</style>"
+            "</head><body>")
+    where = (f"<p>store: <code>{html.escape(redact(str(store.path)))}</code>; {which}; "
+             f"written {now}</p>")
+    parts = [head, f"<h1>{title}</h1>", where,
+             _alerts_html(alerts, thresholds), _latest_html(results), _captures_html(store, results)]
     if rows:
-        parts.append("<h2>Accuracy against truth (mm)</h2><table><tr><th>method</th><th>solved</th>"
-                     "<th>captures</th><th>RMSE x</th><th>RMSE y</th><th>RMSE z</th>"
-                     "<th>mean σx</th><th>mean σy</th><th>mean σz</th></tr>")
-        for r in rows:
-            parts.append("<tr>" + "".join(f"<td>{cell(v)}</td>" for v in r) + "</tr>")
-        parts.append("</table>")
+        parts.append("<h2>Accuracy against truth (mm)</h2>" + _table(
+            ["method", "solved", "captures", "RMSE x", "RMSE y", "RMSE z", "mean σx", "mean σy",
+             "mean σz"], [[_cell(v) for v in r] for r in rows]))
     parts.append("<h2>Methods</h2><ul>")
     for m, ds in results.items():
         q = ds["quality"].values
-        parts.append(f"<li><b>{m}</b>: {int((q <= 1).sum())}/{len(q)} captures solved; "
-                     f"created {html.escape(str(ds.attrs.get('created', '')))}</li>")
+        ver = ds.attrs.get("version") or ds.attrs.get("version_name")
+        parts.append(f"<li><b>{html.escape(m)}</b>: {int((q <= Quality.DEGRADED).sum())}/{len(q)} "
+                     f"captures solved; created {html.escape(str(ds.attrs.get('created', '')))}"
+                     + (f"; version {html.escape(str(ver))}" if ver else "") + "</li>")
     parts.append("</ul>")
     counts = store.event_counts()
     if counts:
-        parts.append("<h2>Sensor events</h2><table><tr><th>section</th><th>kind</th><th>count</th></tr>")
-        for sec, kinds in counts.items():
-            for kind, n in kinds.items():
-                parts.append(f"<tr><td>{html.escape(sec)}</td><td>{html.escape(kind)}</td><td>{n}</td></tr>")
-        parts.append("</table>")
+        parts.append("<h2>Events</h2>" + _table(
+            ["section", "kind", "count"],
+            [[html.escape(s), html.escape(k), n] for s, kinds in counts.items() for k, n in kinds.items()],
+            left=2))
     for img in images:
-        parts.append(f"<p><img src='{img.name}' style='max-width:100%'></p>")
+        caption = CAPTIONS.get(img.name, "")
+        parts.append(f"<figure><img src='{img.name}' style='max-width:100%'>"
+                     f"<figcaption>{html.escape(caption)}</figcaption></figure>")
     parts.append("</body></html>")
     return "\n".join(parts)

@@ -31,6 +31,7 @@ from pipeline.processing import (
     solve_method,
     store_result,
     summarize,
+    write_report,
 )
 from stores import CampaignStore
 
@@ -64,10 +65,17 @@ def store_task(run: LoadedRun, method: str, assembled: AssembledCaptures,
     return summarize(method, result)
 
 
+@task(name="report", cache_policy=NO_CACHE)
+def report_task(store_path: str, report_dir: str) -> str:
+    return str(write_report(store_path, report_dir))
+
+
 @flow(name="hivbdm-process", log_prints=True)
 def process_flow(store_path: str, methods: list[str], reference: int | None = None,
-                 force: bool = False, config_path: str | None = None) -> list[str]:
-    """Detect every frame not yet detected, then solve and store each method."""
+                 force: bool = False, config_path: str | None = None,
+                 report_dir: str | None = None) -> list[str]:
+    """Detect every frame not yet detected, then solve and store each method; with
+    ``report_dir``, refresh the field report there once the results are stored."""
     logger = get_run_logger()
     run = None
     try:
@@ -87,7 +95,19 @@ def process_flow(store_path: str, methods: list[str], reference: int | None = No
         _log_run(store_path, run, "failed", f"{type(exc).__name__}: {exc}")
         raise
     _log_run(store_path, run, "completed", "; ".join(lines))
+    if report_dir and lines:
+        _refresh_report(store_path, report_dir)
     return lines
+
+
+def _refresh_report(store_path: str, report_dir: str) -> None:
+    """The report after a completed run; its failure is logged, not the run's (the results
+    are stored)."""
+    try:
+        get_run_logger().info("report: %s", report_task(store_path, report_dir))
+    except Exception as exc:  # noqa: BLE001 - a report must not fail the stored run
+        get_run_logger().warning("report not written to %s: %s: %s", report_dir,
+                                 type(exc).__name__, exc)
 
 
 def _log_run(store_path: str, run: LoadedRun | None, kind: str, message: str) -> None:
