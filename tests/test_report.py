@@ -122,15 +122,19 @@ def test_values_as_text_never_say_nan():
 
 
 def test_band_visibility_and_the_residual_from_smooth():
-    t = np.arange(50.0)
-    motion = 10.0 * np.sin(t / 8)                    # mm: dwarfs a 0.05 mm sigma
-    assert not band_visible([motion], [np.full(50, 0.05)])
-    assert band_visible([motion], [np.full(50, 0.5)])
-    assert band_visible([motion], [np.full(50, np.nan)])   # no σ: no band to lose
-    rng = np.random.default_rng(0)
-    noisy = motion + rng.normal(0, 0.05, 50)
-    r = residual_from_smooth(noisy)
-    assert np.nanstd(r[3:-3]) < 0.1 < np.std(noisy)        # the motion is gone, the scatter stays
+    t = np.arange(60.0)
+    motion = 0.2 * t + 3.0 * np.sin(t / 15)          # mm: a drift that dwarfs a 0.05 mm sigma
+    assert not band_visible([motion], [np.full(60, 0.05)])
+    assert band_visible([motion], [np.full(60, 0.5)])
+    assert band_visible([motion], [np.full(60, np.nan)])   # no σ: no band to lose
+    noisy = motion + np.random.default_rng(0).normal(0, 0.05, 60)
+    r = residual_from_smooth(noisy, t)
+    assert 0.03 < np.std(r) < 0.07                         # the drift is gone, the scatter stays
+    assert np.abs(residual_from_smooth(motion, t)).max() < 0.02
+    gap = noisy.copy()
+    gap[20:25] = np.nan                                    # NaN stays NaN, neighbours still fit
+    r = residual_from_smooth(gap, t)
+    assert np.isnan(r[20:25]).all() and np.isfinite(np.delete(r, range(20, 25))).all()
 
 
 # --- on a processed store --------------------------------------------------------------------

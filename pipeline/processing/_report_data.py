@@ -11,7 +11,7 @@ import yaml
 from pipeline.core import Quality
 
 GAP_FACTOR = 3.0          # a gap: time between captures above this many times the median spacing
-SMOOTH_CAPTURES = 5       # running median used for the residual-from-smooth panels
+SMOOTH_CAPTURES = 5       # captures in the local line of the residual-from-smooth panels
 BAND_VISIBLE_FRACTION = 0.05   # a ±2σ band narrower than this share of the axis range is invisible
 ALERT_KINDS = ("raised", "repeated", "resolved")
 DISPLACEMENT_AXES = ("dx", "dy", "dz", "level_dx", "level_dy", "level_dz")
@@ -53,22 +53,33 @@ def break_at_gaps(time_us: np.ndarray, *values: np.ndarray,
 
 # --- smoothing and band visibility ----------------------------------------------------------
 
-def running_median(values: np.ndarray, window: int = SMOOTH_CAPTURES) -> np.ndarray:
-    """Centred running median over ``window`` samples, ignoring NaN (NaN where all are)."""
+def local_line(values: np.ndarray, x: np.ndarray | None = None,
+               window: int = SMOOTH_CAPTURES) -> np.ndarray:
+    """Each sample's value on a straight line fitted (least squares, over ``x``, default the
+    index) to the ``window`` nearest finite samples around it: follows drifts and ramps
+    without following the scatter; NaN where fewer than 3 finite samples are near."""
     v = np.asarray(values, dtype=float)
-    half = window // 2
-    padded = np.pad(v, half, mode="constant", constant_values=np.nan)
-    stack = np.lib.stride_tricks.sliding_window_view(padded, 2 * half + 1)
+    x = np.arange(len(v), dtype=float) if x is None else np.asarray(x, dtype=float)
+    ok = np.flatnonzero(np.isfinite(v))
     out = np.full(len(v), np.nan)
-    ok = np.isfinite(stack).any(axis=1)
-    out[ok] = np.nanmedian(stack[ok], axis=1)
+    if len(ok) < 3:
+        return out
+    for i in range(len(v)):
+        pos = int(np.searchsorted(ok, i))
+        lo = min(max(pos - window // 2, 0), max(len(ok) - window, 0))
+        near = ok[lo: lo + window]
+        xs = x[near] - x[i]
+        if np.ptp(xs) == 0:
+            continue
+        out[i] = np.polyfit(xs, v[near], 1)[1]     # the line at x[i]
     return out
 
 
-def residual_from_smooth(values: np.ndarray, window: int = SMOOTH_CAPTURES) -> np.ndarray:
-    """Values minus their running median: the scatter a ±2σ band should cover."""
+def residual_from_smooth(values: np.ndarray, x: np.ndarray | None = None,
+                         window: int = SMOOTH_CAPTURES) -> np.ndarray:
+    """Values minus their local line (``local_line``): the scatter a ±2σ band should cover."""
     v = np.asarray(values, dtype=float)
-    return v - running_median(v, window)
+    return v - local_line(v, x, window)
 
 
 def band_visible(values: list[np.ndarray], sigmas: list[np.ndarray],

@@ -11,6 +11,7 @@ import numpy as np
 from pipeline.core import FrameStatus
 from pipeline.estimation import method_names
 from pipeline.processing._report_data import (
+    SMOOTH_CAPTURES,
     Threshold,
     band_visible,
     break_at_gaps,
@@ -27,6 +28,8 @@ AXIS_WORDS = {"d": ("right", "down", "away"),
 THRESHOLD_COLOR = "#c0392b"
 GAP_COLOR = "#d5d8dc"
 DPI = 110
+OFF_SCALE_FACTOR = 10.0   # a series this many times beyond the reference scale is named, not drawn
+FOLLOW_LIMIT = 5.0    # residual RMS / median σ above which a local line does not follow the motion
 
 
 def method_color(method: str) -> str | None:
@@ -200,20 +203,31 @@ def plot_displacement(results: dict, truth: dict, thresholds: list[Threshold], o
         "Displacement in the level frame (from the tilt sensor's gravity)"
     axes[0, 0].set_title(f"{what} (shaded: ±2σ)", fontsize=10)
     if ncols == 2:
-        axes[0, 1].set_title("minus its running median: the scatter against ±2σ", fontsize=10)
+        axes[0, 1].set_title(f"minus a line through {SMOOTH_CAPTURES} neighbouring captures: the scatter against ±2σ", fontsize=10)
     return _save(fig, out / name)
 
 
 def _plot_residual(ax, ser, axis_name: str) -> None:
+    """Each method's scatter about a local line with its ±2σ band around zero; where the
+    motion turns faster than a local line follows (residual RMS above FOLLOW_LIMIT σ), only
+    the band, so that σ stays readable and no false scatter is drawn."""
     with_sigma = [s for s in ser if np.isfinite(s[4]).any()]
+    skipped = []
     for method, target, t, d, s in with_sigma or ser:
         color = method_color(method)
-        r = residual_from_smooth(d)
-        _line(ax, t, r, "o-", ms=2, lw=0.8, color=color, label=_label(method, target))
+        r = residual_from_smooth(d, t / 3.6e9)
+        if np.isfinite(s).any() and np.sqrt(np.nanmean(r ** 2)) > FOLLOW_LIMIT * np.nanmedian(s):
+            skipped.append(_label(method, target))
+        else:
+            _line(ax, t, r, "o-", ms=2, lw=0.8, color=color, label=_label(method, target))
         if np.isfinite(s).any():
-            _band(ax, t, -2 * s, 2 * s, color=color, alpha=0.2)
+            _band(ax, t, -2 * s, 2 * s, color=color, alpha=0.25)
+    if skipped:
+        ax.text(0.5, 0.95, f"{', '.join(skipped)}: the motion turns faster than a line through "
+                f"{SMOOTH_CAPTURES} captures follows;\nonly its ±2σ band is drawn",
+                ha="center", va="top", fontsize=7, color="#555", transform=ax.transAxes)
     ax.axhline(0, color="black", lw=0.7)
-    ax.set_ylabel(f"{axis_name} − running median (mm)")
+    ax.set_ylabel(f"{axis_name} − local line (mm)")
     ax.grid(alpha=0.3)
 
 
@@ -348,18 +362,29 @@ def plot_lvdt(results: dict, out: Path) -> Path | None:
     fig, (ax, sc) = plt.subplots(1, 2, figsize=(14, 4.8), constrained_layout=True,
                                  gridspec_kw={"width_ratios": [2.2, 1]})
     _line(ax, t, lvdt, "k.-", ms=3, lw=1, label="LVDT")
-    lo, hi = np.nanmin(lvdt), np.nanmax(lvdt)
+    primary = primary_method(results)
+    scale = [lvdt]
     for method, dsm in results.items():
         if method == FIXED_CAMERA_METHOD or not _finite(dsm, "camera_ty_mm"):
             continue
         cam = dsm["camera_ty_mm"].values
-        color = method_color(method)
-        _line(ax, time_us(dsm), cam, "o-", ms=2, lw=1, color=color, label=f"camera ty ({method})")
         both = np.isfinite(cam) & np.isfinite(lvdt) if len(cam) == len(lvdt) else np.zeros(0, bool)
+        rms = float(np.sqrt(np.mean((cam[both] - lvdt[both]) ** 2))) if both.any() else np.nan
+        span = np.nanmax(np.abs(lvdt)) + 1.0
+        # a method far off the LVDT's scale is named, not allowed to flatten the others
+        off = method != primary and np.nanmax(np.abs(cam)) > OFF_SCALE_FACTOR * span
+        note = f"RMS {rms:.3f} mm" if np.isfinite(rms) else "no common captures"
+        label = f"camera ty ({method}): {note}" + (" — off scale" if off else "")
+        color = method_color(method)
+        if off:
+            ax.plot([], [], "o-", ms=2, lw=1, color=color, label=label)
+            continue
+        _line(ax, time_us(dsm), cam, "o-", ms=2, lw=1, color=color, label=label)
+        scale.append(cam)
         if both.any():
-            rms = float(np.sqrt(np.mean((cam[both] - lvdt[both]) ** 2)))
-            sc.plot(lvdt[both], cam[both], "o", ms=3, color=color, label=f"{method}: RMS {rms:.3f} mm")
-            lo, hi = min(lo, np.nanmin(cam)), max(hi, np.nanmax(cam))
+            sc.plot(lvdt[both], cam[both], "o", ms=3, color=color, label=method)
+    lo = min(float(np.nanmin(v)) for v in scale)
+    hi = max(float(np.nanmax(v)) for v in scale)
     if np.isfinite([lo, hi]).all():
         sc.plot([lo, hi], [lo, hi], "k--", lw=0.8, label="1:1")
     ax.set_ylabel(f"vertical camera motion since\ncapture {ref} (mm, + down)")
@@ -373,6 +398,7 @@ def plot_lvdt(results: dict, out: Path) -> Path | None:
     sc.grid(alpha=0.3)
     sc.legend(fontsize=8)
     sc.set_aspect("equal", adjustable="datalim")
+    sc.locator_params(nbins=5)
     return _save(fig, out / "lvdt.png")
 
 
@@ -397,6 +423,8 @@ def frame_status_counts(det) -> tuple[np.ndarray, np.ndarray, dict[int, np.ndarr
 def plot_quality(results: dict, detections, out: Path) -> Path | None:
     """Corners used per target and reprojection RMS (primary method), and frames per capture
     that were partial, missing a target, rejected or unreadable (the detections' status)."""
+    from matplotlib.ticker import MaxNLocator
+
     method = primary_method(results)
     ds = results[method]
     corners = [n for n in ds.data_vars if n.startswith("corners_")]
@@ -428,6 +456,7 @@ def plot_quality(results: dict, detections, out: Path) -> Path | None:
             axes[2].text(0.5, 0.5, "every frame found both targets completely", ha="center",
                          va="center", transform=axes[2].transAxes, color="#555")
     axes[2].set_ylabel("frames per capture\nnot fully detected")
+    axes[2].yaxis.set_major_locator(MaxNLocator(integer=True))
     for ax in axes:
         ax.grid(alpha=0.3)
         if ax.get_legend_handles_labels()[0]:
