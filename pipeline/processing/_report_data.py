@@ -64,14 +64,16 @@ def local_line(values: np.ndarray, x: np.ndarray | None = None,
     out = np.full(len(v), np.nan)
     if len(ok) < 3:
         return out
-    for i in range(len(v)):
-        pos = int(np.searchsorted(ok, i))
-        lo = min(max(pos - window // 2, 0), max(len(ok) - window, 0))
-        near = ok[lo: lo + window]
-        xs = x[near] - x[i]
-        if np.ptp(xs) == 0:
-            continue
-        out[i] = np.polyfit(xs, v[near], 1)[1]     # the line at x[i]
+    w = min(window, len(ok))
+    pos = np.searchsorted(ok, np.arange(len(v)))
+    lo = np.clip(pos - w // 2, 0, len(ok) - w)
+    near = ok[lo[:, None] + np.arange(w)]              # (N, w) nearest finite samples
+    xs, vs = x[near], v[near]
+    xm, vm = xs.mean(axis=1), vs.mean(axis=1)
+    sxx = ((xs - xm[:, None]) ** 2).sum(axis=1)
+    sxv = ((xs - xm[:, None]) * (vs - vm[:, None])).sum(axis=1)
+    fit = sxx > 0
+    out[fit] = vm[fit] + sxv[fit] / sxx[fit] * (x[fit] - xm[fit])
     return out
 
 

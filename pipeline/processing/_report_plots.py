@@ -28,6 +28,7 @@ AXIS_WORDS = {"d": ("right", "down", "away"),
 THRESHOLD_COLOR = "#c0392b"
 GAP_COLOR = "#d5d8dc"
 DPI = 110
+DENSE_SAMPLES = 400   # above this many captures, markers shrink to dots
 OFF_SCALE_FACTOR = 10.0   # a series this many times beyond the reference scale is named, not drawn
 FOLLOW_LIMIT = 5.0    # residual RMS / median σ above which a local line does not follow the motion
 
@@ -94,7 +95,10 @@ def _shade_gaps(axes, t_us: np.ndarray) -> None:
 
 
 def _line(ax, t_us, y, *style, **kw):
+    """A series with breaks at gaps; markers only while they can be told apart."""
     tb, yb = break_at_gaps(t_us, y)
+    if len(t_us) > DENSE_SAMPLES:
+        kw["ms"] = min(kw.get("ms", 2), 0.8)
     return ax.plot(as_datetime(tb), yb, *style, **kw)
 
 
