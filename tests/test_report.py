@@ -203,6 +203,29 @@ def test_report_version_needs_a_store_with_versions(processed_store, tmp_path):
     assert not (tmp_path / "r").exists()
 
 
+def test_report_of_a_named_version(processed_store, tmp_path):
+    """With result versions (the versions part): --version reads that version, not the
+    current one; an unknown version is the one-line error."""
+    import inspect
+    import shutil
+
+    path = tmp_path / "v.zarr"
+    shutil.copytree(processed_store, path)
+    store = CampaignStore.open(str(path), mode="a")
+    if "version" not in inspect.signature(store.read_results).parameters:
+        pytest.skip("this store has no result versions yet")
+    ds = store.read_results("graph")
+    ds["dy_mm"] = ds["dy_mm"] + 7.0
+    store.write_results("graph", ds, name="plus7", current=False)
+    page = write_report(str(path), str(tmp_path / "r"), version="plus7").read_text()
+    last = int(np.flatnonzero(ds["quality"].values <= 1)[-1])
+    assert "result version <b>plus7</b>" in page
+    assert f"{ds['dy_mm'].values[last]:+.3f} ± " in page     # the version's value, not current's
+    assert "<td class='l'>stationary" not in page          # only methods with that version
+    out = run_cli("report", "--store", str(path), "--out", str(tmp_path / "r2"), "--version", "nope")
+    assert out.returncode == 2 and "nope" in out.stderr and "plus7" in out.stderr
+
+
 def test_report_without_results_is_a_user_error(tmp_path):
     CampaignStore.create(str(tmp_path / "e.zarr"), campaign_yaml="name: e\n")
     out = run_cli("report", "--store", str(tmp_path / "e.zarr"), "--out", str(tmp_path / "r"))
