@@ -192,6 +192,30 @@ def test_report_writes_the_plots_and_a_summary(processed_store, tmp_path):
     assert "UTC" in page and "longterm-6d" in page
 
 
+def test_report_of_several_monitored_targets(processed_store, tmp_path):
+    """A result with a target dimension: one row of latest values per target, each drawn."""
+    import shutil
+
+    import xarray as xr
+
+    path = tmp_path / "t.zarr"
+    shutil.copytree(processed_store, path)
+    store = CampaignStore.open(str(path), mode="a")
+    ds = store.read_results("graph")
+    per_target = [v for v in ds.data_vars if re.fullmatch(r"(level_)?[ds][xyz]_mm", v)]
+    two = ds.copy()
+    for v in per_target:
+        two[v] = xr.concat([ds[v], ds[v] + 1.0], dim="target").transpose("capture", "target")
+        two[v].attrs = ds[v].attrs
+    two = two.assign_coords(target=("target", np.array(["m1", "m2"], dtype=object),
+                                    {"long_name": "monitored target"}))
+    store.write_results("graph", two)
+    page = write_report(str(path), str(tmp_path / "r")).read_text()
+    assert "graph (m1)" in page and "graph (m2)" in page
+    assert not re.search(r"\bnan\b", page, re.IGNORECASE)
+    assert (tmp_path / "r" / "displacement.png").stat().st_size > 20_000
+
+
 def test_report_version_needs_a_store_with_versions(processed_store, tmp_path):
     store = CampaignStore.open(processed_store)
     if "version" in __import__("inspect").signature(store.read_results).parameters:

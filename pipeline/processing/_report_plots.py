@@ -28,6 +28,7 @@ AXIS_WORDS = {"d": ("right", "down", "away"),
 THRESHOLD_COLOR = "#c0392b"
 GAP_COLOR = "#d5d8dc"
 DPI = 110
+TARGET_STYLES = ("o-", "s--", "^:", "d-.")   # one per monitored target, the colour per method
 DENSE_SAMPLES = 400   # above this many captures, markers shrink to dots
 OFF_SCALE_FACTOR = 10.0   # a series this many times beyond the reference scale is named, not drawn
 FOLLOW_LIMIT = 5.0    # residual RMS / median σ above which a local line does not follow the motion
@@ -178,9 +179,11 @@ def plot_displacement(results: dict, truth: dict, thresholds: list[Threshold], o
         ax = axes[k, 0]
         spans = [np.concatenate([s[3], s[3] - 2 * s[4], s[3] + 2 * s[4]]) for s in ser]
         finite = np.concatenate([v[np.isfinite(v)] for v in spans] + [np.zeros(1)])
+        targets = list(dict.fromkeys(s[1] for s in ser if s[1])) or [""]
         for method, target, t, d, s in ser:
             color = method_color(method)
-            _line(ax, t, d, "o-", ms=2.5, lw=1, color=color, label=_label(method, target))
+            style = TARGET_STYLES[targets.index(target) % len(TARGET_STYLES) if target else 0]
+            _line(ax, t, d, style, ms=2.5, lw=1, color=color, label=_label(method, target))
             if np.isfinite(s).any():
                 _band(ax, t, d - 2 * s, d + 2 * s, color=color, alpha=0.25)
             lost = ~np.isfinite(d)
