@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import re
 from pathlib import Path
-from typing import Any, Literal
+from typing import Annotated, Any, Literal
 
 import numpy as np
 import yaml
@@ -193,6 +193,142 @@ class ProcessingModel(_Strict):
         return v
 
 
+# --- alerts (docs/alerts.md) ---------------------------------------------------------------
+
+AXES = ("dx", "dy", "dz", "level_dx", "level_dy", "level_dz")   # results/<method> <axis>_mm
+
+
+class _Rule(_Strict):
+    model_config = ConfigDict(extra="forbid", frozen=True, populate_by_name=True)
+    name: str = Field(min_length=1, pattern=r"^[^:\n\r]+$")   # events start '<name>: '
+    repeat: str | float | None = None       # this rule's repeat interval; null: never (default alerts.repeat)
+
+    @field_validator("repeat")
+    @classmethod
+    def _duration(cls, v):
+        if v is not None:
+            parse_duration_s(v)
+        return v
+
+
+class ThresholdRule(_Rule):
+    """An axis of one target beyond a limit on ``consecutive`` captures in a row."""
+
+    kind: Literal["threshold"]
+    target: str | None = None               # default: the one monitored target
+    axis: Literal[AXES]
+    abs_above_mm: float | None = Field(None, ge=0)
+    above_mm: float | None = None
+    below_mm: float | None = None
+    consecutive: int = Field(3, ge=1)
+
+    @model_validator(mode="after")
+    def _one_limit(self):
+        if self.abs_above_mm is None and self.above_mm is None and self.below_mm is None:
+            raise ValueError("abs_above_mm: give abs_above_mm, or above_mm and/or below_mm")
+        if self.abs_above_mm is not None and (self.above_mm is not None or self.below_mm is not None):
+            raise ValueError("abs_above_mm: give abs_above_mm or above_mm/below_mm, not both")
+        return self
+
+
+class RateRule(_Rule):
+    """The least-squares rate of an axis over the last ``over`` above a limit (either sign)."""
+
+    kind: Literal["rate"]
+    target: str | None = None
+    axis: Literal[AXES]
+    above_mm_per_day: float = Field(gt=0)
+    over: str | float = "1d"
+
+    @field_validator("over")
+    @classmethod
+    def _over(cls, v):
+        if parse_duration_s(v) <= 0:
+            raise ValueError("expected a positive duration like '1d'")
+        return v
+
+
+class TargetLostRule(_Rule):
+    """A target not found (no corners used) for at least ``for``."""
+
+    kind: Literal["target_lost"]
+    target: str | None = None
+    for_: str | float = Field("1h", alias="for")
+
+    @field_validator("for_")
+    @classmethod
+    def _for(cls, v):
+        parse_duration_s(v)
+        return v
+
+
+class NoCaptureRule(_Rule):
+    """No capture committed to the store for at least ``for``."""
+
+    kind: Literal["no_capture"]
+    for_: str | float = Field("30min", alias="for")
+
+    @field_validator("for_")
+    @classmethod
+    def _for(cls, v):
+        parse_duration_s(v)
+        return v
+
+
+class RunFailedRule(_Rule):
+    """The last processing run failed or crashed (resolved by the next completed run)."""
+
+    kind: Literal["run_failed"]
+
+
+AlertRule = Annotated[ThresholdRule | RateRule | TargetLostRule | NoCaptureRule | RunFailedRule,
+                      Field(discriminator="kind")]
+RULE_KINDS = ("threshold", "rate", "target_lost", "no_capture", "run_failed")
+
+
+class AlertsModel(_Strict):
+    """``alerts:``: rules on the current result of ``method``, notified through apprise URLs."""
+
+    method: str = "graph"
+    repeat: str | float | None = "6h"       # re-notify an active alert this often (null: never)
+    notify: list[str] = Field(default_factory=list)   # apprise URLs, ${VAR}, env:VAR, block:NAME
+    rules: list[AlertRule] = Field(default_factory=list)
+
+    @field_validator("method")
+    @classmethod
+    def _registered(cls, v: str) -> str:
+        get_method(v)
+        return v
+
+    @field_validator("repeat")
+    @classmethod
+    def _repeat(cls, v):
+        if v is not None:
+            parse_duration_s(v)
+        return v
+
+    @field_validator("notify")
+    @classmethod
+    def _urls(cls, v: list[str]) -> list[str]:
+        for url in v:
+            if url.startswith(("block:", "env:")):
+                if not re.fullmatch(r"(block|env):[\w.-]+", url):
+                    raise ValueError("expected block:NAME (a Prefect Secret block) or env:VARIABLE")
+            elif "://" not in url:
+                raise ValueError("expected an apprise URL (json://host/path, mailto://..., "
+                                 "slack://...), env:VARIABLE or block:NAME")
+        return v
+
+    @field_validator("rules")
+    @classmethod
+    def _unique(cls, v: list) -> list:
+        names = [r.name for r in v]
+        for name in names:
+            if names.count(name) > 1:
+                raise ValueError(f"rule name {name!r} is used twice (names key the alert state)")
+        return v
+
+
 class Campaign(_Strict):
     name: str = Field(min_length=1)
     store: str | None = None
@@ -204,6 +340,7 @@ class Campaign(_Strict):
     schedule: ScheduleModel = ScheduleModel()
     processing: ProcessingModel = ProcessingModel()
     sensors: dict[str, SeriesSection] = Field(default_factory=dict)  # third-party sections
+    alerts: AlertsModel | None = None
 
     @model_validator(mode="after")
     def _targets(self):
@@ -218,7 +355,21 @@ class Campaign(_Strict):
         for name, t in self.targets.items():
             if patterns.count((t.cols, t.rows)) > 1 and t.roi is None:
                 raise ValueError(f"targets.{name}.roi: required when two targets have the same pattern")
+        self._alert_targets()
         return self
+
+    def _alert_targets(self) -> None:
+        """Each target rule names a monitored target, or there is just one to default to."""
+        moving = [n for n, r in self.roles().items() if r == "moving"]
+        for i, rule in enumerate(self.alerts.rules if self.alerts else ()):
+            if not hasattr(rule, "target"):
+                continue
+            if rule.target is None and len(moving) > 1:
+                raise ValueError(f"alerts.rules.{i}.target: required with several monitored "
+                                 f"targets ({', '.join(moving)})")
+            if rule.target is not None and rule.target not in moving:
+                raise ValueError(f"alerts.rules.{i}.target: {rule.target!r} is not a monitored "
+                                 f"target ({', '.join(moving)})")
 
     def roles(self) -> dict[str, str]:
         return {
@@ -349,10 +500,13 @@ def parse_campaign(text: str, file: str = "<campaign>", base_dir: Path | None = 
         loc = tuple(err["loc"])
         if loc and loc[0] == "sensors":
             loc = loc[1:]
+        if loc[:2] == ("alerts", "rules") and len(loc) > 3 and loc[3] in RULE_KINDS:
+            loc = loc[:3] + loc[4:]           # the discriminator's tag is not a key of the file
         field = ".".join(str(p) for p in loc)
         msg = _explain(err)
         if not field and ":" in msg:
             field, msg = (s.strip() for s in msg.split(":", 1))
+            loc = tuple(int(p) if p.isdigit() else p for p in field.split("."))
         raise ConfigError(file, field, msg, line_of(root, loc)) from None
     if campaign.camera.intrinsics is None:
         calib = Path(campaign.camera.calibration or "calibration")

@@ -26,16 +26,19 @@ _NOT_WORD = re.compile(r"[^a-z0-9]+")
 # comma or a closing bracket) and ``KEY=value`` (environment style, up to a blank or ``&``).
 _KEY_COLON = re.compile(
     r"""(?P<key>(?<![\w.-])[A-Za-z_][\w.-]*)(?P<sep>["']?[ \t]*:[ \t]+)"""
-    r"""(?P<val>"(?:[^"\\\n]|\\.)*"|'[^'\n]*'|[^\s,{}\[\]#|>&*!][^\n,}\]#]*?(?=[ \t]*(?:$|[,}\]]|[ \t]#)))""",
+    r"""(?P<val>"(?:[^"\\\n]|\\.)*"|'[^'\n]*'|\$\{[A-Za-z_]\w*\}(?=[ \t]*(?:$|[,}\]]|[ \t]#))|[^\s,{}\[\]#|>&*!][^\n,}\]#]*?(?=[ \t]*(?:$|[,}\]]|[ \t]#)))""",
     re.MULTILINE)
 # a block scalar (``password: |`` and the more-indented lines under it)
 _KEY_BLOCK = re.compile(r"^(?P<indent>[ \t]*)(?P<dash>- )?(?P<key>[A-Za-z_][\w.-]*)(?P<sep>[ \t]*:[ \t]+)"
                         r"(?P<val>[|>][^\n]*\n(?:(?P=indent)[ \t]+[^\n]*(?:\n|$)|[ \t]*\n)*)",
                         re.MULTILINE)
-_KEY_EQUALS = re.compile(r"(?P<key>(?<![\w.-])[A-Za-z_][\w.-]*)(?P<sep>=)(?P<val>[^\s&;,}\]#'\"]+)")
+_KEY_EQUALS = re.compile(r"(?P<key>(?<![\w.-])[A-Za-z_][\w.-]*)(?P<sep>=)(?P<val>\$\{[A-Za-z_]\w*\}|[^\s&;,}\]#'\"]+)")
 _URL_USERINFO = re.compile(r"(?P<scheme>\b[A-Za-z][A-Za-z0-9+.-]*://)(?P<userinfo>[^/\s@'\"]+)@")
 _URL_QUERY = re.compile(r"(?P<pre>[?&;])(?P<name>[A-Za-z_][\w.-]*)=(?P<val>[^&;#\s'\"]*)")
 _AWS_KEY_ID = re.compile(r"\b(?:AKIA|ASIA)[A-Z0-9]{16}\b")
+# a reference to an environment variable (``${SMTP_PASSWORD}``), expanded where it is used: it
+# names the secret, it is not one, and masking it would lose the reference in a stored copy
+_ENV_REF = re.compile(r"^[\"']?\$\{[A-Za-z_][A-Za-z0-9_]*\}[\"']?$")
 
 
 def is_secret_key(name: str) -> bool:
@@ -47,7 +50,8 @@ def is_secret_key(name: str) -> bool:
 
 
 def _mask_value(match: re.Match) -> str:
-    if not is_secret_key(match["key"]) or match["val"].strip("\"'") == MASK:
+    if (not is_secret_key(match["key"]) or match["val"].strip("\"'") == MASK
+            or _ENV_REF.match(match["val"])):
         return match[0]
     masked = MASK if match["sep"] == "=" else f'"{MASK}"'   # a bare * would start a YAML alias
     return f"{match['key']}{match['sep']}{masked}"
@@ -60,9 +64,16 @@ def _mask_block(match: re.Match) -> str:
 
 
 def _mask_query(match: re.Match) -> str:
-    if not is_secret_key(match["name"]) or match["val"] == MASK:
+    if not is_secret_key(match["name"]) or match["val"] == MASK or _ENV_REF.match(match["val"]):
         return match[0]
     return f"{match['pre']}{match['name']}={MASK}"
+
+
+def _mask_userinfo(match: re.Match) -> str:
+    password = match["userinfo"].split(":", 1)[-1]
+    if _ENV_REF.match(password):
+        return match[0]
+    return f"{match['scheme']}{MASK}@"
 
 
 def redact(text: str | None) -> str | None:
@@ -78,7 +89,7 @@ def redact(text: str | None) -> str | None:
 def redact_urls(text: str) -> str:
     """Only the URL and key-id part of the rule: userinfo, secret query parameters, AWS key ids.
     For one-line error messages, whose ``field: explanation`` form is not a secret's value."""
-    text = _URL_USERINFO.sub(lambda m: f"{m['scheme']}{MASK}@", text)
+    text = _URL_USERINFO.sub(_mask_userinfo, text)
     text = _URL_QUERY.sub(_mask_query, text)
     return _AWS_KEY_ID.sub(MASK, text)
 

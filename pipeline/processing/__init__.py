@@ -1,11 +1,21 @@
 """Processing: the steps the flows run (detection into the store, assembly of captures,
-solve, composition into xarray results) and the report. Assembly is pure
+solve, composition into xarray results), the report and the alerts (``evaluate_alerts`` pure,
+``check_alerts`` its store-reading, notifying shell). Assembly is pure
 (``assemble_captures``: store records in, ``AssembledCaptures`` out); ``assemble`` is its
 store-reading shell. The Prefect flows are the public module ``pipeline.processing.flows``
 (it imports prefect, so this face does not).
 """
 
 from pipeline.config import SLOW_SHIMMER_RATIO
+from pipeline.processing._alerts import (
+    AlertInputs,
+    AlertState,
+    TargetSeries,
+    Transition,
+    alert_inputs,
+    evaluate_alerts,
+    state_from_events,
+)
 from pipeline.processing._assemble import (
     AssembledCaptures,
     BurstMeans,
@@ -22,6 +32,12 @@ from pipeline.processing._compose import (
     compose_results,
     export_csv,
     export_netcdf,
+)
+from pipeline.processing._notify import (
+    check_alerts,
+    emit_alert_event,
+    notify,
+    resolve_notify,
 )
 from pipeline.processing._report import (
     PAPER_RESULTS,
@@ -46,28 +62,39 @@ from pipeline.processing._steps import (
 __all__ = [
     "PAPER_RESULTS",
     "SLOW_SHIMMER_RATIO",
+    "AlertInputs",
+    "AlertState",
     "AssembledCaptures",
     "BurstMeans",
     "LoadedRun",
+    "TargetSeries",
+    "Transition",
+    "alert_inputs",
     "assemble",
     "assemble_captures",
     "average_bursts",
     "burst_scatter_sigma_deg",
+    "check_alerts",
     "check_methods",
     "compose_results",
     "corner_sigmas_px",
     "detect_frames",
     "effective_corner_sigma_px",
+    "emit_alert_event",
+    "evaluate_alerts",
     "export_csv",
     "export_netcdf",
     "load_campaign_for",
+    "notify",
     "open_run",
     "pending_detection",
     "read_truth",
+    "resolve_notify",
     "rmse_table",
     "shrunk_sigma_px",
     "solve_method",
     "solve_options",
+    "state_from_events",
     "store_result",
     "summarize",
     "tilt_sigma_note",

@@ -24,6 +24,7 @@ from pipeline.processing import (
     AssembledCaptures,
     LoadedRun,
     assemble,
+    check_alerts,
     check_methods,
     detect_frames,
     load_campaign_for,
@@ -64,6 +65,18 @@ def store_task(run: LoadedRun, method: str, assembled: AssembledCaptures,
     return summarize(method, result)
 
 
+@task(name="alerts", cache_policy=NO_CACHE)
+def alerts_task(store_path: str, run: LoadedRun | None) -> list[str]:
+    """The campaign's alert rules on the new result and run (never fails the flow)."""
+    if run is None or run.campaign.alerts is None:
+        return []
+    try:
+        return [f"alert {t.kind}: {t.message}" for t in check_alerts(run.store, run.campaign)]
+    except Exception as exc:  # noqa: BLE001 - alerting must not fail the run it reports on
+        get_run_logger().warning("alerts not evaluated on %s: %s", store_path, type(exc).__name__)
+        return []
+
+
 @flow(name="hivbdm-process", log_prints=True)
 def process_flow(store_path: str, methods: list[str], reference: int | None = None,
                  force: bool = False, config_path: str | None = None) -> list[str]:
@@ -85,9 +98,10 @@ def process_flow(store_path: str, methods: list[str], reference: int | None = No
                 lines.append(store_task(run, method, assembled, result))
     except Exception as exc:
         _log_run(store_path, run, "failed", f"{type(exc).__name__}: {exc}")
+        alerts_task(store_path, run)
         raise
     _log_run(store_path, run, "completed", "; ".join(lines))
-    return lines
+    return lines + alerts_task(store_path, run)
 
 
 def _log_run(store_path: str, run: LoadedRun | None, kind: str, message: str) -> None:
