@@ -45,3 +45,16 @@ targets:
 reference_capture: 0
 schedule: {every: 10min, duration: 90d}
 processing: {methods: [graph, tilt, target]}
+alerts:                                  # docs/alerts.md; secrets only as ${VAR}, env: or block:
+  method: graph                          # the result watched (its current version)
+  repeat: 6h                             # re-notify an active alert this often (null: never)
+  notify:
+    - "json://alerts.example.org/hivbdm/${HIVBDM_HOOK_TOKEN}"   # EDIT: any apprise URL
+    - env:HIVBDM_ALERT_URL               # a whole URL from the environment (mailto://, slack://, ...)
+  rules:
+    - {name: dz-limit, kind: threshold, target: moving, axis: dz, abs_above_mm: 5, consecutive: 3}
+    - {name: settlement, kind: threshold, target: moving, axis: level_dy, above_mm: 10}
+    - {name: creep, kind: rate, target: moving, axis: level_dy, above_mm_per_day: 1, over: 1d}
+    - {name: board-lost, kind: target_lost, target: moving, for: 1h}
+    - {name: camera-silent, kind: no_capture, for: 30min}
+    - {name: processing, kind: run_failed, repeat: 1d}

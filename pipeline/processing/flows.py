@@ -1,5 +1,5 @@
 """Prefect flows: thin tasks around the processing steps (load → detect → assemble → solve →
-store), passing typed values.
+store → alerts), passing typed values.
 
 One flow run opens the store once and parses the campaign once (``open_run``, the ``load``
 task); the tasks run in the flow's process and receive those objects, so they do not hash
