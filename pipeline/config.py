@@ -502,6 +502,9 @@ def parse_campaign(text: str, file: str = "<campaign>", base_dir: Path | None = 
             loc = loc[1:]
         if loc[:2] == ("alerts", "rules") and len(loc) > 3 and loc[3] in RULE_KINDS:
             loc = loc[:3] + loc[4:]           # the discriminator's tag is not a key of the file
+        elif loc[:2] == ("alerts", "rules") and err["type"] in ("union_tag_invalid",
+                                                                 "union_tag_not_found"):
+            loc, err = loc + ("kind",), {**err, "msg": f"expected one of {', '.join(RULE_KINDS)}"}
         field = ".".join(str(p) for p in loc)
         msg = _explain(err)
         if not field and ":" in msg:

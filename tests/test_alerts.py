@@ -264,6 +264,19 @@ def test_redact_keeps_environment_references():
     assert redact("u: json://alerts:pw@h/x?token=abc") == "u: json://***@h/x?token=***"
 
 
+def test_no_prefect_event_without_an_api():
+    """Outside a flow run and without PREFECT_API_URL nothing is emitted (Prefect itself would
+    start a temporary server for it) and nothing fails."""
+    from prefect.settings import PREFECT_API_URL, temporary_settings
+
+    from pipeline.processing import Transition, emit_alert_event
+
+    t = Transition("silent", "no_capture", "raised", T0_US, "silent: no capture for 31 min")
+    with temporary_settings(restore_defaults={PREFECT_API_URL}):
+        assert PREFECT_API_URL.value() is None
+        assert emit_alert_event("c", t) is False
+
+
 # ---- config ----------------------------------------------------------------------------------
 
 @pytest.mark.parametrize(("block", "expected"), [
@@ -279,6 +292,10 @@ def test_redact_keeps_environment_references():
      "t.yaml:11: alerts.rules: rule name 'a' is used twice"),
     ("  notify: [hooks.example.org/x]\n", "t.yaml:10: alerts.notify: expected an apprise URL"),
     ("  method: nope\n", "t.yaml:10: alerts.method: unknown method 'nope'"),
+    ("  rules:\n    - {name: a, kind: treshold}\n",
+     "t.yaml:11: alerts.rules.0.kind: expected one of threshold, rate, target_lost, no_capture"),
+    ("  rules:\n    - {name: a}\n",
+     "t.yaml:11: alerts.rules.0.kind: expected one of threshold, rate"),
     ("  rules:\n    - {name: a, kind: run_failed, colour: red}\n",
      "t.yaml:11: alerts.rules.0.colour: unknown key"),
 ])
@@ -297,6 +314,17 @@ def test_validate_bad_alerts_is_one_line_exit_2(tmp_path):
     lines = proc.stderr.strip().splitlines()
     assert len(lines) == 1 and "alerts.rules.0.abs_above_mm" in lines[0], proc.stderr
     assert "Traceback" not in proc.stderr
+
+
+def test_processing_face_imports_neither_apprise_nor_prefect():
+    import subprocess
+    import sys
+
+    code = ("import sys, pipeline.processing; "
+            "print([m for m in ('apprise', 'prefect') if m in sys.modules])")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True,
+                         cwd=Path(__file__).resolve().parents[1])
+    assert out.stdout.strip() == "[]"
 
 
 # ---- end to end: real store, real webhook on 127.0.0.1 ------------------------------------------

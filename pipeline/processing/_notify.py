@@ -165,10 +165,12 @@ def emit_alert_event(campaign_name: str, transition: Transition) -> bool:
     if transition.kind not in ("raised", "resolved"):
         return False
     try:
+        from prefect.context import FlowRunContext, TaskRunContext
         from prefect.events import emit_event
         from prefect.settings import PREFECT_API_URL
 
-        if not PREFECT_API_URL.value():
+        in_run = FlowRunContext.get() is not None or TaskRunContext.get() is not None
+        if not PREFECT_API_URL.value() and not in_run:
             return False
 
         event = emit_event(
