@@ -248,6 +248,31 @@ def test_alert_inputs_from_a_results_dataset():
     assert s.time_us[1] - s.time_us[0] == 10 * MIN_US and inputs.last_capture_us == T0_US + 5
 
 
+def test_alert_inputs_with_several_targets():
+    ds = results_dataset([0.0, 1.0, 2.0])
+    north = np.array([[0.0, 10.0, 20.0], [0.0, 1.0, 2.0]]).T        # (capture, target)
+    ds = ds.drop_vars("dz_mm").assign(
+        dz_mm=(("capture", "target"), north, {"units": "mm", "long_name": "dz"}),
+        corners_south=("capture", np.array([20, 0, 0], np.int16), {"units": "1", "long_name": "c"}))
+    ds = ds.rename({"corners_moving": "corners_north"}).assign_coords(target=["north", "south"])
+    inputs = alert_inputs(ds, np.zeros(0, np.int64), [], ["north", "south"])
+    np.testing.assert_array_equal(inputs.targets["north"].values_mm["dz"], [0, 10, 20])
+    np.testing.assert_array_equal(inputs.targets["south"].values_mm["dz"], [0, 1, 2])
+    np.testing.assert_array_equal(inputs.targets["south"].found, [True, False, False])
+    two = CAMPAIGN.replace("  moving:     {", "  north: {").replace(
+        "  stationary:", "  south: {cols: 6, rows: 4, square_mm: 31.75}\n  stationary:")
+    alerts = parse_campaign(two + textwrap.dedent("""\
+        alerts:
+          rules:
+            - {name: south-dz, kind: threshold, target: south, axis: dz, abs_above_mm: 5, consecutive: 2}
+            - {name: north-dz, kind: threshold, target: north, axis: dz, abs_above_mm: 5, consecutive: 2}
+        """), "t.yaml").alerts
+    _, trans = evaluate_alerts(alerts, inputs, T0_US, {})
+    assert [t.rule for t in trans] == ["north-dz"]
+    with pytest.raises(ConfigError, match=r"alerts.rules.0.target: required with several"):
+        parse_campaign(two + "alerts:\n  rules:\n    - {name: a, kind: target_lost}\n", "t.yaml")
+
+
 def test_notify_entries_resolve_from_the_environment_only_when_sending():
     env = {"HOOK_TOKEN": "abc123", "SLACK_URL": "slack://T/B/C"}
     assert resolve_notify("json://h/hook/${HOOK_TOKEN}", env) == ["json://h/hook/abc123"]

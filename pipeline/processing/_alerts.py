@@ -101,8 +101,9 @@ def alert_inputs(results, capture_time_us: np.ndarray, run_events: list[dict],
             values = {}
             for axis in AXES:
                 if f"{axis}_mm" in results:
-                    arr = np.asarray(results[f"{axis}_mm"].values, dtype=float)
-                    values[axis] = arr[:, j] if names else arr
+                    var = results[f"{axis}_mm"]
+                    var = var.isel(target=j) if "target" in var.dims else var
+                    values[axis] = np.asarray(var.values, dtype=float)
             corners = results.get(f"corners_{name}")
             found = (np.asarray(corners.values) > 0 if corners is not None
                      else np.isfinite(values.get("dx", np.full(len(capture), np.nan))))

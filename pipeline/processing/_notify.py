@@ -199,11 +199,11 @@ def _record(store, kind: str, message: str, time_us: int | None = None) -> None:
 def _evaluation_lock(store):
     """One evaluation at a time per local store (the flow's task and serve's tick), so a
     transition is recorded once."""
-    root = getattr(getattr(store, "_store", None), "root", None)
-    if root is None:
-        yield
+    local = str(store.path)
+    if "://" in local and not local.startswith("file://"):
+        yield                                  # object storage: no shared file system to lock on
         return
-    digest = hashlib.sha256(os.path.realpath(str(root)).encode()).hexdigest()[:20]
+    digest = hashlib.sha256(os.path.realpath(local.removeprefix("file://")).encode()).hexdigest()[:20]
     path = Path(tempfile.gettempdir()) / f"hivbdm-locks-{os.getuid()}" / f"alerts-{digest}"
     path.parent.mkdir(parents=True, exist_ok=True)
     with open(path, "a") as fh:
