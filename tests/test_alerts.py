@@ -518,5 +518,11 @@ def test_process_flow_runs_the_alerts_and_emits_a_prefect_event(prefect_harness,
             if events:
                 break
             time.sleep(0.5)
+        logs = client.read_logs(limit=200)
     assert [e.event for e in events] == ["hivbdm.alert.raised"]
     assert events[0].payload["rule"] == "dy-limit" and SECRET not in json.dumps(events[0].payload)
+    assert any(log.message.startswith("alert raised: dy-limit") for log in logs)   # in the run's log
+    assert not [log for log in logs if SECRET in log.message]                     # no token
+    for path in Path(store_path).rglob("*"):
+        if path.is_file():
+            assert SECRET.encode() not in path.read_bytes(), path

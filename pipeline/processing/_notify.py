@@ -234,7 +234,7 @@ def check_alerts(store, campaign: Campaign, now_us: int | None = None, *,
         for t in transitions:
             _record(store, t.kind, t.message, time_us=t.time_us)
     for t in transitions:
-        log.warning("alert %s: %s", t.kind, t.message)
+        log.info("alert %s: %s", t.kind, t.message)
         emit_alert_event(campaign.name, t)
         notify(alerts, campaign.name, t, store=store, environ=environ)
     return transitions

@@ -71,10 +71,13 @@ def alerts_task(store_path: str, run: LoadedRun | None) -> list[str]:
     if run is None or run.campaign.alerts is None:
         return []
     try:
-        return [f"alert {t.kind}: {t.message}" for t in check_alerts(run.store, run.campaign)]
+        lines = [f"alert {t.kind}: {t.message}" for t in check_alerts(run.store, run.campaign)]
     except Exception as exc:  # noqa: BLE001 - alerting must not fail the run it reports on
         get_run_logger().warning("alerts not evaluated on %s: %s", store_path, type(exc).__name__)
         return []
+    for line in lines:
+        get_run_logger().warning(line)          # in the run's log, visible in Prefect's UI
+    return lines
 
 
 @flow(name="hivbdm-process", log_prints=True)
