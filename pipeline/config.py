@@ -359,7 +359,8 @@ class Campaign(_Strict):
         return self
 
     def _alert_targets(self) -> None:
-        """Each target rule names a monitored target, or there is just one to default to."""
+        """Each target rule names a monitored target (or there is one to default to); a level
+        axis needs the tilt section."""
         moving = [n for n, r in self.roles().items() if r == "moving"]
         for i, rule in enumerate(self.alerts.rules if self.alerts else ()):
             if not hasattr(rule, "target"):
@@ -367,6 +368,9 @@ class Campaign(_Strict):
             if rule.target is None and len(moving) > 1:
                 raise ValueError(f"alerts.rules.{i}.target: required with several monitored "
                                  f"targets ({', '.join(moving)})")
+            if getattr(rule, "axis", "").startswith("level_") and self.tilt is None:
+                raise ValueError(f"alerts.rules.{i}.axis: {rule.axis} needs a tilt section "
+                                 "(the level frame comes from gravity)")
             if rule.target is not None and rule.target not in moving:
                 raise ValueError(f"alerts.rules.{i}.target: {rule.target!r} is not a monitored "
                                  f"target ({', '.join(moving)})")

@@ -48,8 +48,9 @@ targets:
 
 
 def alerts_of(block: str):
-    """The AlertsModel of CAMPAIGN plus an ``alerts:`` block."""
-    return parse_campaign(CAMPAIGN + textwrap.dedent(block), "t.yaml").alerts
+    """The AlertsModel of CAMPAIGN (with a tilt section) plus an ``alerts:`` block."""
+    return parse_campaign(CAMPAIGN + "tilt: {plugin: cx1}\n" + textwrap.dedent(block), "t.yaml",
+                          validate_plugins=False).alerts
 
 
 def series(values_mm, axis="dz", step_us=10 * MIN_US, found=None) -> TargetSeries:
@@ -315,6 +316,8 @@ def test_no_prefect_event_without_an_api():
      "t.yaml:11: alerts.rules.0.for: expected a duration"),
     ("  rules:\n    - {name: a, kind: run_failed}\n    - {name: a, kind: run_failed}\n",
      "t.yaml:11: alerts.rules: rule name 'a' is used twice"),
+    ("  rules:\n    - {name: a, kind: rate, axis: level_dy, above_mm_per_day: 1}\n",
+     "t.yaml:11: alerts.rules.0.axis: level_dy needs a tilt section"),
     ("  notify: [hooks.example.org/x]\n", "t.yaml:10: alerts.notify: expected an apprise URL"),
     ("  method: nope\n", "t.yaml:10: alerts.method: unknown method 'nope'"),
     ("  rules:\n    - {name: a, kind: treshold}\n",
