@@ -483,6 +483,7 @@ def test_a_failing_notifier_never_raises(tmp_path):
 def test_process_flow_runs_the_alerts_and_emits_a_prefect_event(prefect_harness, tmp_path, webhook,
                                                                 monkeypatch):
     from prefect.client.orchestration import get_client
+    from prefect.client.schemas.sorting import LogSort
     from prefect.events.filters import EventFilter, EventNameFilter
 
     from pipeline.acquisition import import_archive
@@ -515,13 +516,13 @@ def test_process_flow_runs_the_alerts_and_emits_a_prefect_event(prefect_harness,
 
     name_filter = EventFilter(event=EventNameFilter(prefix=["hivbdm.alert."]))
     deadline = time.monotonic() + 20
-    with get_client(sync_client=True) as client:
+    with get_client(sync_client=True) as client:      # events and logs are sent in the background
         while time.monotonic() < deadline:
             events = client.read_events(filter=name_filter, limit=10).events
-            if events:
+            logs = client.read_logs(limit=200, sort=LogSort.TIMESTAMP_DESC)
+            if events and any(log.message.startswith("alert raised") for log in logs):
                 break
             time.sleep(0.5)
-        logs = client.read_logs(limit=200)
     assert [e.event for e in events] == ["hivbdm.alert.raised"]
     assert events[0].payload["rule"] == "dy-limit" and SECRET not in json.dumps(events[0].payload)
     assert any(log.message.startswith("alert raised: dy-limit") for log in logs)   # in the run's log
