@@ -1,5 +1,5 @@
 """Prefect flows: thin tasks around the processing steps (load → detect → assemble → solve →
-store), passing typed values.
+store → alerts), passing typed values.
 
 One flow run opens the store once and parses the campaign once (``open_run``, the ``load``
 task); the tasks run in the flow's process and receive those objects, so they do not hash
@@ -24,6 +24,7 @@ from pipeline.processing import (
     AssembledCaptures,
     LoadedRun,
     assemble,
+    check_alerts,
     check_methods,
     detect_frames,
     load_campaign_for,
@@ -70,6 +71,20 @@ def report_task(store_path: str, report_dir: str) -> str:
     return str(write_report(store_path, report_dir))
 
 
+@task(name="alerts", cache_policy=NO_CACHE)
+def alerts_task(store_path: str, run: LoadedRun | None) -> list[str]:
+    """The campaign's alert rules on the new result and run (never fails the flow)."""
+    if run is None or run.campaign.alerts is None:
+        return []
+    try:
+        lines = [f"alert {t.kind}: {t.message}" for t in check_alerts(run.store, run.campaign)]
+    except Exception as exc:  # noqa: BLE001 - alerting must not fail the run it reports on
+        get_run_logger().warning("alerts not evaluated on %s: %s", store_path, type(exc).__name__)
+        return []
+    for line in lines:
+        get_run_logger().warning(line)          # in the run's log, visible in Prefect's UI
+
+
 @flow(name="hivbdm-process", log_prints=True)
 def process_flow(store_path: str, methods: list[str], reference: int | None = None,
                  force: bool = False, config_path: str | None = None,
@@ -93,8 +108,10 @@ def process_flow(store_path: str, methods: list[str], reference: int | None = No
                 lines.append(store_task(run, method, assembled, result))
     except Exception as exc:
         _log_run(store_path, run, "failed", f"{type(exc).__name__}: {exc}")
+        alerts_task(store_path, run)
         raise
     _log_run(store_path, run, "completed", "; ".join(lines))
+    lines += alerts_task(store_path, run)
     if report_dir and lines:
         _refresh_report(store_path, report_dir)
     return lines
