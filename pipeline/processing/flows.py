@@ -83,6 +83,7 @@ def alerts_task(store_path: str, run: LoadedRun | None) -> list[str]:
         return []
     for line in lines:
         get_run_logger().warning(line)          # in the run's log, visible in Prefect's UI
+    return lines
 
 
 @flow(name="hivbdm-process", log_prints=True)
