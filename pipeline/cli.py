@@ -93,7 +93,8 @@ def cmd_process(args) -> int:
     from pipeline.processing.flows import run_process
 
     summary = run_process(args.store, method=args.method, reference=args.reference,
-                          force=args.force, config=args.config)
+                          force=args.force, config=args.config, name=args.name,
+                          current=True if args.current else None)
     print(summary)
     return 0
 
@@ -103,7 +104,7 @@ def cmd_export(args) -> int:
     if not (args.csv or args.netcdf):
         raise UserError("export: give --csv FILE or --netcdf FILE")
     store = CampaignStore.open(args.store, mode="r")
-    ds = store.read_results(args.method)
+    ds = store.read_results(args.method, args.version)
     if ds is None:
         have = ", ".join(store.methods()) or "none"
         raise UserError(f"{args.store}: no results for method {args.method!r} (have: {have}); "
@@ -115,6 +116,30 @@ def cmd_export(args) -> int:
         export_netcdf(ds, args.netcdf)
         print(f"wrote {args.netcdf}")
     return 0
+
+
+def cmd_results(args) -> int:
+
+    store = CampaignStore.open(args.store, mode="r")
+    rows = store.result_versions(args.method)
+    if not rows:
+        print(f"{args.store}: no result versions" + (f" of {args.method}" if args.method else ""))
+        return 0
+    print(format_versions(rows))
+    return 0
+
+
+def format_versions(rows: list[dict]) -> str:
+    """The table of ``hivbdm results``: one line per version, ``*`` marks the current one."""
+    import datetime as dt
+
+    head = ("", "method", "version", "name", "created (UTC)", "captures", "kind", "run id")
+    table = [head] + [(
+        "*" if r["current"] else "", r["method"], r["version"], r["name"] or "-",
+        dt.datetime.fromtimestamp(r["created_us"] / 1e6, dt.UTC).strftime("%Y-%m-%d %H:%M:%S"),
+        f"{r['first_capture']}–{r['last_capture']}", r["kind"], r["run_id"]) for r in rows]
+    widths = [max(len(row[i]) for row in table) for i in range(len(head))]
+    return "\n".join("  ".join(c.ljust(w) for c, w in zip(row, widths)).rstrip() for row in table)
 
 
 def cmd_report(args) -> int:
@@ -205,7 +230,12 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--method", default="graph", choices=(*method_names(), "all"))
     s.add_argument("--reference", type=int, help="reference capture (default: campaign's)")
     s.add_argument("--force", action="store_true", help="redo detection and solving")
-    s.add_argument("--config", help="campaign YAML overriding the one stored with the data")
+    s.add_argument("--config", help="campaign YAML overriding the one stored with the data "
+                                    "(writes a named version, named after the file unless --name)")
+    s.add_argument("--name", help="name the result version (a named version is never pruned "
+                                  "and does not become current unless --current)")
+    s.add_argument("--current", action="store_true",
+                   help="make a named or --config version the current result")
     s.set_defaults(func=cmd_process)
 
     s = sub.add_parser("export", help="write results as CSV or NetCDF")
@@ -213,7 +243,13 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--method", default="graph", choices=method_names())
     s.add_argument("--csv")
     s.add_argument("--netcdf")
+    s.add_argument("--version", help="result version id (v0003, 3) or name; default the current")
     s.set_defaults(func=cmd_export)
+
+    s = sub.add_parser("results", help="list the result versions of a store")
+    s.add_argument("--store", required=True)
+    s.add_argument("--method", choices=method_names())
+    s.set_defaults(func=cmd_results)
 
     s = sub.add_parser("report", help="plots (PNG) and an HTML summary")
     s.add_argument("--store", required=True)

@@ -184,6 +184,7 @@ class ProcessingModel(_Strict):
     camera_drift_sigma_mm: float | None = Field(None, gt=0)   # graph: camera between-factor
     slow_shimmer_ratio: float = Field(SLOW_SHIMMER_RATIO, ge=0, le=5)   # burst-common / per-frame
     window_captures: int | None = Field(1000, ge=10)          # graph: captures per solved window
+    keep_versions: int = Field(20, ge=0)   # unnamed result versions kept per method (named, current: always)
 
     @field_validator("methods")
     @classmethod

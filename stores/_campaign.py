@@ -14,10 +14,14 @@ flow writes detections and both log events; recovery never cuts a live writer's 
 
 from __future__ import annotations
 
+import json
+import logging
 import os
+import uuid
 
 import numpy as np
 import zarr
+import zarr.errors
 from zarr.storage import LocalStore
 
 from pipeline.core import (
@@ -34,7 +38,10 @@ from pipeline.core import (
 )
 from stores import _layout as L
 from stores import _protocol as P
+from stores import _versions as V
 from stores._locks import GroupLocks
+
+log = logging.getLogger("hivbdm.store")
 
 
 class StoreError(UserError, ValueError):
@@ -362,8 +369,9 @@ class CampaignStore:
 
     def append_detections(self, frame: np.ndarray, time_us, capture, targets: list[str],
                           corners_px: np.ndarray, status: np.ndarray, residual_px: np.ndarray,
-                          camera_section: str = "camera") -> None:
-        """Append one row per frame: corners (n, T, K, 2) px NaN where missing, status (n, T)."""
+                          camera_section: str = "camera", detector_version: str | None = None) -> None:
+        """Append one row per frame: corners (n, T, K, 2) px NaN where missing, status (n, T).
+        ``detector_version`` is recorded when the group is created (see ``detector_version``)."""
         self._writable()
         frame = np.atleast_1d(np.asarray(frame, dtype=np.int64))
         n = len(frame)
@@ -379,16 +387,19 @@ class CampaignStore:
         with self._locks.hold("detections"):
             group = self._group("detections", write=True)
             if group is None:
-                group = self._create_detections(list(targets), corners.shape[2], camera_section)
+                group = self._create_detections(list(targets), corners.shape[2], camera_section,
+                                                detector_version)
             stored = list(group.attrs["targets"])
             if stored != list(targets) or group["corners_px"].shape[2] != corners.shape[2]:
                 raise ValueError(f"detections hold targets {stored} with {group['corners_px'].shape[2]}"
                                  f" corners; got {list(targets)} with {corners.shape[2]}")
             P.append_rows(group, rows)
 
-    def _create_detections(self, targets: list[str], n_corners: int, camera_section: str):
+    def _create_detections(self, targets: list[str], n_corners: int, camera_section: str,
+                           detector_version: str | None = None):
         group = self._new_group("detections", "detections",
-                                {"targets": targets, "camera_section": camera_section})
+                                {"targets": targets, "camera_section": camera_section,
+                                 "detector_version": detector_version or ""})
         n_t = len(targets)
         P.create(group, "frame", (0,), np.int64,
                 {"units": "1", "long_name": f"frame index into raw/{camera_section}"}, ["frame"])
@@ -422,6 +433,12 @@ class CampaignStore:
                           status=cols["status"], residual_px=cols["residual_px"],
                           camera_section=str(group.attrs.get("camera_section", "camera")))
 
+    def detector_version(self) -> str | None:
+        """The detector version the detections were made with ('' before it was recorded; None
+        when there are no detections)."""
+        group = self._group("detections")
+        return None if group is None else str(group.attrs.get("detector_version", ""))
+
     def clear_detections(self) -> None:
         """Delete all detections (before reprocessing with ``--force``)."""
         self._writable()
@@ -430,18 +447,49 @@ class CampaignStore:
             if "detections" in root:
                 del root["detections"]
 
-    # ---- results -------------------------------------------------------------------------
+    # ---- results ------------------------------------------------------------------------
 
-    def write_results(self, method: str, ds) -> None:
-        """Replace ``results/<method>`` with ``ds`` (dimension ``capture``), adding provenance.
+    def write_results(self, method: str, ds, *, provenance: dict | None = None,
+                      current: bool = True, name: str | None = None) -> str:
+        """Write ``ds`` (dimension ``capture``) as a new version of ``method``; return its id.
 
-        Every numeric variable must carry ``units`` and ``long_name`` (an integer index
-        coordinate without units gets ``"1"``); datetime64 variables are written as int64 µs
-        so they decode exactly. Readers see the group only once
-        its ``committed`` attribute is set, after the data, in its commit record (consolidated
-        metadata for plain xarray readers).
+        The version is ``results/<method>.<id>`` (``v0001``...), immutable once its commit
+        record is written; with ``current`` it then becomes ``results/<method>`` atomically for
+        plain readers (stores/_versions.py). ``provenance`` (JSON-able; a dict value is stored
+        as JSON text so NetCDF export keeps it) joins the dataset's attributes, with ``version``,
+        ``name`` ('' unnamed), ``kind`` (given, else "named" or "batch"), ``run_id`` (given,
+        else a uuid), ``created_us`` and the capture range. Every numeric variable must carry
+        ``units`` and ``long_name``; datetime64 variables are written as int64 µs.
         """
         self._writable()
+        if V.VERSION_SEP in method or "/" in method or not method:
+            raise ValueError(f"result method name {method!r} must not contain "
+                             f"{V.VERSION_SEP!r} or '/'")
+        ds = self._prepare_results(method, ds)
+        n = int(ds.sizes.get("capture", 0))
+        captures = ds["capture"].values if "capture" in ds.variables and n else None
+        extra = {k: (json.dumps(v, sort_keys=True, default=str) if isinstance(v, dict) else v)
+                 for k, v in (provenance or {}).items()}
+        ds.attrs.update(extra)
+        ds.attrs.update(
+            method=method, name=name or "", kind=str(extra.get("kind") or ("named" if name else "batch")),
+            run_id=str(extra.get("run_id") or uuid.uuid4().hex), created_us=host_time_us(),
+            first_capture=int(captures.min()) if captures is not None else -1,
+            last_capture=int(captures.max()) if captures is not None else -1)
+        with self._locks.hold(f"results/{method}"):
+            self._drop_unfinished_versions(method)
+            version = V.version_id(self._last_seq(method) + 1)
+            ds.attrs["version"] = version
+            vpath = V.version_path(method, version)
+            ds.to_zarr(self._store, group=vpath, mode="w-", zarr_format=3, consolidated=False)
+            P.commit(P.open_group(self._store, vpath, "r+"), {"committed": n})
+            if current:
+                V.make_current(self._store, method, version, self.reader_grace_s)
+        return version
+
+    reader_grace_s = V.READER_GRACE_S   # see stores/_versions.py; tests shorten it
+
+    def _prepare_results(self, method: str, ds):
         ds = ds.copy()
         for name, var in ds.variables.items():
             var.encoding = {}                    # e.g. chunks of a dataset read from another store
@@ -451,33 +499,129 @@ class CampaignStore:
                 var.attrs["units"] = "1"         # an index (capture number) is dimensionless
             if var.dtype.kind in "fiub" and not {"units", "long_name"} <= set(var.attrs):
                 raise ValueError(f"results/{method}: variable {name!r} needs 'units' and 'long_name'")
+            if not var.dims:
+                raise ValueError(f"results/{method}: variable {name!r} has no dimension")
+        for key in ("version", "name", "kind", "run_id", "created_us", "first_capture",
+                    "last_capture", "slots", "last_seq", "committed"):
+            ds.attrs.pop(key, None)              # a re-read version written back is a new one
         for key, value in L.provenance(self.campaign_yaml()).items():
             ds.attrs.setdefault(key, value)
-        ds.attrs["method"] = method
-        gpath = f"results/{method}"
-        with self._locks.hold(gpath):
-            root = P.open_group(self._store, "", "r+")
-            if gpath in root:
-                del root[gpath]
-            ds.to_zarr(self._store, group=gpath, mode="w", zarr_format=3, consolidated=False)
-            rows = int(ds.sizes.get("capture", 0))
-            P.commit(P.open_group(self._store, gpath, "r+"), {"committed": rows})
+        return ds
 
-    def read_results(self, method: str):
-        """``results/<method>`` loaded into memory, or None if absent or not fully written."""
+    def _version_children(self, method: str | None = None) -> list[tuple[str, str, object]]:
+        """(method, version, group) of every version group present, committed or not."""
+        results = P.open_group(self._store, "results")
+        if results is None:
+            return []
+        out = []
+        for child, group in results.groups():
+            m, version = V.split_name(child)
+            if version is not None and method in (None, m):
+                out.append((m, version, group))
+        return sorted(out, key=lambda t: (t[0], int(t[1][1:])))
+
+    def _last_seq(self, method: str) -> int:
+        seqs = [int(v[1:]) for _, v, _ in self._version_children(method)]
+        cur = self._group(f"results/{method}")
+        return max(seqs + [int(cur.attrs.get("last_seq", 0)) if cur is not None else 0])
+
+    def _drop_unfinished_versions(self, method: str) -> None:
+        """Version groups a crashed writer left without a commit record (never visible)."""
+        root = P.open_group(self._store, "", "r+")
+        for m, version, group in self._version_children(method):
+            if "committed" not in group.attrs:
+                del root[V.version_path(m, version)]
+
+    def current_version(self, method: str) -> str | None:
+        """The id of ``results/<method>``'s version (None: no result, or one written before
+        versions existed)."""
+        cur = self._group(f"results/{method}")
+        return None if cur is None or "committed" not in cur.attrs else cur.attrs.get("version")
+
+    def result_versions(self, method: str | None = None) -> list[dict]:
+        """Committed versions, by method then age: ``method, version, name, created_us, current,
+        first_capture, last_capture, run_id, kind``."""
+        currents: dict[str, str | None] = {}
+        out = []
+        for m, version, group in self._version_children(method):
+            a = group.attrs
+            if "committed" not in a:
+                continue
+            if m not in currents:
+                currents[m] = self.current_version(m)
+            out.append({"method": m, "version": version, "name": a.get("name", ""),
+                        "created_us": int(a.get("created_us", 0)), "current": currents[m] == version,
+                        "first_capture": int(a.get("first_capture", -1)),
+                        "last_capture": int(a.get("last_capture", -1)),
+                        "run_id": a.get("run_id", ""), "kind": a.get("kind", "")})
+        return out
+
+    def resolve_version(self, method: str, version: str) -> str:
+        """A version id from an id (``v0003``, ``3``) or a name (the newest of that name); an
+        unknown one is a StoreError naming the versions there are."""
+        known = self.result_versions(method)
+        text = str(version).strip()
+        digits = text[1:] if text[:1] in "vV" else text
+        if digits.isdigit():
+            vid = V.version_id(int(digits))
+            if any(v["version"] == vid for v in known):
+                return vid
+        named = [v["version"] for v in known if v["name"] and v["name"] == text]
+        if named:
+            return named[-1]
+        have = ", ".join(v["version"] + (f" ({v['name']})" if v["name"] else "") for v in known)
+        raise StoreError(f"{self.path}: results/{method} has no version {text!r} "
+                         f"(versions: {have or 'none'})")
+
+    def read_results(self, method: str, version: str | None = None):
+        """A version of ``method`` (id or name; None: the current one) loaded into memory, or
+        None when ``method`` has no current result. An unknown version is a StoreError."""
         import xarray as xr
 
-        group = self._group(f"results/{method}")
-        if group is None or "committed" not in group.attrs:
-            return None
-        return xr.open_zarr(self._store, group=f"results/{method}", consolidated=False).load()
+        if version is not None:
+            vpath = V.version_path(method, self.resolve_version(method, version))
+            return xr.open_zarr(self._store, group=vpath, consolidated=False).load()
+        for _ in range(3):                       # the current version may move (and be pruned)
+            cur = self._group(f"results/{method}")
+            if cur is None or "committed" not in cur.attrs:
+                return None
+            gpath = (V.version_path(method, cur.attrs["version"]) if "version" in cur.attrs
+                     else f"results/{method}")  # written before versions existed
+            try:
+                return xr.open_zarr(self._store, group=gpath, consolidated=False).load()
+            except (FileNotFoundError, KeyError, zarr.errors.NodeNotFoundError):
+                continue
+        raise StoreError(f"{self.path}: results/{method} keeps moving; try again")
 
     def methods(self) -> list[str]:
-        """Methods with complete results."""
+        """Methods with a current result."""
         results = self._group("results")
         if results is None:
             return []
-        return sorted(k for k, g in results.groups() if "committed" in g.attrs)
+        return sorted(k for k, g in results.groups()
+                      if V.split_name(k)[1] is None and "committed" in g.attrs)
+
+    def prune_results(self, method: str, keep: int) -> list[str]:
+        """Delete all but the newest ``keep`` unnamed versions of ``method`` (named versions and
+        the current one are never pruned); each deletion is an event (``results``, ``pruned``)
+        and a log line. Returns the ids deleted."""
+        self._writable()
+        if keep < 0:
+            raise ValueError(f"keep must be >= 0, got {keep}")
+        with self._locks.hold(f"results/{method}"):
+            current = self.current_version(method)
+            unnamed = [v["version"] for v in self.result_versions(method)
+                       if not v["name"] and v["version"] != current]
+            doomed = unnamed[:max(0, len(unnamed) - keep)]
+            root = P.open_group(self._store, "", "r+")
+            for version in doomed:
+                del root[V.version_path(method, version)]
+        if doomed:
+            message = (f"{method}: pruned {len(doomed)} version(s) {', '.join(doomed)} "
+                       f"(keep_versions {keep}; named and current kept)")
+            self.log_event("results", "pruned", message)
+            log.info("%s", message)
+        return doomed
 
     # ---- events --------------------------------------------------------------------------
 
@@ -543,6 +687,8 @@ class CampaignStore:
         if zgroup is None:
             raise KeyError(f"{self.path}: no group {group}")
         row_dim, committed = zgroup.attrs.get("row_dim"), zgroup.attrs.get("committed")
+        if group.startswith("results/") and "version" in zgroup.attrs and "slots" in zgroup.attrs:
+            group = V.version_path(group.removeprefix("results/"), zgroup.attrs["version"])
         ds = xr.open_zarr(self._store, group=group, consolidated=False)
         if row_dim in ds.dims and committed is not None:
             ds = ds.isel({row_dim: slice(0, int(committed))})
@@ -553,8 +699,12 @@ class CampaignStore:
     def disk_bytes(self) -> int:
         """Bytes the store occupies (all keys)."""
         if isinstance(self._store, LocalStore):
-            root = str(self._store.root)
-            return sum(os.path.getsize(os.path.join(d, f)) for d, _, fs in os.walk(root) for f in fs)
+            seen: dict[tuple[int, int], int] = {}  # the current result's chunks are hard links
+            for d, _, fs in os.walk(str(self._store.root)):
+                for f in fs:
+                    st = os.lstat(os.path.join(d, f))
+                    seen[(st.st_dev, st.st_ino)] = st.st_size
+            return sum(seen.values())
         from fsspec.core import url_to_fs
 
         fs, root = url_to_fs(self.path)

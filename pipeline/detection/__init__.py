@@ -28,8 +28,13 @@ from pipeline.detection._track import (
     Tracker,
 )
 
+# Recorded with the detections (store attrs ``detector_version``): bump it when a change to
+# detection changes the corners it finds, so stored detections are known to be stale.
+DETECTOR_VERSION = "1"
+
 __all__ = [
     "DEFAULT_LUMINANCE",
+    "DETECTOR_VERSION",
     "LUMINANCE_METHODS",
     "BurstAverage",
     "TargetDetection",

@@ -22,6 +22,7 @@ from pipeline.processing._compose import (
     compose_results,
     export_csv,
     export_netcdf,
+    provenance_attrs,
 )
 from pipeline.processing._report import (
     PAPER_RESULTS,
@@ -33,6 +34,7 @@ from pipeline.processing._steps import (
     LoadedRun,
     assemble,
     check_methods,
+    code_revision,
     detect_frames,
     load_campaign_for,
     open_run,
@@ -41,6 +43,7 @@ from pipeline.processing._steps import (
     solve_options,
     store_result,
     summarize,
+    version_policy,
 )
 
 __all__ = [
@@ -54,6 +57,7 @@ __all__ = [
     "average_bursts",
     "burst_scatter_sigma_deg",
     "check_methods",
+    "code_revision",
     "compose_results",
     "corner_sigmas_px",
     "detect_frames",
@@ -63,6 +67,7 @@ __all__ = [
     "load_campaign_for",
     "open_run",
     "pending_detection",
+    "provenance_attrs",
     "read_truth",
     "rmse_table",
     "shrunk_sigma_px",
@@ -71,6 +76,7 @@ __all__ = [
     "store_result",
     "summarize",
     "tilt_sigma_note",
+    "version_policy",
     "window_means",
     "write_report",
 ]

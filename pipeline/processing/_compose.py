@@ -5,7 +5,9 @@ Pure functions except the two exporters at the end.
 
 from __future__ import annotations
 
+import dataclasses
 import datetime as dt
+import json
 from pathlib import Path
 
 import numpy as np
@@ -96,6 +98,39 @@ def compose_results(
         **(provenance or {}),
     }
     return xr.Dataset(data, coords=coords, attrs=attrs)
+
+
+def provenance_attrs(*, method: str, campaign_yaml: str, config_hash: str, options,
+                     noise_model: dict, capture: np.ndarray, code_revision: str,
+                     run_id: str, kind: str, name: str | None = None,
+                     reference_capture: int | None = None) -> dict:
+    """The provenance of one result version: flat attributes (JSON text for the nested ones,
+    so NetCDF export keeps them). ``campaign_yaml`` is the effective configuration, already
+    redacted; ``options`` the ``SolveOptions`` the solver ran with."""
+    capture = np.asarray(capture)
+    return {
+        "method": method,
+        "code_revision": code_revision,
+        "config_yaml": campaign_yaml,
+        "config_hash": config_hash,
+        "solve_options": json.dumps(dataclasses.asdict(options), sort_keys=True, default=_jsonable),
+        "noise_model": json.dumps(noise_model, sort_keys=True, default=_jsonable),
+        "first_capture": int(capture.min()) if capture.size else -1,
+        "last_capture": int(capture.max()) if capture.size else -1,
+        "run_id": run_id,
+        "kind": kind,
+        "name": name or "",
+        **({} if reference_capture is None else {"reference_capture": int(reference_capture)}),
+    }
+
+
+def _jsonable(value):
+    """numpy scalars and arrays in options (e.g. intrinsics sigmas) as plain JSON values."""
+    if isinstance(value, np.ndarray):
+        return value.tolist()
+    if isinstance(value, np.generic):
+        return value.item()
+    return str(value)
 
 
 _SYNC_ATTRS = {

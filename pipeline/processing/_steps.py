@@ -8,12 +8,16 @@ campaign.
 
 from __future__ import annotations
 
+import functools
 import logging
+import subprocess
+import uuid
 from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
 
+from pipeline import __version__
 from pipeline.config import Campaign, ConfigError, parse_campaign
 from pipeline.core import (
     FrameStatus,
@@ -24,7 +28,7 @@ from pipeline.core import (
     config_hash,
     redact,
 )
-from pipeline.detection import TargetSpec, Tracker, luminance
+from pipeline.detection import DETECTOR_VERSION, TargetSpec, Tracker, luminance
 from pipeline.estimation import (
     MissingDependencyError,
     SolveOptions,
@@ -33,7 +37,7 @@ from pipeline.estimation import (
     solve_function,
 )
 from pipeline.processing._assemble import AssembledCaptures, assemble_captures
-from pipeline.processing._compose import compose_results
+from pipeline.processing._compose import compose_results, provenance_attrs
 from stores import CampaignStore
 
 log = logging.getLogger("hivbdm.process")
@@ -55,6 +59,14 @@ def open_run(store_path: str, config_path: str | None = None, force: bool = Fals
     detect (all of them when ``force`` clears the detections first)."""
     store = CampaignStore.open(store_path, mode="a")
     campaign, text = load_campaign_for(store, config_path)   # validates before any work
+    stored = store.detector_version()
+    if stored is not None and stored != DETECTOR_VERSION:
+        if force:
+            log.warning("detections were made by detector version %s, this is %s: re-detecting",
+                        stored or "unknown", DETECTOR_VERSION)
+        else:
+            log.warning("detections were made by detector version %s, this is %s: using them "
+                        "as they are; --force re-detects", stored or "unknown", DETECTOR_VERSION)
     if force:
         store.clear_detections()
     return LoadedRun(store, campaign, text, pending_detection(store))
@@ -133,7 +145,8 @@ def detect_frames(store, campaign: Campaign, frames: np.ndarray, batch: int = 10
         idx = np.asarray(idx)
         store.append_detections(idx, index.time_us[idx], index.capture[idx], names,
                                 np.stack(corners).astype(np.float32), np.stack(status).astype(np.int8),
-                                np.stack(resid).astype(np.float32))
+                                np.stack(resid).astype(np.float32),
+                                detector_version=DETECTOR_VERSION)
         rows.clear()
 
     for i in frames:
@@ -189,16 +202,73 @@ def solve_method(method: str, assembled: AssembledCaptures, campaign: Campaign) 
     return result
 
 
+def version_policy(config_path: str | None, name: str | None,
+                   current: bool | None) -> tuple[str | None, bool]:
+    """Name and current flag of the version a run writes: a run with an override config is
+    named (its file's stem unless ``name``) and, like any named run, leaves the current
+    version alone unless ``current`` says otherwise; a plain run becomes current."""
+    if config_path and not name:
+        name = Path(config_path).stem
+    return name, (not name) if current is None else bool(current)
+
+
+@functools.lru_cache(maxsize=1)
+def code_revision() -> str:
+    """``git describe --always --dirty`` of the source tree when it is a git checkout, else
+    the installed package version; never fails."""
+    root = Path(__file__).resolve().parents[2]
+    if (root / ".git").exists():
+        try:
+            out = subprocess.run(["git", "describe", "--always", "--dirty"], cwd=root,
+                                 capture_output=True, text=True, timeout=10, check=True)
+            if out.stdout.strip():
+                return f"{__version__}+git.{out.stdout.strip()}"
+        except (OSError, subprocess.SubprocessError):
+            pass
+    return __version__
+
+
+def noise_model(assembled: AssembledCaptures, campaign: Campaign, options: SolveOptions) -> dict:
+    """The noise model a solve used, as plain values: the corner sigmas from the data (median
+    per target, px) or the campaign's override, tilt sigma, shimmer ratio, robust loss."""
+    data = assembled.data
+    medians = {n: float(np.nanmedian(s)) if np.isfinite(s).any() else None
+               for n, s in data.corner_sigma_px.items()}
+    return {
+        "corner_sigma_px_median": medians,
+        "corner_sigma_px_override": options.corner_sigma_px,
+        "slow_shimmer_ratio": campaign.processing.slow_shimmer_ratio,
+        "tilt_sigma_deg": data.tilt_sigma_deg if data.tilt_deg is not None else None,
+        "intrinsics_sigma": data.intrinsics_sigma,
+        "huber_k": options.huber_k,
+        "drift_sigma_mm": options.drift_sigma_mm,
+        "yaw_sigma_deg": options.yaw_sigma_deg,
+    }
+
+
 def store_result(store, method: str, result: MethodResult, assembled: AssembledCaptures,
-                 yaml_text: str) -> None:
-    """Compose ``results/<method>`` with its provenance and write it; log the method's notes."""
+                 yaml_text: str, campaign: Campaign | None = None, *, run_id: str | None = None,
+                 kind: str = "batch", name: str | None = None, current: bool = True) -> str:
+    """Compose ``results/<method>`` with its provenance and write it as a new version (current
+    or not), prune old versions by ``processing.keep_versions``; log the method's notes.
+    Returns the version id."""
+    campaign = campaign or parse_campaign(yaml_text, "campaign", validate_plugins=False)
+    options = solve_options(campaign)
+    prov = provenance_attrs(
+        method=method, campaign_yaml=yaml_text, config_hash=config_hash(yaml_text),
+        options=options, noise_model=noise_model(assembled, campaign, options),
+        capture=assembled.capture, code_revision=code_revision(),
+        run_id=run_id or uuid.uuid4().hex, kind="named" if name else kind, name=name,
+        reference_capture=int(assembled.capture[assembled.data.reference]))
     ds = compose_results(result, capture=assembled.capture, time_us=assembled.data.time_us,
-                         synced=assembled.synced,
-                         provenance={"config_hash": config_hash(yaml_text),
-                                     "reference_capture": int(assembled.capture[assembled.data.reference])})
-    store.write_results(method, ds)
+                         synced=assembled.synced, provenance=prov)
+    version = store.write_results(method, ds, provenance=prov, current=current, name=name)
+    log.info("%s: wrote version %s%s%s", method, version, f" ({name})" if name else "",
+             "" if current else " (not current)")
+    store.prune_results(method, campaign.processing.keep_versions)
     for note in result.notes:
         log.info("%s: %s", method, note)
+    return version
 
 
 def check_methods(methods: list[str], campaign: Campaign, explicit: bool) -> list[str]:

@@ -31,6 +31,7 @@ from pipeline.processing import (
     solve_method,
     store_result,
     summarize,
+    version_policy,
 )
 from stores import CampaignStore
 
@@ -59,16 +60,24 @@ def solve_task(run: LoadedRun, method: str, assembled: AssembledCaptures) -> Met
 
 @task(name="store", cache_policy=NO_CACHE)
 def store_task(run: LoadedRun, method: str, assembled: AssembledCaptures,
-               result: MethodResult) -> str:
-    store_result(run.store, method, result, assembled, run.campaign_yaml)
-    return summarize(method, result)
+               result: MethodResult, version_name: str | None = None,
+               current: bool = True) -> str:
+    from prefect.runtime import flow_run
+
+    version = store_result(run.store, method, result, assembled, run.campaign_yaml, run.campaign,
+                           run_id=str(flow_run.id or "") or None, name=version_name,
+                           current=current)
+    return f"{summarize(method, result)} [version {version}{'' if current else ', not current'}]"
 
 
 @flow(name="hivbdm-process", log_prints=True)
 def process_flow(store_path: str, methods: list[str], reference: int | None = None,
-                 force: bool = False, config_path: str | None = None) -> list[str]:
-    """Detect every frame not yet detected, then solve and store each method."""
+                 force: bool = False, config_path: str | None = None,
+                 version_name: str | None = None, current: bool | None = None) -> list[str]:
+    """Detect every frame not yet detected, then solve and store each method as a new result
+    version (named, and not current, for an override config unless ``current``)."""
     logger = get_run_logger()
+    version_name, current = version_policy(config_path, version_name, current)
     run = None
     try:
         run = load_task(store_path, config_path, force)
@@ -82,7 +91,7 @@ def process_flow(store_path: str, methods: list[str], reference: int | None = No
             assembled = assemble_task(run, reference)
             for method in methods:
                 result = solve_task(run, method, assembled)
-                lines.append(store_task(run, method, assembled, result))
+                lines.append(store_task(run, method, assembled, result, version_name, current))
     except Exception as exc:
         _log_run(store_path, run, "failed", f"{type(exc).__name__}: {exc}")
         raise
@@ -101,7 +110,8 @@ def _log_run(store_path: str, run: LoadedRun | None, kind: str, message: str) ->
 
 
 def run_process(store_path: str, *, method: str = "graph", reference: int | None = None,
-                force: bool = False, config: str | None = None) -> str:
+                force: bool = False, config: str | None = None, name: str | None = None,
+                current: bool | None = None) -> str:
     """What `hivbdm process` runs: the flow, and a short summary of what it did.
 
     A missing store, a bad campaign or a method the campaign cannot run is a user error
@@ -110,4 +120,5 @@ def run_process(store_path: str, *, method: str = "graph", reference: int | None
     store = CampaignStore.open(store_path, mode="r")
     campaign, _ = load_campaign_for(store, config)
     methods = check_methods(methods, campaign, explicit=method != "all")
-    return "\n".join(process_flow(store_path, methods, reference, force, config))
+    return "\n".join(process_flow(store_path, methods, reference, force, config,
+                                   version_name=name, current=current))
