@@ -11,6 +11,7 @@ import sys
 import threading
 import time
 import warnings
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -229,3 +230,94 @@ def test_cli_lists_versions_and_exports_one(store, tmp_path, capsys):
                  "--csv", str(csv)]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "no version 'nope'" in err[0] and "v0002 (try)" in err[0]
+
+
+# --- through the processing flow -------------------------------------------------------------
+
+@pytest.fixture(scope="module")
+def flow_store(tmp_path_factory):
+    from pipeline.acquisition import import_archive
+    from pipeline.simulation import make_scenario, write_archive
+
+    work = tmp_path_factory.mktemp("versions-flow")
+    archive = write_archive(make_scenario("table2-y", captures=4, frames_per_capture=2, seed=5),
+                            work / "archive")
+    store = CampaignStore.create(str(work / "s.zarr"),
+                                 campaign_yaml=(archive / "campaign.yaml").read_text())
+    import_archive(archive, store)
+    return str(work / "s.zarr"), archive / "campaign.yaml"
+
+
+def _detections_record(path: str) -> dict[str, int]:
+    """mtime of every chunk of the detections (a reopen rewrites the commit record, not these)."""
+    root = os.path.join(path, "detections")
+    return {os.path.join(d, f): os.stat(os.path.join(d, f)).st_mtime_ns
+            for d, _, fs in os.walk(root) for f in fs if f != "zarr.json"}
+
+
+@pytest.mark.slow
+def test_flow_versions_provenance_and_config_reruns(prefect_harness, flow_store, tmp_path,
+                                                    monkeypatch, capsys):
+    from pipeline.detection import DETECTOR_VERSION
+    from pipeline.estimation import SolveOptions
+
+    path, campaign_yaml = flow_store
+    monkeypatch.setenv("PREFECT_LOGGING_LEVEL", "WARNING")
+    assert main(["process", "--store", path, "--method", "stationary"]) == 0
+    store = CampaignStore.open(path)
+    assert store.detector_version() == DETECTOR_VERSION
+    ds = store.read_results("stationary")
+    a = ds.attrs
+    assert a["version"] == "v0001" and a["kind"] == "batch" and a["name"] == ""
+    assert a["config_yaml"] == store.campaign_yaml() and a["config_hash"] == store.config_hash()
+    assert a["code_revision"].startswith("0.1.0")      # + git describe in a checkout
+    assert set(json.loads(a["solve_options"])) == set(SolveOptions.__dataclass_fields__)
+    noise = json.loads(a["noise_model"])
+    assert set(noise["corner_sigma_px_median"]) == {"moving", "stationary"}
+    assert all(v > 0 for v in noise["corner_sigma_px_median"].values())
+    assert (a["first_capture"], a["last_capture"]) == (0, 3)
+    import uuid
+
+    uuid.UUID(a["run_id"])                             # Prefect's flow run id
+    detected = _detections_record(path)
+
+    # another method, then an override config: a named version, current unchanged, no detection
+    override = tmp_path / "sigma-2px.yaml"
+    import yaml
+
+    config = yaml.safe_load(campaign_yaml.read_text())
+    config.setdefault("processing", {})["corner_sigma_px"] = 2.0
+    override.write_text(yaml.safe_dump(config))
+    assert main(["process", "--store", path, "--method", "target"]) == 0
+    assert main(["process", "--store", path, "--method", "stationary", "--config", str(override)]) == 0
+    assert _detections_record(path) == detected          # never re-detected
+    rows = {r["version"]: r for r in store.result_versions("stationary")}
+    assert rows["v0002"]["name"] == "sigma-2px" and rows["v0002"]["kind"] == "named"
+    assert not rows["v0002"]["current"] and rows["v0001"]["current"]
+    assert store.read_results("stationary").attrs["version"] == "v0001"
+    named = store.read_results("stationary", "sigma-2px")
+    assert "corner_sigma_px: 2.0" in named.attrs["config_yaml"]
+    assert json.loads(named.attrs["solve_options"])["corner_sigma_px"] == 2.0
+    assert main(["process", "--store", path, "--method", "stationary", "--config", str(override),
+                 "--name", "again", "--current"]) == 0
+    assert store.read_results("stationary").attrs["name"] == "again"
+    capsys.readouterr()
+    assert main(["results", "--store", path, "--method", "stationary"]) == 0
+    listing = capsys.readouterr().out
+    lines = {next(w for w in line.split() if w.startswith("v0")): line.split()
+             for line in listing.splitlines()[1:]}
+    assert lines["v0003"][:4] == ["*", "stationary", "v0003", "again"]
+    assert lines["v0002"][:3] == ["stationary", "v0002", "sigma-2px"]
+
+    # a detector version mismatch warns and keeps the detections; --force re-detects
+    record_path = Path(path, "detections", "zarr.json")
+    record = json.loads(record_path.read_text())
+    record["attributes"]["detector_version"] = "0"        # as an older detector left it
+    record_path.write_text(json.dumps(record))
+    capsys.readouterr()
+    assert main(["process", "--store", path, "--method", "stationary"]) == 0
+    err = capsys.readouterr().err                          # Prefect's handler prints the warning
+    assert "detector version 0, this is" in err and "--force re-detects" in err
+    assert store.detector_version() == "0"
+    assert main(["process", "--store", path, "--method", "stationary", "--force"]) == 0
+    assert store.detector_version() == DETECTOR_VERSION
