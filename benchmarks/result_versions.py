@@ -1,7 +1,7 @@
 """Plain readers of ``results/graph`` while versions are written: a symlink swap against the
 store's three-slot current (docs/architecture.md, "Result versions"); write cost per version.
 
-    python benchmarks/result_versions.py [--versions 24] [--captures 5]
+    python benchmarks/result_versions.py [--quick] [--versions 24] [--captures 7]
 
 One thread polls ``xarray.open_zarr(store, group="results/graph").load()`` while the main
 thread writes versions of growing length (5 + 7 k captures, ``--captures`` scales the step),
@@ -100,9 +100,11 @@ def run(scheme: str, versions: int, step: int) -> dict:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--versions", type=int, default=24)
+    ap.add_argument("--quick", action="store_true", help="12 versions")
+    ap.add_argument("--versions", type=int)
     ap.add_argument("--captures", type=int, default=7, help="captures added per version")
     args = ap.parse_args()
+    args.versions = args.versions or (12 if args.quick else 24)
     print(f"{args.versions} versions, 5 + {args.captures} k captures, {len(NAMES)} variables; "
           "a thread polling plain xarray.open_zarr(...).load()")
     print("| scheme  | reads | whole | mixed | failed | s per version (incl. grace waits) | first error |")

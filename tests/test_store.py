@@ -274,6 +274,28 @@ def test_results_replace_whole_and_carry_provenance(store):
         store.write_results("stationary", bad)
 
 
+def test_results_written_before_versions_still_read_and_move_on(store):
+    """A store from before result versions: a plain results/graph group (to_zarr + commit
+    record). It reads as before; the next write is a version and takes another chunk slot."""
+    from stores import _protocol as P
+
+    old = results_dataset(3)
+    old.to_zarr(store.path, group="results/graph", mode="w", zarr_format=3, consolidated=False)
+    P.commit(P.open_group(P.make_store(store.path, False), "results/graph", "r+"), {"committed": 3})
+    assert store.methods() == ["graph"] and store.current_version("graph") is None
+    np.testing.assert_allclose(store.read_results("graph").dx_mm, old.dx_mm)
+    assert store.result_versions("graph") == []
+    new = results_dataset(5)
+    new["dx_mm"] = new.dx_mm + 7.0
+    new["dx_mm"].attrs.update(units="mm", long_name="displacement")
+    assert store.write_results("graph", new) == "v0001"
+    plain = xr.open_zarr(store.path, group="results/graph").load()
+    np.testing.assert_allclose(plain.dx_mm, new.dx_mm)
+    assert [v["current"] for v in store.result_versions("graph")] == [True]
+    with pytest.raises(ValueError, match="must not contain"):
+        store.write_results("my.method", new)
+
+
 def test_events_counted_per_section_and_kind(store):
     store.log_event("tilt", "timeout", "no line", time_us=T0_US)
     store.log_event("tilt", "timeout", "no line again")

@@ -232,6 +232,15 @@ def test_cli_lists_versions_and_exports_one(store, tmp_path, capsys):
     assert len(err) == 1 and "no version 'nope'" in err[0] and "v0002 (try)" in err[0]
 
 
+def test_keep_versions_is_checked_with_the_campaign():
+    from pipeline.config import ConfigError, parse_campaign
+
+    base = (Path(__file__).resolve().parents[1] / "configs" / "lab-9.75m.yaml").read_text()
+    assert parse_campaign(base, "lab.yaml").processing.keep_versions == 20
+    with pytest.raises(ConfigError, match="lab.yaml.*processing.keep_versions"):
+        parse_campaign(base + "\nprocessing: {keep_versions: -1}\n", "lab.yaml")
+
+
 # --- through the processing flow -------------------------------------------------------------
 
 @pytest.fixture(scope="module")
