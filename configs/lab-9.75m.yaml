@@ -40,3 +40,5 @@ targets:
   stationary: {cols: 5, rows: 4, square_mm: 31.75, roi: [1540, 850, 1900, 1230]}
 reference_capture: 0
 schedule: {every: 10min}
+processing:
+  keep_versions: 20     # unnamed result versions kept per method; named ones and the current: always

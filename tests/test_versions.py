@@ -238,7 +238,7 @@ def test_keep_versions_is_checked_with_the_campaign():
     base = (Path(__file__).resolve().parents[1] / "configs" / "lab-9.75m.yaml").read_text()
     assert parse_campaign(base, "lab.yaml").processing.keep_versions == 20
     with pytest.raises(ConfigError, match="lab.yaml.*processing.keep_versions"):
-        parse_campaign(base + "\nprocessing: {keep_versions: -1}\n", "lab.yaml")
+        parse_campaign(base.replace("keep_versions: 20", "keep_versions: -1"), "lab.yaml")
 
 
 # --- through the processing flow -------------------------------------------------------------
@@ -266,7 +266,7 @@ def _detections_record(path: str) -> dict[str, int]:
 
 @pytest.mark.slow
 def test_flow_versions_provenance_and_config_reruns(prefect_harness, flow_store, tmp_path,
-                                                    monkeypatch, capsys):
+                                                    monkeypatch, capsys, caplog):
     from pipeline.detection import DETECTOR_VERSION
     from pipeline.estimation import SolveOptions
 
@@ -325,7 +325,7 @@ def test_flow_versions_provenance_and_config_reruns(prefect_harness, flow_store,
     record_path.write_text(json.dumps(record))
     capsys.readouterr()
     assert main(["process", "--store", path, "--method", "stationary"]) == 0
-    err = capsys.readouterr().err                          # Prefect's handler prints the warning
+    err = capsys.readouterr().err + caplog.text            # Prefect's handler, or pytest's
     assert "detector version 0, this is" in err and "--force re-detects" in err
     assert store.detector_version() == "0"
     assert main(["process", "--store", path, "--method", "stationary", "--force"]) == 0
