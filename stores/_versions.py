@@ -95,6 +95,16 @@ def choose_slot(slots: list, now_us: int, grace_s: float) -> tuple[int, float]:
     return slot, max(0.0, grace_s - (now_us - since_us) / 1e6)
 
 
+def slot_table(cur) -> list[dict | None]:
+    """The current group's slots: ``{version, retired_us}`` (None: never used; ``retired_us``
+    None: the current one). A group written before versions holds its chunks in slot 0."""
+    if cur is None:
+        return [None] * len(SLOT_ENCODINGS)
+    if "slots" not in cur.attrs:
+        return [{"version": cur.attrs.get("version"), "retired_us": None}, None, None]
+    return [dict(s) if s else None for s in cur.attrs["slots"]]
+
+
 def make_current(store, method: str, version: str, grace_s: float = READER_GRACE_S) -> dict:
     """Point ``results/<method>`` at the committed ``version`` (see the module docstring);
     the caller holds the method's writer lock. Returns the new record's attributes."""
@@ -104,9 +114,7 @@ def make_current(store, method: str, version: str, grace_s: float = READER_GRACE
     old_members: set[str] = set()
     if cur is not None and cur.metadata.consolidated_metadata is not None:
         old_members = set(cur.metadata.consolidated_metadata.metadata)
-    slots = [dict(s) if s else None for s in (cur.attrs.get("slots") if cur is not None else None)
-             or ([{"version": cur.attrs.get("version"), "retired_us": None}, None, None]
-                 if cur is not None else [None, None, None])]
+    slots = slot_table(cur)
     slot, wait_s = choose_slot(slots, host_time_us(), grace_s)
     if wait_s > 0:
         time.sleep(wait_s)

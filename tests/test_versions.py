@@ -176,12 +176,17 @@ while True:
 """
 
 
+def _committed(group_dir: Path) -> bool:
+    record = group_dir / "zarr.json"
+    return record.exists() and "committed" in json.loads(record.read_text())["attributes"]
+
+
 def test_sigkill_of_a_writer_leaves_the_current_readable(store, tmp_path):
     store.write_results("graph", marked(20_000, 0.0))
     script = tmp_path / "writer.py"
     script.write_text(WRITER.format(tests=os.path.dirname(__file__), path=store.path))
     rng = np.random.default_rng(3)
-    last = 0
+    last, mid_write = 0, 0
     for _ in range(6):
         proc = subprocess.Popen([sys.executable, str(script), str(last)], stdout=subprocess.PIPE,
                                 text=True)
@@ -195,6 +200,7 @@ def test_sigkill_of_a_writer_leaves_the_current_readable(store, tmp_path):
             proc.kill()
             proc.wait()
             proc.stdout.close()
+        mid_write += any(not _committed(p) for p in Path(store.path, "results").glob("graph.v*"))
         ds = plain_read(store.path, "results/graph")
         (marker,) = markers(ds)
         assert ds.sizes["capture"] == 20_000 + 997 * (int(marker) % 7)
@@ -204,6 +210,7 @@ def test_sigkill_of_a_writer_leaves_the_current_readable(store, tmp_path):
         committed = reopened.result_versions("graph")
         assert committed[-1]["version"] >= reopened.current_version("graph")
         last = int(committed[-1]["version"][1:]) - 1
+    assert mid_write >= 2, "the kills did not land inside a version write"
     after = CampaignStore.open(store.path, mode="a")
     after.reader_grace_s = 0.05
     version = after.write_results("graph", marked(10, 99.0))
