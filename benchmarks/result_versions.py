@@ -98,6 +98,32 @@ def run(scheme: str, versions: int, step: int) -> dict:
     return {**counts, "write_s": elapsed / versions, "error": first_error[0] if first_error else ""}
 
 
+def write_cost(captures: int, variables: int = 40, repeats: int = 5) -> tuple[float, float, int]:
+    """Median seconds of ``write_results`` (version + current switch, no grace wait) and of
+    ``read_results``, and the bytes one version adds on disk."""
+    root = tempfile.mkdtemp(prefix="versions-cost-") + "/s.zarr"
+    store = CampaignStore.create(root, campaign_yaml="name: bench\n")
+    store.reader_grace_s = 0.0
+    attrs = {"units": "mm", "long_name": "a result variable"}
+    rng = np.random.default_rng(0)
+    ds = xr.Dataset({f"v{i}_mm": ("capture", rng.normal(size=captures), attrs)
+                     for i in range(variables)},
+                    coords={"capture": ("capture", np.arange(captures), {"long_name": "capture"})})
+    writes, reads = [], []
+    store.write_results("graph", ds)
+    before = store.disk_bytes()
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        store.write_results("graph", ds)
+        writes.append(time.perf_counter() - t0)
+        t0 = time.perf_counter()
+        store.read_results("graph")
+        reads.append(time.perf_counter() - t0)
+    added = (store.disk_bytes() - before) // repeats
+    shutil.rmtree(os.path.dirname(root), ignore_errors=True)
+    return float(np.median(writes)), float(np.median(reads)), int(added)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="12 versions")
@@ -114,6 +140,13 @@ def main() -> None:
         reads = r["whole"] + r["mixed"] + r["failed"]
         print(f"| {scheme:<7} | {reads:5d} | {r['whole']:5d} | {r['mixed']:5d} | {r['failed']:6d} | "
               f"{r['write_s']:.3f} | {r['error'][:70]} |", flush=True)
+    print("\nwrite_results (a version + the current switch, no grace wait) and read_results, "
+          "40 float64 variables, median of 5")
+    print("| captures | write s | read s | bytes per version |")
+    print("| ---: | ---: | ---: | ---: |")
+    for captures in ((50, 5000) if args.quick else (50, 500, 5000, 50000)):
+        w, r, b = write_cost(captures)
+        print(f"| {captures:8d} | {w:7.3f} | {r:6.3f} | {b:17d} |", flush=True)
 
 
 if __name__ == "__main__":

@@ -508,29 +508,16 @@ class CampaignStore:
             ds.attrs.setdefault(key, value)
         return ds
 
-    def _version_children(self, method: str | None = None) -> list[tuple[str, str, object]]:
-        """(method, version, group) of every version group present, committed or not."""
-        results = P.open_group(self._store, "results")
-        if results is None:
-            return []
-        out = []
-        for child, group in results.groups():
-            m, version = V.split_name(child)
-            if version is not None and method in (None, m):
-                out.append((m, version, group))
-        return sorted(out, key=lambda t: (t[0], int(t[1][1:])))
-
     def _last_seq(self, method: str) -> int:
-        seqs = [int(v[1:]) for _, v, _ in self._version_children(method)]
-        cur = self._group(f"results/{method}")
-        return max(seqs + [int(cur.attrs.get("last_seq", 0)) if cur is not None else 0])
+        seqs = [int(v[1:]) for _, v in V.list_versions(self._store, method)]
+        cur = V.read_attrs(self._store, f"results/{method}") or {}
+        return max(seqs + [int(cur.get("last_seq", 0))])
 
     def _drop_unfinished_versions(self, method: str) -> None:
         """Version groups a crashed writer left without a commit record (never visible)."""
-        root = P.open_group(self._store, "", "r+")
-        for m, version, group in self._version_children(method):
-            if "committed" not in group.attrs:
-                del root[V.version_path(m, version)]
+        for m, version in V.list_versions(self._store, method):
+            if "committed" not in (V.read_attrs(self._store, V.version_path(m, version)) or {}):
+                V.delete_group(self._store, V.version_path(m, version))
 
     def current_version(self, method: str) -> str | None:
         """The id of ``results/<method>``'s version (None: no result, or one written before
@@ -543,8 +530,8 @@ class CampaignStore:
         first_capture, last_capture, run_id, kind``."""
         currents: dict[str, str | None] = {}
         out = []
-        for m, version, group in self._version_children(method):
-            a = group.attrs
+        for m, version in V.list_versions(self._store, method):
+            a = V.read_attrs(self._store, V.version_path(m, version)) or {}
             if "committed" not in a:
                 continue
             if m not in currents:
@@ -613,9 +600,8 @@ class CampaignStore:
             unnamed = [v["version"] for v in self.result_versions(method)
                        if not v["name"] and v["version"] != current]
             doomed = unnamed[:max(0, len(unnamed) - keep)]
-            root = P.open_group(self._store, "", "r+")
             for version in doomed:
-                del root[V.version_path(method, version)]
+                V.delete_group(self._store, V.version_path(method, version))
         if doomed:
             message = (f"{method}: pruned {len(doomed)} version(s) {', '.join(doomed)} "
                        f"(keep_versions {keep}; named and current kept)")

@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import asyncio
 import dataclasses
+import json
 import os
 import re
 import time
@@ -61,6 +62,37 @@ def split_name(child: str) -> tuple[str, str | None]:
     if sep and VERSION_RE.match(version):
         return method, version
     return child, None
+
+
+def list_versions(store, method: str | None = None) -> list[tuple[str, str]]:
+    """(method, version) of every version group's folder, committed or not, oldest first: from
+    one listing of ``results``, without opening any group."""
+
+    async def run() -> list[str]:
+        try:
+            return [k async for k in store.list_dir("results")]
+        except FileNotFoundError:
+            return []
+
+    found = [split_name(child) for child in zarr_sync(run())]
+    return sorted(((m, v) for m, v in found if v is not None and method in (None, m)),
+                  key=lambda mv: (mv[0], int(mv[1][1:])))
+
+
+def read_attrs(store, gpath: str) -> dict | None:
+    """A group's attributes from its zarr.json alone (None when it has none yet)."""
+
+    async def run():
+        return await store.get(f"{gpath}/zarr.json", prototype=default_buffer_prototype())
+
+    buf = zarr_sync(run())
+    return None if buf is None else json.loads(buf.to_bytes()).get("attributes", {})
+
+
+def delete_group(store, gpath: str) -> None:
+    """Delete a (version) group and everything under it, also one a crash left without its
+    zarr.json."""
+    zarr_sync(store.delete_dir(gpath))
 
 
 def slot_of_key(rel: str) -> int | None:
