@@ -161,6 +161,23 @@ def test_disk_bytes_counts_the_current_once(store):
     assert store.disk_bytes() - before < 2.2 * one   # two versions, not four copies
 
 
+def test_versions_on_an_fsspec_store_copy_the_slot(tmp_path):
+    """Other stores (fsspec: memory://, s3://) take copies into the slots, same protocol."""
+    from zarr.storage import FsspecStore
+
+    url = f"memory://{tmp_path.name}/v.zarr"
+    store = CampaignStore.create(url, campaign_yaml="name: m\n")
+    store.reader_grace_s = 0.0
+    for k in range(5):
+        store.write_results("graph", marked(3 + k, k))
+    assert [v["current"] for v in store.result_versions("graph")] == [False] * 4 + [True]
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        plain = xr.open_zarr(FsspecStore.from_url(url, read_only=True), group="results/graph").load()
+    assert markers(plain) == {4} and plain.sizes["capture"] == 7
+    assert markers(store.read_results("graph", "v0002")) == {1}
+
+
 WRITER = """
 import sys, numpy as np
 sys.path.insert(0, {tests!r})
