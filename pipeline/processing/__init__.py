@@ -32,6 +32,7 @@ from pipeline.processing._compose import (
     compose_results,
     export_csv,
     export_netcdf,
+    provenance_attrs,
 )
 from pipeline.processing._notify import (
     check_alerts,
@@ -57,6 +58,7 @@ from pipeline.processing._steps import (
     LoadedRun,
     assemble,
     check_methods,
+    code_revision,
     detect_frames,
     load_campaign_for,
     open_run,
@@ -65,6 +67,7 @@ from pipeline.processing._steps import (
     solve_options,
     store_result,
     summarize,
+    version_policy,
 )
 
 __all__ = [
@@ -88,6 +91,7 @@ __all__ = [
     "burst_scatter_sigma_deg",
     "check_alerts",
     "check_methods",
+    "code_revision",
     "compose_results",
     "corner_sigmas_px",
     "detect_frames",
@@ -100,6 +104,7 @@ __all__ = [
     "notify",
     "open_run",
     "pending_detection",
+    "provenance_attrs",
     "read_report_results",
     "read_truth",
     "resolve_notify",
@@ -112,6 +117,7 @@ __all__ = [
     "summarize",
     "thresholds_from_yaml",
     "tilt_sigma_note",
+    "version_policy",
     "window_means",
     "write_report",
 ]
