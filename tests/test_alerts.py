@@ -505,13 +505,13 @@ def test_process_flow_runs_the_alerts_and_emits_a_prefect_event(prefect_harness,
         """))
     monkeypatch.setenv("HOOK_TOKEN", SECRET)
 
-    lines = process_flow(store_path, ["stationary"], config_path=str(config))
+    lines = process_flow(store_path, ["stationary"], config_path=str(config), current=True)
     # table2-y moves 0, 0, 1.6, 3.2 mm in y: the last two captures are beyond 1 mm
     assert any(line.startswith("alert raised: dy-limit: |dy| > 1 mm on 2 captures") for line in lines)
     assert [m["title"].split(": ", 1)[1] for m in webhook.received] == ["ALERT dy-limit"]
     store = CampaignStore.open(store_path)
     assert [e["kind"] for e in store.events(section="alert")] == ["raised"]
-    process_flow(store_path, ["stationary"], config_path=str(config))   # nothing new: no repeat
+    process_flow(store_path, ["stationary"], config_path=str(config), current=True)   # nothing new: no repeat
     assert len(webhook.received) == 1
 
     name_filter = EventFilter(event=EventNameFilter(prefix=["hivbdm.alert."]))
