@@ -184,6 +184,8 @@ class ProcessingModel(_Strict):
     camera_drift_sigma_mm: float | None = Field(None, gt=0)   # graph: camera between-factor
     slow_shimmer_ratio: float = Field(SLOW_SHIMMER_RATIO, ge=0, le=5)   # burst-common / per-frame
     window_captures: int | None = Field(1000, ge=10)          # graph: captures per solved window
+    incremental: bool = True              # solve only new captures when the current result allows
+    overlap_captures: int = Field(8, ge=0)   # incremental: solved captures re-solved with the new
 
     @field_validator("methods")
     @classmethod

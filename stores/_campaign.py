@@ -410,17 +410,38 @@ class CampaignStore:
         P.commit(group, {"committed": 0})
         return group
 
-    def read_detections(self) -> Detections | None:
-        """Committed detections, or None when there are none."""
+    def read_detections(self, captures=None) -> Detections | None:
+        """Committed detections, or None when there are none; with ``captures`` (capture
+        numbers) only their rows, read span by span: a processing window reads what it solves,
+        not the campaign."""
         group = self._group("detections")
         if group is None:
             return None
-        cols = P.read_rows(group, ("frame", "capture", "corners_px", "status", "residual_px", "time"),
-                          slice(0, P.committed_rows(group)))
+        names = ("frame", "capture", "corners_px", "status", "residual_px", "time")
+        n = P.committed_rows(group)
+        if captures is None:
+            spans = [(0, n)]
+        else:
+            capture = P.read_rows(group, ("capture",), slice(0, n))["capture"]
+            keep = np.flatnonzero(np.isin(capture, np.asarray(captures, dtype=np.int64)))
+            breaks = np.flatnonzero(np.diff(keep) > 1) + 1
+            spans = [(int(r[0]), int(r[-1]) + 1) for r in np.split(keep, breaks) if len(r)]
+        parts = [P.read_rows(group, names, slice(a, b)) for a, b in spans] or \
+            [P.read_rows(group, names, slice(0, 0))]
+        cols = {k: np.concatenate([p[k] for p in parts]) for k in names}
         return Detections(tuple(group.attrs["targets"]), frame=cols["frame"], time_us=cols["time"],
                           capture=cols["capture"], corners_px=cols["corners_px"],
                           status=cols["status"], residual_px=cols["residual_px"],
                           camera_section=str(group.attrs.get("camera_section", "camera")))
+
+    def detected(self) -> tuple[np.ndarray, np.ndarray]:
+        """``frame`` and ``capture`` (N,) of the committed detections (empty when none): what
+        is detected, without reading the corners."""
+        group = self._group("detections")
+        if group is None:
+            return np.zeros(0, np.int64), np.zeros(0, np.int64)
+        cols = P.read_rows(group, ("frame", "capture"), slice(0, P.committed_rows(group)))
+        return cols["frame"], cols["capture"]
 
     def clear_detections(self) -> None:
         """Delete all detections (before reprocessing with ``--force``)."""

@@ -82,6 +82,7 @@ class MethodResult:
     level_displacement_mm: dict[str, np.ndarray] | None = None
     level_sigma_mm: dict[str, np.ndarray] | None = None
     extras: dict[str, np.ndarray] = field(default_factory=dict)  # method-specific (C,) arrays
+    attrs: dict = field(default_factory=dict)    # method-specific dataset attributes (JSON values)
 
 
 def merge_windows(parts: list[tuple[np.ndarray, MethodResult]], n_captures: int,

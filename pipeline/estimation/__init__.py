@@ -24,12 +24,15 @@ from pipeline.estimation._closed_forms import (
 from pipeline.estimation._options import (
     CORNER_SIGMA_PX,
     FOCAL_SIGMA_PX,
+    INTRINSICS_ATTR,
     K1_SIGMA,
     K2_SIGMA,
     P_SIGMA,
     PIER_ROTATION_SIGMA_DEG,
     PRINCIPAL_POINT_SIGMA_PX,
     SolveOptions,
+    intrinsics_from_list,
+    intrinsics_list,
 )
 from pipeline.estimation._registry import (
     Method,
@@ -46,6 +49,7 @@ from pipeline.estimation._registry import (
 __all__ = [
     "CORNER_SIGMA_PX",
     "FOCAL_SIGMA_PX",
+    "INTRINSICS_ATTR",
     "K1_SIGMA",
     "K2_SIGMA",
     "PIER_ROTATION_SIGMA_DEG",
@@ -62,6 +66,8 @@ __all__ = [
     "calibrate_images",
     "empty_result",
     "get_method",
+    "intrinsics_from_list",
+    "intrinsics_list",
     "level_basis",
     "method_names",
     "register_method",

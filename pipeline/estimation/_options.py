@@ -4,6 +4,8 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+from pipeline.core import Intrinsics
+
 CORNER_SIGMA_PX = 0.05          # default one-sigma of a burst-averaged corner coordinate
 MIN_CORNERS = 6                 # fewest corners of one board for a pose
 MAX_RMS_PX = 2.0                # a closed-form pose with a worse reprojection RMS is rejected
@@ -34,3 +36,17 @@ class SolveOptions:
     marginals: bool = True                   # graph: compute sigmas
     window_captures: int | None = None       # graph: solve windows of this many captures
     min_corners: int = MIN_CORNERS
+
+
+INTRINSICS_ATTR = "solved_intrinsics"   # a result attribute: the intrinsics a solve ended with
+
+
+def intrinsics_list(intr: Intrinsics) -> list[float]:
+    """[fx_px, fy_px, cx_px, cy_px, k1, k2, p1, p2, k3]: intrinsics as a dataset attribute."""
+    return [float(v) for v in (intr.fx, intr.fy, intr.cx, intr.cy, *intr.dist)]
+
+
+def intrinsics_from_list(values) -> Intrinsics:
+    """The inverse of :func:`intrinsics_list`."""
+    fx, fy, cx, cy, *dist = (float(v) for v in values)
+    return Intrinsics(fx, fy, cx, cy, tuple(dist))

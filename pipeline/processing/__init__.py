@@ -23,6 +23,16 @@ from pipeline.processing._compose import (
     export_csv,
     export_netcdf,
 )
+from pipeline.processing._incremental import (
+    BATCH,
+    INCREMENTAL,
+    MODES,
+    UP_TO_DATE,
+    RunPlan,
+    append_rows,
+    increment_window,
+    plan_kind,
+)
 from pipeline.processing._report import (
     PAPER_RESULTS,
     read_truth,
@@ -37,6 +47,7 @@ from pipeline.processing._steps import (
     load_campaign_for,
     open_run,
     pending_detection,
+    plan_run,
     solve_method,
     solve_options,
     store_result,
@@ -44,11 +55,17 @@ from pipeline.processing._steps import (
 )
 
 __all__ = [
+    "BATCH",
+    "INCREMENTAL",
+    "MODES",
     "PAPER_RESULTS",
     "SLOW_SHIMMER_RATIO",
+    "UP_TO_DATE",
     "AssembledCaptures",
     "BurstMeans",
     "LoadedRun",
+    "RunPlan",
+    "append_rows",
     "assemble",
     "assemble_captures",
     "average_bursts",
@@ -60,9 +77,12 @@ __all__ = [
     "effective_corner_sigma_px",
     "export_csv",
     "export_netcdf",
+    "increment_window",
     "load_campaign_for",
     "open_run",
     "pending_detection",
+    "plan_kind",
+    "plan_run",
     "read_truth",
     "rmse_table",
     "shrunk_sigma_px",

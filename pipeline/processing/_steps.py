@@ -9,6 +9,7 @@ campaign.
 from __future__ import annotations
 
 import logging
+from collections.abc import Mapping
 from dataclasses import dataclass, replace
 from pathlib import Path
 
@@ -19,6 +20,7 @@ from pipeline.core import (
     FrameStatus,
     MethodResult,
     Quality,
+    Series,
     UserError,
     color_filter_of,
     config_hash,
@@ -26,17 +28,30 @@ from pipeline.core import (
 )
 from pipeline.detection import TargetSpec, Tracker, luminance
 from pipeline.estimation import (
+    INTRINSICS_ATTR,
     MissingDependencyError,
     SolveOptions,
     get_method,
+    intrinsics_from_list,
     solve,
     solve_function,
 )
 from pipeline.processing._assemble import AssembledCaptures, assemble_captures
 from pipeline.processing._compose import compose_results
+from pipeline.processing._incremental import (
+    BATCH,
+    INCREMENTAL,
+    RunPlan,
+    append_rows,
+    increment_window,
+    plan_kind,
+    range_attrs,
+)
 from stores import CampaignStore
 
 log = logging.getLogger("hivbdm.process")
+
+SEED_CAPTURES = 20   # the tracker starts from the last detection of a target in these captures
 
 
 @dataclass(frozen=True, eq=False)
@@ -84,18 +99,19 @@ def target_specs(campaign: Campaign) -> list[TargetSpec]:
 def pending_detection(store) -> np.ndarray:
     """Frames (indices into raw/camera) not yet detected."""
     n = len(store.frame_index("camera"))
-    det = store.read_detections()
+    frame, _ = store.detected()
     done = np.zeros(n, dtype=bool)
-    if det is not None and len(det):
-        done[det.frame[det.frame < n]] = True
+    done[frame[frame < n]] = True
     return np.flatnonzero(~done)
 
 
 def _seed_tracker(tracker, store, names: list[str]) -> None:
-    """Start tracking from the last detected positions (re-runs on a growing campaign)."""
-    det = store.read_detections()
-    if det is None or not len(det):
+    """Start tracking from the last detected positions (re-runs on a growing campaign); reads
+    the last captures' detections only."""
+    _, capture = store.detected()
+    if not len(capture):
         return
+    det = store.read_detections(captures=np.unique(capture)[-SEED_CAPTURES:])
     for j, name in enumerate(det.targets):
         if name not in names:
             continue
@@ -156,20 +172,68 @@ def detect_frames(store, campaign: Campaign, frames: np.ndarray, batch: int = 10
     return counts
 
 
-def assemble(store, campaign: Campaign, reference: int | None = None) -> AssembledCaptures:
+def assemble(store, campaign: Campaign, reference: int | None = None,
+             captures: np.ndarray | None = None) -> AssembledCaptures:
     """The store's detections, tilt and LVDT read and assembled into captures (see
-    ``assemble_captures``); notes are logged as warnings."""
-    det = store.read_detections()
+    ``assemble_captures``); with ``captures`` only those (an incremental window: its
+    detections and the sensor readings of its bursts). Notes are logged as warnings."""
+    det = store.read_detections(captures=captures)
     if det is None or not len(det):
         raise UserError(f"{store.path}: no detections to solve (no frames imported?)")
     sections = store.sections()
+    spans = None if captures is None else capture_spans_us(det, campaign.camera.burst.fps)
     assembled = assemble_captures(
         det, campaign, reference=reference,
-        tilt=store.read_series("tilt") if "tilt" in sections else None,
-        lvdt=store.read_series("lvdt") if "lvdt" in sections else None)
+        tilt=read_series_spans(store, "tilt", spans) if "tilt" in sections else None,
+        lvdt=read_series_spans(store, "lvdt", spans) if "lvdt" in sections else None)
     for note in assembled.notes:
         log.warning("%s", note)
     return assembled
+
+
+def capture_spans_us(det, burst_fps: float) -> list[tuple[int, int]]:
+    """[t0, t1) host-time spans covering runs of consecutive captures of ``det``, widened by
+    a frame period (the assembly averages readings over each burst widened by half of one)."""
+    caps = np.unique(det.capture)
+    pad_us = int(1e6 / burst_fps) + 1
+    spans = []
+    for run in np.split(caps, np.flatnonzero(np.diff(caps) > 1) + 1):
+        t = det.time_us[np.isin(det.capture, run)]
+        spans.append((int(t.min()) - pad_us, int(t.max()) + pad_us))
+    return spans
+
+
+def read_series_spans(store, section: str, spans: list[tuple[int, int]] | None) -> Series:
+    """``raw/<section>``, whole (``spans`` None) or only the samples inside the spans."""
+    if spans is None:
+        return store.read_series(section)
+    parts = [store.read_series(section, t0, t1) for t0, t1 in spans]
+    time_us = np.concatenate([p.time_us for p in parts])
+    time_us, first = np.unique(time_us, return_index=True)   # spans may overlap
+    variables = {k: np.concatenate([p.variables[k] for p in parts])[first]
+                 for k in parts[0].variables}
+    return Series(section, time_us=time_us, variables=variables, units=parts[0].units)
+
+
+def plan_run(run: LoadedRun, method: str, reference: int | None, mode: str = "auto",
+             force: bool = False) -> RunPlan:
+    """Whether ``method`` appends to its current result (and which captures it solves) or
+    re-solves the whole campaign; see ``pipeline.processing._incremental``."""
+    store, campaign = run.store, run.campaign
+    ref = campaign.reference_capture if reference is None else reference
+    previous = None if force else store.read_results(method)
+    _, detected = store.detected()
+    detected = np.unique(detected)
+    solved = None if previous is None else previous["capture"].values
+    kind, reason = plan_kind(
+        None if previous is None else previous.attrs, solved, detected,
+        config_hash=config_hash(run.campaign_yaml), reference=ref, mode=mode,
+        enabled=campaign.processing.incremental and not force,
+        needs=(INTRINSICS_ATTR,) if method == "graph" else ())
+    if kind != INCREMENTAL:
+        return RunPlan(kind, reason)
+    window, new = increment_window(solved, detected, ref, campaign.processing.overlap_captures)
+    return RunPlan(kind, reason, previous=previous, window=window, new=new)
 
 
 def solve_options(campaign: Campaign) -> SolveOptions:
@@ -180,25 +244,47 @@ def solve_options(campaign: Campaign) -> SolveOptions:
                    window_captures=campaign.processing.window_captures)
 
 
-def solve_method(method: str, assembled: AssembledCaptures, campaign: Campaign) -> MethodResult:
+def solve_method(method: str, assembled: AssembledCaptures, campaign: Campaign,
+                 held: Mapping | None = None) -> MethodResult:
     """Run one registered method (a pure solver) on assembled captures; the graph's notes
-    start with the assembly's (they are about how it weighs the tilt readings)."""
-    result = solve(method, assembled.data, solve_options(campaign))
+    start with the assembly's (they are about how it weighs the tilt readings). ``held``:
+    attributes of the current result an incremental window keeps (the graph's intrinsics
+    estimate, held fixed instead of refined)."""
+    data, options = assembled.data, solve_options(campaign)
+    if held and INTRINSICS_ATTR in held:
+        data = replace(data, intrinsics=intrinsics_from_list(held[INTRINSICS_ATTR]))
+        options = replace(options, refine_intrinsics=False)
+    result = solve(method, data, options)
     if method == "graph":
         result.notes[:0] = assembled.notes
     return result
 
 
 def store_result(store, method: str, result: MethodResult, assembled: AssembledCaptures,
-                 yaml_text: str) -> None:
-    """Compose ``results/<method>`` with its provenance and write it; log the method's notes."""
+                 yaml_text: str, plan: RunPlan | None = None) -> None:
+    """Compose ``results/<method>`` with its provenance and write it; log the method's notes.
+    An incremental ``plan`` appends the new captures' rows to the current result."""
     ds = compose_results(result, capture=assembled.capture, time_us=assembled.data.time_us,
                          synced=assembled.synced,
                          provenance={"config_hash": config_hash(yaml_text),
-                                     "reference_capture": int(assembled.capture[assembled.data.reference])})
+                                     "reference_capture": int(assembled.capture[assembled.data.reference]),
+                                     **result.attrs})
+    ds = with_run_attrs(ds, plan, len(assembled.capture))
     store.write_results(method, ds)
     for note in result.notes:
         log.info("%s: %s", method, note)
+
+
+def with_run_attrs(ds, plan: RunPlan | None, solved: int):
+    """``ds`` as this run writes it: the new rows appended to the current result for an
+    incremental plan, and the attributes saying what the run did (``range_attrs``)."""
+    if plan is not None and plan.kind == INCREMENTAL:
+        ds = append_rows(plan.previous, ds, plan.new)
+        appended, kind = plan.new, INCREMENTAL
+    else:
+        appended, kind = ds["capture"].values, BATCH
+    ds.attrs.update(range_attrs(kind, ds["capture"].values, appended, solved))
+    return ds
 
 
 def check_methods(methods: list[str], campaign: Campaign, explicit: bool) -> list[str]:

@@ -18,16 +18,21 @@ import numpy as np
 from prefect import flow, get_run_logger, task
 from prefect.cache_policies import NO_CACHE
 
-from pipeline.core import MethodResult
+from pipeline.core import MethodResult, UserError
 from pipeline.estimation import method_names
 from pipeline.processing import (
+    BATCH,
+    MODES,
+    UP_TO_DATE,
     AssembledCaptures,
     LoadedRun,
+    RunPlan,
     assemble,
     check_methods,
     detect_frames,
     load_campaign_for,
     open_run,
+    plan_run,
     solve_method,
     store_result,
     summarize,
@@ -47,27 +52,37 @@ def detect_task(run: LoadedRun, frames: np.ndarray) -> dict[str, int]:
     return detect_frames(run.store, run.campaign, frames)
 
 
+@task(name="plan", cache_policy=NO_CACHE)
+def plan_task(run: LoadedRun, method: str, reference: int | None, mode: str,
+              force: bool) -> RunPlan:
+    return plan_run(run, method, reference, mode, force)
+
+
 @task(name="assemble", cache_policy=NO_CACHE)
-def assemble_task(run: LoadedRun, reference: int | None) -> AssembledCaptures:
-    return assemble(run.store, run.campaign, reference)
+def assemble_task(run: LoadedRun, reference: int | None,
+                  captures: np.ndarray | None = None) -> AssembledCaptures:
+    return assemble(run.store, run.campaign, reference, captures)
 
 
 @task(name="solve", cache_policy=NO_CACHE)
-def solve_task(run: LoadedRun, method: str, assembled: AssembledCaptures) -> MethodResult:
-    return solve_method(method, assembled, run.campaign)
+def solve_task(run: LoadedRun, method: str, assembled: AssembledCaptures,
+               plan: RunPlan | None = None) -> MethodResult:
+    return solve_method(method, assembled, run.campaign, None if plan is None else plan.held)
 
 
 @task(name="store", cache_policy=NO_CACHE)
 def store_task(run: LoadedRun, method: str, assembled: AssembledCaptures,
-               result: MethodResult) -> str:
-    store_result(run.store, method, result, assembled, run.campaign_yaml)
+               result: MethodResult, plan: RunPlan | None = None) -> str:
+    store_result(run.store, method, result, assembled, run.campaign_yaml, plan)
     return summarize(method, result)
 
 
 @flow(name="hivbdm-process", log_prints=True)
 def process_flow(store_path: str, methods: list[str], reference: int | None = None,
-                 force: bool = False, config_path: str | None = None) -> list[str]:
-    """Detect every frame not yet detected, then solve and store each method."""
+                 force: bool = False, config_path: str | None = None,
+                 mode: str = "auto") -> list[str]:
+    """Detect every frame not yet detected, then solve and store each method: only the new
+    captures when its current result allows (``mode="auto"``), else (``"batch"``) all."""
     logger = get_run_logger()
     run = None
     try:
@@ -78,11 +93,16 @@ def process_flow(store_path: str, methods: list[str], reference: int | None = No
             counts = detect_task(run, batch)
             logger.info("detected frames %d–%d: %s", batch[0], batch[-1], counts)
         lines = []
-        if methods:
-            assembled = assemble_task(run, reference)
-            for method in methods:
-                result = solve_task(run, method, assembled)
-                lines.append(store_task(run, method, assembled, result))
+        plans = {m: plan_task(run, m, reference, mode, force) for m in methods}
+        assembled = assemble_task(run, reference) if BATCH in {p.kind for p in plans.values()} else None
+        for method, plan in plans.items():
+            logger.info("%s: %s (%s)", method, plan.kind, plan.reason)
+            if plan.kind == UP_TO_DATE:
+                lines.append(f"{method}: up to date, {plan.reason}")
+                continue
+            data = assembled if plan.kind == BATCH else assemble_task(run, reference, plan.window)
+            result = solve_task(run, method, data, plan)
+            lines.append(f"{store_task(run, method, data, result, plan)} ({plan.kind}: {plan.reason})")
     except Exception as exc:
         _log_run(store_path, run, "failed", f"{type(exc).__name__}: {exc}")
         raise
@@ -101,13 +121,15 @@ def _log_run(store_path: str, run: LoadedRun | None, kind: str, message: str) ->
 
 
 def run_process(store_path: str, *, method: str = "graph", reference: int | None = None,
-                force: bool = False, config: str | None = None) -> str:
+                force: bool = False, config: str | None = None, mode: str = "auto") -> str:
     """What `hivbdm process` runs: the flow, and a short summary of what it did.
 
     A missing store, a bad campaign or a method the campaign cannot run is a user error
     here, before Prefect starts its server (the flow then opens and parses once more)."""
+    if mode not in MODES:
+        raise UserError(f"mode must be one of {', '.join(MODES)}, got {mode!r}")
     methods = list(method_names()) if method == "all" else [method]
     store = CampaignStore.open(store_path, mode="r")
     campaign, _ = load_campaign_for(store, config)
     methods = check_methods(methods, campaign, explicit=method != "all")
-    return "\n".join(process_flow(store_path, methods, reference, force, config))
+    return "\n".join(process_flow(store_path, methods, reference, force, config, mode))

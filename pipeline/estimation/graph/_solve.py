@@ -40,7 +40,13 @@ from pipeline.core import (
     project_points,
     rotation_vector,
 )
-from pipeline.estimation import SolveOptions, empty_result, level_basis
+from pipeline.estimation import (
+    INTRINSICS_ATTR,
+    SolveOptions,
+    empty_result,
+    intrinsics_list,
+    level_basis,
+)
 from pipeline.estimation.graph._factors import (
     NoiseModels,
     add_capture_factors,
@@ -56,6 +62,7 @@ from pipeline.estimation.graph._keys import (
     cal3ds2,
     cal_key,
     cam_key,
+    intrinsics,
     mov_key,
     point_key,
     stat_key,
@@ -141,7 +148,11 @@ def solve_graph(data: CaptureData, options: SolveOptions | None = None) -> Metho
     disp, cov = read_displacements(prep, values)
     if options.marginals:
         disp, cov = marginals_with_retry(prep, values, graph, res.notes) or (disp, cov)
+    intr = (intrinsics(values.atCal3DS2(cal_key()), data.intrinsics.dist[4])
+            if values.exists(cal_key()) else data.intrinsics)
+    res.attrs[INTRINSICS_ATTR] = intrinsics_list(intr)
     return fill_result(res, prep, values, disp, cov)
+
 
 
 def fill_result(res: MethodResult, prep: Prepared, values, disp, cov) -> MethodResult:

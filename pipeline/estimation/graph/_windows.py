@@ -30,6 +30,7 @@ def solve_graph_windows(data: CaptureData, options: SolveOptions) -> MethodResul
     parts = [(rows, solve_graph(data.select(rows), options))
              for rows in capture_windows(data.n_captures, data.reference, size)]
     res = merge_windows(parts, data.n_captures, data.reference)
+    res.attrs = dict(parts[-1][1].attrs)      # the newest window's (its intrinsics estimate)
     res.notes.insert(0, f"graph: {data.n_captures} captures solved in {len(parts)} windows of at most "
                         f"{size}, each with the reference capture")
     return res
