@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import csv
+import os
+import shutil
 
 import numpy as np
 import pytest
@@ -15,16 +17,39 @@ pytestmark = pytest.mark.slow
 
 @pytest.fixture(scope="module")
 def processed(tmp_path_factory):
-    """A small table4-x campaign (8 captures × 3 frames) imported and processed with every method."""
+    """A small table4-x campaign (8 captures × 3 frames) processed with every method as it
+    arrives: captures 0–5 imported and processed (a batch), then the whole archive imported
+    and processed again (an incremental run: captures 6–7 detected and appended)."""
     work = tmp_path_factory.mktemp("e2e")
     archive, store = work / "archive", work / "store.zarr"
     out = run_cli("simulate", "table4-x", "--frames", "3", "--seed", "3", "--out", str(archive))
     assert out.returncode == 0, out.stderr
+    head = _head_archive(archive, work / "head", captures=6)
+    out = run_cli("import", str(head), "--store", str(store))
+    assert out.returncode == 0, out.stderr
+    out = run_cli("process", "--store", str(store), "--method", "all")
+    assert out.returncode == 0, out.stderr
+    first = {m: xr.open_zarr(store, group=f"results/{m}", consolidated=False).load()
+             for m in ("stationary", "target", "tilt", "graph")}
+    first["detections"] = xr.open_zarr(store, group="detections", consolidated=False).load()
     out = run_cli("import", str(archive), "--store", str(store))
     assert out.returncode == 0, out.stderr
     out = run_cli("process", "--store", str(store), "--method", "all")
     assert out.returncode == 0, out.stderr
-    return work, archive, store, out.stdout
+    return work, archive, store, out.stdout, first
+
+
+def _head_archive(archive, head, captures: int):
+    """A copy of ``archive`` whose frames.csv lists only its first ``captures`` captures (the
+    files hard-linked: import refuses symlinks out of the folder): the part of the campaign
+    acquired so far."""
+    shutil.copytree(archive, head, copy_function=os.link, ignore=shutil.ignore_patterns("frames.csv"))
+    with open(archive / "frames.csv") as fh:
+        rows = list(csv.reader(fh))
+    col = rows[0].index("capture")
+    with open(head / "frames.csv", "w", newline="") as fh:
+        csv.writer(fh).writerows([rows[0], *(r for r in rows[1:] if int(r[col]) < captures)])
+    return head
 
 
 def _truth(archive):
@@ -40,7 +65,7 @@ def _rmse(ds, truth):
 
 
 def test_results_follow_the_contract(processed):
-    _, _, store, _ = processed
+    _, _, store, *_ = processed
     ds = xr.open_zarr(store, group="results/target", consolidated=False)
     for name in ("dx_mm", "dy_mm", "dz_mm", "sx_mm", "sy_mm", "sz_mm", "camera_tx_mm", "camera_rx_deg",
                  "reproj_rms_px", "quality"):
@@ -53,7 +78,7 @@ def test_results_follow_the_contract(processed):
 
 
 def test_target_beats_stationary_on_a_moving_camera(processed):
-    _, archive, store, _ = processed
+    _, archive, store, *_ = processed
     truth = _truth(archive)
     stationary = _rmse(xr.open_zarr(store, group="results/stationary", consolidated=False), truth)
     target = _rmse(xr.open_zarr(store, group="results/target", consolidated=False), truth)
@@ -65,7 +90,7 @@ def test_target_beats_stationary_on_a_moving_camera(processed):
 
 
 def test_x_moves_are_seen_along_x(processed):
-    _, _, store, _ = processed
+    _, _, store, *_ = processed
     ds = xr.open_zarr(store, group="results/graph", consolidated=False)
     dx = ds["dx_mm"].values
     assert np.all(np.diff(dx[1:]) > 0)           # 0 → 50.8 mm increasing, positive = right
@@ -73,7 +98,7 @@ def test_x_moves_are_seen_along_x(processed):
 
 
 def test_export_csv_matches_contract(processed, tmp_path):
-    _, _, store, _ = processed
+    _, _, store, *_ = processed
     path = tmp_path / "graph.csv"
     out = run_cli("export", "--store", str(store), "--method", "graph", "--csv", str(path))
     assert out.returncode == 0, out.stderr
@@ -89,11 +114,35 @@ def test_export_csv_matches_contract(processed, tmp_path):
 
 
 def test_reimport_adds_nothing_and_process_is_incremental(processed):
-    _, archive, store, _ = processed
+    _, archive, store, second_run, first = processed
+    # the second run detected only the new frames and appended only captures 6-7
+    det = xr.open_zarr(store, group="detections", consolidated=False).load()
+    assert first["detections"].sizes["frame"] == 18 and det.sizes["frame"] == 24
+    for name in ("frame", "capture", "corners_px", "status"):
+        np.testing.assert_array_equal(det[name].values[:18], first["detections"][name].values)
+    assert sorted(set(det["frame"].values.tolist())) == list(range(24))   # each frame once
+    for method in ("stationary", "target", "tilt", "graph"):
+        assert f"{method}: " in second_run and "(incremental: captures 6–7 appended)" in second_run
+        ds = xr.open_zarr(store, group=f"results/{method}", consolidated=False).load()
+        assert ds.attrs["kind"] == "incremental", method
+        assert (ds.attrs["appended_first_capture"], ds.attrs["appended_last_capture"]) == (6, 7)
+        assert ds.attrs["solved_captures"] == 8     # the window: reference + 5 overlap + 2 new
+        for name in ("dx_mm", "dy_mm", "dz_mm", "sx_mm", "quality"):
+            np.testing.assert_array_equal(ds[name].values[:6], first[method][name].values)
+
+    # importing the whole archive again adds nothing; processing then detects and solves nothing
     out = run_cli("import", str(archive), "--store", str(store))
     assert out.returncode == 0, out.stderr
     ds = xr.open_zarr(store, group="raw/camera", consolidated=False)
     assert ds.sizes["frame"] == 24
+    before = xr.open_zarr(store, group="results/graph", consolidated=False).load()
+    out = run_cli("process", "--store", str(store), "--method", "all")
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.count("up to date, no new captures") == 4, out.stdout
+    assert xr.open_zarr(store, group="detections", consolidated=False).sizes["frame"] == 24
+    after = xr.open_zarr(store, group="results/graph", consolidated=False).load()
+    assert after.attrs["created"] == before.attrs["created"]      # not rewritten
+    xr.testing.assert_identical(after, before)
 
 
 def test_missing_store_is_a_user_error(tmp_path):
