@@ -128,24 +128,33 @@ def new_store(path: Path, camp: SyntheticCampaign, captures, yaml_text: str | No
     return store
 
 
-def process_once(store_path: str, method: str, mode: str) -> tuple[float, str]:
-    """One processing run through the flow's step functions (no Prefect): seconds, plan kind."""
+def process_once(store_path: str, method: str, mode: str) -> tuple[dict[str, float], str]:
+    """One processing run through the flow's step functions (no Prefect): seconds per phase
+    (open + plan, assemble, solve, compose + store, total) and the plan's kind."""
     from pipeline.processing import assemble, open_run, plan_run, solve_method, store_result
 
-    t0 = time.perf_counter()
+    times, t0 = {}, time.perf_counter()
     run = open_run(store_path)
     plan = plan_run(run, method, None, mode)
+    times["plan"] = time.perf_counter() - t0
     if plan.kind != "up to date":
-        window = None if plan.kind == "batch" else plan.window
-        data = assemble(run.store, run.campaign, None, window)
+        t = time.perf_counter()
+        data = assemble(run.store, run.campaign, None, None if plan.kind == "batch" else plan.window)
+        times["assemble"], t = time.perf_counter() - t, time.perf_counter()
         result = solve_method(method, data, run.campaign, plan.held)
+        times["solve"], t = time.perf_counter() - t, time.perf_counter()
         store_result(run.store, method, result, data, run.campaign_yaml, plan)
-    return time.perf_counter() - t0, plan.kind
+        times["store"] = time.perf_counter() - t
+    times["total"] = time.perf_counter() - t0
+    return times, plan.kind
 
 
-def time_size(n: int, method: str, work: Path, repeats: int) -> tuple[float, float, float]:
-    """(appended run s, batch re-solve s, store write share s) medians at N captures."""
-    camp = make_campaign(n + APPEND * (repeats + 1), seed=n)
+PHASES = ("plan", "assemble", "solve", "store", "total")
+
+
+def time_size(n: int, method: str, work: Path, repeats: int) -> tuple[dict, dict]:
+    """Median seconds per phase of an appended run and of a batch re-solve at N captures."""
+    camp = make_campaign(n + APPEND * repeats, seed=n)
     path = work / f"n{n}.zarr"
     store = new_store(path, camp, np.arange(n))
     process_once(str(path), method, "batch")
@@ -153,13 +162,16 @@ def time_size(n: int, method: str, work: Path, repeats: int) -> tuple[float, flo
     for r in range(repeats):
         start = n + r * APPEND
         write_captures(store, camp, np.arange(start, start + APPEND))
-        dt, kind = process_once(str(path), method, "auto")
+        times, kind = process_once(str(path), method, "auto")
         assert kind == "incremental", kind
-        appended.append(dt)
+        appended.append(times)
     for _ in range(repeats):
         batch.append(process_once(str(path), method, "batch")[0])
     shutil.rmtree(path, ignore_errors=True)
-    return statistics.median(appended), statistics.median(batch), float(len(batch))
+
+    def median(runs):
+        return {k: statistics.median(r[k] for r in runs) for k in PHASES}
+    return median(appended), median(batch)
 
 
 def main() -> None:
@@ -171,12 +183,17 @@ def main() -> None:
     sizes = (50, 200) if args.quick else (50, 500, 5000)
     work = Path(tempfile.mkdtemp(prefix="hivbdm-incremental-"))
     try:
-        print(f"method {args.method}: a run appending {APPEND} captures vs a batch re-solve "
-              f"(median of {args.repeats}, seconds, read + assemble + solve + compose + store)")
-        print(f"{'captures':>9} {'appended run':>13} {'batch re-solve':>15} {'ratio':>7}")
+        print(f"method {args.method}: a run appending {APPEND} captures vs a batch re-solve of "
+              f"all (median of {args.repeats}, seconds; plan = open the store, read the current "
+              "result and the detected captures)")
+        print(f"{'captures':>9} | {'appended: plan':>14} {'assemble':>9} {'solve':>7} {'store':>7} "
+              f"{'total':>7} | {'batch: total':>12} {'solve':>7} {'store':>7} | {'ratio':>6}")
         for n in sizes:
-            inc, bat, _ = time_size(n, args.method, work, args.repeats)
-            print(f"{n:>9} {inc:>13.2f} {bat:>15.2f} {bat / inc:>7.1f}", flush=True)
+            inc, bat = time_size(n, args.method, work, args.repeats)
+            print(f"{n:>9} | {inc['plan']:>14.2f} {inc['assemble']:>9.2f} {inc['solve']:>7.2f} "
+                  f"{inc['store']:>7.2f} {inc['total']:>7.2f} | {bat['total']:>12.2f} "
+                  f"{bat['solve']:>7.2f} {bat['store']:>7.2f} | {bat['total'] / inc['total']:>6.1f}",
+                  flush=True)
     finally:
         shutil.rmtree(work, ignore_errors=True)
 

@@ -44,4 +44,4 @@ targets:
   stationary: {cols: 5, rows: 4, square_mm: 100.0, roi: [1500, 800, 2000, 1250]}
 reference_capture: 0
 schedule: {every: 10min, duration: 90d}
-processing: {methods: [graph, tilt, target]}
+processing: {methods: [graph, tilt, target], incremental: true, overlap_captures: 8}

@@ -168,7 +168,8 @@ def test_benchmark_quick_prints_its_table():
                          check=False, cwd=root, capture_output=True, text=True, timeout=600,
                          env={**os.environ, "PYTHONPATH": str(root)})
     assert out.returncode == 0, out.stderr
-    rows = [line.split() for line in out.stdout.splitlines() if line.strip()[:1].isdigit()]
+    rows = [line.replace("|", " ").split() for line in out.stdout.splitlines()
+            if line.strip()[:1].isdigit()]
     assert [int(r[0]) for r in rows] == [50, 200]
     assert all(float(r[1]) > 0 and float(r[2]) > 0 for r in rows)
 
