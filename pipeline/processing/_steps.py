@@ -219,16 +219,18 @@ def plan_run(run: LoadedRun, method: str, reference: int | None, mode: str = "au
              force: bool = False) -> RunPlan:
     """Whether ``method`` appends to its current result (and which captures it solves) or
     re-solves the whole campaign; see ``pipeline.processing._incremental``."""
+    if force:
+        return RunPlan(BATCH, "--force: everything detected and solved again")
     store, campaign = run.store, run.campaign
     ref = campaign.reference_capture if reference is None else reference
-    previous = None if force else store.read_results(method)
+    previous = store.read_results(method)
     _, detected = store.detected()
     detected = np.unique(detected)
     solved = None if previous is None else previous["capture"].values
     kind, reason = plan_kind(
         None if previous is None else previous.attrs, solved, detected,
         config_hash=config_hash(run.campaign_yaml), reference=ref, mode=mode,
-        enabled=campaign.processing.incremental and not force,
+        enabled=campaign.processing.incremental,
         needs=(INTRINSICS_ATTR,) if method == "graph" else ())
     if kind != INCREMENTAL:
         return RunPlan(kind, reason)
