@@ -179,8 +179,9 @@ def main() -> None:
     ap.add_argument("--quick", action="store_true", help="50 and 200 captures")
     ap.add_argument("--method", default="graph")
     ap.add_argument("--repeats", type=int, default=REPEATS)
+    ap.add_argument("--sizes", type=int, nargs="+", help="campaign lengths (default 50 500 5000)")
     args = ap.parse_args()
-    sizes = (50, 200) if args.quick else (50, 500, 5000)
+    sizes = args.sizes or ((50, 200) if args.quick else (50, 500, 5000))
     work = Path(tempfile.mkdtemp(prefix="hivbdm-incremental-"))
     try:
         print(f"method {args.method}: a run appending {APPEND} captures vs a batch re-solve of "
