@@ -44,4 +44,6 @@ targets:
   stationary: {cols: 5, rows: 4, square_mm: 100.0, roi: [1500, 800, 2000, 1250]}
 reference_capture: 0
 schedule: {every: 10min, duration: 90d}
-processing: {methods: [graph, tilt, target], incremental: true, overlap_captures: 8}
+processing: {methods: [graph, tilt, target]}
+# each run appends the new captures (processing.incremental: true, the default), re-solving them
+# with the last processing.overlap_captures: 8 solved ones; see docs/campaigns.md

@@ -16,6 +16,7 @@ import numpy as np
 import pytest
 
 from benchmarks.incremental import campaign_yaml, make_campaign, new_store, write_captures
+from pipeline.estimation import Method, register_method, unregister_method
 from pipeline.processing import BATCH, INCREMENTAL, UP_TO_DATE, increment_window, plan_kind
 from pipeline.processing.flows import process_flow
 from stores import CampaignStore
@@ -133,6 +134,27 @@ def test_a_config_change_or_incremental_off_falls_back_to_batch(campaign_runs, t
     lines = process_flow(str(path), ["target"], config_path=str(off))
     assert "processing.incremental is off" in lines[0]
     assert CampaignStore.open(str(path)).read_results("target").attrs["kind"] == BATCH
+
+
+def test_a_whole_campaign_method_is_re_solved_not_appended(prefect_harness, tmp_path):
+    """A registered method that says its rows need the whole campaign never appends."""
+    camp = make_campaign(30, seed=2)
+    path = tmp_path / "w.zarr"
+    store = new_store(path, camp, np.arange(20))
+    register_method(Method("target-whole", "target, declared campaign-wide",
+                           "pipeline.estimation._closed_forms:solve_target", needs_tilt=False,
+                           incremental=False))
+    try:
+        process_flow(str(path), ["target-whole", "target"])
+        assert all("up to date" in line for line in process_flow(str(path), ["target-whole"]))
+        write_captures(store, camp, np.arange(20, 30))
+        lines = process_flow(str(path), ["target-whole", "target"])
+        whole = CampaignStore.open(str(path)).read_results("target-whole")
+    finally:
+        unregister_method("target-whole")
+    assert "(batch: new captures; method 'target-whole' solves the whole campaign at once)" in lines[0]
+    assert whole.attrs["kind"] == BATCH and whole.sizes["capture"] == 30
+    assert "(incremental:" in lines[1]
 
 
 def test_plan_kind_decides_on_hash_reference_and_order():

@@ -30,7 +30,10 @@ class MissingDependencyError(UserError, ImportError):
 class Method:
     """One estimator: its name, a one-line summary for ``--help``, where its solve function
     lives (``"module:function"``, imported on first use), whether it needs tilt readings,
-    and the optional modules it imports with the pip extra that provides them."""
+    the optional modules it imports with the pip extra that provides them, and whether a
+    processing run may append (``incremental``: a new capture's row solved in a window with
+    the reference and the last solved captures equals the batch's; False for a method that
+    uses the whole campaign, say its median)."""
 
     name: str
     summary: str
@@ -38,6 +41,7 @@ class Method:
     needs_tilt: bool
     needs: tuple[str, ...] = ()
     extra: str | None = None
+    incremental: bool = True
 
     def __post_init__(self) -> None:
         module, sep, function = self.solve.partition(":")

@@ -232,6 +232,8 @@ def plan_run(run: LoadedRun, method: str, reference: int | None, mode: str = "au
         config_hash=config_hash(run.campaign_yaml), reference=ref, mode=mode,
         enabled=campaign.processing.incremental,
         needs=(INTRINSICS_ATTR,) if method == "graph" else ())
+    if kind == INCREMENTAL and not get_method(method).incremental:
+        kind, reason = BATCH, f"new captures; method {method!r} solves the whole campaign at once"
     if kind != INCREMENTAL:
         return RunPlan(kind, reason)
     window, new = increment_window(solved, detected, ref, campaign.processing.overlap_captures)
