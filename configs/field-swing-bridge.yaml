@@ -58,3 +58,5 @@ alerts:                                  # docs/alerts.md; secrets only as ${VAR
     - {name: board-lost, kind: target_lost, target: moving, for: 1h}
     - {name: camera-silent, kind: no_capture, for: 30min}
     - {name: processing, kind: run_failed, repeat: 1d}
+# each run appends the new captures (processing.incremental: true, the default), re-solving them
+# with the last processing.overlap_captures: 8 solved ones; see docs/campaigns.md

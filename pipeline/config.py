@@ -185,6 +185,8 @@ class ProcessingModel(_Strict):
     slow_shimmer_ratio: float = Field(SLOW_SHIMMER_RATIO, ge=0, le=5)   # burst-common / per-frame
     window_captures: int | None = Field(1000, ge=10)          # graph: captures per solved window
     keep_versions: int = Field(20, ge=0)   # unnamed result versions kept per method (named, current: always)
+    incremental: bool = True              # solve only new captures when the current result allows
+    overlap_captures: int = Field(8, ge=0)   # incremental: solved captures re-solved with the new
 
     @field_validator("methods")
     @classmethod

@@ -40,6 +40,16 @@ from pipeline.processing._notify import (
     notify,
     resolve_notify,
 )
+from pipeline.processing._incremental import (
+    BATCH,
+    INCREMENTAL,
+    MODES,
+    UP_TO_DATE,
+    RunPlan,
+    append_rows,
+    increment_window,
+    plan_kind,
+)
 from pipeline.processing._report import (
     PAPER_RESULTS,
     read_report_results,
@@ -63,6 +73,7 @@ from pipeline.processing._steps import (
     load_campaign_for,
     open_run,
     pending_detection,
+    plan_run,
     solve_method,
     solve_options,
     store_result,
@@ -71,6 +82,9 @@ from pipeline.processing._steps import (
 )
 
 __all__ = [
+    "BATCH",
+    "INCREMENTAL",
+    "MODES",
     "PAPER_RESULTS",
     "SLOW_SHIMMER_RATIO",
     "AlertInputs",
@@ -79,11 +93,14 @@ __all__ = [
     "AssembledCaptures",
     "BurstMeans",
     "LoadedRun",
+    "RunPlan",
     "TargetSeries",
     "Threshold",
     "Transition",
+    "UP_TO_DATE",
     "alert_inputs",
     "alert_states",
+    "append_rows",
     "assemble",
     "assemble_captures",
     "average_bursts",
@@ -100,10 +117,13 @@ __all__ = [
     "evaluate_alerts",
     "export_csv",
     "export_netcdf",
+    "increment_window",
     "load_campaign_for",
     "notify",
     "open_run",
     "pending_detection",
+    "plan_kind",
+    "plan_run",
     "provenance_attrs",
     "read_report_results",
     "read_truth",

@@ -12,6 +12,7 @@ import functools
 import logging
 import subprocess
 import uuid
+from collections.abc import Mapping
 from dataclasses import dataclass, replace
 from pathlib import Path
 
@@ -23,6 +24,7 @@ from pipeline.core import (
     FrameStatus,
     MethodResult,
     Quality,
+    Series,
     UserError,
     color_filter_of,
     config_hash,
@@ -30,17 +32,30 @@ from pipeline.core import (
 )
 from pipeline.detection import DETECTOR_VERSION, TargetSpec, Tracker, luminance
 from pipeline.estimation import (
+    INTRINSICS_ATTR,
     MissingDependencyError,
     SolveOptions,
     get_method,
+    intrinsics_from_list,
     solve,
     solve_function,
 )
 from pipeline.processing._assemble import AssembledCaptures, assemble_captures
 from pipeline.processing._compose import compose_results, provenance_attrs
+from pipeline.processing._incremental import (
+    BATCH,
+    INCREMENTAL,
+    RunPlan,
+    append_rows,
+    increment_window,
+    plan_kind,
+    range_attrs,
+)
 from stores import CampaignStore
 
 log = logging.getLogger("hivbdm.process")
+
+SEED_CAPTURES = 20   # the tracker starts from the last detection of a target in these captures
 
 
 @dataclass(frozen=True, eq=False)
@@ -96,18 +111,19 @@ def target_specs(campaign: Campaign) -> list[TargetSpec]:
 def pending_detection(store) -> np.ndarray:
     """Frames (indices into raw/camera) not yet detected."""
     n = len(store.frame_index("camera"))
-    det = store.read_detections()
+    frame, _ = store.detected()
     done = np.zeros(n, dtype=bool)
-    if det is not None and len(det):
-        done[det.frame[det.frame < n]] = True
+    done[frame[frame < n]] = True
     return np.flatnonzero(~done)
 
 
 def _seed_tracker(tracker, store, names: list[str]) -> None:
-    """Start tracking from the last detected positions (re-runs on a growing campaign)."""
-    det = store.read_detections()
-    if det is None or not len(det):
+    """Start tracking from the last detected positions (re-runs on a growing campaign); reads
+    the last captures' detections only."""
+    _, capture = store.detected()
+    if not len(capture):
         return
+    det = store.read_detections(captures=np.unique(capture)[-SEED_CAPTURES:])
     for j, name in enumerate(det.targets):
         if name not in names:
             continue
@@ -169,20 +185,72 @@ def detect_frames(store, campaign: Campaign, frames: np.ndarray, batch: int = 10
     return counts
 
 
-def assemble(store, campaign: Campaign, reference: int | None = None) -> AssembledCaptures:
+def assemble(store, campaign: Campaign, reference: int | None = None,
+             captures: np.ndarray | None = None) -> AssembledCaptures:
     """The store's detections, tilt and LVDT read and assembled into captures (see
-    ``assemble_captures``); notes are logged as warnings."""
-    det = store.read_detections()
+    ``assemble_captures``); with ``captures`` only those (an incremental window: its
+    detections and the sensor readings of its bursts). Notes are logged as warnings."""
+    det = store.read_detections(captures=captures)
     if det is None or not len(det):
         raise UserError(f"{store.path}: no detections to solve (no frames imported?)")
     sections = store.sections()
+    spans = None if captures is None else capture_spans_us(det, campaign.camera.burst.fps)
     assembled = assemble_captures(
         det, campaign, reference=reference,
-        tilt=store.read_series("tilt") if "tilt" in sections else None,
-        lvdt=store.read_series("lvdt") if "lvdt" in sections else None)
+        tilt=read_series_spans(store, "tilt", spans) if "tilt" in sections else None,
+        lvdt=read_series_spans(store, "lvdt", spans) if "lvdt" in sections else None)
     for note in assembled.notes:
         log.warning("%s", note)
     return assembled
+
+
+def capture_spans_us(det, burst_fps: float) -> list[tuple[int, int]]:
+    """[t0, t1) host-time spans covering runs of consecutive captures of ``det``, widened by
+    a frame period (the assembly averages readings over each burst widened by half of one)."""
+    caps = np.unique(det.capture)
+    pad_us = int(1e6 / burst_fps) + 1
+    spans = []
+    for run in np.split(caps, np.flatnonzero(np.diff(caps) > 1) + 1):
+        t = det.time_us[np.isin(det.capture, run)]
+        spans.append((int(t.min()) - pad_us, int(t.max()) + pad_us))
+    return spans
+
+
+def read_series_spans(store, section: str, spans: list[tuple[int, int]] | None) -> Series:
+    """``raw/<section>``, whole (``spans`` None) or only the samples inside the spans."""
+    if spans is None:
+        return store.read_series(section)
+    parts = [store.read_series(section, t0, t1) for t0, t1 in spans]
+    time_us = np.concatenate([p.time_us for p in parts])
+    time_us, first = np.unique(time_us, return_index=True)   # spans may overlap
+    variables = {k: np.concatenate([p.variables[k] for p in parts])[first]
+                 for k in parts[0].variables}
+    return Series(section, time_us=time_us, variables=variables, units=parts[0].units)
+
+
+def plan_run(run: LoadedRun, method: str, reference: int | None, mode: str = "auto",
+             force: bool = False) -> RunPlan:
+    """Whether ``method`` appends to its current result (and which captures it solves) or
+    re-solves the whole campaign; see ``pipeline.processing._incremental``."""
+    if force:
+        return RunPlan(BATCH, "--force: everything detected and solved again")
+    store, campaign = run.store, run.campaign
+    ref = campaign.reference_capture if reference is None else reference
+    previous = store.read_results(method)
+    _, detected = store.detected()
+    detected = np.unique(detected)
+    solved = None if previous is None else previous["capture"].values
+    kind, reason = plan_kind(
+        None if previous is None else previous.attrs, solved, detected,
+        config_hash=config_hash(run.campaign_yaml), reference=ref, mode=mode,
+        enabled=campaign.processing.incremental,
+        needs=(INTRINSICS_ATTR,) if method == "graph" else ())
+    if kind == INCREMENTAL and not get_method(method).incremental:
+        kind, reason = BATCH, f"new captures; method {method!r} solves the whole campaign at once"
+    if kind != INCREMENTAL:
+        return RunPlan(kind, reason)
+    window, new = increment_window(solved, detected, ref, campaign.processing.overlap_captures)
+    return RunPlan(kind, reason, previous=previous, window=window, new=new)
 
 
 def solve_options(campaign: Campaign) -> SolveOptions:
@@ -193,10 +261,17 @@ def solve_options(campaign: Campaign) -> SolveOptions:
                    window_captures=campaign.processing.window_captures)
 
 
-def solve_method(method: str, assembled: AssembledCaptures, campaign: Campaign) -> MethodResult:
+def solve_method(method: str, assembled: AssembledCaptures, campaign: Campaign,
+                 held: Mapping | None = None) -> MethodResult:
     """Run one registered method (a pure solver) on assembled captures; the graph's notes
-    start with the assembly's (they are about how it weighs the tilt readings)."""
-    result = solve(method, assembled.data, solve_options(campaign))
+    start with the assembly's (they are about how it weighs the tilt readings). ``held``:
+    attributes of the current result an incremental window keeps (the graph's intrinsics
+    estimate, held fixed instead of refined)."""
+    data, options = assembled.data, solve_options(campaign)
+    if held and INTRINSICS_ATTR in held:
+        data = replace(data, intrinsics=intrinsics_from_list(held[INTRINSICS_ATTR]))
+        options = replace(options, refine_intrinsics=False)
+    result = solve(method, data, options)
     if method == "graph":
         result.notes[:0] = assembled.notes
     return result
@@ -247,21 +322,25 @@ def noise_model(assembled: AssembledCaptures, campaign: Campaign, options: Solve
 
 
 def store_result(store, method: str, result: MethodResult, assembled: AssembledCaptures,
-                 yaml_text: str, campaign: Campaign | None = None, *, run_id: str | None = None,
-                 kind: str = "batch", name: str | None = None, current: bool = True) -> str:
+                 yaml_text: str, campaign: Campaign | None = None, *,
+                 plan: RunPlan | None = None, run_id: str | None = None,
+                 name: str | None = None, current: bool = True) -> str:
     """Compose ``results/<method>`` with its provenance and write it as a new version (current
-    or not), prune old versions by ``processing.keep_versions``; log the method's notes.
-    Returns the version id."""
+    or not): an incremental ``plan`` appends the new captures' rows to the current result.
+    Prune old versions by ``processing.keep_versions``; log the method's notes. Returns the
+    version id."""
     campaign = campaign or parse_campaign(yaml_text, "campaign", validate_plugins=False)
     options = solve_options(campaign)
+    ds = compose_results(result, capture=assembled.capture, time_us=assembled.data.time_us,
+                         synced=assembled.synced, provenance=dict(result.attrs))
+    ds = with_run_attrs(ds, plan, len(assembled.capture))
     prov = provenance_attrs(
         method=method, campaign_yaml=yaml_text, config_hash=config_hash(yaml_text),
         options=options, noise_model=noise_model(assembled, campaign, options),
-        capture=assembled.capture, code_revision=code_revision(),
-        run_id=run_id or uuid.uuid4().hex, kind="named" if name else kind, name=name,
+        capture=ds["capture"].values, code_revision=code_revision(),
+        run_id=run_id or uuid.uuid4().hex, kind="named" if name else ds.attrs["kind"], name=name,
         reference_capture=int(assembled.capture[assembled.data.reference]))
-    ds = compose_results(result, capture=assembled.capture, time_us=assembled.data.time_us,
-                         synced=assembled.synced, provenance=prov)
+    ds.attrs.update(prov)
     version = store.write_results(method, ds, provenance=prov, current=current, name=name)
     log.info("%s: wrote version %s%s%s", method, version, f" ({name})" if name else "",
              "" if current else " (not current)")
@@ -269,6 +348,18 @@ def store_result(store, method: str, result: MethodResult, assembled: AssembledC
     for note in result.notes:
         log.info("%s: %s", method, note)
     return version
+
+
+def with_run_attrs(ds, plan: RunPlan | None, solved: int):
+    """``ds`` as this run writes it: the new rows appended to the current result for an
+    incremental plan, and the attributes saying what the run did (``range_attrs``)."""
+    if plan is not None and plan.kind == INCREMENTAL:
+        ds = append_rows(plan.previous, ds, plan.new)
+        appended, kind = plan.new, INCREMENTAL
+    else:
+        appended, kind = ds["capture"].values, BATCH
+    ds.attrs.update(range_attrs(kind, ds["capture"].values, appended, solved))
+    return ds
 
 
 def check_methods(methods: list[str], campaign: Campaign, explicit: bool) -> list[str]:
