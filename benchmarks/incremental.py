@@ -143,7 +143,7 @@ def process_once(store_path: str, method: str, mode: str) -> tuple[dict[str, flo
         times["assemble"], t = time.perf_counter() - t, time.perf_counter()
         result = solve_method(method, data, run.campaign, plan.held)
         times["solve"], t = time.perf_counter() - t, time.perf_counter()
-        store_result(run.store, method, result, data, run.campaign_yaml, plan)
+        store_result(run.store, method, result, data, run.campaign_yaml, run.campaign, plan=plan)
         times["store"] = time.perf_counter() - t
     times["total"] = time.perf_counter() - t0
     return times, plan.kind

@@ -34,12 +34,6 @@ from pipeline.processing._compose import (
     export_netcdf,
     provenance_attrs,
 )
-from pipeline.processing._notify import (
-    check_alerts,
-    emit_alert_event,
-    notify,
-    resolve_notify,
-)
 from pipeline.processing._incremental import (
     BATCH,
     INCREMENTAL,
@@ -49,6 +43,12 @@ from pipeline.processing._incremental import (
     append_rows,
     increment_window,
     plan_kind,
+)
+from pipeline.processing._notify import (
+    check_alerts,
+    emit_alert_event,
+    notify,
+    resolve_notify,
 )
 from pipeline.processing._report import (
     PAPER_RESULTS,
@@ -87,6 +87,7 @@ __all__ = [
     "MODES",
     "PAPER_RESULTS",
     "SLOW_SHIMMER_RATIO",
+    "UP_TO_DATE",
     "AlertInputs",
     "AlertState",
     "AlertStatus",
@@ -97,7 +98,6 @@ __all__ = [
     "TargetSeries",
     "Threshold",
     "Transition",
-    "UP_TO_DATE",
     "alert_inputs",
     "alert_states",
     "append_rows",
