@@ -149,14 +149,26 @@ def parse_duration_s(value: str | float) -> float:
 
 class ScheduleModel(_Strict):
     every: str | float = "10min"
-    process_every: str | float | None = None   # processing flow cadence (default: every)
+    # serve: the slow interval schedule catching captures whose event was missed (default 10 × every)
+    process_every: str | float | None = None
     duration: str | float | None = None        # campaign length, for `campaign status` days left
+    debounce: str | float = "2s"               # serve: a burst of capture events within this is one run
+    batch_resolve_at: str | None = "02:00"     # serve: nightly full re-solve, host-local HH:MM; null: none
 
-    @field_validator("every", "process_every", "duration")
+    @field_validator("every", "process_every", "duration", "debounce")
     @classmethod
     def _duration(cls, v):
         if v is not None:
             parse_duration_s(v)
+        return v
+
+    @field_validator("batch_resolve_at")
+    @classmethod
+    def _clock_time(cls, v):
+        if v is not None:
+            hh_mm = re.fullmatch(r"([01]?\d|2[0-3]):([0-5]\d)", str(v).strip())
+            if not hh_mm:
+                raise ValueError(f"expected a host-local time like '02:00', got {v!r}")
         return v
 
     @property
@@ -165,7 +177,21 @@ class ScheduleModel(_Strict):
 
     @property
     def process_every_s(self) -> float:
-        return parse_duration_s(self.process_every or self.every)
+        if self.process_every is None:
+            return 10.0 * self.every_s
+        return parse_duration_s(self.process_every)
+
+    @property
+    def debounce_s(self) -> float:
+        return parse_duration_s(self.debounce)
+
+    @property
+    def batch_resolve_cron(self) -> str | None:
+        """The nightly re-solve as a cron line ("MM HH * * *"), None when disabled."""
+        if self.batch_resolve_at is None:
+            return None
+        hh, mm = str(self.batch_resolve_at).strip().split(":")
+        return f"{int(mm)} {int(hh)} * * *"
 
 
 # The slow part of shimmer (common to a burst's frames, so no burst averages it) relative to the

@@ -20,12 +20,14 @@ from pipeline.acquisition._command import (
 )
 from pipeline.acquisition._engine import (
     Acquisition,
+    CaptureCommitted,
     continuous_mode,
 )
 
 __all__ = [
     "Acquisition",
     "ArchiveError",
+    "CaptureCommitted",
     "acquire_command",
     "check_archive",
     "continuous_mode",

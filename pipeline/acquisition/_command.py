@@ -41,8 +41,9 @@ def build_plugins(campaign, log: Callable[[str, str, str], None] | None = None):
 
 def run_acquisition(campaign, store, *, captures: int | None, stop_event=None, progress=None,
                     back_to_back: bool | None = None, continuous: bool | None = None,
-                    queue_frames: int = 24) -> AcquisitionReport:
-    """Acquire the campaign's sensors into ``store``: N captures (None: until stopped)."""
+                    queue_frames: int = 24, on_commit=None) -> AcquisitionReport:
+    """Acquire the campaign's sensors into ``store``: N captures (None: until stopped);
+    ``on_commit`` is called with each committed capture (``CaptureCommitted``)."""
     camera, series = build_plugins(campaign)
     burst = campaign.camera.burst
     engine = Acquisition(
@@ -50,7 +51,7 @@ def run_acquisition(campaign, store, *, captures: int | None, stop_event=None, p
         every_s=campaign.schedule.every_s, captures=captures, back_to_back=back_to_back,
         continuous=continuous, frame_shape=(campaign.camera.height, campaign.camera.width),
         queue_frames=queue_frames,
-        stop_event=stop_event, progress=progress,
+        stop_event=stop_event, progress=progress, on_commit=on_commit,
     )
     return engine.run()
 

@@ -16,6 +16,12 @@ Ctrl-C only sets the stop, through ``pipeline.core._signals`` (a KeyboardInterru
 thread holds a queue or store lock could leave the writer waiting on it, and an ``Event.set``
 in the handler itself can deadlock); a second Ctrl-C raises KeyboardInterrupt as before.
 
+``on_commit(CaptureCommitted)`` is called from the writer thread once every frame queued for
+a capture is committed to the store (or lost and logged): ``hivbdm campaign serve`` passes a
+callback emitting a Prefect event; this layer stays free of Prefect. A callback that raises is
+logged, never raised. In continuous mode a frame held back for the clock check may be
+committed after its capture's callback (it is then picked up by the next run).
+
 The series threads live in ``pipeline.acquisition._series``, the run's report in
 ``pipeline.acquisition._report``, and plugins built from a campaign plus ``hivbdm acquire`` in
 ``pipeline.acquisition._command``.
@@ -30,6 +36,7 @@ import sys
 import threading
 import time
 from collections.abc import Callable
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -51,6 +58,17 @@ WRITE_BATCH = 8                # frames waiting in the queue appended (and commi
 EVENT_QUEUE = 10_000           # events waiting for the disk; beyond this they are counted only
 
 
+@dataclass(frozen=True)
+class CaptureCommitted:
+    """A capture whose frames are all committed: ``frames`` stored (flagged ones included),
+    host times of its first and last stored frame (µs since the epoch, -1 if none stored)."""
+
+    capture: int
+    frames: int
+    first_time_us: int
+    last_time_us: int
+
+
 class Acquisition:
     """The core loop over already-built plugins (built by ``acquire_command.run_acquisition``)."""
 
@@ -62,7 +80,8 @@ class Acquisition:
                  queue_frames: int = 24, stop_event: threading.Event | None = None,
                  progress: Callable[[dict], None] | None = None,
                  clock_us: Callable[[], int] = host_time_us,
-                 series_flush_s: float = SERIES_FLUSH_S):
+                 series_flush_s: float = SERIES_FLUSH_S,
+                 on_commit: Callable[[CaptureCommitted], None] | None = None):
         self.camera, self.series, self.store = camera, dict(series), store
         self.burst_frames, self.burst_fps, self.every_s = burst_frames, burst_fps, every_s
         self.captures = captures
@@ -78,6 +97,11 @@ class Acquisition:
         self.progress = progress
         self.clock_us = clock_us
         self.series_flush_s = series_flush_s
+        self.on_commit = on_commit
+        self._queued = 0                        # frames put on the queue (burst thread)
+        self._written = 0                       # frames taken off it and appended (writer)
+        self._closing: collections.deque = collections.deque()   # (capture, frames queued by then)
+        self._committed: dict[int, list[int]] = {}   # capture → [frames, first µs, last µs]
         self.report = AcquisitionReport(series={name: SeriesStats() for name in self.series},
                                         continuous=self.continuous)
         self._suspect: list[tuple[int, int]] = []   # continuous: frames off the fit, in a row
@@ -210,6 +234,7 @@ class Acquisition:
                 opened = False
                 frames = []
             self._enqueue(capture, frames)
+            self._close_capture(capture)
             capture += 1
             done += 1
             self.report.captures = done
@@ -241,6 +266,7 @@ class Acquisition:
                         self._release_held()
                         frames, opened = None, False
                 self._end_capture(capture, got)
+                self._close_capture(capture)
                 capture += 1
                 done += 1
                 self.report.captures = done
@@ -350,6 +376,7 @@ class Acquisition:
                      f"capture {capture}: frame status {FrameStatus(f.status).name}")
         try:
             self._frames.put_nowait((capture, f, int(t_us)))
+            self._queued += 1
         except queue.Full:
             self.report.frames_dropped += 1
             self.log(self.camera_section, "dropped",
@@ -432,6 +459,24 @@ class Acquisition:
                         or rows[end][0].dtype != rows[start][0].dtype:
                     self._append(rows[start:end])
                     start = end
+            self._written += len(batch)
+            self._fire_commits(everything=done)
+
+    def _close_capture(self, capture: int) -> None:
+        """Burst thread: every frame of ``capture`` is queued (or dropped)."""
+        if self.on_commit is not None:
+            self._closing.append((capture, self._queued))
+
+    def _fire_commits(self, everything: bool) -> None:
+        """Writer thread: call ``on_commit`` for each closed capture whose frames are written."""
+        while self._closing and (everything or self._closing[0][1] <= self._written):
+            capture, _ = self._closing.popleft()
+            frames, first_us, last_us = self._committed.pop(capture, (0, -1, -1))
+            try:
+                self.on_commit(CaptureCommitted(capture, frames, first_us, last_us))
+            except Exception as exc:     # noqa: BLE001 - a callback must not stop the writer
+                self._store_event(self.camera_section, "callback_failed",
+                                  f"capture {capture}: on_commit: {type(exc).__name__}: {exc}")
 
     def _row(self, item) -> tuple | None:
         """(pixels, time_us, capture, status, camera_time_us) of a queued frame."""
@@ -459,6 +504,11 @@ class Acquisition:
                      f"{len(rows)} frames lost: {type(exc).__name__}: {exc}")
             return
         self.report.frames_stored += len(rows)
+        if self.on_commit is not None:
+            for c, t in zip(capture, t_us):
+                seen = self._committed.setdefault(int(c), [0, int(t), int(t)])
+                seen[0] += 1
+                seen[1], seen[2] = min(seen[1], int(t)), max(seen[2], int(t))
         self.report.frames_flagged += sum(s != FrameStatus.OK for s in status)
 
     def _blank(self, image) -> np.ndarray | None:

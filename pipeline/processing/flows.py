@@ -72,6 +72,7 @@ def process_flow(store_path: str, methods: list[str], reference: int | None = No
     run = None
     try:
         run = load_task(store_path, config_path, force)
+        _name_run(run)
         logger.info("%d frames to detect", len(run.pending))
         for start in range(0, len(run.pending), DETECT_BATCH_FRAMES):
             batch = run.pending[start: start + DETECT_BATCH_FRAMES]
@@ -88,6 +89,33 @@ def process_flow(store_path: str, methods: list[str], reference: int | None = No
         raise
     _log_run(store_path, run, "completed", "; ".join(lines))
     return lines
+
+
+def capture_range(run: LoadedRun) -> str:
+    """``captures A–B`` of the frames this run detects ('no new captures' when none)."""
+    if not len(run.pending):
+        return "no new captures"
+    caps = run.store.frame_index("camera").capture[run.pending]
+    return f"captures {int(caps.min())}–{int(caps.max())}"
+
+
+def run_name(campaign_name: str, captures: str) -> str:
+    """A flow run's name in Prefect's UI: campaign and capture range."""
+    return f"{campaign_name}: {captures}"
+
+
+def _name_run(run: LoadedRun) -> None:
+    """Rename this flow run after its campaign and capture range (known only once loaded)."""
+    from prefect.client.orchestration import get_client
+    from prefect.runtime import flow_run
+
+    if not flow_run.id:
+        return
+    try:
+        with get_client(sync_client=True) as client:
+            client.update_flow_run(flow_run.id, name=run_name(run.campaign.name, capture_range(run)))
+    except Exception as exc:  # noqa: BLE001 - a name is cosmetic; the run goes on
+        get_run_logger().warning("could not rename the run: %s", exc)
 
 
 def _log_run(store_path: str, run: LoadedRun | None, kind: str, message: str) -> None:
@@ -111,3 +139,56 @@ def run_process(store_path: str, *, method: str = "graph", reference: int | None
     campaign, _ = load_campaign_for(store, config)
     methods = check_methods(methods, campaign, explicit=method != "all")
     return "\n".join(process_flow(store_path, methods, reference, force, config))
+
+
+CAPTURE_COMMITTED = "hivbdm.capture.committed"   # the event acquisition emits under serve
+
+
+def campaign_resource_id(campaign_name: str) -> str:
+    """The Prefect resource id of a campaign (events and trigger match on it)."""
+    return f"hivbdm.campaign.{campaign_name}"
+
+
+def campaign_tags(campaign_name: str) -> list[str]:
+    """Tags on the campaign's deployment, hence on every run it creates."""
+    return ["hivbdm", f"campaign:{campaign_name}"]
+
+
+def process_deployment(campaign, store_path: str, *, timezone: str = "UTC"):
+    """The campaign's processing deployment for ``serve``.
+
+    Runs on the ``hivbdm.capture.committed`` events of this campaign (Reactive, threshold 1,
+    ``within`` = ``schedule_after`` = ``schedule.debounce``: the first event of a burst fires,
+    the run starts one debounce later and takes every capture committed meanwhile; the events
+    in that window are not counted again), on a slow interval (``schedule.process_every``)
+    catching a missed event, and nightly with ``mode="batch"`` (``schedule.batch_resolve_at``,
+    host-local). One run at a time, later ones ENQUEUEd: a run queued behind a running one
+    covers the captures committed during it (CANCEL_NEW would leave them to the next event).
+    """
+    import datetime as dt
+    import inspect
+
+    from prefect.client.schemas.objects import ConcurrencyLimitConfig, ConcurrencyLimitStrategy
+    from prefect.events import DeploymentEventTrigger
+    from prefect.schedules import Cron, Interval
+
+    sched = campaign.schedule
+    params = {"store_path": str(store_path), "methods": list(campaign.processing.methods)}
+    schedules = [Interval(dt.timedelta(seconds=sched.process_every_s), slug="catch-up")]
+    if sched.batch_resolve_cron:
+        batch = {**params}
+        if "mode" in inspect.signature(process_flow.fn).parameters:
+            batch["mode"] = "batch"
+        schedules.append(Cron(sched.batch_resolve_cron, timezone=timezone, slug="nightly-batch",
+                              parameters=batch))
+    debounce = dt.timedelta(seconds=sched.debounce_s)
+    trigger = DeploymentEventTrigger(
+        name=f"{campaign.name}: capture committed", expect={CAPTURE_COMMITTED},
+        match={"prefect.resource.id": campaign_resource_id(campaign.name)},
+        posture="Reactive", threshold=1, within=debounce, schedule_after=debounce)
+    return process_flow.to_deployment(
+        name=f"{campaign.name}-process", parameters=params, schedules=schedules,
+        triggers=[trigger], tags=campaign_tags(campaign.name),
+        concurrency_limit=ConcurrencyLimitConfig(
+            limit=1, collision_strategy=ConcurrencyLimitStrategy.ENQUEUE),
+        description=f"hivbdm processing of campaign {campaign.name!r} ({store_path})")

@@ -1,0 +1,74 @@
+"""What a crashed serve left in Prefect, put right on the next start (Prefect client calls only).
+
+Runs of the campaign (tag ``campaign:<name>``) left PENDING, RUNNING or CANCELLING are set
+CRASHED (forced: no process is left to report) and recorded in the store (section ``process``,
+kind ``crashed``); their deployment concurrency slot is freed with it. Scheduled runs already
+due (the outage's catch-up schedule, runs queued on the slot) are deleted, and one run is queued
+instead: it detects every frame not yet detected, so nothing is processed twice or never.
+"""
+
+from __future__ import annotations
+
+import datetime as dt
+import re
+from dataclasses import dataclass
+
+from pipeline.processing.flows import campaign_tags
+
+_CAPTURES = re.compile(r"captures \d+–\d+|no new captures")
+LEFT_STATES = ("PENDING", "RUNNING", "CANCELLING")
+
+
+@dataclass(frozen=True)
+class Recovery:
+    crashed: list[str]          # names of the runs marked crashed
+    dropped_late: int           # due scheduled runs replaced by one catch-up run
+    queued: str | None          # id of the catch-up run
+
+
+def crashed_message(run_name: str, state: str, fallback_range: str) -> str:
+    """Store event text: the run's capture range first (from its name when it got that far)."""
+    found = _CAPTURES.search(run_name)
+    captures = found.group(0) if found else fallback_range
+    return f"{captures}: run {run_name!r} left {state} by a stopped serve; marked crashed"
+
+
+def recover_runs(campaign_name: str, deployment_id, store, fallback_range: str,
+                 now: dt.datetime | None = None) -> Recovery:
+    from prefect.client.orchestration import get_client
+    from prefect.client.schemas.filters import (
+        DeploymentFilter,
+        DeploymentFilterId,
+        FlowRunFilter,
+        FlowRunFilterExpectedStartTime,
+        FlowRunFilterState,
+        FlowRunFilterStateType,
+        FlowRunFilterTags,
+    )
+    from prefect.client.schemas.objects import StateType
+    from prefect.states import Crashed, Scheduled
+
+    now = now or dt.datetime.now(dt.UTC)
+    tag = campaign_tags(campaign_name)[-1]
+    crashed = []
+    with get_client(sync_client=True) as client:
+        left = client.read_flow_runs(flow_run_filter=FlowRunFilter(
+            tags=FlowRunFilterTags(all_=[tag]),
+            state=FlowRunFilterState(type=FlowRunFilterStateType(
+                any_=[StateType[s] for s in LEFT_STATES]))))
+        for run in left:
+            state = run.state.type.value if run.state else "PENDING"
+            client.set_flow_run_state(run.id, Crashed(message="serve stopped while it ran"),
+                                      force=True)
+            store.log_event("process", "crashed", crashed_message(run.name, state, fallback_range))
+            crashed.append(run.name)
+        late = client.read_flow_runs(
+            flow_run_filter=FlowRunFilter(
+                state=FlowRunFilterState(type=FlowRunFilterStateType(any_=[StateType.SCHEDULED])),
+                expected_start_time=FlowRunFilterExpectedStartTime(before_=now)),
+            deployment_filter=DeploymentFilter(id=DeploymentFilterId(any_=[deployment_id])))
+        for run in late:
+            client.delete_flow_run(run.id)
+        queued = client.create_flow_run_from_deployment(
+            deployment_id, state=Scheduled(), tags=campaign_tags(campaign_name))
+    return Recovery(crashed, len(late), str(queued.id))

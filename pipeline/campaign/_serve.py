@@ -1,0 +1,228 @@
+"""`hivbdm campaign serve`: acquisition emitting capture events, processing as an event-driven
+Prefect deployment, a housekeeping tick, one console line per capture and per run.
+
+Threads in the serve process: acquisition (its own writer calls ``_Serve.committed`` per
+capture: a Prefect event, a gap check, a progress line), housekeeping (every ``schedule.every``:
+silent sensors; the place for alerts), a run monitor (one line per finished run, each distinct
+warning of the runs once) and, in the main thread, Prefect's runner (``prefect.serve``).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import datetime as dt
+import fcntl
+import os
+import sys
+import threading
+import time
+import zoneinfo
+from pathlib import Path
+
+from pipeline.acquisition import run_acquisition
+from pipeline.campaign._gaps import GapWatch
+from pipeline.campaign._server import hivbdm_home, standing_prefect_server
+from pipeline.core import UserError
+
+RUNNER_POLL_S = 1.0          # how often the runner looks for runs due (Prefect's default: 10 s)
+MONITOR_POLL_S = 2.0         # how often serve looks for finished runs to print
+
+
+def host_timezone() -> str:
+    """The host's IANA zone name (for the nightly cron), UTC when it cannot be told."""
+    candidates = [os.environ.get("TZ", "").lstrip(":")]
+    with contextlib.suppress(OSError):
+        candidates.append(str(Path("/etc/localtime").resolve()).split("zoneinfo/", 1)[-1])
+    with contextlib.suppress(OSError):
+        candidates.append(Path("/etc/timezone").read_text().strip())
+    for name in candidates:
+        with contextlib.suppress(Exception):
+            if name:
+                zoneinfo.ZoneInfo(name)
+                return name
+    return "UTC"
+
+
+class Console:
+    """serve's output: progress lines, and each distinct warning once."""
+
+    def __init__(self, stream=None):
+        self.stream = stream or sys.stdout
+        self._warned: set[str] = set()
+        self._lock = threading.Lock()
+
+    def line(self, text: str) -> None:
+        with self._lock:
+            print(text, file=self.stream, flush=True)
+
+    def warn(self, text: str) -> bool:
+        """Print ``warning: text`` unless printed before; whether it was printed."""
+        with self._lock:
+            if text in self._warned:
+                return False
+            self._warned.add(text)
+            print(f"warning: {text} (printed once)", file=self.stream, flush=True)
+            return True
+
+
+@contextlib.contextmanager
+def campaign_lock(name: str):
+    """One serve per campaign: a second one is a user error naming the holder."""
+    path = hivbdm_home() / f"serve-{name}.lock"
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with open(path, "a+") as fh:
+        try:
+            fcntl.flock(fh, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            fh.seek(0)
+            raise UserError(f"campaign {name!r} is already served (pid {fh.read().strip() or '?'}, "
+                            f"lock {path})") from None
+        fh.seek(0)
+        fh.truncate()
+        fh.write(str(os.getpid()))
+        fh.flush()
+        yield
+
+
+class _Serve:
+    def __init__(self, campaign, store, console: Console):
+        self.campaign, self.store, self.console = campaign, store, console
+        index = store.frame_index("camera") if "camera" in store.sections() else None
+        last_us = None
+        if index is not None and len(index):
+            last_us = int(index.time_us[index.capture == index.capture.max()].min())
+        self.gaps = GapWatch(campaign.schedule.every_s, last_us)
+        self.snapshot: dict = {}
+        self.stop = threading.Event()
+
+    # ---- acquisition side (writer thread) --------------------------------------------------
+
+    def committed(self, done) -> None:
+        from prefect.events import emit_event
+
+        from pipeline.processing.flows import CAPTURE_COMMITTED, campaign_resource_id
+
+        name = self.campaign.name
+        emit_event(event=CAPTURE_COMMITTED,
+                   resource={"prefect.resource.id": campaign_resource_id(name),
+                             "prefect.resource.name": name},
+                   payload={"capture": done.capture, "frames": done.frames,
+                            "first_time_us": done.first_time_us, "store": str(self.campaign.store)})
+        gap = self.gaps.capture(done.first_time_us)
+        if gap:
+            self.store.log_event("acquisition", "gap", gap)
+            self.console.line(f"gap: {gap}")
+        series = ", ".join(f"{n} {s['samples']}" for n, s in self.snapshot.get("series", {}).items())
+        self.console.line(f"capture {done.capture}: {done.frames} frames committed"
+                          + (f"; {series}" if series else ""))
+
+    def progress(self, snapshot: dict) -> None:
+        self.snapshot = snapshot
+
+    # ---- housekeeping tick -----------------------------------------------------------------
+
+    def housekeeping(self) -> None:
+        """Every ``schedule.every``: silent sensors become gap events (once per silence)."""
+        every_s = max(self.campaign.schedule.every_s, 1.0)
+        while not self.stop.wait(every_s):
+            now_us = time.time_ns() // 1000
+            series = self.snapshot.get("series", {})
+            for message in self.gaps.series({n: s["samples"] for n, s in series.items()},
+                                            {n: s["rate_hz"] for n, s in series.items()}, now_us):
+                self.store.log_event("acquisition", "gap", message)
+                self.console.line(f"gap: {message}")
+            # ALERTS: the lead calls pipeline.processing.check_alerts(self.store,
+            # self.campaign, now_us) here (part "alerts"), once per tick.
+
+    # ---- run monitor -----------------------------------------------------------------------
+
+    def monitor(self, deployment_id, since: dt.datetime) -> None:
+        """One line per finished run of the deployment; each distinct run warning once."""
+        from prefect.client.orchestration import get_client
+        from prefect.client.schemas.filters import (
+            DeploymentFilter,
+            DeploymentFilterId,
+            FlowRunFilter,
+            FlowRunFilterStartTime,
+            FlowRunFilterState,
+            FlowRunFilterStateType,
+            LogFilter,
+            LogFilterFlowRunId,
+            LogFilterLevel,
+        )
+        from prefect.client.schemas.objects import TERMINAL_STATES
+
+        seen: set = set()
+        while not self.stop.wait(MONITOR_POLL_S):
+            try:
+                with get_client(sync_client=True) as client:
+                    runs = client.read_flow_runs(
+                        flow_run_filter=FlowRunFilter(
+                            start_time=FlowRunFilterStartTime(after_=since),
+                            state=FlowRunFilterState(type=FlowRunFilterStateType(
+                                any_=list(TERMINAL_STATES)))),
+                        deployment_filter=DeploymentFilter(id=DeploymentFilterId(any_=[deployment_id])))
+                    for run in sorted(runs, key=lambda r: r.end_time or since):
+                        if run.id in seen:
+                            continue
+                        seen.add(run.id)
+                        logs = client.read_logs(LogFilter(flow_run_id=LogFilterFlowRunId(any_=[run.id]),
+                                                          level=LogFilterLevel(ge_=30)))
+                        for log in logs:
+                            self.console.warn(log.message)
+                        self.console.line(f"run {run.name}: {run.state.name} in "
+                                          f"{run.total_run_time.total_seconds():.1f} s")
+            except Exception as exc:  # noqa: BLE001 - the monitor only prints
+                self.console.warn(f"cannot read runs from Prefect: {type(exc).__name__}: {exc}")
+
+
+def serve_forever(campaign, store, console: Console | None = None) -> int:
+    """Acquire and process until Ctrl-C/SIGTERM (the runner's signal handling stops it)."""
+    console = console or Console()
+    os.environ.setdefault("PREFECT_LOGGING_HANDLERS_CONSOLE_LEVEL", "CRITICAL")   # serve prints
+    os.environ.setdefault("PREFECT_SERVER_ANALYTICS_ENABLED", "false")
+    with campaign_lock(campaign.name), standing_prefect_server() as server:
+        from prefect import serve as prefect_serve
+
+        from pipeline.campaign._recovery import recover_runs
+        from pipeline.processing import pending_detection
+        from pipeline.processing.flows import process_deployment
+
+        started = dt.datetime.now(dt.UTC)
+        deployment = process_deployment(campaign, campaign.store, timezone=host_timezone())
+        deployment_id = deployment.apply()
+        pending = pending_detection(store)
+        caps = store.frame_index("camera").capture[pending] if len(pending) else []
+        fallback = f"captures {int(min(caps))}–{int(max(caps))}" if len(caps) else "no new captures"
+        recovery = recover_runs(campaign.name, deployment_id, store, fallback)
+        s = _Serve(campaign, store, console)
+        sched = campaign.schedule
+        console.line(
+            f"serving campaign {campaign.name!r}: bursts every {sched.every_s:g} s; processing on "
+            f"each capture (debounce {sched.debounce_s:g} s), every {sched.process_every_s:g} s "
+            f"to catch up, batch re-solve "
+            + (f"daily at {sched.batch_resolve_at} {host_timezone()}" if sched.batch_resolve_cron
+               else "off")
+            + f"; Prefect API {server.url}" + (" (adopted)" if server.adopted else "")
+            + "; Ctrl-C stops")
+        if recovery.crashed or recovery.dropped_late:
+            console.line(f"recovered: {len(recovery.crashed)} runs left by a stopped serve marked "
+                         f"crashed, {recovery.dropped_late} missed runs replaced by one catch-up run")
+        threads = [
+            threading.Thread(target=run_acquisition, name="acquisition", daemon=True,
+                             kwargs={"campaign": campaign, "store": store, "captures": None,
+                                     "stop_event": s.stop, "progress": s.progress,
+                                     "on_commit": s.committed}),
+            threading.Thread(target=s.housekeeping, name="housekeeping", daemon=True),
+            threading.Thread(target=s.monitor, args=(deployment_id, started), name="run-monitor",
+                             daemon=True),
+        ]
+        for t in threads:
+            t.start()
+        try:
+            prefect_serve(deployment, limit=1, query_seconds=RUNNER_POLL_S, prefetch_seconds=0,
+                          print_starting_message=False)
+        finally:
+            s.stop.set()
+            threads[0].join(timeout=30)
+    return 0
