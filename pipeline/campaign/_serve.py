@@ -183,11 +183,14 @@ def serve_forever(campaign, store, console: Console | None = None) -> int:
     os.environ.setdefault("PREFECT_SERVER_ANALYTICS_ENABLED", "false")
     with campaign_lock(campaign.name), standing_prefect_server() as server:
         from prefect import serve as prefect_serve
+        from prefect.settings import PREFECT_API_URL, temporary_settings
 
         from pipeline.campaign._recovery import recover_runs
         from pipeline.processing import pending_detection
         from pipeline.processing.flows import process_deployment
 
+        stack = contextlib.ExitStack()     # prefect may have read its settings before: set the URL
+        stack.enter_context(temporary_settings(updates={PREFECT_API_URL: server.url}))
         started = dt.datetime.now(dt.UTC)
         deployment = process_deployment(campaign, campaign.store, timezone=host_timezone())
         deployment_id = deployment.apply()
@@ -225,4 +228,5 @@ def serve_forever(campaign, store, console: Console | None = None) -> int:
         finally:
             s.stop.set()
             threads[0].join(timeout=30)
+            stack.close()
     return 0
