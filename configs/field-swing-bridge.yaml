@@ -43,5 +43,10 @@ targets:
   moving:     {cols: 5, rows: 4, square_mm: 100.0, roi: [600, 800, 1100, 1250]}      # EDIT rois
   stationary: {cols: 5, rows: 4, square_mm: 100.0, roi: [1500, 800, 2000, 1250]}
 reference_capture: 0
-schedule: {every: 10min, duration: 90d}
+schedule:
+  every: 10min
+  duration: 90d
+  process_every: 2h          # serve: catch-up runs (each capture also triggers one)
+  debounce: 2s               # serve: capture events this close are one run
+  batch_resolve_at: "02:00"  # serve: nightly full re-solve, host-local; null disables
 processing: {methods: [graph, tilt, target]}

@@ -113,8 +113,18 @@ def _state(url: str, run_id: str) -> str:
         return client.read_flow_run(run_id).state.type.value
 
 
+@pytest.fixture
+def serves():
+    """Every serve a test starts, SIGKILLed at teardown if the test left it running."""
+    started: list[Serve] = []
+    yield started
+    for serve in started:
+        if serve.proc.poll() is None:
+            serve.kill()
+
+
 def test_serve_runs_on_events_dies_with_its_server_and_recovers_after_sigkill(tmp_path,
-                                                                              monkeypatch):
+                                                                              monkeypatch, serves):
     home, store_path = tmp_path / "home", tmp_path / "s.zarr"
     cfg = tmp_path / "c.yaml"
     cfg.write_text(CONFIG.format(store=store_path).replace(
@@ -122,6 +132,7 @@ def test_serve_runs_on_events_dies_with_its_server_and_recovers_after_sigkill(tm
 
     # 1. a committed capture triggers a run (the interval is 1 h: only the event can)
     first = Serve(cfg, home)
+    serves.append(first)
     first.wait_for(r"^capture 0: 2 frames committed", 180)
     m = first.wait_for(r"^run rehearsal: (captures \d+–\d+): Completed", 120)
     store = CampaignStore.open(store_path, mode="r")
@@ -139,6 +150,7 @@ def test_serve_runs_on_events_dies_with_its_server_and_recovers_after_sigkill(tm
 
     # 3. restart: the run left RUNNING is crashed and recorded, the outage is a gap, one server
     second = Serve(cfg, home)
+    serves.append(second)
     second.wait_for(r"^recovered: 1 runs left by a stopped serve marked crashed", 180)
     after = read_server_file(home / "prefect")
     assert _state(after["url"], left_id) == "CRASHED"

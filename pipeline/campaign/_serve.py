@@ -187,10 +187,11 @@ def serve_forever(campaign, store, console: Console | None = None) -> int:
 
         from pipeline.campaign._recovery import recover_runs
         from pipeline.processing import pending_detection
-        from pipeline.processing.flows import process_deployment
+        from pipeline.processing.flows import SERVE_PID_ENV, process_deployment
 
         stack = contextlib.ExitStack()     # prefect may have read its settings before: set the URL
         stack.enter_context(temporary_settings(updates={PREFECT_API_URL: server.url}))
+        os.environ[SERVE_PID_ENV] = str(os.getpid())     # flow runs exit when serve is gone
         started = dt.datetime.now(dt.UTC)
         deployment = process_deployment(campaign, campaign.store, timezone=host_timezone())
         deployment_id = deployment.apply()

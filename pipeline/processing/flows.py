@@ -11,6 +11,8 @@ otherwise SQLite 'database is locked' errors appear).
 from __future__ import annotations
 
 import os
+import threading
+import time
 
 os.environ.setdefault("PREFECT_SERVER_ANALYTICS_ENABLED", "false")
 
@@ -69,6 +71,7 @@ def process_flow(store_path: str, methods: list[str], reference: int | None = No
                  force: bool = False, config_path: str | None = None) -> list[str]:
     """Detect every frame not yet detected, then solve and store each method."""
     logger = get_run_logger()
+    _exit_with_serve()
     run = None
     try:
         run = load_task(store_path, config_path, force)
@@ -89,6 +92,32 @@ def process_flow(store_path: str, methods: list[str], reference: int | None = No
         raise
     _log_run(store_path, run, "completed", "; ".join(lines))
     return lines
+
+
+SERVE_PID_ENV = "HIVBDM_SERVE_PID"     # set by `campaign serve`, inherited by its flow runs
+_watchdog: list[threading.Thread] = []
+
+
+def _exit_with_serve() -> None:
+    """Under ``campaign serve``, a flow-run process exits when serve is gone (SIGKILLed): the
+    next serve marks its run crashed and re-queues its captures; an orphan never finishes it."""
+    serve_pid = int(os.environ.get(SERVE_PID_ENV) or 0)
+    if not serve_pid or serve_pid == os.getpid() or _watchdog:
+        return
+    parent = os.getppid()
+
+    def watch() -> None:
+        while True:
+            time.sleep(1.0)
+            try:
+                os.kill(serve_pid, 0)
+            except ProcessLookupError:
+                os._exit(70)
+            if os.getppid() != parent:           # re-parented: serve died (a zombie still answers)
+                os._exit(70)
+
+    _watchdog.append(threading.Thread(target=watch, name="serve-watchdog", daemon=True))
+    _watchdog[0].start()
 
 
 def capture_range(run: LoadedRun) -> str:
