@@ -194,3 +194,18 @@ def test_deployment_triggers_schedules_concurrency_and_tags(tmp_path):
     assert dep.concurrency_options.collision_strategy.value == "ENQUEUE"
     assert dep.tags == ["hivbdm", "campaign:rehearsal"]
     assert dep.parameters["store_path"] == campaign.store
+
+
+def test_one_serve_per_campaign(tmp_path, monkeypatch):
+    from pipeline.campaign._serve import campaign_lock
+    from pipeline.core import UserError
+
+    monkeypatch.setenv("HIVBDM_HOME", str(tmp_path))
+    with campaign_lock("lab"):
+        with pytest.raises(UserError, match=r"campaign 'lab' is already served \(pid \d+"), \
+                campaign_lock("lab"):
+            pass
+        with campaign_lock("other"):       # another campaign is free
+            pass
+    with campaign_lock("lab"):             # released with the first
+        pass
