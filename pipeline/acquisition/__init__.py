@@ -25,12 +25,14 @@ from pipeline.acquisition._devices import (
 )
 from pipeline.acquisition._engine import (
     Acquisition,
+    CaptureCommitted,
     continuous_mode,
 )
 
 __all__ = [
     "Acquisition",
     "ArchiveError",
+    "CaptureCommitted",
     "acquire_command",
     "check_archive",
     "check_camera",

@@ -44,8 +44,9 @@ def build_plugins(campaign, log: Callable[[str, str, str], None] | None = None):
 def run_acquisition(campaign, store, *, captures: int | None, stop_event=None, progress=None,
                     back_to_back: bool | None = None, continuous: bool | None = None,
                     queue_frames: int = 24, config_path: str | None = None,
-                    check_format: bool = True) -> AcquisitionReport:
-    """Acquire the campaign's sensors into ``store``: N captures (None: until stopped).
+                    check_format: bool = True, on_commit=None) -> AcquisitionReport:
+    """Acquire the campaign's sensors into ``store``: N captures (None: until stopped);
+    ``on_commit`` is called with each committed capture (``CaptureCommitted``).
 
     Before any capture, a camera section at odds with what the camera delivers is a ConfigError
     naming ``config_path`` (``check_format=False``: the caller has checked already).
@@ -61,7 +62,7 @@ def run_acquisition(campaign, store, *, captures: int | None, stop_event=None, p
         every_s=campaign.schedule.every_s, captures=captures, back_to_back=back_to_back,
         continuous=continuous, frame_shape=(campaign.camera.height, campaign.camera.width),
         queue_frames=queue_frames,
-        stop_event=stop_event, progress=progress,
+        stop_event=stop_event, progress=progress, on_commit=on_commit,
     )
     return engine.run()
 

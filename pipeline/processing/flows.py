@@ -11,6 +11,9 @@ otherwise SQLite 'database is locked' errors appear).
 from __future__ import annotations
 
 import os
+import threading
+import time
+from pathlib import Path
 
 os.environ.setdefault("PREFECT_SERVER_ANALYTICS_ENABLED", "false")
 
@@ -116,9 +119,11 @@ def process_flow(store_path: str, methods: list[str], reference: int | None = No
     With ``report_dir``, refresh the field report there once the results are stored."""
     logger = get_run_logger()
     version_name, current = version_policy(config_path, version_name, current)
+    _exit_with_serve()
     run = None
     try:
         run = load_task(store_path, config_path, force)
+        _name_run(run)
         logger.info("%d frames to detect", len(run.pending))
         for start in range(0, len(run.pending), DETECT_BATCH_FRAMES):
             batch = run.pending[start: start + DETECT_BATCH_FRAMES]
@@ -143,18 +148,77 @@ def process_flow(store_path: str, methods: list[str], reference: int | None = No
     _log_run(store_path, run, "completed", "; ".join(lines))
     lines += alerts_task(store_path, run)
     if report_dir and lines:
-        _refresh_report(store_path, report_dir)
+        _refresh_report(store_path, report_dir, mode)
     return lines
 
 
-def _refresh_report(store_path: str, report_dir: str) -> None:
-    """The report after a completed run; its failure is logged, not the run's (the results
-    are stored)."""
+REPORT_REFRESH_S = 300.0   # a report younger than this is not redrawn (serve runs every capture)
+
+
+def _refresh_report(store_path: str, report_dir: str, mode: str) -> None:
+    """The report after a completed run, at most every ``REPORT_REFRESH_S`` (always after a
+    batch re-solve); its failure is logged, not the run's (the results are stored)."""
+    index = Path(report_dir) / "index.html"
+    if mode != BATCH and index.exists() and time.time() - index.stat().st_mtime < REPORT_REFRESH_S:
+        return
     try:
         get_run_logger().info("report: %s", report_task(store_path, report_dir))
     except Exception as exc:  # noqa: BLE001 - a report must not fail the stored run
         get_run_logger().warning("report not written to %s: %s: %s", report_dir,
                                  type(exc).__name__, exc)
+
+
+SERVE_PID_ENV = "HIVBDM_SERVE_PID"     # set by `campaign serve`, inherited by its flow runs
+_watchdog: list[threading.Thread] = []
+
+
+def _exit_with_serve() -> None:
+    """Under ``campaign serve``, a flow-run process exits when serve is gone (SIGKILLed): the
+    next serve marks its run crashed and re-queues its captures; an orphan never finishes it."""
+    serve_pid = int(os.environ.get(SERVE_PID_ENV) or 0)
+    if not serve_pid or serve_pid == os.getpid() or _watchdog:
+        return
+    parent = os.getppid()
+
+    def watch() -> None:
+        while True:
+            time.sleep(1.0)
+            try:
+                os.kill(serve_pid, 0)
+            except ProcessLookupError:
+                os._exit(70)
+            if os.getppid() != parent:           # re-parented: serve died (a zombie still answers)
+                os._exit(70)
+
+    _watchdog.append(threading.Thread(target=watch, name="serve-watchdog", daemon=True))
+    _watchdog[0].start()
+
+
+def capture_range(run: LoadedRun) -> str:
+    """``captures A–B`` of the frames this run detects ('no new captures' when none)."""
+    if not len(run.pending):
+        return "no new captures"
+    caps = run.store.frame_index("camera").capture[run.pending]
+    return f"captures {int(caps.min())}–{int(caps.max())}"
+
+
+def run_name(campaign_name: str, captures: str) -> str:
+    """A flow run's name in Prefect's UI: campaign and capture range."""
+    return f"{campaign_name}: {captures}"
+
+
+def _name_run(run: LoadedRun) -> None:
+    """Rename this flow run after its campaign and capture range (known only once loaded)."""
+    from prefect.client.orchestration import get_client
+    from prefect.runtime import flow_run
+
+    if not flow_run.id:
+        return
+    try:
+        with get_client(sync_client=True) as client:
+            client.update_flow_run(flow_run.id, name=run_name(run.campaign.name, capture_range(run)))
+    except Exception as exc:  # noqa: BLE001 - a name is cosmetic; the run goes on
+        get_run_logger().warning("could not rename the run: %s", exc)
 
 
 def _log_run(store_path: str, run: LoadedRun | None, kind: str, message: str) -> None:
@@ -182,3 +246,63 @@ def run_process(store_path: str, *, method: str = "graph", reference: int | None
     methods = check_methods(methods, campaign, explicit=method != "all")
     return "\n".join(process_flow(store_path, methods, reference, force, config, mode,
                                    version_name=name, current=current))
+
+
+CAPTURE_COMMITTED = "hivbdm.capture.committed"   # the event acquisition emits under serve
+
+
+def campaign_resource_id(campaign_name: str) -> str:
+    """The Prefect resource id of a campaign (events and trigger match on it)."""
+    return f"hivbdm.campaign.{campaign_name}"
+
+
+def campaign_tags(campaign_name: str) -> list[str]:
+    """Tags on the campaign's deployment, hence on every run it creates."""
+    return ["hivbdm", f"campaign:{campaign_name}"]
+
+
+def report_dir_for(store_path: str) -> str | None:
+    """Where ``serve`` keeps the field report of a local store: ``<store stem>-report`` beside
+    it (``/data/pier.zarr`` → ``/data/pier-report``); None for an object store."""
+    if "://" in store_path:
+        return None
+    path = Path(store_path)
+    return str(path.with_name(f"{path.stem}-report"))
+
+
+def process_deployment(campaign, store_path: str, *, timezone: str = "UTC"):
+    """The campaign's processing deployment for ``serve``.
+
+    Runs on the ``hivbdm.capture.committed`` events of this campaign (Reactive, threshold 1,
+    ``within`` = ``schedule_after`` = ``schedule.debounce``: the first event of a burst fires,
+    the run starts one debounce later and takes every capture committed meanwhile; the events
+    in that window are not counted again), on a slow interval (``schedule.process_every``)
+    catching a missed event, and nightly with ``mode="batch"`` (``schedule.batch_resolve_at``,
+    host-local). One run at a time, later ones ENQUEUEd: a run queued behind a running one
+    covers the captures committed during it (CANCEL_NEW would leave them to the next event).
+    """
+    import datetime as dt
+
+    from prefect.client.schemas.objects import ConcurrencyLimitConfig, ConcurrencyLimitStrategy
+    from prefect.events import DeploymentEventTrigger
+    from prefect.schedules import Cron, Interval
+
+    sched = campaign.schedule
+    params = {"store_path": str(store_path), "methods": list(campaign.processing.methods),
+              "report_dir": report_dir_for(str(store_path))}
+    schedules = [Interval(dt.timedelta(seconds=sched.process_every_s), slug="catch-up")]
+    if sched.batch_resolve_cron:
+        batch = {**params, "mode": "batch"}
+        schedules.append(Cron(sched.batch_resolve_cron, timezone=timezone, slug="nightly-batch",
+                              parameters=batch))
+    debounce = dt.timedelta(seconds=sched.debounce_s)
+    trigger = DeploymentEventTrigger(
+        name=f"{campaign.name}: capture committed", expect={CAPTURE_COMMITTED},
+        match={"prefect.resource.id": campaign_resource_id(campaign.name)},
+        posture="Reactive", threshold=1, within=debounce, schedule_after=debounce)
+    return process_flow.to_deployment(
+        name=f"{campaign.name}-process", parameters=params, schedules=schedules,
+        triggers=[trigger], tags=campaign_tags(campaign.name),
+        concurrency_limit=ConcurrencyLimitConfig(
+            limit=1, collision_strategy=ConcurrencyLimitStrategy.ENQUEUE),
+        description=f"hivbdm processing of campaign {campaign.name!r} ({store_path})")
