@@ -142,11 +142,11 @@ class CampaignStore:
         return dict(P.open_group(self._store).attrs["hivbdm"])
 
     def _new_group(self, gpath: str, kind: str, attrs: dict | None = None):
-        """A fresh appendable group; its creator sets ``committed`` once its arrays exist."""
+        """A fresh appendable group, empty to plain readers (``P.create_group``); its creator
+        sets ``committed`` once its arrays exist."""
         meta = {"row_dim": P.APPENDABLE_ROW_DIMS[kind], "kind": kind,
                 **L.provenance(self.campaign_yaml()), **(attrs or {})}
-        return zarr.open_group(store=self._store, path=gpath, mode="w", zarr_format=3,
-                               attributes=meta)
+        return P.create_group(self._store, gpath, meta)
 
     # ---- campaign ------------------------------------------------------------------------
 

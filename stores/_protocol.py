@@ -20,10 +20,10 @@ import dataclasses
 import numpy as np
 import zarr
 import zarr.errors
-from zarr.core.group import ConsolidatedMetadata
+from zarr.core.group import ConsolidatedMetadata, GroupMetadata
 from zarr.core.metadata.io import save_metadata
 from zarr.core.sync import sync as zarr_sync
-from zarr.storage import FsspecStore, LocalStore
+from zarr.storage import FsspecStore, LocalStore, StorePath
 
 from stores import _layout as L
 
@@ -45,6 +45,21 @@ def open_group(store, path: str = "", mode: str = "r"):
                                use_consolidated=False)
     except (FileNotFoundError, zarr.errors.NodeNotFoundError, KeyError):
         return None
+
+
+def create_group(store, path: str, attributes: dict):
+    """A new empty group at ``path`` (what a crash left there is deleted first) whose first
+    ``zarr.json`` already holds an empty commit record: consolidated metadata with no members.
+    A plain reader that opens the group while its arrays are being created, or after a crash
+    there, sees an empty group, never half-created arrays."""
+    async def run() -> None:
+        where = StorePath(store, path)
+        await where.delete_dir()
+        await save_metadata(where, GroupMetadata(
+            attributes=attributes, consolidated_metadata=ConsolidatedMetadata(metadata={})))
+
+    zarr_sync(run())
+    return open_group(store, path, "r+")
 
 
 def strings(values) -> np.ndarray:

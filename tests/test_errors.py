@@ -27,7 +27,7 @@ USER_ERRORS = {
 }
 # Errors that never reach the user as such: a sensor fault is logged, counted and retried;
 # a CX-1 line error is one bad sentence.
-INTERNAL_ERRORS = {"SensorFault", "LineError"}
+INTERNAL_ERRORS = {"SensorFault", "LineError", "NotifyError"}   # NotifyError: logged and counted, never raised to the user
 
 
 @pytest.mark.parametrize("cls", list(USER_ERRORS), ids=lambda c: c.__name__)

@@ -151,12 +151,13 @@ def test_serve_runs_on_events_dies_with_its_server_and_recovers_after_sigkill(tm
     # 3. restart: the run left RUNNING is crashed and recorded, the outage is a gap, one server
     second = Serve(cfg, home)
     serves.append(second)
-    second.wait_for(r"^recovered: 1 runs left by a stopped serve marked crashed", 180)
+    # the run we left RUNNING, and any real run the kill interrupted
+    second.wait_for(r"^recovered: \d+ runs left by a stopped serve marked crashed", 180)
     after = read_server_file(home / "prefect")
     assert _state(after["url"], left_id) == "CRASHED"
     store = CampaignStore.open(store_path, mode="r")
     crashed = store.events("process", "crashed")
-    assert [e["message"].split(":")[0] for e in crashed] == ["captures 0–1"]
+    assert "captures 0–1" in [e["message"].split(":")[0] for e in crashed]
     second.wait_for(r"^gap: camera: no capture from", 60)
     assert any(e["message"].startswith("camera: no capture from")
                for e in CampaignStore.open(store_path, mode="r").events("acquisition", "gap"))
@@ -173,7 +174,7 @@ def test_serve_runs_on_events_dies_with_its_server_and_recovers_after_sigkill(tm
     # 5. status counts the crashed run; a clean stop takes the server down
     out = subprocess.run([sys.executable, "-m", "pipeline.cli", "campaign", "status", str(cfg)],
                          capture_output=True, text=True, cwd=ROOT, check=False)
-    assert re.search(r"processing: \d+ runs, 0 failed, 1 crashed", out.stdout), out.stdout
+    assert re.search(r"processing: \d+ runs, 0 failed, [1-9]\d* crashed", out.stdout), out.stdout
     assert "last capture " in out.stdout and "last result " in out.stdout
     second.kill(signal.SIGTERM)
     assert _gone(after["pid"])
