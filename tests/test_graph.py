@@ -129,7 +129,12 @@ def test_without_tilt_and_with_pier_rotation():
     assert np.isfinite(res.displacement_mm["moving"]).all()
     rot = solve("graph", data, SolveOptions(pier_rotation=True))
     assert np.isfinite(rot.sigma_mm["moving"][1:]).all()
-    assert (rot.sigma_mm["moving"][1:] >= res.sigma_mm["moving"][1:].min(axis=0) * 0).all()
+    # releasing the moving target's rotation adds unknowns to the same data: no marginal sigma
+    # may shrink (1% for the different linearisation points), and some must grow
+    fixed = solve("graph", data).sigma_mm["moving"][1:]
+    released = rot.sigma_mm["moving"][1:]
+    assert (released >= 0.99 * fixed).all()
+    assert (released > 1.05 * fixed).any()
 
 
 def test_bad_input_is_flagged_and_the_rest_solves():
