@@ -495,6 +495,9 @@ def plain_rows(path: str, group: str) -> int:
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", RuntimeWarning)   # the root has no consolidated metadata
         ds = xr.open_zarr(path, group=group)
+    if "committed" not in ds.attrs:          # killed while creating the group: it reads empty
+        assert not ds.variables, (group, list(ds.variables))
+        return 0
     n = int(ds.attrs["committed"])
     lengths = {k: v.sizes[row_dim] for k, v in ds.variables.items() if row_dim in v.dims}
     assert set(lengths.values()) == {n}, (group, n, lengths)
