@@ -12,7 +12,7 @@ import pytest
 
 from pipeline.acquisition import Acquisition
 from pipeline.campaign import GapWatch, bytes_per_day, capture_gap, stale_sensors
-from pipeline.campaign._recovery import crashed_message
+from pipeline.campaign._recovery import crashed_message, surplus_runs
 from pipeline.campaign._serve import Console
 from pipeline.config import ScheduleModel
 from stores import CampaignStore
@@ -145,6 +145,21 @@ def test_crashed_message_starts_with_the_capture_range():
     assert crashed_message("lab: captures 4–9", "RUNNING", "captures 0–12") == \
         "captures 4–9: run 'lab: captures 4–9' left RUNNING by a stopped serve; marked crashed"
     assert crashed_message("fuzzy-otter", "PENDING", "captures 0–12").startswith("captures 0–12: ")
+
+
+def test_surplus_runs_keep_the_oldest_waiting_run_and_every_batch():
+    # captures every 2.5 s, a run every ~10 s: the events queue runs behind the slot; the oldest
+    # waiting one has not loaded yet, so it takes every capture the later ones would
+    from types import SimpleNamespace as Run
+
+    t0 = dt.datetime(2026, 6, 1, tzinfo=dt.UTC)
+    at = [t0 + dt.timedelta(seconds=s) for s in (0, 2.5, 5, 7.5)]
+    runs = [Run(name="event 3", parameters={}, expected_start_time=at[3]),
+            Run(name="nightly", parameters={"mode": "batch"}, expected_start_time=at[1]),
+            Run(name="event 1", parameters={"mode": "auto"}, expected_start_time=at[0]),
+            Run(name="catch-up", parameters=None, expected_start_time=at[2])]
+    assert [r.name for r in surplus_runs(runs)] == ["catch-up", "event 3"]
+    assert surplus_runs(runs[:2]) == [] and surplus_runs([]) == []
 
 
 def test_console_prints_a_repeated_warning_once():

@@ -72,3 +72,43 @@ def recover_runs(campaign_name: str, deployment_id, store, fallback_range: str,
         queued = client.create_flow_run_from_deployment(
             deployment_id, state=Scheduled(), tags=campaign_tags(campaign_name))
     return Recovery(crashed, len(late), str(queued.id))
+
+
+def surplus_runs(waiting) -> list:
+    """Of the runs due and not yet started (SCHEDULED, ``AwaitingConcurrencySlot`` included),
+    the ones a waiting sibling makes redundant: every run but the oldest with the deployment's
+    default parameters (a capture's event, the catch-up interval, a recovery run). The one kept
+    has not loaded yet, so it detects every frame the dropped ones would have; batch re-solves
+    (``mode="batch"``) are all kept. ``waiting`` has ``.parameters`` and
+    ``.expected_start_time``."""
+    plain = sorted((r for r in waiting if (r.parameters or {}).get("mode", "auto") != "batch"),
+                   key=lambda r: r.expected_start_time)
+    return plain[1:]
+
+
+def drop_surplus_runs(client, deployment_id, now: dt.datetime | None = None) -> int:
+    """Delete the deployment's redundant waiting runs (:func:`surplus_runs`); how many.
+
+    Runs slower than captures (a compressed clock, a slow solve) would otherwise queue one run
+    per capture event behind the concurrency slot: an ever longer queue of runs with nothing
+    left to do, a process each, and a nightly batch re-solve waiting behind them."""
+    from prefect.client.schemas.filters import (
+        DeploymentFilter,
+        DeploymentFilterId,
+        FlowRunFilter,
+        FlowRunFilterExpectedStartTime,
+        FlowRunFilterState,
+        FlowRunFilterStateType,
+    )
+    from prefect.client.schemas.objects import StateType
+
+    waiting = client.read_flow_runs(
+        flow_run_filter=FlowRunFilter(
+            state=FlowRunFilterState(type=FlowRunFilterStateType(any_=[StateType.SCHEDULED])),
+            expected_start_time=FlowRunFilterExpectedStartTime(
+                before_=now or dt.datetime.now(dt.UTC))),
+        deployment_filter=DeploymentFilter(id=DeploymentFilterId(any_=[deployment_id])))
+    doomed = surplus_runs(waiting)
+    for run in doomed:
+        client.delete_flow_run(run.id)
+    return len(doomed)

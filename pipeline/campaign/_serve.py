@@ -94,6 +94,7 @@ class _Serve:
         self.gaps = GapWatch(campaign.schedule.every_s, last_us)
         self.snapshot: dict = {}
         self.stop = threading.Event()
+        self.dropped = 0             # redundant waiting runs deleted (run monitor)
 
     # ---- acquisition side (writer thread) --------------------------------------------------
 
@@ -149,7 +150,8 @@ class _Serve:
     # ---- run monitor -----------------------------------------------------------------------
 
     def monitor(self, deployment_id, since: dt.datetime) -> None:
-        """One line per finished run of the deployment; each distinct run warning once."""
+        """One line per finished run of the deployment; each distinct run warning once; at most
+        one waiting run besides the batch re-solves (``_recovery.drop_surplus_runs``)."""
         from prefect.client.orchestration import get_client
         from prefect.client.schemas.filters import (
             DeploymentFilter,
@@ -164,10 +166,17 @@ class _Serve:
         )
         from prefect.client.schemas.objects import TERMINAL_STATES
 
+        from pipeline.campaign._recovery import drop_surplus_runs
+
         seen: set = set()
         while not self.stop.wait(MONITOR_POLL_S):
             try:
                 with get_client(sync_client=True) as client:
+                    self.dropped += drop_surplus_runs(client, deployment_id)
+                    if self.dropped:
+                        self.console.warn("processing is slower than the captures: a waiting run "
+                                          "takes the captures of the events behind it (their "
+                                          "runs are dropped)")
                     runs = client.read_flow_runs(
                         flow_run_filter=FlowRunFilter(
                             start_time=FlowRunFilterStartTime(after_=since),
