@@ -19,7 +19,7 @@ result versions written (batch / incremental, by the runs that wrote them; prune
 incremental version kept the rows of the one before, the runs (``process`` events), the
 notifications received and the gaps recorded; commit → result latency as in benchmarks/serve.py.
 
-    python benchmarks/longterm_serve.py            # 120 captures (20 scenario hours), ~7 min
+    python benchmarks/longterm_serve.py            # 120 captures (20 scenario hours), ~6 min
     python benchmarks/longterm_serve.py --quick    # 12 captures
 """
 
@@ -325,6 +325,7 @@ def run(work: Path, captures: int, every_s: float, batch_lead_s: float, rule: di
         serve.proc.kill()
         rc = serve.proc.wait()
     t_stop = time.time()
+    (work / "serve.log").write_text("".join(f"{t:.3f} {x}\n" for t, x in serve.lines))
     report_dir = work / "report"
     env = {**os.environ, "PYTHONPATH": str(ROOT), "HIVBDM_HOME": str(home)}
     rep = subprocess.run([sys.executable, "-m", "pipeline.cli", "report", "--store", str(store),
