@@ -213,8 +213,6 @@ def account(store: Path) -> dict:
     pruned_msgs = [e["message"] for e in s.events("results", "pruned")]
     gaps = s.events("acquisition", "gap")
     out["gaps"] = len(gaps)
-    last_capture_us = int(index.time_us.max()) if n_frames else 0
-    out["gaps_after_last_capture"] = sum(e["time_us"] > last_capture_us for e in gaps)
     out["gap_messages"] = [e["message"] for e in gaps]
     out["methods"] = {}
     for m in METHODS:
@@ -397,7 +395,7 @@ def print_table(r: dict, captures: int, every_s: float) -> None:
         ("batch re-solve runs (nightly cron)", r["batch_runs"]),
         (f"alert {r['rule']}: notifications", f"{r['notifications']}{titles}"),
         ("  episodes in the final graph result", r["episodes"]),
-        ("gaps recorded (after the last capture)", f"{r['gaps']} ({r['gaps_after_last_capture']})"),
+        ("gaps recorded", r["gaps"]),
         ("commit → result median / p95",
          f"{lat['median']:.1f} s / {lat['p95']:.1f} s ({lat['n']} captures)"),
         ("wall time start → report", f"{r['wall_s']:.0f} s (serve {r['serve_s']:.0f} s)"),
