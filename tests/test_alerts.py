@@ -89,6 +89,32 @@ def test_threshold_needs_consecutive_captures_and_resolves_with_hysteresis():
     assert kinds[11] == ["resolved"]
 
 
+def test_a_crossing_inside_one_runs_block_is_raised_then_resolved():
+    """A catch-up run appends a whole episode at once (over the limit on 3 captures, then back
+    within): the last 3 captures alone say 'within', yet the episode is raised, then resolved
+    by the next evaluation; an episode before the rule's last transition is not raised again."""
+    alerts = alerts_of("""\
+        alerts:
+          rules:
+            - {name: dz-limit, kind: threshold, axis: dz, abs_above_mm: 5, consecutive: 3}
+        """)
+    values = [0.0, 0.1, 6.0, 7.0, 6.5, 0.2, 0.1, 0.0]
+    s = series(values)
+    state, trans = evaluate_alerts(alerts, AlertInputs({"moving": s}), int(s.time_us[-1]), {})
+    assert [t.kind for t in trans] == ["raised"]
+    assert "captures 2–4" in trans[0].message and "+7.000 mm at capture 3" in trans[0].message
+    later = int(s.time_us[-1]) + MIN_US
+    state, trans = evaluate_alerts(alerts, AlertInputs({"moving": s}), later, state)
+    assert [t.kind for t in trans] == ["resolved"]
+    # the same captures again, and more within the limit: nothing new
+    s2 = series(values + [0.1, 0.2])
+    state, trans = evaluate_alerts(alerts, AlertInputs({"moving": s2}), later + MIN_US, state)
+    assert trans == []
+    # a block with fewer than 3 crossings in a row is no episode
+    s3 = series([0.0, 6.0, 6.0, 0.0, 0.0, 0.0])
+    assert evaluate_alerts(alerts, AlertInputs({"moving": s3}), int(s3.time_us[-1]), {})[1] == []
+
+
 def test_threshold_message_and_one_sided_limits():
     alerts = alerts_of("""\
         alerts:
@@ -236,7 +262,8 @@ def test_state_rebuilt_from_events_gives_no_new_transition():
     events = [{"kind": t.kind, "time_us": t.time_us, "message": t.message} for t in trans]
     events.append({"kind": "notify_failed", "time_us": 0, "message": "silent: notification 1"})
     rebuilt = state_from_events(events)
-    assert rebuilt == state == {"silent": AlertState(True, T0_US + HOUR_US, T0_US + HOUR_US)}
+    t = T0_US + HOUR_US
+    assert rebuilt == state == {"silent": AlertState(True, t, t, t)}
     assert evaluate_alerts(alerts, inputs, T0_US + HOUR_US + 1, rebuilt)[1] == []
 
 

@@ -5,7 +5,9 @@ rule (active since when, last notified when) is rebuilt from the store's ``alert
 ``state_from_events``, so the event log is the one record and evaluating twice on the same
 inputs gives no new transition. A condition with no evidence (too few captures, no run yet)
 keeps the rule as it was. Threshold rules have hysteresis: raised after ``consecutive``
-captures in a row beyond the limit, resolved after as many back within it.
+captures in a row beyond the limit, resolved after as many back within it. A crossing that
+began and ended among captures appended since the rule's last transition (a catch-up run) is
+still raised, then resolved at the next evaluation.
 """
 
 from __future__ import annotations
@@ -53,11 +55,13 @@ class AlertInputs:
 
 @dataclass(frozen=True)
 class AlertState:
-    """A rule's state: active since ``since_us``, last notified at ``notified_us``."""
+    """A rule's state: active since ``since_us``, last notified at ``notified_us``; its last
+    transition at ``last_event_us`` (0: none yet)."""
 
     active: bool = False
     since_us: int = 0
     notified_us: int = 0
+    last_event_us: int = 0
 
 
 @dataclass(frozen=True)
@@ -124,11 +128,11 @@ def state_from_events(events: list[dict]) -> dict[str, AlertState]:
             continue
         rule, t = e["message"].split(": ", 1)[0], int(e["time_us"])
         if e["kind"] == "raised":
-            state[rule] = AlertState(True, t, t)
+            state[rule] = AlertState(True, t, t, t)
         elif e["kind"] == "repeated" and rule in state:
-            state[rule] = replace(state[rule], notified_us=t)
+            state[rule] = replace(state[rule], notified_us=t, last_event_us=t)
         elif e["kind"] == "resolved":
-            state[rule] = AlertState()
+            state[rule] = AlertState(last_event_us=t)
     return state
 
 
@@ -165,10 +169,30 @@ def _limit_text(rule: ThresholdRule) -> str:
     return " or ".join(parts)
 
 
-def threshold_condition(rule: ThresholdRule, target: str,
-                        series: TargetSeries | None) -> tuple[bool | None, str]:
+def threshold_episodes(cross: np.ndarray, consecutive: int) -> list[tuple[int, int | None]]:
+    """The episodes of a threshold rule along solved captures ``cross`` (bool, in order), with
+    its hysteresis: (index where ``consecutive`` crossings in a row complete, index where as
+    many back within complete, or None while it lasts)."""
+    episodes: list[tuple[int, int | None]] = []
+    active, run = False, 0
+    for i, c in enumerate(cross):
+        run = run + 1 if bool(c) != active else 0
+        if run >= consecutive:
+            active, run = not active, 0
+            if active:
+                episodes.append((i, None))
+            else:
+                episodes[-1] = (episodes[-1][0], i)
+    return episodes
+
+
+def threshold_condition(rule: ThresholdRule, target: str, series: TargetSeries | None,
+                        missed_after_us: int | None = None) -> tuple[bool | None, str]:
     """Beyond the limit on the last ``consecutive`` solved captures (True), within it on as
-    many (False), or mixed / too few (None: unchanged)."""
+    many (False), or mixed / too few (None: unchanged). With ``missed_after_us`` (the rule is
+    not active; its last transition was then), an episode that began and ended among captures
+    taken after that time is True too, so that a run appending many captures at once does not
+    step over it (the next evaluation resolves it)."""
     if series is None or rule.axis not in series.values_mm:
         return None, ""
     v = series.values_mm[rule.axis]
@@ -177,6 +201,18 @@ def threshold_condition(rule: ThresholdRule, target: str,
         return None, ""
     last = ok[-rule.consecutive:]
     cross = _crosses(rule, v[last])
+    if missed_after_us is not None and not cross.all():
+        episodes = threshold_episodes(_crosses(rule, v[ok]), rule.consecutive)
+        missed = [(a, b) for a, b in episodes if b is not None
+                  and series.time_us[ok[a - rule.consecutive + 1]] > missed_after_us]
+        if missed:
+            a, b = missed[-1]
+            run = ok[a - rule.consecutive + 1: b - rule.consecutive + 1]   # beyond the limit
+            peak = run[np.argmax(np.abs(v[run]))]
+            return True, (f"{_limit_text(rule)} on {rule.consecutive} captures in a row (captures "
+                          f"{series.capture[run[0]]}–{series.capture[run[-1]]}, target {target}, "
+                          f"among the captures appended since the last check, now back within): "
+                          f"{rule.axis} {v[peak]:+.3f} mm at capture {series.capture[peak]}")
     where = (f"captures {series.capture[last[0]]}–{series.capture[last[-1]]}"
              if len(last) > 1 else f"capture {series.capture[last[0]]}")
     latest = f"{rule.axis} {v[last[-1]]:+.3f} mm at capture {series.capture[last[-1]]}"
@@ -254,10 +290,14 @@ def run_failed_condition(rule: RunFailedRule,
     return kind in ("failed", "crashed"), f"processing run {kind} at {iso(time_us)}: {message}"
 
 
-def condition(rule, inputs: AlertInputs, now_us: int) -> tuple[bool | None, str]:
-    """(active, what is seen) for any rule; active None: no evidence, keep the state."""
+def condition(rule, inputs: AlertInputs, now_us: int,
+              before: AlertState | None = None) -> tuple[bool | None, str]:
+    """(active, what is seen) for any rule; active None: no evidence, keep the state.
+    ``before``: the rule's state (a threshold rule that is not active looks for a crossing
+    it stepped over since its last transition)."""
     if isinstance(rule, ThresholdRule):
-        return threshold_condition(rule, *_target(rule, inputs))
+        missed_after = None if before is None or before.active else before.last_event_us
+        return threshold_condition(rule, *_target(rule, inputs), missed_after)
     if isinstance(rule, RateRule):
         return rate_condition(rule, *_target(rule, inputs))
     if isinstance(rule, TargetLostRule):
@@ -284,18 +324,19 @@ def evaluate_alerts(alerts: AlertsModel, inputs: AlertInputs, now_us: int,
     transitions: list[Transition] = []
     for rule in alerts.rules:
         before = state.get(rule.name, AlertState())
-        active, seen = condition(rule, inputs, now_us)
+        active, seen = condition(rule, inputs, now_us, before)
         kind = None
         if active and not before.active:
-            kind, new_state[rule.name] = "raised", AlertState(True, now_us, now_us)
+            kind, new_state[rule.name] = "raised", AlertState(True, now_us, now_us, now_us)
             text = seen
         elif active and before.active:
             every = repeat_s(rule, alerts)
             if every is not None and now_us - before.notified_us >= every * US_PER_S:
-                kind, new_state[rule.name] = "repeated", replace(before, notified_us=now_us)
+                kind, new_state[rule.name] = "repeated", replace(before, notified_us=now_us,
+                                                                     last_event_us=now_us)
                 text = f"still active since {iso(before.since_us)}: {seen}"
         elif active is False and before.active:
-            kind, new_state[rule.name] = "resolved", AlertState()
+            kind, new_state[rule.name] = "resolved", AlertState(last_event_us=now_us)
             text = f"resolved after {span((now_us - before.since_us) / US_PER_S)}: {seen}"
         if kind is not None:
             transitions.append(Transition(rule.name, rule.kind, kind, now_us, f"{rule.name}: {text}"))
