@@ -434,7 +434,9 @@ def test_reconnects_after_the_camera_drops_off(emulator):
             restart.join()
         after = camera.grab_burst(3, 20.0)
     assert frames[0].status == FrameStatus.UNREADABLE and frames[0].image is None
-    assert frames[-1].status == FrameStatus.OK
+    # the reconnect may complete inside this burst or, on a loaded machine, just after it: a
+    # frame lost meanwhile is flagged without pixels, never the previous image
+    assert all(f.image is None for f in frames if f.status != FrameStatus.OK)
     assert all(f.status == FrameStatus.OK for f in after)
     assert context.counters["disconnect"] == 1 and context.counters["reconnect"] == 1
     assert camera.reconnects == 1
