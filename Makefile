@@ -16,6 +16,8 @@ STAMP := $(VENV)/.hivbdm-installed
 LOCK_DIR ?= /tmp
 export PREFECT_SERVER_ANALYTICS_ENABLED := false
 export PREFECT_LOGGING_LEVEL ?= WARNING
+# `make test` runs the suite on this many pytest-xdist workers (camera tests on one of them)
+TEST_WORKERS ?= 2
 
 .PHONY: setup lock demo test bench lint clean FORCE
 
@@ -74,7 +76,7 @@ demo: setup
 # a broken layer fails in seconds, before the suite.
 test: setup
 	$(VENV)/bin/lint-imports --no-cache
-	$(VENV)/bin/pytest -q
+	$(VENV)/bin/pytest -q -n $(TEST_WORKERS) --dist loadgroup
 
 bench: setup
 	$(PY) benchmarks/run_all.py $(BENCH_ARGS)

@@ -5,7 +5,8 @@ Runs the real command in a subprocess on the synthetic plugins (bursts of 2 fram
 at 1 h so only events start runs, method ``target``), with its own Prefect server under a
 temporary HIVBDM_HOME.
 
-Latency: serve's "capture C: … committed" line (read as it is printed) to the end time
+Latency, once per flow-run process (the preloaded forkserver serve uses, then Prefect's cold
+``spawn`` for comparison): serve's "capture C: … committed" line (read as it is printed) to the end time
 Prefect recorded for the first completed run whose name covers C ("campaign: captures A–B"):
 median, p95 and max over ``--captures`` captures.
 
@@ -17,6 +18,7 @@ store's detections against its frames), crashed runs recorded by the restarts.
 
     python benchmarks/serve.py            # 20 captures, 10 kills
     python benchmarks/serve.py --quick    # 8 captures, 2 kills
+    python benchmarks/serve.py --kills 0  # latency only
 """
 
 from __future__ import annotations
@@ -64,8 +66,8 @@ RANGE = re.compile(r"captures (\d+)–(\d+)")
 
 
 class Serve:
-    def __init__(self, config: Path, home: Path):
-        env = {**os.environ, "HIVBDM_HOME": str(home), "PYTHONPATH": str(ROOT)}
+    def __init__(self, config: Path, home: Path, extra_env: dict | None = None):
+        env = {**os.environ, "HIVBDM_HOME": str(home), "PYTHONPATH": str(ROOT), **(extra_env or {})}
         env.pop("PREFECT_API_URL", None)
         self.proc = subprocess.Popen([sys.executable, "-m", "pipeline.cli", "campaign", "serve",
                                       str(config)], stdout=subprocess.PIPE,
@@ -142,11 +144,11 @@ def orphans(home: Path, killed_pid: int) -> int:
     return n
 
 
-def latency(work: Path, captures: int, every_s: float) -> dict:
-    home, store = work / "home-latency", work / "latency.zarr"
-    cfg = work / "latency.yaml"
+def latency(work: Path, captures: int, every_s: float, flow_process: str) -> dict:
+    home, store = work / f"home-{flow_process}", work / f"latency-{flow_process}.zarr"
+    cfg = work / f"latency-{flow_process}.yaml"
     cfg.write_text(CONFIG.format(store=store, every=every_s))
-    serve = Serve(cfg, home)
+    serve = Serve(cfg, home, {"HIVBDM_FLOW_PROCESS": flow_process})
     deadline = time.monotonic() + captures * every_s * 6 + 180
     url = None
     while time.monotonic() < deadline:
@@ -217,16 +219,26 @@ def main(argv=None) -> int:
     ap.add_argument("--kills", type=int)
     ap.add_argument("--every", type=float, default=5.0)
     ap.add_argument("--seed", type=int, default=11)
+    ap.add_argument("--flow-process", nargs="+", default=["forkserver", "spawn"],
+                    choices=["forkserver", "spawn"],
+                    help="how serve starts flow runs (HIVBDM_FLOW_PROCESS): warm forkserver, "
+                         "Prefect's cold spawn; each gets its own latency run")
     args = ap.parse_args(argv)
     captures = args.captures or (8 if args.quick else 20)
     n_kills = args.kills if args.kills is not None else (2 if args.quick else 10)
     rng = random.Random(args.seed)
     with tempfile.TemporaryDirectory(prefix="hivbdm-serve-bench-") as tmp:
         work = Path(tmp)
-        lat = latency(work, captures, args.every)
-        print(f"\ncommit → result under serve (every {args.every:g} s, debounce 1 s, method target)")
-        print(f"{'captures':>9} {'median s':>9} {'p95 s':>7} {'max s':>7}")
-        print(f"{lat['n']:>9} {lat['median']:>9.1f} {lat['p95']:>7.1f} {lat['max']:>7.1f}")
+        load = os.getloadavg()[0]
+        rows = {p: latency(work, captures, args.every, p) for p in args.flow_process}
+        print(f"\ncommit → result under serve (every {args.every:g} s, debounce 1 s, method "
+              f"target; load {load:.1f} → {os.getloadavg()[0]:.1f})")
+        print(f"{'flow-run process':<17} {'captures':>9} {'median s':>9} {'p95 s':>7} {'max s':>7}")
+        for p, lat in rows.items():
+            print(f"{p:<17} {lat['n']:>9} {lat['median']:>9.1f} {lat['p95']:>7.1f} "
+                  f"{lat['max']:>7.1f}")
+        if n_kills == 0:
+            return 0
         res = kills(work, n_kills, args.every, rng)
         print(f"\nrandom SIGKILLs of serve (every {args.every:g} s)")
         cols = ["kills", "orphaned", "pending_forever", "frames", "twice", "never",

@@ -273,6 +273,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     os.environ.setdefault("PREFECT_SERVER_ANALYTICS_ENABLED", "false")
+    os.environ.setdefault("PREFECT_SERVER_EPHEMERAL_STARTUP_TIMEOUT_SECONDS", "120")
     args = build_parser().parse_args(argv)
     os.environ.setdefault("PREFECT_LOGGING_LEVEL", "INFO" if args.verbose or args.debug else "WARNING")
     logging.basicConfig(level=logging.DEBUG if args.debug else logging.WARNING,

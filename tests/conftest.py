@@ -2,9 +2,12 @@
 
 from __future__ import annotations
 
+import atexit
 import os
+import shutil
 import subprocess
 import sys
+import tempfile
 from pathlib import Path
 
 import pytest
@@ -12,6 +15,18 @@ import pytest
 ROOT = Path(__file__).resolve().parents[1]
 os.environ.setdefault("PREFECT_SERVER_ANALYTICS_ENABLED", "false")
 os.environ.setdefault("PREFECT_LOGGING_LEVEL", "WARNING")
+# serve's campaign locks and standing Prefect server live under HIVBDM_HOME (default
+# ~/.hivbdm): tests get their own, one per test process (pytest-xdist workers included)
+os.environ["HIVBDM_HOME"] = tempfile.mkdtemp(prefix="hivbdm-home-")
+atexit.register(shutil.rmtree, os.environ["HIVBDM_HOME"], True)
+
+
+def pytest_collection_modifyitems(items):
+    """Tests marked ``camera`` share UDP port 3956 on loopback: under pytest-xdist
+    (``make test`` runs two workers, ``--dist loadgroup``) they all run on one worker."""
+    for item in items:
+        if item.get_closest_marker("camera"):
+            item.add_marker(pytest.mark.xdist_group("camera"))
 
 
 def run_cli(*args: str, env: dict | None = None, timeout: float = 600) -> subprocess.CompletedProcess:

@@ -82,6 +82,32 @@ def _servers_on(home) -> list[int]:
     return found
 
 
+def _flow_processes_of(serve_pid: int) -> dict[int, str]:
+    """pid -> command line of the processes serve started for its flow runs (the forkserver
+    and the runs it forked: they carry serve's pid in their environment)."""
+    found = {}
+    for entry in os.listdir("/proc"):
+        if not entry.isdigit() or int(entry) == serve_pid:
+            continue
+        try:
+            environ = Path(f"/proc/{entry}/environ").read_bytes()
+            cmdline = Path(f"/proc/{entry}/cmdline").read_bytes().replace(b"\0", b" ").decode()
+        except OSError:
+            continue
+        if f"HIVBDM_SERVE_PID={serve_pid}\0".encode() in environ:
+            found[int(entry)] = cmdline
+    return found
+
+
+def _all_gone(pids, timeout_s: float = 30) -> bool:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if not any(Path(f"/proc/{pid}").exists() for pid in pids):
+            return True
+        time.sleep(0.3)
+    return False
+
+
 @contextlib.contextmanager
 def _client(url: str):
     """A Prefect client of the server at ``url`` (settings are read once: set them here)."""
@@ -142,10 +168,14 @@ def test_serve_runs_on_events_dies_with_its_server_and_recovers_after_sigkill(tm
     info = read_server_file(home / "prefect")
     assert _servers_on(home) == [info["pid"]]
     left_id = _left_running(info["url"], "rehearsal")
+    # flow runs fork from serve's preloaded forkserver (pipeline/campaign/_warm.py), not spawn
+    runners = _flow_processes_of(first.proc.pid)
+    assert any("forkserver" in cmd for cmd in runners.values()), runners
 
-    # 2. SIGKILL serve: its server goes with it
+    # 2. SIGKILL serve: its server and its forkserver go with it
     first.kill()
     assert _gone(info["pid"]), "the Prefect server outlived a SIGKILLed serve"
+    assert _all_gone(runners), f"flow-run processes outlived a SIGKILLed serve: {runners}"
     assert _servers_on(home) == []
 
     # 3. restart: the run left RUNNING is crashed and recorded, the outage is a gap, one server

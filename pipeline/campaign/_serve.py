@@ -207,12 +207,14 @@ def serve_forever(campaign, store, console: Console | None = None) -> int:
         from prefect.settings import PREFECT_API_URL, temporary_settings
 
         from pipeline.campaign._recovery import recover_runs
+        from pipeline.campaign._warm import use_warm_flow_processes
         from pipeline.processing import pending_detection
         from pipeline.processing.flows import SERVE_PID_ENV, process_deployment
 
         stack = contextlib.ExitStack()     # prefect may have read its settings before: set the URL
         stack.enter_context(temporary_settings(updates={PREFECT_API_URL: server.url}))
         os.environ[SERVE_PID_ENV] = str(os.getpid())     # flow runs exit when serve is gone
+        use_warm_flow_processes()                         # runs fork from a preloaded server
         started = dt.datetime.now(dt.UTC)
         deployment = process_deployment(campaign, campaign.store, timezone=host_timezone())
         deployment_id = deployment.apply()

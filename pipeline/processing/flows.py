@@ -16,6 +16,9 @@ import time
 from pathlib import Path
 
 os.environ.setdefault("PREFECT_SERVER_ANALYTICS_ENABLED", "false")
+# Prefect waits 20 s for its temporary server; a loaded 2-core box can take longer (seen
+# under load 7: "Timed out while attempting to connect to ephemeral Prefect API server")
+os.environ.setdefault("PREFECT_SERVER_EPHEMERAL_STARTUP_TIMEOUT_SECONDS", "120")
 
 import numpy as np
 from prefect import flow, get_run_logger, task
