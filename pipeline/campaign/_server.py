@@ -150,8 +150,10 @@ def _start(home: Path, timeout_s: float) -> tuple[subprocess.Popen, str]:
 
 
 @contextlib.contextmanager
-def standing_prefect_server(timeout_s: float = 90.0):
-    """Yield a ``ServerHandle``: PREFECT_API_URL's server, an adopted one or one we start."""
+def standing_prefect_server(timeout_s: float = 240.0):
+    """Yield a ``ServerHandle``: PREFECT_API_URL's server, an adopted one or one we start
+    (given ``timeout_s`` to answer: 12–20 s on an idle 2-core box, over 90 s seen under load
+    16–22)."""
     if os.environ.get("PREFECT_API_URL"):
         yield ServerHandle(os.environ["PREFECT_API_URL"])
         return
