@@ -144,6 +144,37 @@ def orphans(home: Path, killed_pid: int) -> int:
     return n
 
 
+def _ready(t0: float, queue) -> None:
+    """A flow run's first need: the processing stack imported (what a run's process pays)."""
+    import pipeline.processing.flows  # noqa: F401
+
+    queue.put(time.time() - t0)
+
+
+def process_start(repeats: int) -> dict[str, float]:
+    """Median seconds from starting a process to the processing stack imported in it, for a
+    cold ``spawn`` (Prefect's) and a fork of the preloaded forkserver (serve's)."""
+    import multiprocessing
+
+    from pipeline.campaign._warm import PRELOAD
+
+    out = {}
+    for method in ("spawn", "forkserver"):
+        ctx = multiprocessing.get_context(method)
+        if method == "forkserver":
+            ctx.set_forkserver_preload(PRELOAD)
+        queue, times = ctx.Queue(), []
+        for k in range(repeats + (method == "forkserver")):    # forkserver: first one warms it
+            proc = ctx.Process(target=_ready, args=(time.time(), queue))
+            proc.start()
+            took = queue.get(timeout=600)
+            proc.join()
+            if method == "spawn" or k:
+                times.append(took)
+        out[method] = statistics.median(times)
+    return out
+
+
 def latency(work: Path, captures: int, every_s: float, flow_process: str) -> dict:
     home, store = work / f"home-{flow_process}", work / f"latency-{flow_process}.zarr"
     cfg = work / f"latency-{flow_process}.yaml"
@@ -229,6 +260,12 @@ def main(argv=None) -> int:
     rng = random.Random(args.seed)
     with tempfile.TemporaryDirectory(prefix="hivbdm-serve-bench-") as tmp:
         work = Path(tmp)
+        load = os.getloadavg()[0]
+        start = process_start(3 if args.quick else 5)
+        print(f"\nflow-run process start to the processing stack imported (median, load {load:.1f})")
+        print(f"{'spawn s':>9} {'forkserver s':>13} {'ratio':>7}")
+        print(f"{start['spawn']:>9.2f} {start['forkserver']:>13.2f} "
+              f"{start['spawn'] / start['forkserver']:>7.0f}")
         load = os.getloadavg()[0]
         rows = {p: latency(work, captures, args.every, p) for p in args.flow_process}
         print(f"\ncommit → result under serve (every {args.every:g} s, debounce 1 s, method "
