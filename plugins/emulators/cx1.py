@@ -63,7 +63,8 @@ class PtyTransport:
     """A pseudo-terminal whose slave path is published through a symlink that survives replugs."""
 
     def __init__(self, link: str | None = None):
-        self.link = link or os.path.join(tempfile.mkdtemp(prefix="cx1-"), "ttyCX1")
+        self._own_dir = None if link else tempfile.mkdtemp(prefix="cx1-")   # removed by close()
+        self.link = link or os.path.join(self._own_dir, "ttyCX1")
         self.master = self.slave = -1
         self.on_request = None
         self.plug()
@@ -113,6 +114,11 @@ class PtyTransport:
             os.unlink(self.link)
         except OSError:
             pass
+        if self._own_dir:
+            try:
+                os.rmdir(self._own_dir)
+            except OSError:
+                pass
 
 
 class TcpTransport:
