@@ -60,12 +60,13 @@ COMMIT = re.compile(r"capture (\d+): \d+ frames committed")
 
 def campaign_yaml(store: Path, every_s: float, batch_at: str, port: int, rule: dict) -> str:
     """The longterm scenario's campaign (intrinsics, ROIs, tilt mounting and sigma as
-    `hivbdm simulate longterm-6d` writes them) on the synthetic plugins."""
+    `hivbdm simulate longterm-6d --oracle` writes them) on the synthetic plugins: this measures
+    scheduling and recovery, not accuracy, and a live campaign needs intrinsics."""
     from pipeline.simulation import make_scenario
 
     frames, fps, tilt_hz = 2, 10.0, 20.0
     scn = make_scenario(SCENARIO, seed=SEED, frames_per_capture=frames)
-    c = scn.campaign_dict()
+    c = scn.campaign_dict(oracle=True)
     plugin = {"scenario": SCENARIO, "seed": SEED}
     camera = {**c["camera"], "plugin": "synthetic", **plugin, "burst": {"frames": frames, "fps": fps}}
     tilt = {**c["tilt"], "plugin": "synthetic-tilt", **plugin, "rate_hz": tilt_hz}

@@ -1,6 +1,8 @@
 """Accuracy and honesty of the sigmas through the product path: simulate → import → process.
 
-Each run renders a scenario into an archive (pipeline/simulation/_archive_writer.py), imports it into a fresh
+Each run renders a scenario into a blind archive (pipeline/simulation/_archive_writer.py: no
+intrinsics or settings from the truth, calibration photographs; `--oracle` for the simulator's
+true settings, an experiment, never a published figure), imports it into a fresh
 store (pipeline/acquisition/_archive.py) and runs the Prefect flow (`hivbdm process --method all`), then
 compares every solved non-reference capture with truth.csv: RMSE per axis per method, and for
 `graph` the mean one-sigma, RMSE/σ and the share of errors inside ±1.96σ (95% coverage).
@@ -33,12 +35,13 @@ from stores import CampaignStore
 METHODS = method_names()
 
 
-def run_once(preset: str, seed: int, frames: int, captures: int | None, noise: str, work: Path):
+def run_once(preset: str, seed: int, frames: int, captures: int | None, noise: str, work: Path,
+             oracle: bool = False):
     """Errors (N,3) per method and graph sigmas (N,3), mm, of one simulated campaign."""
 
     archive, store_path = work / f"{preset}-{seed}", work / f"{preset}-{seed}.zarr"
     scn = make_scenario(preset, captures=captures, frames_per_capture=frames, seed=seed, noise=noise)
-    write_archive(scn, archive)
+    write_archive(scn, archive, oracle=oracle)
     store = CampaignStore.create(str(store_path), campaign_yaml=(archive / "campaign.yaml").read_text())
     import_archive(archive, store)
     run_process(str(store_path), method="all", force=True)
@@ -105,6 +108,8 @@ def print_table(title: str, table: dict, paper: dict) -> None:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true")
+    ap.add_argument("--oracle", action="store_true",
+                    help="archives with the simulator's true settings (experiments only)")
     ap.add_argument("--noise", default="default")
     ap.add_argument("--frames", type=int, default=3)
     ap.add_argument("--seeds", type=int, default=None)
@@ -118,20 +123,21 @@ def main() -> None:
     presets = (args.presets or ("table4-x" if args.quick else "table4-x,table4-y,table4-z")).split(",")
     longterm = args.longterm if args.longterm is not None else (0 if args.quick else 15)
     work = Path(tempfile.mkdtemp(prefix="pipeline_accuracy-"))
+    kind = "ORACLE settings" if args.oracle else "blind archives"
     all_table4 = []
     try:
         for preset in presets:
             t0 = time.monotonic()
-            runs = [run_once(preset, s + 1, args.frames, None, args.noise, work) for s in range(seeds)]
+            runs = [run_once(preset, s + 1, args.frames, None, args.noise, work, args.oracle) for s in range(seeds)]
             all_table4 += runs
-            print_table(f"{preset}, noise {args.noise}, {args.frames} frames/capture, seeds 1-{seeds} "
+            print_table(f"{preset}, {kind}, noise {args.noise}, {args.frames} frames/capture, seeds 1-{seeds} "
                         f"({time.monotonic() - t0:.0f} s)", summarize(runs), paper_rows(preset))
         if len(presets) > 1:
             print_table(f"table4 pooled ({', '.join(presets)})", summarize(all_table4), {})
         if longterm:
             t0 = time.monotonic()
             # one campaign's errors share its reference capture's error: pool several seeds
-            runs = [run_once("longterm-6d", s + 1, 2, longterm, args.noise, work)
+            runs = [run_once("longterm-6d", s + 1, 2, longterm, args.noise, work, args.oracle)
                     for s in range(args.longterm_seeds)]
             print_table(f"longterm-6d, noise {args.noise}, {longterm} captures x seeds 1-{args.longterm_seeds}, "
                         f"2 frames/capture ({time.monotonic() - t0:.0f} s)", summarize(runs), {})

@@ -101,7 +101,7 @@ def main() -> None:
     scn = make_scenario("table4-y", captures=2, frames_per_capture=n // 2 or 1)
     with tempfile.TemporaryDirectory() as tmp:
         t0 = time.perf_counter()
-        write_archive(scn, Path(tmp) / "a")
+        write_archive(scn, Path(tmp) / "a", oracle=True)   # frames only: no calibration views
         dt = time.perf_counter() - t0
         size_mb = sum(p.stat().st_size for p in (Path(tmp) / "a").rglob("*")) / 1e6
     frames = scn.frame_time_us.size

@@ -28,8 +28,9 @@ STEP_US = 600_000_000
 
 
 def processed_store(work: Path) -> CampaignStore:
+    # oracle: this times the report, not the calibration (no accuracy figure comes from it)
     archive = write_archive(make_scenario("longterm-6d", captures=12, frames_per_capture=1, seed=4),
-                            work / "archive")
+                            work / "archive", oracle=True)
     store = CampaignStore.create(str(work / "base.zarr"),
                                  campaign_yaml=(archive / "campaign.yaml").read_text())
     import_archive(archive, store)

@@ -389,7 +389,9 @@ def rerun_phase(tally: Tally, args_of, fresh, kills: int, rng: random.Random, cl
 def clean_runs(work: Path) -> dict[str, float]:
     """The archive, a clean import and a clean processing of it (durations in s)."""
     archive = work / "archive"
-    run_hivbdm("simulate", "table4-x", "--captures", "6", "--frames", "3", "--out", str(archive))
+    # --oracle: a crash soak, not a calibration test; the same archive as before issue 10
+    run_hivbdm("simulate", "table4-x", "--captures", "6", "--frames", "3", "--oracle",
+               "--out", str(archive))
     t0 = time.monotonic()
     run_hivbdm("import", str(archive), "--store", str(work / "import-clean.zarr"))
     t1 = time.monotonic()

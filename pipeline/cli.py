@@ -19,7 +19,13 @@ from pipeline.core import COLOR_FILTERS, RedactingFilter, UserError, redact_urls
 from pipeline.demo import run_demo
 from pipeline.estimation import get_method, method_names
 from pipeline.processing import export_csv, export_netcdf, write_report
-from pipeline.simulation import PROFILES, SCENARIOS, make_scenario, write_archive
+from pipeline.simulation import (
+    CALIBRATION_VIEWS,
+    PROFILES,
+    SCENARIOS,
+    make_scenario,
+    write_archive,
+)
 from plugins.registry import describe_plugins
 from stores import CampaignStore
 
@@ -74,8 +80,13 @@ def cmd_simulate(args) -> int:
                                  color=args.color)
     except (KeyError, ValueError) as exc:
         raise UserError(f"simulate {args.scenario}: {exc}") from None
-    out = write_archive(scenario, args.out, progress=_progress("rendering"))
-    print(f"wrote {out} ({scenario.frame_time_us.size} frames, {len(scenario.capture_time_us)} captures)")
+    if args.calibration_views is not None and args.calibration_views < (0 if args.oracle else 1):
+        raise UserError("simulate: --calibration-views must be at least 1 (0 only with --oracle)")
+    out = write_archive(scenario, args.out, progress=_progress("rendering"), oracle=args.oracle,
+                        calibration_views=args.calibration_views)
+    kind = "oracle settings" if args.oracle else "blind: calibrate at import"
+    print(f"wrote {out} ({scenario.frame_time_us.size} frames, {len(scenario.capture_time_us)} "
+          f"captures; {kind})")
     return 0
 
 
@@ -204,7 +215,7 @@ def build_parser() -> argparse.ArgumentParser:
     s = sub.add_parser("plugins", help="list installed sensor plugins")
     s.set_defaults(func=cmd_plugins)
 
-    s = sub.add_parser("simulate", help="write a synthetic archive with truth.csv")
+    s = sub.add_parser("simulate", help="write a synthetic archive as a user has it, with truth.csv")
     s.add_argument("scenario")
     s.add_argument("--out", required=True)
     s.add_argument("--captures", type=int)
@@ -214,6 +225,11 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--color", default="mono", choices=tuple(COLOR_FILTERS),
                    help="camera: mono, or a colour camera's Bayer mosaic (bayer_rg: the paper's "
                         "Genie Nano C2590)")
+    s.add_argument("--calibration-views", type=int,
+                   help=f"calibration/ photographs (default {CALIBRATION_VIEWS}; none with --oracle)")
+    s.add_argument("--oracle", action="store_true",
+                   help="write the simulator's true settings (intrinsics and sigmas, tilt.sigma_deg, "
+                        "processing) and ROIs over every capture: experiments only, never a figure")
     s.set_defaults(func=cmd_simulate)
 
     s = sub.add_parser("acquire", help="run the campaign's ingest plugins into its store")

@@ -60,6 +60,14 @@ class IntrinsicsModel(_Strict):
         return Intrinsics(self.fx, self.fy, self.cx, self.cy, tuple(self.dist))
 
 
+class CalibrationBoardModel(_Strict):
+    """The board photographed in the calibration images, when it is none of the targets."""
+
+    cols: int = Field(ge=2)
+    rows: int = Field(ge=2)
+    square_mm: float = Field(gt=0)
+
+
 class BurstModel(_Strict):
     frames: int = Field(10, ge=1)
     fps: float = Field(10.0, gt=0)
@@ -83,6 +91,8 @@ class CameraSection(_Section):
     intrinsics: IntrinsicsModel | None = None
     intrinsics_sigma: dict[str, float] | None = None
     calibration: str | None = None        # folder of calibration images (archive: calibration/)
+    # the board in those images: a target's name or {cols, rows, square_mm}; default the moving target's
+    calibration_board: str | CalibrationBoardModel | None = None
     burst: BurstModel = BurstModel()
     # mono, or a colour camera's Bayer mosaic (bayer_rg = RGGB from the top-left pixel, ...):
     # a key of pipeline.core.COLOR_FILTERS, the one table of camera colours
@@ -384,6 +394,10 @@ class Campaign(_Strict):
         for name, t in self.targets.items():
             if patterns.count((t.cols, t.rows)) > 1 and t.roi is None:
                 raise ValueError(f"targets.{name}.roi: required when two targets have the same pattern")
+        board = self.camera.calibration_board
+        if isinstance(board, str) and board not in self.targets:
+            raise ValueError(f"camera.calibration_board: {board!r} is not a target "
+                             f"({', '.join(self.targets)}); or give {{cols, rows, square_mm}}")
         self._alert_targets()
         return self
 

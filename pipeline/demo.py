@@ -19,10 +19,11 @@ from pipeline.acquisition import import_archive
 from pipeline.demo_live import acquire_with_emulators
 from pipeline.estimation import method_names
 from pipeline.processing import PAPER_RESULTS, export_csv, read_truth, rmse_table, write_report
-from pipeline.simulation import make_scenario, write_archive
+from pipeline.simulation import CALIBRATION_VIEWS, make_scenario, write_archive
 from stores import CampaignStore
 
 SCENARIO = "table4-x"
+QUICK_CALIBRATION_VIEWS = 8      # --quick: the fewest a calibration may have without a warning
 
 
 def paper_rows(case: str = "x_moves") -> dict[str, np.ndarray]:
@@ -76,13 +77,15 @@ def _run_one(out_dir: Path, quick: bool, emulators: bool, color: str, t0: float)
     out_dir.mkdir(parents=True, exist_ok=True)
     store_path = out_dir / "demo.zarr"
     frames = 3 if quick else 10
+    views = QUICK_CALIBRATION_VIEWS if quick else CALIBRATION_VIEWS
     camera = "mono camera" if color == "mono" else f"colour camera ({PIXEL_FORMATS[color]} mosaics)"
     if emulators:
         truth_path = acquire_with_emulators(SCENARIO, out_dir, store_path, frames_per_capture=frames,
-                                            color=color, pixel_format=PIXEL_FORMATS[color])
+                                            color=color, pixel_format=PIXEL_FORMATS[color],
+                                            calibration_views=views)
         how = f"acquired from emulated GigE {camera}, CX-1 and Modbus LVDT"
     else:
-        truth_path = _simulate_and_import(out_dir, store_path, frames, color)
+        truth_path = _simulate_and_import(out_dir, store_path, frames, color, views)
         how = f"simulated archive ({camera}) imported"
     print(f"[{time.monotonic() - t0:5.1f} s] {how}: {store_path}")
     print(run_process(str(store_path), method="all", force=True))
@@ -110,11 +113,13 @@ def _run_one(out_dir: Path, quick: bool, emulators: bool, color: str, t0: float)
     return text
 
 
-def _simulate_and_import(out_dir: Path, store_path: Path, frames: int, color: str = "mono") -> Path:
+def _simulate_and_import(out_dir: Path, store_path: Path, frames: int, color: str = "mono",
+                         views: int = CALIBRATION_VIEWS) -> Path:
     archive = out_dir / "archive"
     shutil.rmtree(archive, ignore_errors=True)
     shutil.rmtree(store_path, ignore_errors=True)
-    write_archive(make_scenario(SCENARIO, frames_per_capture=frames, seed=1, color=color), archive)
+    write_archive(make_scenario(SCENARIO, frames_per_capture=frames, seed=1, color=color), archive,
+                  calibration_views=views)                  # blind: calibrated at import
     store = CampaignStore.create(str(store_path), campaign_yaml=(archive / "campaign.yaml").read_text())
-    import_archive(archive, store)
+    print(import_archive(archive, store).summary())
     return archive / "truth.csv"

@@ -82,3 +82,18 @@ def fresh_plugins():
     refresh_plugins()
     yield
     refresh_plugins()
+
+
+BLIND_SEED = 7
+
+
+@pytest.fixture(scope="session")
+def blind_archive(tmp_path_factory) -> Path:
+    """`hivbdm simulate table4-x` with the defaults a user gets (blind: calibration/ photographs,
+    no intrinsics or settings from the truth), 3 captures of 1 frame: shared by the tests of the
+    archive format, calibration at import and weak calibrations (its 12 views cost ≈ 10 s)."""
+    out = tmp_path_factory.mktemp("blind") / "archive"
+    done = run_cli("simulate", "table4-x", "--captures", "3", "--frames", "1", "--seed",
+                   str(BLIND_SEED), "--out", str(out))
+    assert done.returncode == 0, done.stderr
+    return out

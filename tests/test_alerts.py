@@ -517,8 +517,9 @@ def test_process_flow_runs_the_alerts_and_emits_a_prefect_event(prefect_harness,
     from pipeline.processing.flows import process_flow
     from pipeline.simulation import make_scenario, write_archive
 
+    # oracle: a test of alerts, not of calibration (blind views cost ≈ 10 s)
     archive = write_archive(make_scenario("table2-y", captures=4, frames_per_capture=2, seed=5),
-                            tmp_path / "archive")
+                            tmp_path / "archive", oracle=True)
     text = (archive / "campaign.yaml").read_text()
     store_path = str(tmp_path / "s.zarr")
     import_archive(archive, CampaignStore.create(store_path, campaign_yaml=text))

@@ -171,10 +171,11 @@ def test_the_outer_ring_is_checked_on_every_side():
 
 
 # (scenario table4-x, 2 captures × 2 frames, seed 3): render(1, 1) and render_calibration(2),
-# checksums of the mono renders taken before colour cameras were added. OpenCV's float
-# arithmetic is deterministic on one build; a new OpenCV or CPU may change the last bits.
-MONO_SHA = {("clean", "render"): "ca4e85464acdb845", ("clean", "calibration"): "0317e7ef932b3a09",
-            ("default", "render"): "846196b3e71d3e14", ("default", "calibration"): "fdc2809ef78e2abf"}
+# checksums of the mono renders taken before colour cameras were added (the calibration views'
+# since they are rendered at one sample per pixel, issue 10). OpenCV's float arithmetic is
+# deterministic on one build; a new OpenCV or CPU may change the last bits.
+MONO_SHA = {("clean", "render"): "ca4e85464acdb845", ("clean", "calibration"): "6323b6db817eb2b7",
+            ("default", "render"): "846196b3e71d3e14", ("default", "calibration"): "cd787fa2acf566b7"}
 
 
 @pytest.mark.parametrize("noise", ["clean", "default"])

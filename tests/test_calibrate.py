@@ -10,7 +10,7 @@ from pipeline.acquisition import import_archive
 from pipeline.config import parse_campaign
 from pipeline.core import Intrinsics, board_points_mm, project_points, rot_x, rot_y
 from pipeline.estimation import calibrate_corners, calibrate_images
-from pipeline.simulation import make_scenario, write_archive
+from pipeline.simulation import make_scenario
 from stores import CampaignStore
 
 DATA = Path(__file__).parent / "data" / "opencv-left"
@@ -56,21 +56,26 @@ def test_recovers_known_intrinsics_from_synthetic_views():
         assert abs(getattr(intr, key) - getattr(true, key)) < 5 * sigma[key] + 0.5, key
 
 
-def test_import_calibrates_an_archive_without_intrinsics(tmp_path):
-    """`hivbdm import` of an archive with calibration/ images and no camera.intrinsics stores the
-    calibration (values and sigmas) in the store's campaign YAML and says so."""
+def test_import_calibrates_an_archive_without_intrinsics(blind_archive, tmp_path):
+    """`hivbdm import` of an archive with calibration/ images and no camera.intrinsics (what
+    `hivbdm simulate` writes by default) stores the calibration (values and sigmas) in the
+    store's campaign YAML and says so; a sound calibration keeps its own sigmas, no warning."""
     import yaml
 
+    from tests.conftest import BLIND_SEED
 
-    scn = make_scenario("table4-x", captures=1, frames_per_capture=1, seed=2)
-    archive = write_archive(scn, tmp_path / "a", calibration_views=9, with_intrinsics=False)
+    scn = make_scenario("table4-x", captures=3, frames_per_capture=1, seed=BLIND_SEED)
+    archive = blind_archive
     store = CampaignStore.create(str(tmp_path / "s.zarr"), campaign_yaml=(archive / "campaign.yaml").read_text())
     report = import_archive(archive, store)
-    assert "calibrated from 9 images" in report.summary()
+    assert "calibrated from 12 images" in report.summary()
+    assert report.calibration_weak == "" and "WARNING" not in report.summary()
+    assert not store.events("import", "calibration_weak")
     camera = yaml.safe_load(store.campaign_yaml())["camera"]
     sigma, true = camera["intrinsics_sigma"], scn.intrinsics_true
-    # the calibration's own sigmas: a few px on f and c for 9 views at 1-1.6 m (f ≈ 10400 px);
-    # 4 sigma + 0.5 px, far below a wrong square size (f off by its ratio) or swapped axes
+    # the calibration's own sigmas: a few px on f and c for 12 views at 1-1.6 m (f ≈ 10400 px),
+    # not the weak floor (1% of f = 104 px); 4 sigma + 0.5 px, far below a wrong square size
+    # (f off by its ratio) or swapped axes
     for key in ("fx", "fy", "cx", "cy"):
         assert 0 < sigma[key] < 20, key
         assert abs(camera["intrinsics"][key] - getattr(true, key)) < 4 * sigma[key] + 0.5, key

@@ -12,8 +12,9 @@ from tests.conftest import run_cli
 
 @pytest.fixture(scope="module")
 def archive(tmp_path_factory):
+    # oracle: these tests are about the CLI, not calibration (a blind archive adds ≈ 10 s of views)
     return write_archive(make_scenario("table2-x", captures=2, frames_per_capture=1, seed=2),
-                         tmp_path_factory.mktemp("cli") / "archive")
+                         tmp_path_factory.mktemp("cli") / "archive", oracle=True)
 
 
 def _one_line_error(out, *needles):

@@ -18,8 +18,9 @@ pytestmark = pytest.mark.slow
 
 def _run(work, color):
     archive, store = work / f"archive-{color}", work / f"{color}.zarr"
+    # --oracle: mono against colour on one lens; calibration from mosaics is the demo test's
     out = run_cli("simulate", "table4-x", "--captures", "5", "--frames", "3", "--seed", "4",
-                  "--color", color, "--out", str(archive))
+                  "--color", color, "--oracle", "--out", str(archive))
     assert out.returncode == 0, out.stderr
     out = run_cli("import", str(archive), "--store", str(store))
     assert out.returncode == 0, out.stderr

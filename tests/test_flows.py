@@ -20,8 +20,9 @@ pytestmark = pytest.mark.slow
 @pytest.fixture(scope="module")
 def small_store(tmp_path_factory):
     work = tmp_path_factory.mktemp("flow")
+    # oracle: a test of the flows, not of calibration (blind views cost ≈ 10 s)
     archive = write_archive(make_scenario("table2-y", captures=4, frames_per_capture=2, seed=5),
-                            work / "archive")
+                            work / "archive", oracle=True)
     store = CampaignStore.create(str(work / "s.zarr"), campaign_yaml=(archive / "campaign.yaml").read_text())
     import_archive(archive, store)
     return str(work / "s.zarr")

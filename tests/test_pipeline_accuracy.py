@@ -90,7 +90,7 @@ def test_import_process_gives_finite_graph_sigmas_from_the_archive_calibration(t
 
 
     scn = make_scenario("table4-x", captures=3, frames_per_capture=3, seed=4)
-    archive = write_archive(scn, tmp_path / "a")
+    archive = write_archive(scn, tmp_path / "a", oracle=True)   # oracle: the simulator's sigmas, tracked
     sigma_cal = yaml.safe_load((archive / "campaign.yaml").read_text())["camera"]["intrinsics_sigma"]
     assert sigma_cal["cx"] == scn.noise.principal_point_error_px
     assert sigma_cal["fx"] == pytest.approx(scn.noise.fx_error_rel * scn.intrinsics_config.fx)

@@ -58,8 +58,9 @@ def zero_method():
 @pytest.fixture(scope="module")
 def small_store(tmp_path_factory):
     work = tmp_path_factory.mktemp("registry")
+    # oracle: a test of the method registry, not of calibration (blind views cost ≈ 10 s)
     archive = write_archive(make_scenario("table2-y", captures=3, frames_per_capture=1, seed=5),
-                            work / "archive")
+                            work / "archive", oracle=True)
     store = CampaignStore.create(str(work / "s.zarr"),
                                  campaign_yaml=(archive / "campaign.yaml").read_text())
     import_archive(archive, store)

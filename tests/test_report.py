@@ -145,8 +145,9 @@ def processed_store(tmp_path_factory):
     (a 50-minute outage), processed by the steps (no Prefect), with alert events and an
     ``alerts:`` section in the stored campaign."""
     work = tmp_path_factory.mktemp("report")
+    # oracle: a test of the report, not of calibration (blind views cost ≈ 10 s)
     archive = write_archive(make_scenario("longterm-6d", captures=14, frames_per_capture=2, seed=3),
-                            work / "archive")
+                            work / "archive", oracle=True)
     rows = list(csv.reader((archive / "frames.csv").read_text().splitlines()))
     with open(archive / "frames.csv", "w", newline="") as fh:
         csv.writer(fh).writerows([rows[0]] + [r for r in rows[1:] if not 6 <= int(r[1]) < 10])

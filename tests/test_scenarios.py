@@ -164,12 +164,18 @@ def test_config_intrinsics_differ_from_truth_except_clean():
     assert abs(scn.intrinsics_config.fx / scn.intrinsics_true.fx - 1) < 0.01
 
 
-def test_campaign_dict_passes_the_campaign_schema():
+def test_campaign_dict_passes_the_campaign_schema(tmp_path):
 
     scn = make_scenario("table4-y", frames_per_capture=3)
+    oracle = parse_campaign(yaml.safe_dump(scn.campaign_dict(oracle=True)), "campaign.yaml",
+                            validate_plugins=False)
+    assert oracle.camera.intrinsics is not None
     text = yaml.safe_dump(scn.campaign_dict(), sort_keys=False)
-    campaign = parse_campaign(text, "campaign.yaml", validate_plugins=False)
-    assert campaign.camera.width == 2592
+    with pytest.raises(ValueError, match="camera.intrinsics: required unless calibration images"):
+        parse_campaign(text, "campaign.yaml", base_dir=tmp_path, validate_plugins=False)
+    (tmp_path / "calibration").mkdir()                 # blind: calibrated from the photographs
+    campaign = parse_campaign(text, "campaign.yaml", base_dir=tmp_path, validate_plugins=False)
+    assert campaign.camera.width == 2592 and campaign.camera.intrinsics is None
     raw = yaml.safe_load(text)
     assert raw["camera"]["plugin"] == "replay" and raw["reference_capture"] == 0
     assert raw["camera"]["burst"] == {"frames": 3, "fps": 10.0}
@@ -196,7 +202,7 @@ def test_write_archive_files_and_headers(tmp_path):
     scn = make_scenario("table4-x", captures=2, frames_per_capture=1, seed=1)
     calls = []
     out = write_archive(scn, tmp_path / "arch", progress=lambda d, t: calls.append((d, t)),
-                        calibration_views=1, with_intrinsics=False)
+                        calibration_views=1)
     assert calls[-1] == (2, 2)
     frames = _rows(out / "frames.csv")
     assert frames[0] == ["time", "capture", "file"] and len(frames) == 3
@@ -223,9 +229,9 @@ def test_write_archive_files_and_headers(tmp_path):
     parse_campaign(text, str(out / "campaign.yaml"), base_dir=out, validate_plugins=False)
 
 
-def test_archive_yaml_carries_the_configured_intrinsics(tmp_path):
+def test_oracle_archive_yaml_carries_the_configured_intrinsics(tmp_path):
     scn = make_scenario("table2-x", captures=1, frames_per_capture=1, noise="paper")
-    out = write_archive(scn, tmp_path / "a")
+    out = write_archive(scn, tmp_path / "a", oracle=True)
     campaign = yaml.safe_load((out / "campaign.yaml").read_text())
     assert campaign["camera"]["intrinsics"]["fx"] == pytest.approx(scn.intrinsics_config.fx)
     assert campaign["camera"]["intrinsics"]["fx"] != pytest.approx(scn.intrinsics_true.fx, abs=1e-3)

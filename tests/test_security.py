@@ -145,8 +145,9 @@ def test_secrets_never_reach_the_store_logs_or_report(tmp_path):
     none of them in any file of the store or report, nor in anything the CLI printed."""
     archive, store, report = tmp_path / "archive", tmp_path / "store.zarr", tmp_path / "report"
     env = {**SECRETS}
-    outputs = [run_cli("simulate", "table4-x", "--captures", "3", "--frames", "2", "--out",
-                       str(archive), env=env)]
+    # --oracle: a test of secrets, not of calibration (blind views cost ≈ 10 s)
+    outputs = [run_cli("simulate", "table4-x", "--captures", "3", "--frames", "2", "--oracle",
+                       "--out", str(archive), env=env)]
     campaign = archive / "campaign.yaml"
     campaign.write_text(campaign.read_text() + textwrap.dedent(f"""\
         # webhook_url: https://hooks.example.org/T0/{IN_CAMPAIGN[1]}

@@ -273,8 +273,9 @@ def flow_store(tmp_path_factory):
     from pipeline.simulation import make_scenario, write_archive
 
     work = tmp_path_factory.mktemp("versions-flow")
+    # oracle: a test of result versions, not of calibration (blind views cost ≈ 10 s)
     archive = write_archive(make_scenario("table2-y", captures=4, frames_per_capture=2, seed=5),
-                            work / "archive")
+                            work / "archive", oracle=True)
     store = CampaignStore.create(str(work / "s.zarr"),
                                  campaign_yaml=(archive / "campaign.yaml").read_text())
     import_archive(archive, store)

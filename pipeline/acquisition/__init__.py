@@ -4,7 +4,12 @@ archive import.
 """
 
 from pipeline.acquisition._archive import (
+    CALIBRATION_DIR,
+    CALIBRATION_WEAK,
+    WEAK_NOTE_PREFIX,
     ArchiveError,
+    CalibrationAtImport,
+    calibrate_at_import,
     check_archive,
     format_time_us,
     import_archive,
@@ -30,10 +35,15 @@ from pipeline.acquisition._engine import (
 )
 
 __all__ = [
+    "CALIBRATION_DIR",
+    "CALIBRATION_WEAK",
+    "WEAK_NOTE_PREFIX",
     "Acquisition",
     "ArchiveError",
+    "CalibrationAtImport",
     "CaptureCommitted",
     "acquire_command",
+    "calibrate_at_import",
     "check_archive",
     "check_camera",
     "continuous_mode",

@@ -24,7 +24,13 @@ import yaml
 from pipeline.config import ConfigError, line_of, load_campaign
 from pipeline.core import FrameStatus, UserError, color_filter_of, redact
 from pipeline.detection import luminance
-from pipeline.estimation import calibrate_images
+from pipeline.estimation import (
+    CALIBRATION_INFLATION,
+    Calibration,
+    calibrate_images,
+    calibration_problems,
+    inflated_sigma,
+)
 from stores import variable_attrs
 
 EPOCH = datetime(1970, 1, 1, tzinfo=UTC)
@@ -73,6 +79,7 @@ class ImportReport:
     duplicates_by_file: dict[str, int] = field(default_factory=dict)
     unsorted_files: list[str] = field(default_factory=list)
     calibration: str = ""          # what calibration at import did ("" when none ran)
+    calibration_weak: str = ""     # what to do about a weak calibration ("" when sound)
 
     def summary(self) -> str:
         dup = ", ".join(f"{Path(f).name} {n}" for f, n in self.duplicates_by_file.items() if n)
@@ -86,7 +93,8 @@ class ImportReport:
                 + f"; {self.duplicates_dropped} duplicate rows dropped" + (f" ({dup})" if dup else "")
                 + (f"; sorted {', '.join(Path(f).name for f in self.unsorted_files)}"
                    if self.unsorted_files else "")
-                + (f"; {self.calibration}" if self.calibration else ""))
+                + (f"; {self.calibration}" if self.calibration else "")
+                + (f"\nWARNING: {self.calibration_weak}" if self.calibration_weak else ""))
 
 
 @dataclass(frozen=True)
@@ -346,9 +354,12 @@ def import_archive(archive_dir, store, *, progress: Callable[[int, int], None] |
     if store.campaign_yaml() in (None, redact(plan.campaign_yaml)):   # the store keeps it redacted
         calibrated = calibrate_at_import(plan.root, plan.campaign_yaml)
         if calibrated is not None:
-            store.set_campaign_yaml(calibrated[0])
-            report.calibration = calibrated[1]
-            store.log_event("import", "calibrated", calibrated[1])
+            store.set_campaign_yaml(calibrated.campaign_yaml)
+            report.calibration = calibrated.message
+            store.log_event("import", "calibrated", calibrated.message)
+            if calibrated.weak:
+                report.calibration_weak = calibrated.weak
+                store.log_event("import", CALIBRATION_WEAK, calibrated.weak)
         elif store.campaign_yaml() is None:
             store.set_campaign_yaml(plan.campaign_yaml)
     elif store.campaign_yaml() != redact(plan.campaign_yaml):
@@ -365,11 +376,20 @@ def import_archive(archive_dir, store, *, progress: Callable[[int, int], None] |
 
 
 CALIBRATION_DIR = "calibration"
+CALIBRATION_WEAK = "calibration_weak"      # the import event (and results note) of a weak calibration
+WEAK_NOTE_PREFIX = "calibration weak:"
 
 
 def calibration_board(campaign: dict) -> tuple[int, int, float]:
-    """(cols, rows, square_mm) of the board seen in calibration/: the moving target's, else the first."""
+    """(cols, rows, square_mm) of the board seen in calibration/: camera.calibration_board (a
+    target's name or the board itself), else the moving target's, else the first target's."""
     targets = campaign.get("targets") or {}
+    board = (campaign.get("camera") or {}).get("calibration_board")
+    if isinstance(board, dict):
+        return int(board["cols"]), int(board["rows"]), float(board["square_mm"])
+    if isinstance(board, str):
+        t = targets[board]                     # the schema checked that it names a target
+        return int(t["cols"]), int(t["rows"]), float(t["square_mm"])
     if not targets:
         raise ArchiveError("campaign.yaml: no targets, so no board to calibrate with")
     moving = [t for t in targets.values() if t.get("role", "moving") == "moving"]
@@ -377,14 +397,26 @@ def calibration_board(campaign: dict) -> tuple[int, int, float]:
     return int(t["cols"]), int(t["rows"]), float(t["square_mm"])
 
 
-def calibrate_at_import(root: Path, campaign_yaml: str) -> tuple[str, str] | None:
-    """When campaign.yaml has no camera.intrinsics but a calibration/ folder exists, calibrate
-    (pipeline/calibrate.py, k3 fixed at 0: monitoring lenses are narrow) and return the YAML with
-    camera.intrinsics and camera.intrinsics_sigma set, and a one-line message; None when there is
-    nothing to do."""
+@dataclass(frozen=True)
+class CalibrationAtImport:
+    """What calibrate_at_import did: the campaign YAML with the intrinsics, the summary line, and
+    the weak-calibration line ("" when the calibration is sound)."""
+
+    campaign_yaml: str
+    message: str
+    weak: str = ""
+    calibration: Calibration | None = None     # the calibration itself, its own sigmas
+
+
+def calibrate_at_import(root: Path, campaign_yaml: str) -> CalibrationAtImport | None:
+    """When campaign.yaml has no camera.intrinsics but a calibration folder exists (camera.calibration,
+    default calibration/), calibrate (pipeline/estimation/_calibrate.py, k3 fixed at 0: monitoring
+    lenses are narrow) and return the YAML with camera.intrinsics and camera.intrinsics_sigma set;
+    None when there is nothing to do. A weak calibration (``calibration_problems``) stores
+    inflated sigmas (``inflated_sigma``) and says what to do; an unusable folder is an ArchiveError."""
     campaign = yaml.safe_load(campaign_yaml) or {}
     camera = campaign.get("camera") or {}
-    folder = Path(root) / CALIBRATION_DIR
+    folder = Path(root) / (camera.get("calibration") or CALIBRATION_DIR)
     if camera.get("intrinsics") is not None or not folder.is_dir():
         return None
     cols, rows, square_mm = calibration_board(campaign)
@@ -393,20 +425,31 @@ def calibrate_at_import(root: Path, campaign_yaml: str) -> tuple[str, str] | Non
         cal = calibrate_images(folder, cols, rows, square_mm, flags=cv2.CALIB_FIX_K3,
                                prepare=None if pattern is None else partial(luminance,
                                                                             color_filter=pattern))
-    except ValueError as exc:
-        raise ArchiveError(f"{folder}: calibration failed: {exc}") from None
+    except (ValueError, OSError) as exc:
+        raise ArchiveError(f"{folder}: calibration failed: {exc}; put 8 or more photographs of the "
+                           f"{cols}x{rows} board (camera.calibration_board) in it, or give "
+                           "camera.intrinsics") from None
+    problems = calibration_problems(cal)
+    sigma = inflated_sigma(cal.sigma, cal.intrinsics, problems)
     i = cal.intrinsics
     camera["intrinsics"] = {"fx": i.fx, "fy": i.fy, "cx": i.cx, "cy": i.cy,
                             "dist": [float(d) for d in i.dist]}
-    camera["intrinsics_sigma"] = {k: float(v) for k, v in cal.sigma.items()}
+    camera["intrinsics_sigma"] = {k: float(v) for k, v in sigma.items()}
     campaign["camera"] = camera
     text = yaml.safe_dump(campaign, sort_keys=False, default_flow_style=None)
     msg = (f"calibrated from {len(cal.used)} images in {folder} ({len(cal.rejected)} rejected, RMS "
-           f"{cal.rms_px:.3f} px): fx {i.fx:.1f}±{cal.sigma['fx']:.1f}, "
-           f"fy {i.fy:.1f}±{cal.sigma['fy']:.1f}, "
-           f"cx {i.cx:.1f}±{cal.sigma['cx']:.1f}, cy {i.cy:.1f}±{cal.sigma['cy']:.1f} px; stored in the "
+           f"{cal.rms_px:.3f} px, {cal.coverage:.0%} of the frame, views "
+           f"{cal.tilt_spread_deg:.0f} deg apart): fx {i.fx:.1f}±{sigma['fx']:.1f}, "
+           f"fy {i.fy:.1f}±{sigma['fy']:.1f}, "
+           f"cx {i.cx:.1f}±{sigma['cx']:.1f}, cy {i.cy:.1f}±{sigma['cy']:.1f} px; stored in the "
            "store's campaign YAML")
-    return text, msg
+    weak = ""
+    if problems:
+        weak = (f"{WEAK_NOTE_PREFIX} {'; '.join(problems.values())}; its sigmas were multiplied "
+                f"by {CALIBRATION_INFLATION ** len(problems):g} and floored (docs/estimation.md): "
+                "photograph the board 8 or more times, filling the frame's corners and tilted "
+                "20-40 deg in varied directions, then import into a new store")
+    return CalibrationAtImport(text, msg, weak, cal)
 
 
 def _record_table_repairs(plan: ArchivePlan, store, report: ImportReport) -> None:

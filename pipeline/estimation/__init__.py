@@ -5,8 +5,12 @@ does not import it).
 """
 
 from pipeline.estimation._calibrate import (
+    CALIBRATION_INFLATION,
+    Calibration,
     calibrate_corners,
     calibrate_images,
+    calibration_problems,
+    inflated_sigma,
 )
 from pipeline.estimation._closed_forms import (
     BoardPoses,
@@ -47,6 +51,7 @@ from pipeline.estimation._registry import (
 )
 
 __all__ = [
+    "CALIBRATION_INFLATION",
     "CORNER_SIGMA_PX",
     "FOCAL_SIGMA_PX",
     "INTRINSICS_ATTR",
@@ -56,6 +61,7 @@ __all__ = [
     "PRINCIPAL_POINT_SIGMA_PX",
     "P_SIGMA",
     "BoardPoses",
+    "Calibration",
     "Method",
     "MissingDependencyError",
     "SolveOptions",
@@ -64,8 +70,10 @@ __all__ = [
     "board_poses",
     "calibrate_corners",
     "calibrate_images",
+    "calibration_problems",
     "empty_result",
     "get_method",
+    "inflated_sigma",
     "intrinsics_from_list",
     "intrinsics_list",
     "level_basis",

@@ -8,7 +8,7 @@ focal length and principal point, refine them only within what the calibration a
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -18,6 +18,21 @@ import numpy as np
 from pipeline.core import Intrinsics, board_points_mm
 
 SUBPIX_WINDOW = (11, 11)
+# A calibration is weak when it misses any of these (docs/estimation.md "Calibration at import"):
+MIN_VIEWS = 8                  # usable images
+MAX_RMS_PX = 1.0               # reprojection RMS
+MIN_COVERAGE = 0.25            # share of the frame inside the union of the boards' corner hulls
+COVERAGE_SCALE = 16            # the union is rasterized at 1/16 of the frame's resolution
+MIN_TILT_SPREAD_DEG = 10.0     # median angle between the board normals of two views
+# ... and then its sigmas are multiplied by CALIBRATION_INFLATION per problem found, and raised
+# to at least the floor of each problem found (fx, fy relative to the focal length; the rest
+# absolute: px, unitless). Views all at one attitude leave the focal length undetermined (seen:
+# 51% and 76% off with a sigma of 0.1%), hence its floor of half the focal length.
+CALIBRATION_INFLATION = 3.0
+_WEAK = {"fx": 0.01, "fy": 0.01, "cx": 10.0, "cy": 10.0, "k1": 0.05, "k2": 0.5, "p1": 1e-3,
+         "p2": 1e-3}
+WEAK_SIGMA_FLOOR = {"views": _WEAK, "rms": _WEAK, "coverage": _WEAK,
+                    "tilt": {**_WEAK, "fx": 0.5, "fy": 0.5, "cx": 50.0, "cy": 50.0}}
 SUBPIX_CRITERIA = (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_MAX_ITER, 30, 1e-3)
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".tif", ".tiff", ".bmp")
 
@@ -32,6 +47,62 @@ class Calibration:
     image_size: tuple[int, int]
     used: tuple[str, ...]
     rejected: tuple[str, ...]
+    coverage: float = float("nan")          # share of the frame the boards' corners span
+    tilt_spread_deg: float = float("nan")   # median angle between two views' board normals
+
+
+def coverage_fraction(corners_px: list[np.ndarray], image_size: tuple[int, int]) -> float:
+    """Share of the frame (width, height) inside the union of the views' corner hulls: where the
+    calibration saw the lens; distortion outside it is extrapolated."""
+    width, height = image_size
+    mask = np.zeros((-(-height // COVERAGE_SCALE), -(-width // COVERAGE_SCALE)), np.uint8)
+    for c in corners_px:
+        hull = cv2.convexHull(np.round(np.asarray(c) / COVERAGE_SCALE).astype(np.int32))
+        cv2.fillConvexPoly(mask, hull, 1)
+    return float(mask.mean())
+
+
+def tilt_spread_deg(rvecs: list[np.ndarray]) -> float:
+    """Median angle (deg) between the board normals (camera frame) of two views: near 0 when every
+    photograph shows the board at the same attitude, which leaves the focal length undetermined."""
+    normals = np.array([cv2.Rodrigues(np.asarray(r, float))[0][:, 2] for r in rvecs])
+    if len(normals) < 2:
+        return 0.0
+    cos = np.clip(normals @ normals.T, -1.0, 1.0)
+    i, j = np.triu_indices(len(normals), k=1)
+    return float(np.degrees(np.median(np.arccos(cos[i, j]))))
+
+
+def calibration_problems(cal: Calibration) -> dict[str, str]:
+    """What makes a calibration weak: {kind: short phrase} (kinds of WEAK_SIGMA_FLOOR); {} when
+    it is sound."""
+    problems = {}
+    if len(cal.used) < MIN_VIEWS:
+        problems["views"] = f"{len(cal.used)} usable images (need {MIN_VIEWS})"
+    if not cal.rms_px <= MAX_RMS_PX:
+        problems["rms"] = f"RMS {cal.rms_px:.2f} px (over {MAX_RMS_PX:g} px)"
+    if not cal.coverage >= MIN_COVERAGE:
+        problems["coverage"] = (f"boards cover {cal.coverage:.0%} of the frame "
+                                f"(need {MIN_COVERAGE:.0%})")
+    if not cal.tilt_spread_deg >= MIN_TILT_SPREAD_DEG:
+        problems["tilt"] = (f"views tilted only {cal.tilt_spread_deg:.1f} deg apart "
+                            f"(need {MIN_TILT_SPREAD_DEG:g})")
+    return problems
+
+
+def inflated_sigma(sigma: dict[str, float], intr: Intrinsics,
+                   problems: Iterable[str]) -> dict[str, float]:
+    """The sigmas stored for a calibration with these problem kinds: CALIBRATION_INFLATION per
+    problem, at least each problem's WEAK_SIGMA_FLOOR (fx, fy: that share of the focal length).
+    A sound calibration (no problem) keeps its own."""
+    kinds = list(problems)
+    if not kinds:
+        return dict(sigma)
+    scale = {"fx": intr.fx, "fy": intr.fy}
+    factor = CALIBRATION_INFLATION ** len(kinds)
+    floor = {k: max(WEAK_SIGMA_FLOOR[kind].get(k, 0.0) for kind in kinds) * scale.get(k, 1.0)
+             for k in sigma}
+    return {k: max(v * factor, floor[k]) for k, v in sigma.items()}
 
 
 def find_corners(gray: np.ndarray, cols: int, rows: int) -> np.ndarray | None:
@@ -54,10 +125,16 @@ def calibrate_corners(
     image_size: tuple[int, int], flags: int = 0,
 ) -> tuple[Intrinsics, dict[str, float], float]:
     """Zhang calibration from per-image corners: intrinsics, their sigmas and RMS (px)."""
+    intr, sigma, rms, _ = _calibrate(corners_px, cols, rows, square_mm, image_size, flags)
+    return intr, sigma, rms
+
+
+def _calibrate(corners_px, cols, rows, square_mm, image_size, flags):
+    """cv2.calibrateCameraExtended: (intrinsics, sigmas, RMS px, rotation vectors of the views)."""
     obj = board_points_mm(cols, rows, square_mm).astype(np.float32)
     objs = [obj] * len(corners_px)
     imgs = [c.reshape(-1, 1, 2).astype(np.float32) for c in corners_px]
-    rms, K, dist, _, _, std_in, _, _ = cv2.calibrateCameraExtended(
+    rms, K, dist, rvecs, _, std_in, _, _ = cv2.calibrateCameraExtended(
         objs, imgs, image_size, None, None, flags=flags)
     d = dist.ravel()[:5]
     std = std_in.ravel()
@@ -65,7 +142,7 @@ def calibrate_corners(
     sigma = {n: float(s) for n, s in zip(names, std[: len(names)])}
     intr = Intrinsics(float(K[0, 0]), float(K[1, 1]), float(K[0, 2]), float(K[1, 2]),
                       tuple(float(x) for x in d))
-    return intr, sigma, float(rms)
+    return intr, sigma, float(rms), list(rvecs)
 
 
 def calibrate_images(folder: str | Path, cols: int, rows: int, square_mm: float = 1.0,
@@ -94,6 +171,15 @@ def calibrate_images(folder: str | Path, cols: int, rows: int, square_mm: float 
         corners.append(pts)
         used.append(path.name)
     if len(corners) < 3:
-        raise ValueError(f"{folder}: board {cols}x{rows} found in {len(corners)} images; need 3")
-    intr, sigma, rms = calibrate_corners(corners, cols, rows, square_mm, size, flags)
-    return Calibration(intr, sigma, rms, size, tuple(used), tuple(rejected))
+        raise ValueError(f"board {cols}x{rows} found in {len(corners)} of {len(paths)} images "
+                         "(need at least 3, better 8 or more)")
+    try:
+        intr, sigma, rms, rvecs = _calibrate(corners, cols, rows, square_mm, size, flags)
+    except cv2.error as exc:
+        raise ValueError(f"OpenCV could not calibrate from {len(corners)} images "
+                         f"({str(exc).strip().splitlines()[-1]})") from None
+    values = [intr.fx, intr.fy, intr.cx, intr.cy, *intr.dist, *sigma.values()]
+    if not np.all(np.isfinite(values)) or intr.fx <= 0 or intr.fy <= 0:
+        raise ValueError(f"calibration from {len(corners)} images gave no finite intrinsics")
+    return Calibration(intr, sigma, rms, size, tuple(used), tuple(rejected),
+                       coverage_fraction(corners, size), tilt_spread_deg(rvecs))

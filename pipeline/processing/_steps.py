@@ -19,6 +19,7 @@ from pathlib import Path
 import numpy as np
 
 from pipeline import __version__
+from pipeline.acquisition import CALIBRATION_WEAK, WEAK_NOTE_PREFIX
 from pipeline.config import Campaign, ConfigError, parse_campaign
 from pipeline.core import (
     FrameStatus,
@@ -199,9 +200,19 @@ def assemble(store, campaign: Campaign, reference: int | None = None,
         det, campaign, reference=reference,
         tilt=read_series_spans(store, "tilt", spans) if "tilt" in sections else None,
         lvdt=read_series_spans(store, "lvdt", spans) if "lvdt" in sections else None)
+    weak = calibration_notes(store)
+    if weak:
+        assembled = replace(assembled, notes=weak + assembled.notes)
     for note in assembled.notes:
         log.warning("%s", note)
     return assembled
+
+
+def calibration_notes(store) -> tuple[str, ...]:
+    """The import's weak-calibration warnings (pipeline/acquisition/_archive.py): the results of
+    every method carry them, since every method projects through those intrinsics."""
+    messages = [e["message"] for e in store.events("import", CALIBRATION_WEAK)]
+    return tuple(dict.fromkeys(messages))
 
 
 def capture_spans_us(det, burst_fps: float) -> list[tuple[int, int]]:
@@ -274,6 +285,8 @@ def solve_method(method: str, assembled: AssembledCaptures, campaign: Campaign,
     result = solve(method, data, options)
     if method == "graph":
         result.notes[:0] = assembled.notes
+    else:
+        result.notes[:0] = [n for n in assembled.notes if n.startswith(WEAK_NOTE_PREFIX)]
     return result
 
 

@@ -27,6 +27,7 @@ from pipeline.simulation._render import (
     vignette_map,
 )
 from pipeline.simulation._scenarios import (
+    CALIBRATION_VIEWS,
     CANTILEVER_MM,
     SCENARIOS,
     TABLE_DISPLACEMENTS_MM,
@@ -34,7 +35,9 @@ from pipeline.simulation._scenarios import (
     cx1_reading,
     lvdt_reading,
     make_scenario,
+    oracle_rois,
     tilt_deg_many,
+    user_rois,
 )
 from pipeline.simulation._warp import (
     SynthBoard,
@@ -46,6 +49,7 @@ from pipeline.simulation._warp import (
 
 __all__ = [
     "BLACK",
+    "CALIBRATION_VIEWS",
     "CANTILEVER_MM",
     "INK_RGB",
     "PAPER_RGB",
@@ -65,6 +69,7 @@ __all__ = [
     "lvdt_reading",
     "make_scenario",
     "mosaic",
+    "oracle_rois",
     "pose_homography",
     "render_radiance",
     "shimmer_field",
@@ -72,6 +77,7 @@ __all__ = [
     "to_uint8",
     "two_board_scene",
     "undistort_normalized",
+    "user_rois",
     "vignette_map",
     "write_archive",
 ]

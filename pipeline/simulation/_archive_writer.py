@@ -11,7 +11,7 @@ import cv2
 import numpy as np
 import yaml
 
-from pipeline.simulation._scenarios import Scenario
+from pipeline.simulation._scenarios import CALIBRATION_VIEWS, Scenario
 
 IMAGE_FORMATS = {"png": ".png", "tiff": ".tiff"}
 
@@ -52,26 +52,28 @@ def _after(previous: Future | None, current: Future | None) -> Future | None:
 
 
 def write_archive(scenario: Scenario, out_dir, *, image_format: str = "png", bit_depth: int = 8,
-                  progress: Callable[[int, int], None] | None = None, calibration_views: int = 0,
-                  with_intrinsics: bool = True) -> Path:
-    """Write campaign.yaml, frames.csv, frames/, tilt.csv, lvdt.csv, truth.csv; return the folder.
+                  progress: Callable[[int, int], None] | None = None,
+                  calibration_views: int | None = None, oracle: bool = False) -> Path:
+    """Write campaign.yaml, frames.csv, frames/, calibration/, tilt.csv, lvdt.csv, truth.csv.
 
+    By default the archive is blind, as a user has it (``Scenario.campaign_dict``): no intrinsics,
+    sigmas or processing settings, and ``calibration_views`` (default CALIBRATION_VIEWS)
+    photographs of the calibration board in calibration/ for the import to calibrate from.
+    ``oracle`` writes the simulator's true settings instead (and no calibration/ unless
+    ``calibration_views`` is given): for experiments and for tests of something else.
     Frames are rendered and written one at a time; ``progress(done, total)`` is called after each.
-    ``calibration_views`` > 0 adds calibration/view_NNN images of the target board held close;
-    ``with_intrinsics=False`` leaves camera.intrinsics out of campaign.yaml (calibrate from them).
     """
     if image_format not in IMAGE_FORMATS:
         raise ValueError(f"image_format must be one of {', '.join(IMAGE_FORMATS)}")
     if bit_depth not in (8, 16):
         raise ValueError("bit_depth must be 8 or 16")
-    if not with_intrinsics and calibration_views < 1:
-        raise ValueError("an archive without intrinsics needs calibration_views")
+    if calibration_views is None:
+        calibration_views = 0 if oracle else CALIBRATION_VIEWS
+    if not oracle and calibration_views < 1:
+        raise ValueError("a blind archive (no intrinsics) needs calibration_views")
     out = Path(out_dir)
     (out / "frames").mkdir(parents=True, exist_ok=True)
-    campaign = scenario.campaign_dict()
-    if not with_intrinsics:
-        del campaign["camera"]["intrinsics"]
-        campaign["camera"].pop("intrinsics_sigma", None)   # import's calibration provides both
+    campaign = scenario.campaign_dict(oracle=oracle)
     with open(out / "campaign.yaml", "w") as f:
         yaml.safe_dump(campaign, f, sort_keys=False, default_flow_style=None)
 

@@ -47,7 +47,9 @@ WIDTH, HEIGHT = 2592, 2048
 FOCAL_PX = 50.0 / 0.0048                    # 50 mm lens, 4.8 um pixels
 SQUARE_MM = 31.75
 MARGIN_MM = 25.0                            # white margin printed around the squares
-ROI_MARGIN_PX = 60
+ROI_MARGIN_PX = 60                          # --oracle: around every capture's true box
+USER_ROI_MARGIN_PX = 150                    # blind: around the reference capture's board only
+CALIBRATION_VIEWS = 12                      # calibration/ photographs a blind archive carries
 START_US = 1780300800_000_000               # 2026-06-01T08:00:00Z
 FPS = 10.0
 TILT_BURST_HZ, TILT_SPARSE_S = 20.0, 60.0   # tilt: 20 Hz around bursts, sparse between
@@ -177,6 +179,7 @@ class Scenario:
     light: np.ndarray | None = None     # (C,) relative illumination per capture
     mounting_config: np.ndarray = field(default_factory=lambda: DEFAULT_MOUNTING.copy())
     schedule_every: str | None = None
+    calibration_board: Board | None = None   # camera.calibration_board; None: the moving target's
     _cache: dict = field(default_factory=dict, repr=False, compare=False)
 
     @property
@@ -210,23 +213,36 @@ class Scenario:
         return [BoardInView(b, *self.board_pose(capture, n), MARGIN_MM)
                 for n, b in self.boards.items()]
 
+    @property
+    def calibration_board_or_default(self) -> Board:
+        """The board photographed in calibration/: camera.calibration_board, else the moving one."""
+        return self.calibration_board or self.boards["moving"]
+
     def calibration_pose(self, view: int) -> tuple[np.ndarray, np.ndarray]:
-        """True (R_cb, t_cb_mm) of the target board held close for calibration image ``view``."""
-        return calibration_pose(self.boards["moving"], self.intrinsics_true, self.width,
-                                self.height, _rng(self.seed, 5000 + view), view)
+        """True (R_cb, t_cb_mm) of the calibration board held close for calibration image ``view``."""
+        return calibration_pose(self.calibration_board_or_default, self.intrinsics_true,
+                                self.width, self.height, _rng(self.seed, 5000 + view), view)
 
     def calibration_corners_px(self, view: int) -> np.ndarray:
         """(K, 2) true corners of calibration image ``view``, canonical order."""
         R_cb, t_cb = self.calibration_pose(view)
-        return project_points(self.boards["moving"].points_mm, R_cb, t_cb, self.intrinsics_true)
+        return project_points(self.calibration_board_or_default.points_mm, R_cb, t_cb,
+                              self.intrinsics_true)
 
     def render_calibration(self, view: int, bit_depth: int = 8) -> np.ndarray:
-        """Calibration image ``view``: the target board at 1-1.6 m in varied poses, same camera."""
+        """Calibration image ``view``: the calibration board at 1-1.6 m in varied poses."""
+        return self.render_board_at(*self.calibration_pose(view), seed_key=view, bit_depth=bit_depth)
+
+    def render_board_at(self, R_cb: np.ndarray, t_cb_mm: np.ndarray, *, seed_key: int = 0,
+                        bit_depth: int = 8) -> np.ndarray:
+        """A photograph of the calibration board at pose (R_cb, t_cb_mm), same camera and noise.
+
+        No shimmer (1-1.6 m of air) and one sample per pixel: the board's squares are 200-300 px
+        wide there, and 2x2 supersampling moved fx by 0.2 px (sigma 4 px) for twice the time."""
         background, vignette = self._static_maps()
-        rng = np.random.default_rng([self.seed, view, 3])
-        board_view = BoardInView(self.boards["moving"], *self.calibration_pose(view), MARGIN_MM)
-        profile = replace(self.noise, supersample=min(self.noise.supersample, 2), shimmer_px=0.0,
-                          shimmer_capture_px=0.0)
+        rng = np.random.default_rng([self.seed, seed_key, 3])
+        board_view = BoardInView(self.calibration_board_or_default, R_cb, t_cb_mm, MARGIN_MM)
+        profile = replace(self.noise, supersample=1, shimmer_px=0.0, shimmer_capture_px=0.0)
         return self._exposed([board_view], background, vignette, profile, rng, bit_depth)
 
     def _static_maps(self) -> tuple[np.ndarray, np.ndarray]:
@@ -303,31 +319,45 @@ class Scenario:
         drop = t_wc[:, 1] - self.t_wc_mm[0, 1]
         return {"time_us": time_us, "displacement_mm": lvdt_reading(drop, self.noise, rng)}
 
-    def campaign_dict(self) -> dict:
-        """campaign.yaml content per the contract (replay camera, configured intrinsics, ROIs)."""
-        ic = self.intrinsics_config
+    def campaign_dict(self, oracle: bool = False) -> dict:
+        """campaign.yaml content per the contract: what a user has (blind, the default) or, with
+        ``oracle``, the simulator's truth as settings (for experiments, never a published figure).
+
+        Blind: no camera.intrinsics (calibrate from calibration/), no intrinsics_sigma, no
+        tilt.sigma_deg, no processing section; the nominal tilt mounting; ROIs drawn around the
+        boards of the reference capture. Oracle adds the configured intrinsics with the
+        profile's sigmas, the CX-1's burst sigma from its true noise, the profile's
+        slow_shimmer_ratio, and ROIs covering every capture's true board box.
+        """
+        rois = oracle_rois(self) if oracle else self.rois
         targets = {}
         for name, board in self.boards.items():
             targets[name] = {"cols": board.cols, "rows": board.rows, "square_mm": board.square_mm,
-                             "role": self.roles[name], "roi": [int(v) for v in self.rois[name]]}
+                             "role": self.roles[name], "roi": [int(v) for v in rois[name]]}
+        camera = {"plugin": "replay", "width": self.width, "height": self.height,
+                  **({"color": self.color} if self.color != "mono" else {})}
+        if self.calibration_board is not None:
+            b = self.calibration_board
+            camera["calibration_board"] = {"cols": b.cols, "rows": b.rows, "square_mm": b.square_mm}
+        tilt = {"plugin": "cx1", "mounting": np.asarray(self.mounting_config).tolist()}
+        if oracle:
+            ic = self.intrinsics_config
+            camera["intrinsics"] = {"fx": float(ic.fx), "fy": float(ic.fy), "cx": float(ic.cx),
+                                    "cy": float(ic.cy), "dist": [float(d) for d in ic.dist]}
+            camera["intrinsics_sigma"] = calibration_sigma(self.noise, ic)
+            tilt["sigma_deg"] = burst_tilt_sigma_deg(
+                self.noise, TILT_BURST_HZ * self.frames_per_capture / FPS)
+        camera["burst"] = {"frames": self.frames_per_capture, "fps": FPS}
         campaign = {
             "name": self.name,
-            "camera": {
-                "plugin": "replay", "width": self.width, "height": self.height,
-                **({"color": self.color} if self.color != "mono" else {}),
-                "intrinsics": {"fx": float(ic.fx), "fy": float(ic.fy), "cx": float(ic.cx),
-                               "cy": float(ic.cy), "dist": [float(d) for d in ic.dist]},
-                "intrinsics_sigma": calibration_sigma(self.noise, ic),
-                "burst": {"frames": self.frames_per_capture, "fps": FPS},
-            },
-            "tilt": {"plugin": "cx1", "mounting": np.asarray(self.mounting_config).tolist(),
-                     "sigma_deg": burst_tilt_sigma_deg(
-                         self.noise, TILT_BURST_HZ * self.frames_per_capture / FPS)},
+            "camera": camera,
+            "tilt": tilt,
             "lvdt": {"plugin": "lvdt-modbus"},
             "targets": targets,
             "reference_capture": 0,
-            "processing": {"slow_shimmer_ratio": self.noise.slow_shimmer_ratio},
         }
+        if oracle:
+            campaign["processing"] = {"slow_shimmer_ratio": self.noise.slow_shimmer_ratio}
         if self.schedule_every:
             campaign["schedule"] = {"every": self.schedule_every}
         return campaign
@@ -463,8 +493,17 @@ def _longterm_motion(start_us: int, stop_us: int, seed: int) -> CameraMotion:
     return CameraMotion(knots, pitch - shift, yaw, roll, temp, step=False)
 
 
-def _rois(scn: Scenario) -> dict[str, tuple[int, int, int, int]]:
-    """Pixel boxes covering each board over all captures, with a margin (what a user would draw)."""
+def user_rois(scn: Scenario, reference: int = 0) -> dict[str, tuple[int, int, int, int]]:
+    """What a user draws: a box around each board as the reference capture shows it, with a
+    generous margin (USER_ROI_MARGIN_PX) for the camera's motion; no later capture is looked at."""
+    return {name: board_box_px(BoardInView(board, *scn.board_pose(reference, name), MARGIN_MM),
+                               scn.intrinsics_true, scn.width, scn.height, USER_ROI_MARGIN_PX)
+            for name, board in scn.boards.items()}
+
+
+def oracle_rois(scn: Scenario) -> dict[str, tuple[int, int, int, int]]:
+    """Pixel boxes covering each board's true box over all captures, future ones included
+    (``--oracle`` only: no user knows where the camera will move)."""
     rois = {}
     for name in scn.boards:
         boxes = np.array([
@@ -533,5 +572,5 @@ def make_scenario(name: str, *, captures: int | None = None, frames_per_capture:
         seed=seed, color=color, R_wb=R_wb, t_wb0_mm=t_wb, R_wc_rest=R_wc_rest, motion=motion, light=light,
         schedule_every="10min" if longterm else None,
     )
-    scn.rois = _rois(scn)
+    scn.rois = user_rois(scn)
     return scn
