@@ -200,3 +200,27 @@ def test_an_unusable_calibration_folder_is_exit_2_with_one_line(blind_archive, t
     assert len(lines) == 1, lines
     assert "calibration failed: board 5x4 found in 2 of 3 images" in lines[0]
     assert str(root / "calibration") in lines[0] and "camera.intrinsics" in lines[0]
+
+
+def test_the_calibration_board_is_configurable():
+    from dataclasses import replace
+
+    from pipeline.acquisition._archive import calibration_board
+    from pipeline.config import parse_campaign
+    from pipeline.core import Board
+
+    scn = make_scenario("table4-x", captures=1, frames_per_capture=1, seed=BLIND_SEED)
+    oracle = scn.campaign_dict(oracle=True)
+    assert calibration_board(oracle) == (5, 4, 31.75)                   # the moving target's
+    big = replace(scn, calibration_board=Board(9, 6, 25.0))
+    campaign = big.campaign_dict(oracle=True)
+    assert campaign["camera"]["calibration_board"] == {"cols": 9, "rows": 6, "square_mm": 25.0}
+    assert calibration_board(campaign) == (9, 6, 25.0)
+    assert np.ptp(big.calibration_corners_px(0), axis=0).min() > 0      # renders the 9x6 board
+    campaign["targets"]["stationary"]["square_mm"] = 40.0
+    campaign["camera"]["calibration_board"] = "stationary"
+    assert calibration_board(campaign) == (5, 4, 40.0)
+    parse_campaign(yaml.safe_dump(campaign), "c.yaml", validate_plugins=False)
+    campaign["camera"]["calibration_board"] = "wall"
+    with pytest.raises(ValueError, match=r"camera.calibration_board: 'wall' is not a target"):
+        parse_campaign(yaml.safe_dump(campaign), "c.yaml", validate_plugins=False)
