@@ -19,7 +19,13 @@ from pipeline.core import COLOR_FILTERS, RedactingFilter, UserError, redact_urls
 from pipeline.demo import run_demo
 from pipeline.estimation import get_method, method_names
 from pipeline.processing import export_csv, export_netcdf, write_report
-from pipeline.simulation import PROFILES, SCENARIOS, make_scenario, write_archive
+from pipeline.simulation import (
+    ERROR_SOURCES,
+    PROFILES,
+    SCENARIOS,
+    make_scenario,
+    write_archive,
+)
 from plugins.registry import describe_plugins
 from stores import CampaignStore
 
@@ -71,11 +77,14 @@ def cmd_simulate(args) -> int:
     try:
         scenario = make_scenario(args.scenario, captures=args.captures,
                                  frames_per_capture=args.frames, seed=args.seed, noise=args.noise,
-                                 color=args.color)
+                                 color=args.color, errors=args.errors)
     except (KeyError, ValueError) as exc:
         raise UserError(f"simulate {args.scenario}: {exc}") from None
     out = write_archive(scenario, args.out, progress=_progress("rendering"))
-    print(f"wrote {out} ({scenario.frame_time_us.size} frames, {len(scenario.capture_time_us)} captures)")
+    on = sorted(scenario.errors.enabled)
+    errors = "none" if not on else "all" if len(on) == len(ERROR_SOURCES) else ",".join(on)
+    print(f"wrote {out} ({scenario.frame_time_us.size} frames, {len(scenario.capture_time_us)} "
+          f"captures, site errors: {errors})")
     return 0
 
 
@@ -214,6 +223,9 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--color", default="mono", choices=tuple(COLOR_FILTERS),
                    help="camera: mono, or a colour camera's Bayer mosaic (bayer_rg: the paper's "
                         "Genie Nano C2590)")
+    s.add_argument("--errors", default="all",
+                   help="site error sources on: all (default: the site-like world), none, or a "
+                        f"comma list of {', '.join(ERROR_SOURCES)} (docs/simulation.md)")
     s.set_defaults(func=cmd_simulate)
 
     s = sub.add_parser("acquire", help="run the campaign's ingest plugins into its store")

@@ -29,6 +29,7 @@ class SyntheticConfig(PluginConfig):
     scenario: str = "table4-y"
     seed: int = 0
     noise: str = "default"
+    errors: str = "none"            # site error sources: all, none or a comma list (simulate's)
 
 
 class SyntheticCameraConfig(SyntheticConfig):
@@ -51,14 +52,12 @@ def stage(scenario: str, seed: int) -> Stage:
 
 
 @functools.lru_cache(maxsize=8)
-def world(scenario: str, seed: int, noise: str, color: str = "mono"):
-    """The Scenario of (scenario, seed, noise) rendered by a ``color`` camera, built once per
-    process (the poses do not depend on noise or colour)."""
+def world(scenario: str, seed: int, noise: str, color: str = "mono", errors: str = "none"):
+    """The Scenario of (scenario, seed, noise, site errors) rendered by a ``color`` camera, built
+    once per process (the poses do not depend on noise or colour)."""
     from pipeline.simulation import make_scenario
 
-    if color == "mono":
-        return make_scenario(scenario, seed=seed, noise=noise)
-    return make_scenario(scenario, seed=seed, noise=noise, color=color)
+    return make_scenario(scenario, seed=seed, noise=noise, color=color, errors=errors)
 
 
 def reset() -> None:
@@ -70,7 +69,7 @@ def reset() -> None:
 def open_world(config: SyntheticConfig, color: str = "mono"):
     """(Scenario, Stage) of a plugin config, or a SensorFault naming the bad value."""
     try:
-        scenario = world(config.scenario, config.seed, config.noise, color)
+        scenario = world(config.scenario, config.seed, config.noise, color, config.errors)
     except ValueError as exc:
         raise SensorFault("config", str(exc)) from None
     return scenario, stage(config.scenario, config.seed)
@@ -85,7 +84,8 @@ class SyntheticCamera(CameraPlugin):
         """The scenario's sensor size; the colour is the campaign's (it renders what is asked)."""
         color = self._campaign_color()
         try:
-            scenario = world(self.config.scenario, self.config.seed, self.config.noise, color)
+            scenario = world(self.config.scenario, self.config.seed, self.config.noise, color,
+                             self.config.errors)
         except ValueError as exc:
             raise CameraFormatError("scenario", str(exc)) from None
         bits = self.config.bit_depth

@@ -1,7 +1,9 @@
 """The `synthetic-tilt` plugin: a simulated CX-1 streaming the scenario's tilt at ``rate_hz``.
 
 It reads the pose of the capture the `synthetic` camera is shooting (same scenario and
-seed) and applies the CX-1 model of pipeline.simulation._scenarios (noise, offset, temperature drift).
+seed) and applies the CX-1 model of pipeline.simulation._scenarios (noise, offset, temperature drift)
+and, with ``errors``, the sensor's scale and cross-axis gain; the errors that need the series'
+history (bias walk, hysteresis, thermal lag, clock offset) are in archives only (docs/simulation.md).
 """
 
 from __future__ import annotations
@@ -61,7 +63,7 @@ class SyntheticTilt(SeriesPlugin):
         times = self._clock.due(timeout_s)
         scenario, c = self._scenario, self._stage.capture
         n = len(times)
-        truth = np.tile(np.asarray(scenario.true_tilt_deg(c)), (n, 1))
+        truth = np.tile(np.asarray(scenario.true_tilt_deg(c)) @ scenario.errors.tilt_gain.T, (n, 1))
         temp = np.full(n, float(scenario.temperature_c[c]))
         tilt, temp_read = cx1_reading(truth, temp, scenario.noise, self._rng)
         return Samples(times, {"tilt_x_deg": tilt[:, 0], "tilt_y_deg": tilt[:, 1],

@@ -1,5 +1,6 @@
 """The simulator: frame renderer, colour filter array, noise profiles, scenario presets with
-their truth, the archive writer of ``hivbdm simulate`` and exact warp renders for detection tests.
+their truth, the site's error sources (docs/simulation.md), the archive writer of ``hivbdm
+simulate`` and exact warp renders for detection tests.
 """
 
 from pipeline.simulation._archive_writer import (
@@ -36,6 +37,13 @@ from pipeline.simulation._scenarios import (
     make_scenario,
     tilt_deg_many,
 )
+from pipeline.simulation._site_errors import (
+    ERROR_SOURCES,
+    MAGNITUDES,
+    ErrorMagnitudes,
+    SiteErrors,
+    parse_errors,
+)
 from pipeline.simulation._warp import (
     SynthBoard,
     pose_homography,
@@ -47,13 +55,17 @@ from pipeline.simulation._warp import (
 __all__ = [
     "BLACK",
     "CANTILEVER_MM",
+    "ERROR_SOURCES",
     "INK_RGB",
+    "MAGNITUDES",
     "PAPER_RGB",
     "PROFILES",
     "RESPONSE_RGB",
     "SCENARIOS",
     "TABLE_DISPLACEMENTS_MM",
     "WHITE",
+    "ErrorMagnitudes",
+    "SiteErrors",
     "SynthBoard",
     "background_texture",
     "burst_tilt_sigma_deg",
@@ -65,6 +77,7 @@ __all__ = [
     "lvdt_reading",
     "make_scenario",
     "mosaic",
+    "parse_errors",
     "pose_homography",
     "render_radiance",
     "shimmer_field",

@@ -18,40 +18,91 @@ import numpy as np
 
 from pipeline.core import Board, Intrinsics, distort_normalized
 from pipeline.simulation._noise_profiles import NoiseProfile
+from pipeline.simulation._site_errors import board_bow_mm, prism_terms
+
+NO_PRISM = (0.0, 0.0, 0.0, 0.0)
 
 BLACK = 0.05        # reflectance of a black square
 WHITE = 0.90        # reflectance of a white square and of the printed margin
 SHIMMER_MODES = 8   # plane waves per axis in the shimmer field
 GRID_STEP_PX = 8    # node spacing of the interpolated undistortion map
+BOW_ITERATIONS = 3  # fixed-point steps of a ray's hit on a bowed sheet (error ~ (w' slope)^3)
 
 
 @dataclass(frozen=True)
 class BoardInView:
-    """A board, its pose in the camera (p_cam = R_cb p_board + t_cb_mm) and its white margin."""
+    """A board, its pose in the camera (p_cam = R_cb p_board + t_cb_mm) and its white margin.
+
+    Site errors (pipeline/simulation/_site_errors.py): the sheet is ``scale_xy`` times its nominal
+    size about its centre (printing, expansion) and bowed by ``bow_mm`` along its z; a slow
+    refraction moves its image by ``image_shift_px`` and scales it by ``1 + image_scale`` about
+    ``image_centre_px``.
+    """
 
     board: Board
     R_cb: np.ndarray
     t_cb_mm: np.ndarray
     margin_mm: float
+    scale_xy: tuple[float, float] = (1.0, 1.0)
+    bow_mm: float = 0.0
+    image_shift_px: tuple[float, float] = (0.0, 0.0)
+    image_scale: float = 0.0
+    image_centre_px: tuple[float, float] = (0.0, 0.0)
+
+    @property
+    def centre_mm(self) -> tuple[float, float]:
+        """Centre of the squares' region, board frame."""
+        b = self.board
+        return (b.cols - 1) / 2 * b.square_mm, (b.rows - 1) / 2 * b.square_mm
+
+    @property
+    def bow_radius_mm(self) -> float:
+        """Half diagonal of the squares' region (where the bow is zero)."""
+        b = self.board
+        return float(np.hypot((b.cols + 1) / 2, (b.rows + 1) / 2) * b.square_mm)
+
+    def physical_mm(self, p_mm: np.ndarray) -> np.ndarray:
+        """Printed board points (N,3) where they physically are in the board frame (scale, bow)."""
+        cx, cy = self.centre_mm
+        out = np.array(p_mm, dtype=float)
+        out[:, 0] = cx + (out[:, 0] - cx) * self.scale_xy[0]
+        out[:, 1] = cy + (out[:, 1] - cy) * self.scale_xy[1]
+        if self.bow_mm:
+            out[:, 2] += board_bow_mm(out[:, 0], out[:, 1], (cx, cy), self.bow_radius_mm,
+                                      self.bow_mm)
+        return out
 
 
-def undistort_normalized(uv_px: np.ndarray, intr: Intrinsics, iterations: int = 10) -> np.ndarray:
-    """Pixels (N,2) to undistorted normalized coordinates (N,2), by fixed-point iteration."""
+def undistort_normalized(uv_px: np.ndarray, intr: Intrinsics, iterations: int = 10,
+                         prism=NO_PRISM) -> np.ndarray:
+    """Pixels (N,2) to undistorted normalized coordinates (N,2), by fixed-point iteration.
+
+    ``prism``: thin-prism terms s1..s4 beyond the 5-term model (a site error)."""
     k1, k2, p1, p2, k3 = intr.dist
+    s1, s2, s3, s4 = prism
     xd = (uv_px[:, 0] - intr.cx) / intr.fx
     yd = (uv_px[:, 1] - intr.cy) / intr.fy
     x, y = xd.copy(), yd.copy()
     for _ in range(iterations):
         r2 = x * x + y * y
         radial = 1 + k1 * r2 + k2 * r2 * r2 + k3 * r2 * r2 * r2
-        x = (xd - 2 * p1 * x * y - p2 * (r2 + 2 * x * x)) / radial
-        y = (yd - p1 * (r2 + 2 * y * y) - 2 * p2 * x * y) / radial
+        x = (xd - 2 * p1 * x * y - p2 * (r2 + 2 * x * x) - s1 * r2 - s2 * r2 * r2) / radial
+        y = (yd - p1 * (r2 + 2 * y * y) - 2 * p2 * x * y - s3 * r2 - s4 * r2 * r2) / radial
     return np.stack([x, y], axis=1)
 
 
-def distortion_jacobian_px(xy: np.ndarray, intr: Intrinsics) -> np.ndarray:
+def distort_px(xy: np.ndarray, intr: Intrinsics, prism=NO_PRISM) -> np.ndarray:
+    """Normalized points (N,2) to pixels through the 5-term model plus thin prism ``prism``."""
+    if not any(prism):
+        return distort_normalized(xy, intr)
+    d = prism_terms(xy, prism)
+    return distort_normalized(xy, intr) + d * [intr.fx, intr.fy]
+
+
+def distortion_jacobian_px(xy: np.ndarray, intr: Intrinsics, prism=NO_PRISM) -> np.ndarray:
     """d(pixel)/d(normalized) of the distorted projection at normalized points (N,2): (N,2,2)."""
     k1, k2, p1, p2, k3 = intr.dist
+    s1, s2, s3, s4 = prism
     x, y = xy[:, 0], xy[:, 1]
     r2 = x * x + y * y
     radial = 1 + k1 * r2 + k2 * r2**2 + k3 * r2**3
@@ -61,6 +112,12 @@ def distortion_jacobian_px(xy: np.ndarray, intr: Intrinsics) -> np.ndarray:
     J[:, 0, 1] = intr.fx * (2 * x * y * d_radial + 2 * p1 * x + 2 * p2 * y)
     J[:, 1, 0] = intr.fy * (2 * x * y * d_radial + 2 * p1 * x + 2 * p2 * y)
     J[:, 1, 1] = intr.fy * (radial + 2 * y * y * d_radial + 6 * p1 * y + 2 * p2 * x)
+    if any(prism):
+        gx, gy = s1 + 2 * s2 * r2, s3 + 2 * s4 * r2        # d(prism)/d(r2)
+        J[:, 0, 0] += intr.fx * 2 * x * gx
+        J[:, 0, 1] += intr.fx * 2 * y * gx
+        J[:, 1, 0] += intr.fy * 2 * x * gy
+        J[:, 1, 1] += intr.fy * 2 * y * gy
     return J
 
 
@@ -76,10 +133,12 @@ def sheet_outline_mm(board: Board, margin_mm: float) -> np.ndarray:
 
 
 def board_box_px(view: BoardInView, intr: Intrinsics, width: int, height: int,
-                 pad_px: int) -> tuple[int, int, int, int]:
+                 pad_px: int, prism=NO_PRISM) -> tuple[int, int, int, int]:
     """Pixel box (x0, y0, x1, y1), end exclusive, holding the sheet plus ``pad_px``, clipped."""
-    p_cam = sheet_outline_mm(view.board, view.margin_mm) @ view.R_cb.T + view.t_cb_mm
-    uv = distort_normalized(p_cam[:, :2] / p_cam[:, 2:3], intr)
+    outline = view.physical_mm(sheet_outline_mm(view.board, view.margin_mm))
+    p_cam = outline @ view.R_cb.T + view.t_cb_mm
+    uv = distort_px(p_cam[:, :2] / p_cam[:, 2:3], intr, prism)
+    uv = uv + view.image_shift_px + view.image_scale * (uv - view.image_centre_px)
     x0 = int(np.floor(uv[:, 0].min())) - pad_px
     y0 = int(np.floor(uv[:, 1].min())) - pad_px
     x1 = int(np.ceil(uv[:, 0].max())) + pad_px + 1
@@ -154,8 +213,8 @@ def _sheet_reflectance(bx: np.ndarray, by: np.ndarray, board: Board, margin_mm: 
     return background * (1.0 - in_sheet) + in_sheet * (WHITE - (WHITE - BLACK) * black)
 
 
-def undistortion_grid(box: tuple[int, int, int, int], intr: Intrinsics, step_px: int = GRID_STEP_PX
-                      ) -> tuple[np.ndarray, ...]:
+def undistortion_grid(box: tuple[int, int, int, int], intr: Intrinsics, step_px: int = GRID_STEP_PX,
+                      prism=NO_PRISM) -> tuple[np.ndarray, ...]:
     """Undistorted ray (nx, ny) and d(normalized)/d(pixel) at every pixel centre of ``box``.
 
     Computed exactly on nodes every ``step_px`` pixels and interpolated bilinearly: the map is
@@ -167,8 +226,8 @@ def undistortion_grid(box: tuple[int, int, int, int], intr: Intrinsics, step_px:
     gx = x0 + step_px * np.arange((w - 1) // step_px + 2, dtype=float)
     gy = y0 + step_px * np.arange((h - 1) // step_px + 2, dtype=float)
     GU, GV = np.meshgrid(gx, gy)
-    n = undistort_normalized(np.stack([GU.ravel(), GV.ravel()], axis=1), intr)
-    J_inv = _inv2x2(distortion_jacobian_px(n, intr))
+    n = undistort_normalized(np.stack([GU.ravel(), GV.ravel()], axis=1), intr, prism=prism)
+    J_inv = _inv2x2(distortion_jacobian_px(n, intr, prism))
     nodes = [n[:, 0], n[:, 1], J_inv[:, 0, 0], J_inv[:, 1, 0], J_inv[:, 0, 1], J_inv[:, 1, 1]]
     return tuple(_bilinear(v.reshape(len(gy), len(gx)), step_px, h, w) for v in nodes)
 
@@ -184,15 +243,18 @@ def _bilinear(nodes: np.ndarray, step_px: int, h: int, w: int) -> np.ndarray:
 
 def render_board_patch(view: BoardInView, intr: Intrinsics, box: tuple[int, int, int, int],
                        background: np.ndarray, supersample: int,
-                       shimmer_px: tuple[np.ndarray, np.ndarray] | None = None) -> np.ndarray:
+                       shimmer_px: tuple[np.ndarray, np.ndarray] | None = None,
+                       prism=NO_PRISM) -> np.ndarray:
     """Reflectance (h, w) of the pixels in ``box`` seeing ``view``, background elsewhere.
 
     Each pixel averages S x S samples; a sample's ray is the undistorted ray of its pixel
     centre (plus shimmer) moved linearly by the local inverse distortion Jacobian, then
-    intersected with the board plane through the inverse homography [r1 r2 t]^-1.
+    intersected with the board plane through the inverse homography [r1 r2 t]^-1. A bowed
+    sheet moves the hit point along the ray's slope in the board frame (a few fixed-point steps);
+    a mis-scaled sheet maps the hit point back to printed coordinates about its centre.
     """
     x0, y0, x1, y1 = box
-    nx, ny, nx_du, ny_du, nx_dv, ny_dv = undistortion_grid(box, intr)
+    nx, ny, nx_du, ny_du, nx_dv, ny_dv = undistortion_grid(box, intr, prism=prism)
     if shimmer_px is not None:
         du, dv = shimmer_px
         nx, ny = nx + nx_du * du + nx_dv * dv, ny + ny_du * du + ny_dv * dv
@@ -208,11 +270,39 @@ def render_board_patch(view: BoardInView, intr: Intrinsics, box: tuple[int, int,
     bg = background[y0:y1, x0:x1].astype(float)
     offsets = (np.arange(supersample) + 0.5) / supersample - 0.5
     acc = np.zeros_like(bg)
+    sheet_error = _sheet_error(view, nx, ny)
     for a in offsets:
         for b in offsets:
             qx, qy, qw = (q0[k] + a * q_du[k] + b * q_dv[k] for k in range(3))
-            acc += _sheet_reflectance(qx / qw, qy / qw, view.board, view.margin_mm, hw_x, hw_y, bg)
+            bx, by = qx / qw, qy / qw
+            if sheet_error is not None:
+                bx, by = sheet_error(bx, by)
+            acc += _sheet_reflectance(bx, by, view.board, view.margin_mm, hw_x, hw_y, bg)
     return (acc / supersample**2).astype(np.float32)
+
+
+def _sheet_error(view: BoardInView, nx: np.ndarray, ny: np.ndarray):
+    """None for a flat, true-size sheet; else (bx, by) on the plane -> printed coordinates."""
+    sx, sy = view.scale_xy
+    if not view.bow_mm and sx == 1.0 and sy == 1.0:
+        return None
+    cx, cy = view.centre_mm
+    R = view.R_cb
+    if view.bow_mm:                                    # ray slope in the board frame, per pixel
+        dz = R[0, 2] * nx + R[1, 2] * ny + R[2, 2]
+        slope_x = (R[0, 0] * nx + R[1, 0] * ny + R[2, 0]) / dz
+        slope_y = (R[0, 1] * nx + R[1, 1] * ny + R[2, 1]) / dz
+
+    def printed(bx, by):
+        if view.bow_mm:                                # hit = plane point + w(hit) * slope
+            hx, hy = bx, by
+            for _ in range(BOW_ITERATIONS):
+                w = board_bow_mm(hx, hy, (cx, cy), view.bow_radius_mm, view.bow_mm)
+                hx, hy = bx + w * slope_x, by + w * slope_y
+            bx, by = hx, hy
+        return cx + (bx - cx) / sx, cy + (by - cy) / sy
+
+    return printed
 
 
 def _inv2x2(J: np.ndarray) -> np.ndarray:
@@ -275,9 +365,25 @@ def expose(reflectance: np.ndarray, light: np.ndarray, profile: NoiseProfile,
     return np.rint(dn).astype(np.uint16)
 
 
+def _refraction(view: BoardInView, xs: np.ndarray, ys: np.ndarray, du: np.ndarray,
+                dv: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Add the slow refraction's image shift and board-scale mode to a sampling displacement.
+
+    The displacement is where a pixel's ray is bent from, so an image shifted by +s samples at
+    -s (the shimmer's sign convention is immaterial, this one is not)."""
+    (su, sv), k = view.image_shift_px, view.image_scale
+    if not (su or sv or k):
+        return du, dv
+    cu, cv = view.image_centre_px
+    du = du - su - k * (xs[None, :] - cu)
+    dv = dv - sv - k * (ys[:, None] - cv)
+    return du, dv
+
+
 def reflectance_frame(views: Sequence[BoardInView], intr: Intrinsics, background: np.ndarray,
                       profile: NoiseProfile, rng: np.random.Generator,
-                      capture_rng: np.random.Generator | None = None) -> np.ndarray:
+                      capture_rng: np.random.Generator | None = None,
+                      prism=NO_PRISM) -> np.ndarray:
     """The grey reflectance (H, W) float32 each pixel sees: the boards over the background, with
     shimmer and blur; :func:`expose` then adds light and noise (a colour camera's filter array
     comes between, pipeline/simulation/_cfa.py).
@@ -291,7 +397,7 @@ def reflectance_frame(views: Sequence[BoardInView], intr: Intrinsics, background
     blur = profile.blur_sigma_px
     pad = 3 + int(np.ceil(4 * blur))
     for view in views:
-        box = board_box_px(view, intr, width, height, pad)
+        box = board_box_px(view, intr, width, height, pad, prism)
         x0, y0, x1, y1 = box
         if x1 <= x0 or y1 <= y0:
             continue
@@ -301,8 +407,10 @@ def reflectance_frame(views: Sequence[BoardInView], intr: Intrinsics, background
             cu, cv = shimmer_field(xs, ys, capture_rng, profile.shimmer_capture_px,
                                    profile.shimmer_wavelength_px)
             du, dv = du + cu, dv + cv
+        du, dv = _refraction(view, xs, ys, du, dv)
         shimmer = (du, dv) if np.any(du) or np.any(dv) else None
-        patch = render_board_patch(view, intr, box, reflectance, profile.supersample, shimmer)
+        patch = render_board_patch(view, intr, box, reflectance, profile.supersample, shimmer,
+                                   prism)
         if blur > 0:
             patch = cv2.GaussianBlur(patch, (0, 0), blur, borderType=cv2.BORDER_REPLICATE)
         reflectance[y0:y1, x0:x1] = patch

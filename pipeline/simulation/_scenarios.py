@@ -6,6 +6,13 @@ camera sits on a cantilever of length L: a rotation theta about its own x axis c
 drop of 2/3 * theta * L (paper Eq. 24; theta < 0 pitches the camera down and drops it).
 
 A :class:`Scenario` holds all truth and no I/O; ``pipeline/simulation/_archive_writer.py`` writes it as an archive.
+
+Site error sources (``errors=``, pipeline/simulation/_site_errors.py, docs/simulation.md) act
+here: the lens beyond the configured model, board sheets, intrinsics vs temperature, vibration,
+slow refraction, the tilt sensor's own errors, the pier and the camera mount. The truth stays
+the structure's motion: ``truth_displacement_mm`` is the moving board's origin as the structure
+carries it (the pier's rotation included: that is structural motion), never the print, thermal
+or atmospheric errors of how the board looks.
 """
 
 from __future__ import annotations
@@ -20,7 +27,6 @@ from pipeline.core import (
     Board,
     Intrinsics,
     color_filter_of,
-    project_points,
     rot_x,
     rot_y,
     rot_z,
@@ -34,9 +40,23 @@ from pipeline.simulation._render import (
     BoardInView,
     background_texture,
     board_box_px,
+    distort_px,
     expose,
     reflectance_frame,
     vignette_map,
+)
+from pipeline.simulation._site_errors import (
+    MAGNITUDES,
+    REFERENCE_C,
+    ErrorMagnitudes,
+    SiteErrors,
+    draw_site_errors,
+    first_order_lag,
+    hysteresis,
+    ou_process,
+    parse_errors,
+    random_walk,
+    yaw_creep,
 )
 
 CANTILEVER_MM = 203.2                       # paper: plate length to the hung weight
@@ -130,9 +150,14 @@ def tilt_deg_many(R_wc: np.ndarray, R_cs: np.ndarray) -> np.ndarray:
 
 
 def cx1_reading(tilt_true_deg: np.ndarray, temperature_c: np.ndarray, profile: NoiseProfile,
-                rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
-    """CX-1 model: truth + offset + thermal drift + white noise, quantized; and its thermometer."""
-    drift = np.outer(temperature_c - TILT_REFERENCE_C, profile.tilt_drift_deg_per_c)
+                rng: np.random.Generator, sensor_temperature_c: np.ndarray | None = None
+                ) -> tuple[np.ndarray, np.ndarray]:
+    """CX-1 model: truth + offset + thermal drift + white noise, quantized; and its thermometer.
+
+    The drift follows ``sensor_temperature_c`` (the sensing element's, default the thermometer's
+    ``temperature_c``; the ``tilt-thermal-lag`` site error lags it)."""
+    element_c = temperature_c if sensor_temperature_c is None else sensor_temperature_c
+    drift = np.outer(element_c - TILT_REFERENCE_C, profile.tilt_drift_deg_per_c)
     tilt = tilt_true_deg + np.asarray(profile.tilt_offset_deg) + drift
     tilt = tilt + rng.normal(0.0, 1.0, tilt.shape) * profile.tilt_noise_deg
     if profile.tilt_resolution_deg > 0:
@@ -177,6 +202,9 @@ class Scenario:
     light: np.ndarray | None = None     # (C,) relative illumination per capture
     mounting_config: np.ndarray = field(default_factory=lambda: DEFAULT_MOUNTING.copy())
     schedule_every: str | None = None
+    errors: SiteErrors = field(default_factory=SiteErrors)
+    R_wb_capture: dict[str, np.ndarray] = field(default_factory=dict)  # (C,3,3) if it rotates
+    refraction: dict[str, np.ndarray] = field(default_factory=dict)    # (C,3): du, dv px, scale
     _cache: dict = field(default_factory=dict, repr=False, compare=False)
 
     @property
@@ -194,21 +222,69 @@ class Scenario:
 
     def board_pose(self, capture: int, name: str) -> tuple[np.ndarray, np.ndarray]:
         """True (R_cb, t_cb_mm) of board ``name`` at ``capture``."""
-        R_wb, t_wb = self.R_wb[name], self.t_wb0_mm[name]
+        R_wb0, t_wb = self.R_wb[name], self.t_wb0_mm[name]
         if self.roles[name] == "moving":
-            t_wb = t_wb + R_wb @ self.truth_displacement_mm[capture]
+            t_wb = t_wb + R_wb0 @ self.truth_displacement_mm[capture]
+        R_wb = self.R_wb_capture[name][capture] if name in self.R_wb_capture else R_wb0
         R_wc, t_wc = self.R_wc[capture], self.t_wc_mm[capture]
         return R_wc.T @ R_wb, R_wc.T @ (t_wb - t_wc)
 
-    def true_corners_px(self, capture: int, name: str) -> np.ndarray:
-        """(K, 2) true corner pixels, canonical order, through the true intrinsics, no shimmer."""
-        R_cb, t_cb = self.board_pose(capture, name)
-        return project_points(self.boards[name].points_mm, R_cb, t_cb, self.intrinsics_true)
+    def intrinsics_at(self, capture: int) -> Intrinsics:
+        """The camera's true intrinsics at ``capture``'s temperature (``focal-thermal``);
+        ``intrinsics_true`` holds at the calibration's 20 °C."""
+        e, intr = self.errors, self.intrinsics_true
+        d_c = float(self.temperature_c[capture]) - REFERENCE_C
+        if not e.focal_per_c and not any(e.principal_point_px_per_c):
+            return intr
+        k = 1.0 + e.focal_per_c * d_c
+        return replace(intr, fx=intr.fx * k, fy=intr.fy * k,
+                       cx=intr.cx + e.principal_point_px_per_c[0] * d_c,
+                       cy=intr.cy + e.principal_point_px_per_c[1] * d_c)
 
-    def views(self, capture: int) -> list[BoardInView]:
-        """The boards as the camera sees them at ``capture`` (what render() ray casts)."""
-        return [BoardInView(b, *self.board_pose(capture, n), MARGIN_MM)
-                for n, b in self.boards.items()]
+    def sheet_errors(self, name: str, temperature_c: float) -> dict:
+        """BoardInView keywords of board ``name``'s sheet: printing scale x expansion, bow."""
+        e = self.errors
+        thermal = 1.0 + e.board_alpha_per_c * (temperature_c - REFERENCE_C)
+        sx, sy = e.board_scale.get(name, (0.0, 0.0))
+        return {"scale_xy": ((1.0 + sx) * thermal, (1.0 + sy) * thermal),
+                "bow_mm": e.board_bow_mm.get(name, 0.0)}
+
+    def true_corners_px(self, capture: int, name: str) -> np.ndarray:
+        """(K, 2) true corner pixels, canonical order, through the true lens at the capture's
+        temperature, where the sheet's corners physically are; no shimmer, refraction or
+        vibration (atmosphere and frame jitter are errors, not geometry)."""
+        R_cb, t_cb = self.board_pose(capture, name)
+        view = BoardInView(self.boards[name], R_cb, t_cb, MARGIN_MM,
+                           **self.sheet_errors(name, float(self.temperature_c[capture])))
+        return self._project(view, self.intrinsics_at(capture))
+
+    def _project(self, view: BoardInView, intr: Intrinsics) -> np.ndarray:
+        p_cam = view.physical_mm(view.board.points_mm) @ view.R_cb.T + view.t_cb_mm
+        return distort_px(p_cam[:, :2] / p_cam[:, 2:3], intr, self.errors.prism)
+
+    def views(self, capture: int, frame: int | None = None) -> list[BoardInView]:
+        """The boards as the camera sees them at ``capture`` (what render() ray casts); with
+        ``frame``, that frame's camera vibration."""
+        e = self.errors
+        R_vib = None
+        if frame is not None and e.vibration_rad > 0:
+            rv = np.random.default_rng([self.seed, capture, frame, 9]).normal(size=3)
+            R_vib = rotation_matrix(rv * e.vibration_rad)
+        intr, temp = self.intrinsics_at(capture), float(self.temperature_c[capture])
+        out = []
+        for n, b in self.boards.items():
+            R_cb, t_cb = self.board_pose(capture, n)
+            if R_vib is not None:                           # camera axes turned by R_vib
+                R_cb, t_cb = R_vib.T @ R_cb, R_vib.T @ t_cb
+            view = BoardInView(b, R_cb, t_cb, MARGIN_MM, **self.sheet_errors(n, temp))
+            if n in self.refraction:
+                du, dv, k = self.refraction[n][capture]
+                centre = np.array([[*view.centre_mm, 0.0]]) @ R_cb.T + t_cb
+                uv = distort_px(centre[:, :2] / centre[:, 2:3], intr, e.prism)[0]
+                view = replace(view, image_shift_px=(float(du), float(dv)), image_scale=float(k),
+                               image_centre_px=(float(uv[0]), float(uv[1])))
+            out.append(view)
+        return out
 
     def calibration_pose(self, view: int) -> tuple[np.ndarray, np.ndarray]:
         """True (R_cb, t_cb_mm) of the target board held close for calibration image ``view``."""
@@ -218,13 +294,16 @@ class Scenario:
     def calibration_corners_px(self, view: int) -> np.ndarray:
         """(K, 2) true corners of calibration image ``view``, canonical order."""
         R_cb, t_cb = self.calibration_pose(view)
-        return project_points(self.boards["moving"].points_mm, R_cb, t_cb, self.intrinsics_true)
+        board_view = BoardInView(self.boards["moving"], R_cb, t_cb, MARGIN_MM,
+                                 **self.sheet_errors("moving", REFERENCE_C))
+        return self._project(board_view, self.intrinsics_true)
 
     def render_calibration(self, view: int, bit_depth: int = 8) -> np.ndarray:
         """Calibration image ``view``: the target board at 1-1.6 m in varied poses, same camera."""
         background, vignette = self._static_maps()
         rng = np.random.default_rng([self.seed, view, 3])
-        board_view = BoardInView(self.boards["moving"], *self.calibration_pose(view), MARGIN_MM)
+        board_view = BoardInView(self.boards["moving"], *self.calibration_pose(view), MARGIN_MM,
+                                 **self.sheet_errors("moving", REFERENCE_C))
         profile = replace(self.noise, supersample=min(self.noise.supersample, 2), shimmer_px=0.0,
                           shimmer_capture_px=0.0)
         return self._exposed([board_view], background, vignette, profile, rng, bit_depth)
@@ -245,13 +324,15 @@ class Scenario:
         flicker = 1.0 + self.noise.light_frame_flicker * rng.normal()
         light = vignette * np.float32(self.light[capture] * flicker)
         capture_rng = np.random.default_rng([self.seed, capture, 2])
-        return self._exposed(self.views(capture), background, light, self.noise, rng, bit_depth,
-                             capture_rng)
+        return self._exposed(self.views(capture, frame), background, light, self.noise, rng,
+                             bit_depth, capture_rng, self.intrinsics_at(capture))
 
-    def _exposed(self, views, background, light, profile, rng, bit_depth, capture_rng=None):
+    def _exposed(self, views, background, light, profile, rng, bit_depth, capture_rng=None,
+                 intr=None):
         """Ray cast, through the colour filter array if any, then the sensor."""
-        reflectance = reflectance_frame(views, self.intrinsics_true, background, profile, rng,
-                                        capture_rng)
+        intr = self.intrinsics_true if intr is None else intr
+        reflectance = reflectance_frame(views, intr, background, profile, rng, capture_rng,
+                                        self.errors.prism)
         if self.color_filter is not None:
             reflectance = mosaic(reflectance, self.color_filter)
         return expose(reflectance, light, profile, rng, bit_depth)
@@ -287,11 +368,21 @@ class Scenario:
         return R_wc, t_wc, np.asarray(temp, dtype=float)
 
     def tilt_series(self) -> dict[str, np.ndarray]:
-        """CX-1 stream: 20 Hz around each burst, every minute between; noise, offset and drift."""
+        """CX-1 stream: 20 Hz around each burst, every minute between; noise, offset and drift,
+        and the sensor's site errors (clock offset, scale and cross-axis gain, bias random walk,
+        hysteresis, thermal lag of the sensing element)."""
+        e = self.errors
         time_us = self._sensor_times(TILT_BURST_HZ, TILT_SPARSE_S)
-        R_wc, _, temp = self.poses_at(time_us)
+        sampled_us = time_us - round(e.clock_offset_s * 1e6)   # stamped late by the offset
+        R_wc, _, temp = self.poses_at(sampled_us)
+        tilt = tilt_deg_many(R_wc, self.R_cs) @ e.tilt_gain.T
+        if e.tilt_walk_deg_per_sqrt_h > 0:
+            tilt = tilt + random_walk(time_us, e.tilt_walk_deg_per_sqrt_h,
+                                      np.random.default_rng([self.seed, 7003]))
+        tilt = hysteresis(tilt, e.tilt_hysteresis_deg)
+        element_c = first_order_lag(time_us, temp, e.tilt_lag_s)
         rng = np.random.default_rng([self.seed, 7001])
-        tilt, temp_read = cx1_reading(tilt_deg_many(R_wc, self.R_cs), temp, self.noise, rng)
+        tilt, temp_read = cx1_reading(tilt, temp, self.noise, rng, element_c)
         return {"time_us": time_us, "tilt_x_deg": tilt[:, 0], "tilt_y_deg": tilt[:, 1],
                 "temperature_c": temp_read}
 
@@ -477,17 +568,58 @@ def _rois(scn: Scenario) -> dict[str, tuple[int, int, int, int]]:
     return rois
 
 
+def _pier(site: SiteErrors, R_wb: dict, t_wb: dict, board: Board, temp_c: np.ndarray,
+          applied_mm: np.ndarray) -> tuple[dict, np.ndarray]:
+    """The moving board's pier: a rotation about a pivot below the board, linear in the
+    temperature since capture 0, plus one step. Returns the per-capture board orientation (empty
+    without a pier) and the truth: the applied motion plus what the rotation does to the origin,
+    in the board frame at capture 0 (the contract's displacement)."""
+    if not site.pier_rad_per_c.any() and not site.pier_step_rad.any():
+        return {}, applied_mm
+    n = len(temp_c)
+    step_at = max(1, round(site.pier_step_fraction * n))
+    rv = (np.outer(temp_c - temp_c[0], site.pier_rad_per_c)
+          + np.outer(np.arange(n) >= step_at, site.pier_step_rad))
+    R_p = np.array([rotation_matrix(v) for v in rv])
+    R0, t0 = R_wb["moving"], t_wb["moving"]
+    centre_w = t0 + R0 @ (np.array([(board.cols - 1) / 2, (board.rows - 1) / 2, 0.0])
+                          * board.square_mm)
+    pivot_w = centre_w + np.array([0.0, site.pier_height_mm, 0.0])      # W: y is down
+    origin_w = t0 + applied_mm @ R0.T
+    moved_w = pivot_w + np.einsum("nij,nj->ni", R_p, origin_w - pivot_w)
+    return {"moving": R_p @ R0}, (moved_w - t0) @ R0
+
+
+def _refraction_series(site: SiteErrors, capture_us: np.ndarray, focal_px: float,
+                       seed: int) -> dict[str, np.ndarray]:
+    """Slow refraction per board and capture: (du_px, dv_px, scale), a path-common and a
+    per-board part of equal variance; mostly vertical (a vertical temperature gradient)."""
+    if site.refraction_rad <= 0 and site.refraction_scale <= 0:
+        return {}
+    t_s = (capture_us - capture_us[0]) / 1e6
+    rms = np.array([0.3 * site.refraction_rad * focal_px, site.refraction_rad * focal_px,
+                    site.refraction_scale]) / np.sqrt(2.0)
+    common = ou_process(t_s, 1.0, site.refraction_tau_s, _rng(seed, 9200), 3)
+    return {name: (common + ou_process(t_s, 1.0, site.refraction_tau_s, _rng(seed, 9201 + k), 3))
+            * rms for k, name in enumerate(("moving", "stationary"))}
+
+
 def make_scenario(name: str, *, captures: int | None = None, frames_per_capture: int | None = None,
-                  seed: int = 0, noise: str = "default", color: str = "mono") -> Scenario:
+                  seed: int = 0, noise: str = "default", color: str = "mono",
+                  errors="none", magnitudes: ErrorMagnitudes = MAGNITUDES) -> Scenario:
     """Build the preset ``name`` (see SCENARIOS) with its truth; nothing is rendered here.
 
     ``color`` is the camera's ``camera.color`` (a key of ``pipeline.core.COLOR_FILTERS``): a
     Bayer value renders raw mosaics (pipeline/simulation/_cfa.py), with the same truth.
+    ``errors``: the site error sources on, "all", "none" (the default) or a set or comma list of
+    names from ``ERROR_SOURCES`` (docs/simulation.md); ValueError naming an unknown one.
+    ``magnitudes`` scales them (sensitivity studies, tests); the defaults are documented.
     """
     if name not in SCENARIOS:
         raise ValueError(f"unknown scenario {name!r}; known: {', '.join(SCENARIOS)}")
     color_filter_of(color)                                  # ValueError naming the known ones
     profile = get_profile(noise)
+    site = draw_site_errors(parse_errors(errors), seed, ("moving", "stationary"), magnitudes)
     longterm = name == "longterm-6d"
     n = captures if captures is not None else (864 if longterm else 1 + len(TABLE_DISPLACEMENTS_MM))
     frames = frames_per_capture if frames_per_capture is not None else 10
@@ -508,14 +640,22 @@ def make_scenario(name: str, *, captures: int | None = None, frames_per_capture:
         steps = np.array([0.0] + [TABLE_DISPLACEMENTS_MM[(i - 1) % 7] for i in range(1, n)])
         displacement = np.zeros((n, 3))
         displacement[:, "xyz".index(axis)] = steps
+    if site.yaw_creep_rad:
+        motion.yaw_rad = motion.yaw_rad + yaw_creep(motion.time_us, int(frame_time[0, 0]),
+                                                    site.yaw_creep_rad, site.yaw_creep_tau_s)
 
     R_wc_rest = rot_x(np.radians(CAMERA_REST_PITCH_DEG)) @ rot_z(np.radians(CAMERA_REST_ROLL_DEG))
     pitch, yaw, roll, temp = motion.at(capture_time)
     R_wc, t_wc = camera_poses(R_wc_rest, pitch, yaw, roll)
     board = Board(5, 4, SQUARE_MM)
     R_wb, t_wb = _board_world_poses(R_wc_rest, board)
-    true = Intrinsics(fx=FOCAL_PX, fy=FOCAL_PX, cx=1299.4, cy=1021.7,
-                      dist=(-0.05, 0.08, 2e-4, -1e-4, 0.0))
+    nominal = Intrinsics(fx=FOCAL_PX, fy=FOCAL_PX, cx=1299.4, cy=1021.7,
+                         dist=(-0.05, 0.08, 2e-4, -1e-4, 0.0))
+    k1, k2, p1, p2, k3 = nominal.dist                       # the lens beyond the nominal model
+    true = replace(nominal, dist=(k1, k2, p1 + site.decentering[0], p2 + site.decentering[1],
+                                  k3 + site.k3))
+    temp = np.asarray(temp, dtype=float)
+    R_wb_capture, displacement = _pier(site, R_wb, t_wb, board, temp, displacement)
     mount_err_rad = np.radians(profile.mounting_error_deg) * _rng(seed, 13).normal(size=3)
     misalign = rotation_matrix(mount_err_rad)
     hours = (capture_time - START_US) / 3.6e9 + 8.0
@@ -524,14 +664,15 @@ def make_scenario(name: str, *, captures: int | None = None, frames_per_capture:
 
     scn = Scenario(
         name=name, noise=profile, width=WIDTH, height=HEIGHT, intrinsics_true=true,
-        intrinsics_config=_config_intrinsics(true, profile, _rng(seed, 15)),
+        intrinsics_config=_config_intrinsics(nominal, profile, _rng(seed, 15)),
         boards={"moving": board, "stationary": board},
         roles={"moving": "moving", "stationary": "stationary"}, rois={},
         R_cs=misalign @ DEFAULT_MOUNTING, frame_time_us=frame_time, capture_time_us=capture_time,
         truth_displacement_mm=displacement, R_wc=R_wc,
-        t_wc_mm=t_wc, temperature_c=np.asarray(temp, dtype=float),
+        t_wc_mm=t_wc, temperature_c=temp,
         seed=seed, color=color, R_wb=R_wb, t_wb0_mm=t_wb, R_wc_rest=R_wc_rest, motion=motion, light=light,
-        schedule_every="10min" if longterm else None,
+        schedule_every="10min" if longterm else None, errors=site, R_wb_capture=R_wb_capture,
+        refraction=_refraction_series(site, capture_time, true.fx, seed),
     )
     scn.rois = _rois(scn)
     return scn
