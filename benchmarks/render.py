@@ -2,7 +2,8 @@
 
     python benchmarks/render.py [--quick]
 
-Table 1: render time per frame (median, p95) by noise profile and supersampling.
+Table 1: render time per frame (median, p95) by noise profile and supersampling, with the site
+error sources off and all on (docs/simulation.md).
 Table 2: write_archive frames per second (render + PNG + CSV).
 Table 3: findChessboardCornersSB (ACCURACY) in the ROI vs the true corners, single frames and
 burst means: what the detection stage can hope for on each profile.
@@ -26,8 +27,9 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from pipeline.simulation import make_scenario, write_archive
 
 
-def time_renders(profile: str, supersample: int, frames: int) -> np.ndarray:
-    scn = make_scenario("table4-x", noise=profile, captures=2, frames_per_capture=frames)
+def time_renders(profile: str, supersample: int, frames: int, errors: str = "none") -> np.ndarray:
+    scn = make_scenario("table4-x", noise=profile, captures=2, frames_per_capture=frames,
+                        errors=errors)
     scn.noise = dataclasses.replace(scn.noise, supersample=supersample)
     scn.render(0, 0)                                  # background and vignette built once
     out = []
@@ -92,10 +94,14 @@ def main() -> None:
     n = 5 if args.quick else 20
 
     print("render time per 2592x2048 frame, two boards (table4-x)")
-    print(f"{'profile':<9}{'supersample':>12}{'frames':>8}{'median ms':>11}{'p95 ms':>9}")
-    for profile, ss in [("clean", 4), ("default", 2), ("default", 4), ("default", 6), ("paper", 4)]:
-        ms = time_renders(profile, ss, n)
-        print(f"{profile:<9}{ss:>12}{n:>8}{np.median(ms):>11.0f}{np.percentile(ms, 95):>9.0f}")
+    print(f"{'profile':<9}{'errors':>7}{'supersample':>12}{'frames':>8}{'median ms':>11}"
+          f"{'p95 ms':>9}")
+    for profile, ss, errors in [("clean", 4, "none"), ("default", 2, "none"),
+                                ("default", 4, "none"), ("default", 4, "all"),
+                                ("default", 6, "none"), ("paper", 4, "none"), ("paper", 4, "all")]:
+        ms = time_renders(profile, ss, n, errors)
+        print(f"{profile:<9}{errors:>7}{ss:>12}{n:>8}{np.median(ms):>11.0f}"
+              f"{np.percentile(ms, 95):>9.0f}")
 
     print("\nwrite_archive (render + PNG level 1 + CSV), default profile")
     scn = make_scenario("table4-y", captures=2, frames_per_capture=n // 2 or 1)

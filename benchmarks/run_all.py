@@ -12,6 +12,7 @@ import time
 from pathlib import Path
 
 ORDER = ["render", "store", "detect", "bayer", "burst_sigma", "accuracy", "graph_variants", "pipeline_accuracy",
+         "sensitivity",
          "incremental", "ingest", "series_ingest", "memory", "soak", "serve", "longterm_serve"]
 
 

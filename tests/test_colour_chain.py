@@ -18,8 +18,10 @@ pytestmark = pytest.mark.slow
 
 def _run(work, color):
     archive, store = work / f"archive-{color}", work / f"{color}.zarr"
+    # --errors none: the 1.5x + 0.05 mm margin compares the two cameras on five captures; the
+    # site errors, common to both, would add a scatter that margin was not set for
     out = run_cli("simulate", "table4-x", "--captures", "5", "--frames", "3", "--seed", "4",
-                  "--color", color, "--out", str(archive))
+                  "--color", color, "--errors", "none", "--out", str(archive))
     assert out.returncode == 0, out.stderr
     out = run_cli("import", str(archive), "--store", str(store))
     assert out.returncode == 0, out.stderr

@@ -22,7 +22,10 @@ def processed(tmp_path_factory):
     and processed again (an incremental run: captures 6–7 detected and appended)."""
     work = tmp_path_factory.mktemp("e2e")
     archive, store = work / "archive", work / "store.zarr"
-    out = run_cli("simulate", "table4-x", "--frames", "3", "--seed", "3", "--out", str(archive))
+    # --errors none: the bounds below were set on the world without site errors (their effect
+    # is measured by benchmarks/sensitivity.py, not bounded here)
+    out = run_cli("simulate", "table4-x", "--frames", "3", "--seed", "3", "--errors", "none",
+                  "--out", str(archive))
     assert out.returncode == 0, out.stderr
     head = _head_archive(archive, work / "head", captures=6)
     out = run_cli("import", str(head), "--store", str(store))

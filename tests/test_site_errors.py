@@ -4,6 +4,7 @@ nothing when off; the truth moves only with structural motion (the pier)."""
 from __future__ import annotations
 
 import dataclasses
+import re
 
 import cv2
 import numpy as np
@@ -341,3 +342,47 @@ def test_synthetic_plugins_take_the_errors_switch():
     assert SyntheticConfig().errors == "none"
     assert world("table4-y", 3, "clean", "mono", "all").errors.enabled == frozenset(ERROR_SOURCES)
     reset()
+
+
+# --- the sensitivity benchmark -----------------------------------------------------------------
+
+def _sensitivity():
+    import importlib.util
+
+    from tests.conftest import ROOT
+
+    spec = importlib.util.spec_from_file_location("sensitivity", ROOT / "benchmarks" / "sensitivity.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_sensitivity_campaigns_carry_no_setting_from_the_truth(tmp_path):
+    import yaml
+
+    path = tmp_path / "campaign.yaml"
+    path.write_text(yaml.safe_dump(_scn(captures=2).campaign_dict()))
+    _sensitivity().user_campaign(path)
+    campaign = yaml.safe_load(path.read_text())
+    assert "intrinsics_sigma" not in campaign["camera"] and "intrinsics" in campaign["camera"]
+    assert "sigma_deg" not in campaign["tilt"] and "mounting" in campaign["tilt"]
+    assert "slow_shimmer_ratio" not in campaign.get("processing", {})
+
+
+@pytest.mark.slow
+def test_sensitivity_quick_runs_the_product_path(prefect_harness, capsys):
+    """benchmarks/sensitivity.py --quick with every source on: one 3-capture campaign through
+    import and process --method all; every method solves both moved captures."""
+    _sensitivity().main(["--quick", "--sources", "all"])
+    rows = {}
+    for line in capsys.readouterr().out.splitlines():
+        cells = line.split()
+        at = [i for i, c in enumerate(cells) if re.fullmatch(r"\d+/\d+", c)]
+        if at:
+            rows[cells[at[0] - 1]] = cells[at[0]:]       # solved, RMSE x y z, RMSE/σ x y z
+    assert set(rows) == {"stationary", "target", "tilt", "graph"}, rows
+    for method, cells in rows.items():
+        assert cells[0] == "2/2" and all(np.isfinite([float(v) for v in cells[1:4]])), method
+    assert float(rows["target"][1]) < 1.0                                   # dx, mm
+    assert all(float(v) > 0 for v in rows["graph"][4:7]), rows["graph"]    # graph has a σ
+    assert rows["tilt"][4:7] == ["-", "-", "-"]                             # tilt has none
