@@ -259,6 +259,7 @@ def render_board_patch(view: BoardInView, intr: Intrinsics, box: tuple[int, int,
         du, dv = shimmer_px
         nx, ny = nx + nx_du * du + nx_dv * dv, ny + ny_du * du + ny_dv * dv
     H = np.linalg.inv(np.column_stack([view.R_cb[:, 0], view.R_cb[:, 1], view.t_cb_mm]))
+    H = _printed_from_plane(view) @ H                                   # a mis-scaled sheet
     q0 = [H[k, 0] * nx + H[k, 1] * ny + H[k, 2] for k in range(3)]     # homogeneous board
     q_du = [H[k, 0] * nx_du + H[k, 1] * ny_du for k in range(3)]        # d q / d u
     q_dv = [H[k, 0] * nx_dv + H[k, 1] * ny_dv for k in range(3)]        # d q / d v
@@ -270,39 +271,44 @@ def render_board_patch(view: BoardInView, intr: Intrinsics, box: tuple[int, int,
     bg = background[y0:y1, x0:x1].astype(float)
     offsets = (np.arange(supersample) + 0.5) / supersample - 0.5
     acc = np.zeros_like(bg)
-    sheet_error = _sheet_error(view, nx, ny)
+    bow = _bow_offset(view, nx, ny, q0) if view.bow_mm else None
     for a in offsets:
         for b in offsets:
             qx, qy, qw = (q0[k] + a * q_du[k] + b * q_dv[k] for k in range(3))
             bx, by = qx / qw, qy / qw
-            if sheet_error is not None:
-                bx, by = sheet_error(bx, by)
+            if bow is not None:
+                bx += bow[0]
+                by += bow[1]
             acc += _sheet_reflectance(bx, by, view.board, view.margin_mm, hw_x, hw_y, bg)
     return (acc / supersample**2).astype(np.float32)
 
 
-def _sheet_error(view: BoardInView, nx: np.ndarray, ny: np.ndarray):
-    """None for a flat, true-size sheet; else (bx, by) on the plane -> printed coordinates."""
+def _printed_from_plane(view: BoardInView) -> np.ndarray:
+    """3x3 map of homogeneous board-plane points to printed coordinates: the sheet is
+    ``scale_xy`` times its nominal size about its centre (identity for a true-size sheet)."""
     sx, sy = view.scale_xy
-    if not view.bow_mm and sx == 1.0 and sy == 1.0:
-        return None
+    cx, cy = view.centre_mm
+    return np.array([[1 / sx, 0.0, cx * (1 - 1 / sx)], [0.0, 1 / sy, cy * (1 - 1 / sy)],
+                     [0.0, 0.0, 1.0]])
+
+
+def _bow_offset(view: BoardInView, nx: np.ndarray, ny: np.ndarray, q0: list) -> tuple:
+    """Per pixel, where a bowed sheet moves the ray's hit (printed coordinates): hit = plane
+    point + w(hit) * the ray's slope in the board frame, by a few fixed-point steps. The bow
+    changes by microns within a pixel's footprint, so one offset serves all its samples."""
+    sx, sy = view.scale_xy
     cx, cy = view.centre_mm
     R = view.R_cb
-    if view.bow_mm:                                    # ray slope in the board frame, per pixel
-        dz = R[0, 2] * nx + R[1, 2] * ny + R[2, 2]
-        slope_x = (R[0, 0] * nx + R[1, 0] * ny + R[2, 0]) / dz
-        slope_y = (R[0, 1] * nx + R[1, 1] * ny + R[2, 1]) / dz
-
-    def printed(bx, by):
-        if view.bow_mm:                                # hit = plane point + w(hit) * slope
-            hx, hy = bx, by
-            for _ in range(BOW_ITERATIONS):
-                w = board_bow_mm(hx, hy, (cx, cy), view.bow_radius_mm, view.bow_mm)
-                hx, hy = bx + w * slope_x, by + w * slope_y
-            bx, by = hx, hy
-        return cx + (bx - cx) / sx, cy + (by - cy) / sy
-
-    return printed
+    dz = R[0, 2] * nx + R[1, 2] * ny + R[2, 2]
+    slope_x = (R[0, 0] * nx + R[1, 0] * ny + R[2, 0]) / dz
+    slope_y = (R[0, 1] * nx + R[1, 1] * ny + R[2, 1]) / dz
+    px = cx + (q0[0] / q0[2] - cx) * sx                 # physical plane point, board frame
+    py = cy + (q0[1] / q0[2] - cy) * sy
+    hx, hy = px, py
+    for _ in range(BOW_ITERATIONS):
+        w = board_bow_mm(hx, hy, (cx, cy), view.bow_radius_mm, view.bow_mm)
+        hx, hy = px + w * slope_x, py + w * slope_y
+    return (hx - px) / sx, (hy - py) / sy
 
 
 def _inv2x2(J: np.ndarray) -> np.ndarray:
