@@ -53,9 +53,10 @@ from pipeline.simulation._site_errors import (
     draw_site_errors,
     first_order_lag,
     hysteresis,
-    ou_process,
     parse_errors,
+    pier_motion,
     random_walk,
+    refraction_series,
     yaw_creep,
 )
 
@@ -568,42 +569,6 @@ def _rois(scn: Scenario) -> dict[str, tuple[int, int, int, int]]:
     return rois
 
 
-def _pier(site: SiteErrors, R_wb: dict, t_wb: dict, board: Board, temp_c: np.ndarray,
-          applied_mm: np.ndarray) -> tuple[dict, np.ndarray]:
-    """The moving board's pier: a rotation about a pivot below the board, linear in the
-    temperature since capture 0, plus one step. Returns the per-capture board orientation (empty
-    without a pier) and the truth: the applied motion plus what the rotation does to the origin,
-    in the board frame at capture 0 (the contract's displacement)."""
-    if not site.pier_rad_per_c.any() and not site.pier_step_rad.any():
-        return {}, applied_mm
-    n = len(temp_c)
-    step_at = max(1, round(site.pier_step_fraction * n))
-    rv = (np.outer(temp_c - temp_c[0], site.pier_rad_per_c)
-          + np.outer(np.arange(n) >= step_at, site.pier_step_rad))
-    R_p = np.array([rotation_matrix(v) for v in rv])
-    R0, t0 = R_wb["moving"], t_wb["moving"]
-    centre_w = t0 + R0 @ (np.array([(board.cols - 1) / 2, (board.rows - 1) / 2, 0.0])
-                          * board.square_mm)
-    pivot_w = centre_w + np.array([0.0, site.pier_height_mm, 0.0])      # W: y is down
-    origin_w = t0 + applied_mm @ R0.T
-    moved_w = pivot_w + np.einsum("nij,nj->ni", R_p, origin_w - pivot_w)
-    return {"moving": R_p @ R0}, (moved_w - t0) @ R0
-
-
-def _refraction_series(site: SiteErrors, capture_us: np.ndarray, focal_px: float,
-                       seed: int) -> dict[str, np.ndarray]:
-    """Slow refraction per board and capture: (du_px, dv_px, scale), a path-common and a
-    per-board part of equal variance; mostly vertical (a vertical temperature gradient)."""
-    if site.refraction_rad <= 0 and site.refraction_scale <= 0:
-        return {}
-    t_s = (capture_us - capture_us[0]) / 1e6
-    rms = np.array([0.3 * site.refraction_rad * focal_px, site.refraction_rad * focal_px,
-                    site.refraction_scale]) / np.sqrt(2.0)
-    common = ou_process(t_s, 1.0, site.refraction_tau_s, _rng(seed, 9200), 3)
-    return {name: (common + ou_process(t_s, 1.0, site.refraction_tau_s, _rng(seed, 9201 + k), 3))
-            * rms for k, name in enumerate(("moving", "stationary"))}
-
-
 def make_scenario(name: str, *, captures: int | None = None, frames_per_capture: int | None = None,
                   seed: int = 0, noise: str = "default", color: str = "mono",
                   errors="none", magnitudes: ErrorMagnitudes = MAGNITUDES) -> Scenario:
@@ -655,7 +620,7 @@ def make_scenario(name: str, *, captures: int | None = None, frames_per_capture:
     true = replace(nominal, dist=(k1, k2, p1 + site.decentering[0], p2 + site.decentering[1],
                                   k3 + site.k3))
     temp = np.asarray(temp, dtype=float)
-    R_wb_capture, displacement = _pier(site, R_wb, t_wb, board, temp, displacement)
+    R_wb_capture, displacement = pier_motion(site, R_wb, t_wb, board, temp, displacement)
     mount_err_rad = np.radians(profile.mounting_error_deg) * _rng(seed, 13).normal(size=3)
     misalign = rotation_matrix(mount_err_rad)
     hours = (capture_time - START_US) / 3.6e9 + 8.0
@@ -672,7 +637,7 @@ def make_scenario(name: str, *, captures: int | None = None, frames_per_capture:
         t_wc_mm=t_wc, temperature_c=temp,
         seed=seed, color=color, R_wb=R_wb, t_wb0_mm=t_wb, R_wc_rest=R_wc_rest, motion=motion, light=light,
         schedule_every="10min" if longterm else None, errors=site, R_wb_capture=R_wb_capture,
-        refraction=_refraction_series(site, capture_time, true.fx, seed),
+        refraction=refraction_series(site, capture_time, true.fx, seed),
     )
     scn.rois = _rois(scn)
     return scn

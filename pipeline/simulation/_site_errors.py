@@ -13,6 +13,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from pipeline.core import Board, rotation_matrix
+
 ERROR_SOURCES: tuple[str, ...] = (
     "k3", "thin-prism", "decentering",                        # lens beyond the solver's model
     "board-scale", "board-flatness", "board-thermal",         # the printed boards
@@ -242,3 +244,39 @@ def yaw_creep(time_us: np.ndarray, start_us: int, amplitude_rad: float, tau_s: f
     """Logarithmic creep of the camera mount about its yaw axis since ``start_us``."""
     t_s = np.maximum((np.asarray(time_us, dtype=float) - float(start_us)) / 1e6, 0.0)
     return amplitude_rad * np.log1p(t_s / tau_s)
+
+
+def pier_motion(site: SiteErrors, R_wb: dict, t_wb: dict, board: Board, temp_c: np.ndarray,
+                applied_mm: np.ndarray) -> tuple[dict, np.ndarray]:
+    """The moving board's pier: a rotation about a pivot below the board, linear in the
+    temperature since capture 0, plus one step. Returns the per-capture board orientation (empty
+    without a pier) and the truth: the applied motion plus what the rotation does to the origin,
+    in the board frame at capture 0 (the contract's displacement)."""
+    if not site.pier_rad_per_c.any() and not site.pier_step_rad.any():
+        return {}, applied_mm
+    n = len(temp_c)
+    step_at = max(1, round(site.pier_step_fraction * n))
+    rv = (np.outer(temp_c - temp_c[0], site.pier_rad_per_c)
+          + np.outer(np.arange(n) >= step_at, site.pier_step_rad))
+    R_p = np.array([rotation_matrix(v) for v in rv])
+    R0, t0 = R_wb["moving"], t_wb["moving"]
+    centre_w = t0 + R0 @ (np.array([(board.cols - 1) / 2, (board.rows - 1) / 2, 0.0])
+                          * board.square_mm)
+    pivot_w = centre_w + np.array([0.0, site.pier_height_mm, 0.0])      # W: y is down
+    origin_w = t0 + applied_mm @ R0.T
+    moved_w = pivot_w + np.einsum("nij,nj->ni", R_p, origin_w - pivot_w)
+    return {"moving": R_p @ R0}, (moved_w - t0) @ R0
+
+
+def refraction_series(site: SiteErrors, capture_us: np.ndarray, focal_px: float,
+                      seed: int) -> dict[str, np.ndarray]:
+    """Slow refraction per board and capture: (du_px, dv_px, scale), a path-common and a
+    per-board part of equal variance; mostly vertical (a vertical temperature gradient)."""
+    if site.refraction_rad <= 0 and site.refraction_scale <= 0:
+        return {}
+    t_s = (capture_us - capture_us[0]) / 1e6
+    rms = np.array([0.3 * site.refraction_rad * focal_px, site.refraction_rad * focal_px,
+                    site.refraction_scale]) / np.sqrt(2.0)
+    common = ou_process(t_s, 1.0, site.refraction_tau_s, np.random.default_rng([seed, 9200]), 3)
+    return {name: (common + ou_process(t_s, 1.0, site.refraction_tau_s, np.random.default_rng([seed, 9201 + k]), 3))
+            * rms for k, name in enumerate(("moving", "stationary"))}
