@@ -21,6 +21,7 @@ from pipeline.estimation import get_method, method_names
 from pipeline.processing import export_csv, export_netcdf, write_report
 from pipeline.simulation import (
     CALIBRATION_VIEWS,
+    ERROR_SOURCES,
     PROFILES,
     SCENARIOS,
     make_scenario,
@@ -77,7 +78,7 @@ def cmd_simulate(args) -> int:
     try:
         scenario = make_scenario(args.scenario, captures=args.captures,
                                  frames_per_capture=args.frames, seed=args.seed, noise=args.noise,
-                                 color=args.color)
+                                 color=args.color, errors=args.errors)
     except (KeyError, ValueError) as exc:
         raise UserError(f"simulate {args.scenario}: {exc}") from None
     if args.calibration_views is not None and args.calibration_views < (0 if args.oracle else 1):
@@ -85,8 +86,10 @@ def cmd_simulate(args) -> int:
     out = write_archive(scenario, args.out, progress=_progress("rendering"), oracle=args.oracle,
                         calibration_views=args.calibration_views)
     kind = "oracle settings" if args.oracle else "blind: calibrate at import"
+    on = sorted(scenario.errors.enabled)
+    errors = "none" if not on else "all" if len(on) == len(ERROR_SOURCES) else ",".join(on)
     print(f"wrote {out} ({scenario.frame_time_us.size} frames, {len(scenario.capture_time_us)} "
-          f"captures; {kind})")
+          f"captures; {kind}; site errors: {errors})")
     return 0
 
 
@@ -230,6 +233,9 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--oracle", action="store_true",
                    help="write the simulator's true settings (intrinsics and sigmas, tilt.sigma_deg, "
                         "processing) and ROIs over every capture: experiments only, never a figure")
+    s.add_argument("--errors", default="all",
+                   help="site error sources on: all (default: the site-like world), none, or a "
+                        f"comma list of {', '.join(ERROR_SOURCES)} (docs/simulation.md)")
     s.set_defaults(func=cmd_simulate)
 
     s = sub.add_parser("acquire", help="run the campaign's ingest plugins into its store")

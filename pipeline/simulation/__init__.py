@@ -1,5 +1,6 @@
 """The simulator: frame renderer, colour filter array, noise profiles, scenario presets with
-their truth, the archive writer of ``hivbdm simulate`` and exact warp renders for detection tests.
+their truth, the site's error sources (docs/simulation.md), the archive writer of ``hivbdm
+simulate`` and exact warp renders for detection tests.
 """
 
 from pipeline.simulation._archive_writer import (
@@ -39,6 +40,13 @@ from pipeline.simulation._scenarios import (
     tilt_deg_many,
     user_rois,
 )
+from pipeline.simulation._site_errors import (
+    ERROR_SOURCES,
+    MAGNITUDES,
+    ErrorMagnitudes,
+    SiteErrors,
+    parse_errors,
+)
 from pipeline.simulation._warp import (
     SynthBoard,
     pose_homography,
@@ -51,13 +59,17 @@ __all__ = [
     "BLACK",
     "CALIBRATION_VIEWS",
     "CANTILEVER_MM",
+    "ERROR_SOURCES",
     "INK_RGB",
+    "MAGNITUDES",
     "PAPER_RGB",
     "PROFILES",
     "RESPONSE_RGB",
     "SCENARIOS",
     "TABLE_DISPLACEMENTS_MM",
     "WHITE",
+    "ErrorMagnitudes",
+    "SiteErrors",
     "SynthBoard",
     "background_texture",
     "burst_tilt_sigma_deg",
@@ -70,6 +82,7 @@ __all__ = [
     "make_scenario",
     "mosaic",
     "oracle_rois",
+    "parse_errors",
     "pose_homography",
     "render_radiance",
     "shimmer_field",
