@@ -7,11 +7,10 @@ product path (make_scenario → write_archive → import → process --method al
 
 Prints, per error configuration and method, the RMSE per axis over the non-reference captures
 pooled over the campaigns, and RMSE/σ (RMSE over the mean one-sigma) for the methods that
-report a sigma. The campaign.yaml each run processes holds only what a user would have: the
-archive writer's settings minus every value taken from the simulator's truth
-(``camera.intrinsics_sigma``, ``tilt.sigma_deg``, ``processing.slow_shimmer_ratio`` are removed,
-so the defaults apply); ``camera.intrinsics`` stays, and it is the configured lens (the 5-term
-model with the profile's calibration error), not the true one (docs/simulation.md).
+report a sigma. The archives are what `hivbdm simulate` writes by default, what a user has
+(`write_archive`'s blind default: no intrinsics, sigmas or processing settings, ROIs from the
+reference capture, a calibration/ folder that the import calibrates from): every sigma comes
+from the defaults and the data (docs/simulation.md).
 """
 
 from __future__ import annotations
@@ -25,26 +24,12 @@ import time
 from pathlib import Path
 
 import numpy as np
-import yaml
 
 from pipeline.acquisition import import_archive
 from pipeline.estimation import method_names
 from pipeline.processing import read_truth
 from pipeline.simulation import ERROR_SOURCES, make_scenario, write_archive
 from stores import CampaignStore
-
-ORACLE_KEYS = (("camera", "intrinsics_sigma"), ("tilt", "sigma_deg"),
-               ("processing", "slow_shimmer_ratio"))
-
-
-def user_campaign(path: Path) -> None:
-    """Strip the settings taken from the truth out of an archive's campaign.yaml, in place."""
-    campaign = yaml.safe_load(path.read_text())
-    for section, key in ORACLE_KEYS:
-        campaign.get(section, {}).pop(key, None)
-    if campaign.get("processing") == {}:
-        del campaign["processing"]
-    path.write_text(yaml.safe_dump(campaign, sort_keys=False, default_flow_style=None))
 
 
 def run_campaign(preset: str, seed: int, errors: str, captures: int, frames: int, noise: str,
@@ -56,8 +41,7 @@ def run_campaign(preset: str, seed: int, errors: str, captures: int, frames: int
     archive, store_path = work / tag, work / f"{tag}.zarr"
     scn = make_scenario(preset, captures=captures, frames_per_capture=frames, seed=seed,
                         noise=noise, errors=errors)
-    write_archive(scn, archive)
-    user_campaign(archive / "campaign.yaml")
+    write_archive(scn, archive)                   # blind: calibrated at import
     store = CampaignStore.create(str(store_path),
                                  campaign_yaml=(archive / "campaign.yaml").read_text())
     import_archive(archive, store)
@@ -123,8 +107,7 @@ def main(argv: list[str] | None = None) -> None:
     configs = (args.sources.split(",") if args.sources
                else ["none", "all"] if args.quick else ["none", *ERROR_SOURCES, "all"])
     print(f"sensitivity: {', '.join(presets)} x seeds 1-{seeds}, {captures} captures x {frames} "
-          f"frames, noise {args.noise}; campaign.yaml without intrinsics_sigma, tilt.sigma_deg, "
-          f"slow_shimmer_ratio (defaults apply)")
+          f"frames, noise {args.noise}; blind archives (calibrated at import, default settings)")
     print(f"{'errors':<17}{'method':<11}{'solved':>9}{'RMSE x mm':>10}{'y':>8}{'z':>8}"
           f"{'RMSE/σ x':>11}{'y':>7}{'z':>7}")
     work = Path(tempfile.mkdtemp(prefix="sensitivity-"))

@@ -357,18 +357,6 @@ def _sensitivity():
     return module
 
 
-def test_sensitivity_campaigns_carry_no_setting_from_the_truth(tmp_path):
-    import yaml
-
-    path = tmp_path / "campaign.yaml"
-    path.write_text(yaml.safe_dump(_scn(captures=2).campaign_dict()))
-    _sensitivity().user_campaign(path)
-    campaign = yaml.safe_load(path.read_text())
-    assert "intrinsics_sigma" not in campaign["camera"] and "intrinsics" in campaign["camera"]
-    assert "sigma_deg" not in campaign["tilt"] and "mounting" in campaign["tilt"]
-    assert "slow_shimmer_ratio" not in campaign.get("processing", {})
-
-
 @pytest.mark.slow
 def test_sensitivity_quick_runs_the_product_path(prefect_harness, capsys):
     """benchmarks/sensitivity.py --quick with every source on: one 3-capture campaign through
