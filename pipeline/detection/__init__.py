@@ -24,13 +24,18 @@ from pipeline.detection._search import (
     box_around,
     detect_target,
 )
+from pipeline.detection._systematic import (
+    corner_floor_px,
+    square_px_of,
+    systematic_floor_px,
+)
 from pipeline.detection._track import (
     Tracker,
 )
 
 # Recorded with the detections (store attrs ``detector_version``): bump it when a change to
 # detection changes the corners it finds, so stored detections are known to be stale.
-DETECTOR_VERSION = "1"
+DETECTOR_VERSION = "2"   # 2: edge lines from column centroids (was a band TLS fit)
 
 __all__ = [
     "DEFAULT_LUMINANCE",
@@ -45,7 +50,10 @@ __all__ = [
     "board_scale_sigma_px",
     "box_around",
     "canonical_order",
+    "corner_floor_px",
     "detect_target",
     "fit_homography",
     "luminance",
+    "square_px_of",
+    "systematic_floor_px",
 ]
