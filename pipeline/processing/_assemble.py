@@ -14,7 +14,7 @@ import numpy as np
 
 from pipeline.config import SLOW_SHIMMER_RATIO, Campaign
 from pipeline.core import Board, CaptureData, Detections, FrameStatus, Quality, Series, UserError
-from pipeline.detection import average_burst
+from pipeline.detection import average_burst, corner_floor_px
 
 PRIOR_DOF = 24           # weight (dof) of the campaign median in each capture's board-scale sigma
 TILT_SIGMA_LOOSE = 5.0   # tilt.sigma_deg over this many times the readings' burst scatter (or
@@ -128,10 +128,16 @@ def average_bursts(det: Detections, boards: Mapping[str, Board], burst_fps: floa
 
 def corner_sigmas_px(bursts: BurstMeans, slow_ratio: float = SLOW_SHIMMER_RATIO) -> dict[str, np.ndarray]:
     """Per target, the corner sigma (C,) of each capture: shrunk toward the campaign's, then
-    floored by the slow shimmer no burst averages."""
-    return {n: effective_corner_sigma_px(shrunk_sigma_px(s, bursts.board_dof[n]),
-                                         bursts.frames_used_by[n], slow_ratio)
-            for n, s in bursts.frame_board_sigma_px.items()}
+    floored by the slow shimmer no burst averages, and by the detector's own systematic error
+    for the board's square size (``corner_floor_px``, 8-bit figures: common to a burst, added
+    in quadrature; docs/detection.md)."""
+    out = {}
+    for n, s in bursts.frame_board_sigma_px.items():
+        sigma = effective_corner_sigma_px(shrunk_sigma_px(s, bursts.board_dof[n]),
+                                          bursts.frames_used_by[n], slow_ratio)
+        floor = corner_floor_px(bursts.corners_px[n])
+        out[n] = np.where(np.isfinite(floor), np.hypot(sigma, floor), sigma)
+    return out
 
 
 def burst_scatter_sigma_deg(t_us: np.ndarray, tilt_deg: np.ndarray, t0: np.ndarray,
