@@ -145,6 +145,15 @@ def _fit_lines(patch: _Patch, gx, gy, dirs):
     return normal, normal[:, 0] * mx + normal[:, 1] * my, ok
 
 
+def _row_median(v: np.ndarray, mask: np.ndarray) -> np.ndarray:
+    """Median (N,) of each row of ``v`` (N, I) over its ``mask``ed entries (0 where none), by sorting."""
+    n = mask.sum(1)
+    srt = np.sort(np.where(mask, v, np.inf), axis=1)
+    lo = np.take_along_axis(srt, np.maximum((n - 1) // 2, 0)[:, None], 1)[:, 0]
+    hi = np.take_along_axis(srt, np.maximum(n // 2, 0)[:, None], 1)[:, 0]
+    return np.where(n > 0, 0.5 * (lo + np.where(n > 1, hi, lo)), 0.0)
+
+
 def _line_fit(x: np.ndarray, y: np.ndarray, w: np.ndarray):
     """Weighted least-squares lines y = a + b x per row of (N, I): a (N,), b (N,), ok (N,)."""
     sw = w.sum(1)
@@ -232,8 +241,7 @@ def _fit_lines_centroid(p0, dirs, gx, gy, window, half_px=CENTROID_HALF_PX):
     g -= _light_trend(g, (j + S) / (2 * S))
     use &= inside.all(2)
     contrast = g.sum(2)                                               # signed step per column
-    typical = np.array([np.median(np.abs(row[u])) if u.any() else 0.0 for row, u in zip(contrast, use)])
-    use &= np.abs(contrast) > MIN_CONTRAST * typical[:, None]   # missed the edge, or a shadow on it
+    use &= np.abs(contrast) > MIN_CONTRAST * _row_median(np.abs(contrast), use)[:, None]  # no edge, or a shadow
     safe = np.where(use, contrast, 1.0)
     c = (g * (n_abs - p_minor[:, None, None])).sum(2) / safe          # minor offset from corner
     spread = (g * (n_abs - p_minor[:, None, None] - c[:, :, None]) ** 2).sum(2) / safe
@@ -241,8 +249,7 @@ def _fit_lines_centroid(p0, dirs, gx, gy, window, half_px=CENTROID_HALF_PX):
     c = np.where(use, c, 0.0)
     a, b, ok = _line_fit(rel, c, np.where(use, np.abs(contrast), 0.0))
     res = np.abs(c - a[:, None] - b[:, None] * rel)
-    typical = np.array([np.median(r[u]) if u.any() else 0.0 for r, u in zip(res, use)])
-    use &= res <= np.maximum(MAX_COLUMN_RESIDUAL_PX, 5 * 1.4826 * typical[:, None])  # occluder
+    use &= res <= np.maximum(MAX_COLUMN_RESIDUAL_PX, 5 * 1.4826 * _row_median(res, use)[:, None])  # occluder
     a, b, ok = _line_fit(rel, c, np.where(use, np.abs(contrast), 0.0))
     ok &= use.sum(1) >= np.maximum(6, MIN_COVERAGE * expected)                    # else: hidden
     norm = np.sqrt(1 + b**2)
