@@ -2,9 +2,9 @@
 
 Renders: the presets' target board (5×4, 31.75 mm squares at 9.75 m, ~34 px) ray cast by the
 simulator's renderer, no shimmer, no noise, the `default` blur, quantised to 8 bits, at 3×3
-sub-pixel phases. benchmarks/detector_systematics.py measured the refiner at 0.0010–0.0015 px
-RMS there (the band-TLS fit before it: 0.0044–0.0049 px; SB ACCURACY 0.019 px); the bounds
-below are 2× the worst measured.
+sub-pixel phases. benchmarks/detector_systematics.py measured the refiner at 0.0011–0.0014 px
+RMS on the presets' boards there (the band-TLS fit before it: 0.0040–0.0044 px; SB ACCURACY
+0.018–0.019 px) and its locking at ≤ 0.0002 px; the bounds below are 2× and 5× those.
 """
 
 from __future__ import annotations
