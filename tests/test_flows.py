@@ -9,6 +9,7 @@ from pipeline import processing as process
 from pipeline.acquisition import import_archive
 from pipeline.config import ConfigError, parse_campaign
 from pipeline.core import UserError
+from pipeline.detection import corner_floor_px
 from pipeline.processing import burst_scatter_sigma_deg, tilt_sigma_note
 from pipeline.processing.flows import process_flow
 from pipeline.simulation import make_scenario, write_archive
@@ -136,7 +137,9 @@ def test_slow_shimmer_ratio_sets_the_corner_sigma_floor(small_store):
         raw = yaml.safe_load(text)
         raw.setdefault("processing", {})["slow_shimmer_ratio"] = rho
         c = parse_campaign(yaml.safe_dump(raw), "rho.yaml", validate_plugins=False)
-        sig[rho] = process.assemble(store, c).data.corner_sigma_px["moving"]
+        data = process.assemble(store, c).data
+        floor = corner_floor_px(data.corners_px["moving"])     # the detector's, added in quadrature
+        sig[rho] = np.sqrt(data.corner_sigma_px["moving"] ** 2 - floor**2)
     np.testing.assert_allclose(sig[0.3] / sig[0.5], np.sqrt((0.5 + 0.09) / (0.5 + 0.25)), rtol=1e-9)
 
 
