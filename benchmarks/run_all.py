@@ -11,8 +11,8 @@ import sys
 import time
 from pathlib import Path
 
-ORDER = ["render", "store", "detect", "bayer", "burst_sigma", "accuracy", "graph_variants", "pipeline_accuracy",
-         "sensitivity",
+ORDER = ["render", "store", "detect", "bayer", "detector_systematics", "burst_sigma", "accuracy",
+         "graph_variants", "pipeline_accuracy", "sensitivity",
          "incremental", "ingest", "series_ingest", "memory", "soak", "serve", "longterm_serve"]
 
 
