@@ -93,13 +93,28 @@ def cmd_import(args) -> int:
 
 
 def cmd_process(args) -> int:
-    from pipeline.processing.flows import run_process
+    from pipeline.config import load_fleet
+    from pipeline.processing.flows import run_fleet, run_process
 
-    summary = run_process(args.store, method=args.method, reference=args.reference,
-                          force=args.force, config=args.config, name=args.name,
-                          current=True if args.current else None)
-    print(summary)
-    return 0
+    stores, executor = list(args.store or []), {}
+    if args.fleet:
+        fleet_stores, executor = load_fleet(args.fleet)
+        stores += fleet_stores
+    if not stores:
+        raise UserError("process: give --store STORE (repeatable) or --fleet FILE")
+    executor.update({k: v for k, v in (("executor", args.executor),
+                                       ("dask_address", args.dask_address),
+                                       ("dask_workers", args.dask_workers)) if v is not None})
+    options = {"method": args.method, "reference": args.reference, "force": args.force,
+               "config": args.config, "name": args.name,
+               "current": True if args.current else None, "executor": executor or None}
+    if len(stores) == 1 and not args.fleet:
+        print(run_process(stores[0], **options))
+        return 0
+    lines, code = run_fleet(stores, **options)
+    for line in lines:
+        print(redact_urls(line))
+    return code
 
 
 def cmd_export(args) -> int:
@@ -229,7 +244,9 @@ def build_parser() -> argparse.ArgumentParser:
 
     s = sub.add_parser("process", help="detection, solve and composition", epilog=_methods_epilog(),
                        formatter_class=argparse.RawDescriptionHelpFormatter)
-    s.add_argument("--store", required=True)
+    s.add_argument("--store", action="append",
+                   help="campaign store; repeat for several (one summary line each)")
+    s.add_argument("--fleet", help="YAML file listing stores (docs/fleet.md)")
     s.add_argument("--method", default="graph", choices=(*method_names(), "all"))
     s.add_argument("--reference", type=int, help="reference capture (default: campaign's)")
     s.add_argument("--force", action="store_true", help="redo detection and solving")
@@ -239,6 +256,11 @@ def build_parser() -> argparse.ArgumentParser:
                                   "and does not become current unless --current)")
     s.add_argument("--current", action="store_true",
                    help="make a named or --config version the current result")
+    s.add_argument("--executor", choices=("local", "dask"),
+                   help="where detection runs (default: the campaign's processing.executor)")
+    s.add_argument("--dask-address", help="Dask scheduler, tcp://host:8786 (with --executor dask)")
+    s.add_argument("--dask-workers", type=int,
+                   help="workers of a temporary LocalCluster (without --dask-address)")
     s.set_defaults(func=cmd_process)
 
     s = sub.add_parser("export", help="write results as CSV or NetCDF")

@@ -213,6 +213,17 @@ class ProcessingModel(_Strict):
     keep_versions: int = Field(20, ge=0)   # unnamed result versions kept per method (named, current: always)
     incremental: bool = True              # solve only new captures when the current result allows
     overlap_captures: int = Field(8, ge=0)   # incremental: solved captures re-solved with the new
+    detect_range_captures: int = Field(20, ge=1)   # captures per detection range (docs/cluster.md)
+    executor: Literal["local", "dask"] = "local"   # where detection ranges run: this process, or Dask
+    dask_address: str | None = Field(None, min_length=1)   # a running scheduler, tcp://host:8786
+    dask_workers: int = Field(2, ge=1)    # without dask_address: a temporary LocalCluster of these
+    dask_processes: bool = True           # LocalCluster workers as processes (false: threads)
+
+    @model_validator(mode="after")
+    def _dask_keys(self):
+        if self.executor != "dask" and self.dask_address is not None:
+            raise ValueError("dask_address: only with executor: dask")
+        return self
 
     @field_validator("methods")
     @classmethod
@@ -583,3 +594,47 @@ def load_campaign(path: str | Path, validate_plugins: bool = True) -> Campaign:
     except UnicodeDecodeError as exc:
         raise ConfigError(str(path), "", f"not UTF-8 text (byte {exc.start})") from None
     return parse_campaign(text, str(path), path.parent, validate_plugins)
+
+
+# --- fleet file (docs/fleet.md) ------------------------------------------------------------
+
+class ExecutorModel(_Strict):
+    """Where detection runs, for every store of a fleet (the ``processing`` keys of that name)."""
+
+    executor: Literal["local", "dask"] | None = None
+    dask_address: str | None = Field(None, min_length=1)
+    dask_workers: int | None = Field(None, ge=1)
+    dask_processes: bool | None = None
+
+
+class FleetModel(_Strict):
+    """A fleet file: the campaign stores one ``hivbdm process --fleet`` run processes, in order."""
+
+    stores: list[str] = Field(min_length=1)
+    executor: ExecutorModel | None = None
+
+
+def load_fleet(path: str | Path) -> tuple[list[str], dict]:
+    """The stores of a fleet file (a local path relative to the file's folder is resolved
+    against it) and its executor keys ({} when none); ConfigError naming file, line, field."""
+    path = Path(path)
+    try:
+        text = path.read_text(encoding="utf-8")
+    except OSError as exc:
+        raise ConfigError(str(path), "", f"cannot read: {exc.strerror or exc}") from None
+    except UnicodeDecodeError as exc:
+        raise ConfigError(str(path), "", f"not UTF-8 text (byte {exc.start})") from None
+    root, raw = _load_yaml(text, str(path))
+    if not isinstance(raw, dict):
+        raise ConfigError(str(path), "", "expected a mapping with a 'stores' list")
+    try:
+        fleet = FleetModel.model_validate(raw)
+    except ValidationError as exc:
+        err = exc.errors()[0]
+        loc = tuple(err["loc"])
+        raise ConfigError(str(path), ".".join(map(str, loc)), _explain(err),
+                          line_of(root, loc)) from None
+    stores = [s if "://" in s or Path(s).is_absolute() else str(path.parent / s)
+              for s in fleet.stores]
+    executor = {} if fleet.executor is None else fleet.executor.model_dump(exclude_none=True)
+    return stores, executor

@@ -30,7 +30,7 @@ from pipeline.core import (
     config_hash,
     redact,
 )
-from pipeline.detection import DETECTOR_VERSION, TargetSpec, Tracker, luminance
+from pipeline.detection import DETECTOR_VERSION
 from pipeline.estimation import (
     INTRINSICS_ATTR,
     MissingDependencyError,
@@ -51,11 +51,17 @@ from pipeline.processing._incremental import (
     plan_kind,
     range_attrs,
 )
+from pipeline.processing._ranges import (
+    DetectRange,
+    append_range,
+    detect_range,
+    plan_ranges,
+    stored_seed,
+    target_specs,
+)
 from stores import CampaignStore
 
 log = logging.getLogger("hivbdm.process")
-
-SEED_CAPTURES = 20   # the tracker starts from the last detection of a target in these captures
 
 
 @dataclass(frozen=True, eq=False)
@@ -101,13 +107,6 @@ def load_campaign_for(store, config_path: str | None = None) -> tuple[Campaign, 
     return parse_campaign(text, name, validate_plugins=False), redact(text)
 
 
-def target_specs(campaign: Campaign) -> list[TargetSpec]:
-    roles = campaign.roles()
-    return [TargetSpec(name=n, cols=t.cols, rows=t.rows, square_mm=t.square_mm,
-                       roi=tuple(t.roi) if t.roi else None, role=roles[n])
-            for n, t in campaign.targets.items()]
-
-
 def pending_detection(store) -> np.ndarray:
     """Frames (indices into raw/camera) not yet detected."""
     n = len(store.frame_index("camera"))
@@ -115,21 +114,6 @@ def pending_detection(store) -> np.ndarray:
     done = np.zeros(n, dtype=bool)
     done[frame[frame < n]] = True
     return np.flatnonzero(~done)
-
-
-def _seed_tracker(tracker, store, names: list[str]) -> None:
-    """Start tracking from the last detected positions (re-runs on a growing campaign); reads
-    the last captures' detections only."""
-    _, capture = store.detected()
-    if not len(capture):
-        return
-    det = store.read_detections(captures=np.unique(capture)[-SEED_CAPTURES:])
-    for j, name in enumerate(det.targets):
-        if name not in names:
-            continue
-        ok = np.flatnonzero(det.status[:, j] <= FrameStatus.PARTIAL)
-        if len(ok):
-            tracker.seed(name, det.corners_px[ok[-1], j])
 
 
 def frames_color_filter(store, campaign: Campaign) -> str | None:
@@ -142,46 +126,24 @@ def frames_color_filter(store, campaign: Campaign) -> str | None:
     return stored
 
 
-def detect_frames(store, campaign: Campaign, frames: np.ndarray, batch: int = 10) -> dict[str, int]:
-    """Detect both targets in the given frames (in order) and append the detections."""
-    specs = target_specs(campaign)
-    names = [s.name for s in specs]
-    tracker = Tracker(specs, (campaign.camera.height, campaign.camera.width))
-    _seed_tracker(tracker, store, names)
-    index = store.frame_index("camera")
+def detection_ranges(store, campaign: Campaign, frames: np.ndarray) -> list[DetectRange]:
+    """``frames`` cut into the campaign's detection ranges (``processing.detect_range_captures``
+    captures each), the first started from the store's last detections (``_ranges``)."""
+    names = [s.name for s in target_specs(campaign)]
+    return plan_ranges(frames, store.frame_index("camera").capture,
+                       campaign.processing.detect_range_captures, stored_seed(store, names))
+
+
+def detect_frames(store, campaign: Campaign, frames: np.ndarray) -> dict[str, int]:
+    """Detect every target in the given frames, range by range in this process, appending each
+    range's detections; the counts per ``FrameStatus`` name."""
     pattern = frames_color_filter(store, campaign)
-    kmax = max(s.cols * s.rows for s in specs)
     counts = {s.name: 0 for s in FrameStatus}
-    rows: list[tuple] = []
-
-    def flush() -> None:
-        if not rows:
-            return
-        idx, corners, status, resid = zip(*rows)
-        idx = np.asarray(idx)
-        store.append_detections(idx, index.time_us[idx], index.capture[idx], names,
-                                np.stack(corners).astype(np.float32), np.stack(status).astype(np.int8),
-                                np.stack(resid).astype(np.float32),
-                                detector_version=DETECTOR_VERSION)
-        rows.clear()
-
-    for i in frames:
-        i = int(i)
-        corners = np.full((len(names), kmax, 2), np.nan, dtype=np.float32)
-        status = np.full(len(names), FrameStatus.UNREADABLE, dtype=np.int8)
-        resid = np.full(len(names), np.nan, dtype=np.float32)
-        if index.status[i] == FrameStatus.OK:
-            found = tracker.detect(luminance(store.read_frame("camera", i), pattern))
-            for j, name in enumerate(names):
-                d = found[name]
-                corners[j, : len(d.corners_px)] = d.corners_px
-                status[j], resid[j] = int(d.status), d.residual_px
-        for s in status:
-            counts[FrameStatus(int(s)).name] += 1
-        rows.append((i, corners, status, resid))
-        if len(rows) >= batch:
-            flush()
-    flush()
+    for rng in detection_ranges(store, campaign, frames):
+        det = detect_range(store, campaign, rng, pattern)
+        append_range(store, det)
+        for k, v in det.counts().items():
+            counts[k] += v
     return counts
 
 

@@ -13,6 +13,7 @@ from __future__ import annotations
 import os
 import threading
 import time
+from dataclasses import replace
 from pathlib import Path
 
 os.environ.setdefault("PREFECT_SERVER_ANALYTICS_ENABLED", "false")
@@ -28,12 +29,17 @@ from pipeline.processing import (
     MODES,
     UP_TO_DATE,
     AssembledCaptures,
+    DetectRange,
     LoadedRun,
+    RangeDetections,
     RunPlan,
+    append_range,
     assemble,
     check_alerts,
     check_methods,
-    detect_frames,
+    detect_range,
+    detection_ranges,
+    frames_color_filter,
     load_campaign_for,
     open_run,
     plan_run,
@@ -45,8 +51,6 @@ from pipeline.processing import (
 )
 from stores import CampaignStore
 
-DETECT_BATCH_FRAMES = 200   # frames per detection task: bounded memory, visible progress
-
 
 @task(name="load", cache_policy=NO_CACHE)
 def load_task(store_path: str, config_path: str | None, force: bool) -> LoadedRun:
@@ -54,8 +58,12 @@ def load_task(store_path: str, config_path: str | None, force: bool) -> LoadedRu
 
 
 @task(name="detect", cache_policy=NO_CACHE)
-def detect_task(run: LoadedRun, frames: np.ndarray) -> dict[str, int]:
-    return detect_frames(run.store, run.campaign, frames)
+def detect_task(store: CampaignStore | str, campaign, rng: DetectRange,
+                color_filter: str | None) -> RangeDetections:
+    """One detection range; on a Dask worker ``store`` is the store's path, opened read-only."""
+    if isinstance(store, str):
+        store = CampaignStore.open(store, mode="r")
+    return detect_range(store, campaign, rng, color_filter)
 
 
 @task(name="plan", cache_policy=NO_CACHE)
@@ -112,23 +120,23 @@ def alerts_task(store_path: str, run: LoadedRun | None) -> list[str]:
 def process_flow(store_path: str, methods: list[str], reference: int | None = None,
                  force: bool = False, config_path: str | None = None,
                  mode: str = "auto", report_dir: str | None = None,
-                 version_name: str | None = None, current: bool | None = None) -> list[str]:
+                 version_name: str | None = None, current: bool | None = None,
+                 executor: dict | None = None) -> list[str]:
     """Detect every frame not yet detected, then solve and store each method as a new result
     version: only the new captures when its current result allows (``mode="auto"``), else
     (``"batch"``) all; named, and not current, for an override config unless ``current``.
-    With ``report_dir``, refresh the field report there once the results are stored."""
+    With ``report_dir``, refresh the field report there once the results are stored.
+    ``executor``: ``processing`` keys (``executor``, ``dask_address``, ``dask_workers``,
+    ``dask_processes``) overriding the campaign's for this run: where detection runs, which
+    never changes what it finds."""
     logger = get_run_logger()
     version_name, current = version_policy(config_path, version_name, current)
     _exit_with_serve()
     run = None
     try:
-        run = load_task(store_path, config_path, force)
+        run = with_executor(load_task(store_path, config_path, force), executor)
         _name_run(run)
-        logger.info("%d frames to detect", len(run.pending))
-        for start in range(0, len(run.pending), DETECT_BATCH_FRAMES):
-            batch = run.pending[start: start + DETECT_BATCH_FRAMES]
-            counts = detect_task(run, batch)
-            logger.info("detected frames %d–%d: %s", batch[0], batch[-1], counts)
+        _detect(run)
         lines = []
         plans = {m: plan_task(run, m, reference, mode, force) for m in methods}
         assembled = assemble_task(run, reference) if BATCH in {p.kind for p in plans.values()} else None
@@ -150,6 +158,84 @@ def process_flow(store_path: str, methods: list[str], reference: int | None = No
     if report_dir and lines:
         _refresh_report(store_path, report_dir, mode)
     return lines
+
+
+EXECUTOR_KEYS = ("executor", "dask_address", "dask_workers", "dask_processes")
+
+
+def with_executor(run: LoadedRun, executor: dict | None) -> LoadedRun:
+    """``run`` with its campaign's executor keys overridden (validated like the campaign's)."""
+    if not executor:
+        return run
+    unknown = set(executor) - set(EXECUTOR_KEYS)
+    if unknown:
+        raise UserError(f"executor: unknown keys {sorted(unknown)}; known: {list(EXECUTOR_KEYS)}")
+    proc = run.campaign.processing
+    proc = type(proc).model_validate({**proc.model_dump(), **executor})
+    return replace(run, campaign=run.campaign.model_copy(update={"processing": proc}))
+
+
+def _detect(run: LoadedRun) -> None:
+    """Detect the run's pending frames range by range (``processing.detect_range_captures``):
+    in this process, or all ranges at once on Dask (``processing.executor``); either way each
+    range's rows are appended in range order as soon as it and every range before it are done."""
+    logger = get_run_logger()
+    ranges = detection_ranges(run.store, run.campaign, run.pending)
+    proc = run.campaign.processing
+    logger.info("%d frames to detect in %d ranges (%s)", len(run.pending), len(ranges),
+                proc.executor)
+    if not ranges:
+        return
+    pattern = frames_color_filter(run.store, run.campaign)
+    capture = run.store.frame_index("camera").capture
+    if proc.executor == "dask":
+        done = _detect_on_dask(run, ranges, pattern)
+    else:
+        done = (detect_task(run.store, run.campaign, rng, pattern) for rng in ranges)
+    for rng, det in zip(ranges, done):
+        append_range(run.store, det)
+        logger.info("detected %s: %s", rng.label(capture), det.counts())
+
+
+def _detect_on_dask(run: LoadedRun, ranges: list[DetectRange], color_filter: str | None):
+    """Every range submitted through prefect-dask's ``DaskTaskRunner`` (the campaign's
+    ``dask_address``, or a temporary LocalCluster of ``dask_workers``); yields the results in
+    range order. Workers open the store by its path: it must be reachable from them."""
+    from prefect.settings import PREFECT_API_URL, temporary_settings
+
+    proc = run.campaign.processing
+    settings = {}
+    if not PREFECT_API_URL.value():              # the temporary server: workers report to it too
+        from prefect.server.api.server import SubprocessASGIServer
+
+        server = SubprocessASGIServer()
+        if server.running:
+            settings = {PREFECT_API_URL: server.api_url}
+    path = worker_path(run.store.path)
+    with temporary_settings(settings), dask_task_runner(proc) as runner:
+        futures = [runner.submit(detect_task, {"store": path, "campaign": run.campaign,
+                                               "rng": rng, "color_filter": color_filter})
+                   for rng in ranges]
+        for future in futures:
+            yield future.result()
+
+
+def dask_task_runner(proc):
+    """prefect-dask's runner for a campaign's ``processing`` section (one thread per worker:
+    OpenCV's detection is the work, one range per core)."""
+    from prefect_dask import DaskTaskRunner
+
+    if proc.dask_address:
+        return DaskTaskRunner(address=proc.dask_address)
+    loopback = {"host": "127.0.0.1"} if proc.dask_processes else {}   # threads talk in-process
+    return DaskTaskRunner(cluster_kwargs={
+        "n_workers": proc.dask_workers, "threads_per_worker": 1, "processes": proc.dask_processes,
+        "dashboard_address": "127.0.0.1:0", **loopback})
+
+
+def worker_path(store_path: str) -> str:
+    """The store path as a worker must open it: absolute for a local store, else unchanged."""
+    return store_path if "://" in store_path else os.path.abspath(store_path)
 
 
 REPORT_REFRESH_S = 300.0   # a report younger than this is not redrawn (serve runs every capture)
@@ -233,19 +319,76 @@ def _log_run(store_path: str, run: LoadedRun | None, kind: str, message: str) ->
 
 def run_process(store_path: str, *, method: str = "graph", reference: int | None = None,
                 force: bool = False, config: str | None = None, name: str | None = None,
-                current: bool | None = None, mode: str = "auto") -> str:
-    """What `hivbdm process` runs: the flow, and a short summary of what it did.
+                current: bool | None = None, mode: str = "auto",
+                executor: dict | None = None) -> str:
+    """What `hivbdm process` runs on one store: the flow, and a short summary of what it did.
 
-    A missing store, a bad campaign or a method the campaign cannot run is a user error
-    here, before Prefect starts its server (the flow then opens and parses once more)."""
+    A missing store, a bad campaign, a method the campaign cannot run or an unreachable Dask
+    scheduler is a user error here, before Prefect starts its server (the flow then opens and
+    parses once more)."""
     if mode not in MODES:
         raise UserError(f"mode must be one of {', '.join(MODES)}, got {mode!r}")
     methods = list(method_names()) if method == "all" else [method]
     store = CampaignStore.open(store_path, mode="r")
     campaign, _ = load_campaign_for(store, config)
     methods = check_methods(methods, campaign, explicit=method != "all")
+    check_executor(campaign.processing, executor, f"{store_path}: processing")
     return "\n".join(process_flow(store_path, methods, reference, force, config, mode,
-                                   version_name=name, current=current))
+                                   version_name=name, current=current, executor=executor))
+
+
+def run_fleet(store_paths: list[str], **options) -> tuple[list[str], int]:
+    """`hivbdm process` on several stores, one after another, each its own flow run: one line
+    per store (``STORE: ok: ...`` or ``STORE: failed: ...``); a failure does not stop the
+    others. The exit code: 0 all processed, 1 one failed other than by bad input, else 2."""
+    lines, codes = [], set()
+    for path in store_paths:
+        try:
+            summary = run_process(path, **options)
+            lines.append(f"{path}: ok: {'; '.join(summary.splitlines())}")
+        except UserError as exc:
+            lines.append(f"{path}: failed: {exc}")
+            codes.add(2)
+        except Exception as exc:  # noqa: BLE001 - one store's failure is its line, not the fleet's
+            lines.append(f"{path}: failed: {type(exc).__name__}: {exc}")
+            codes.add(1)
+    return lines, (1 if 1 in codes else 2 if codes else 0)
+
+
+def check_executor(proc, executor: dict | None, where: str) -> None:
+    """The executor a run will use, checked before any flow: known keys and values, the dask
+    extra installed, the scheduler at ``dask_address`` accepting connections (UserError)."""
+    import socket
+    from urllib.parse import urlsplit
+
+    from pydantic import ValidationError
+
+    unknown = set(executor or {}) - set(EXECUTOR_KEYS)
+    if unknown:
+        raise UserError(f"{where}: unknown executor keys {sorted(unknown)}")
+    try:
+        proc = type(proc).model_validate({**proc.model_dump(), **(executor or {})})
+    except ValidationError as exc:
+        err = exc.errors()[0]
+        raise UserError(f"{where}.{'.'.join(map(str, err['loc'])) or 'executor'}: "
+                        f"{err['msg']}") from None
+    if proc.executor != "dask":
+        return
+    try:
+        import distributed  # noqa: F401
+        import prefect_dask  # noqa: F401
+    except ImportError:
+        raise UserError(f"{where}.executor: dask needs the dask extra "
+                        "(pip install 'hivbdm[dask]')") from None
+    if proc.dask_address:
+        address = proc.dask_address if "://" in proc.dask_address else f"tcp://{proc.dask_address}"
+        parts = urlsplit(address)
+        try:
+            with socket.create_connection((parts.hostname, parts.port or 8786), timeout=5):
+                pass
+        except (OSError, ValueError) as exc:
+            raise UserError(f"{where}.dask_address: no Dask scheduler reachable at "
+                            f"{proc.dask_address} ({getattr(exc, 'strerror', None) or exc})") from None
 
 
 CAPTURE_COMMITTED = "hivbdm.capture.committed"   # the event acquisition emits under serve
