@@ -176,7 +176,29 @@ def cmd_campaign(args) -> int:
 
     if args.action == "serve":
         return campaign.serve(args.config, captures=args.captures)
+    if args.action == "deploy":
+        return cmd_deploy(args)
     return campaign.status(args.config, store=args.store)
+
+
+def cmd_deploy(args) -> int:
+    """The campaign's processing deployment on a work pool of a standing Prefect server."""
+    if not args.pool:
+        raise UserError("campaign deploy: give --pool NAME (a process work pool, docs/fleet.md)")
+    if not os.environ.get("PREFECT_API_URL"):
+        raise UserError("campaign deploy: needs a standing Prefect server: set PREFECT_API_URL "
+                        "(docs/fleet.md)")
+    from pipeline.processing.fleet import ensure_fleet_automations, pool_deployment
+
+    cfg = load_campaign(args.config, validate_plugins=False)
+    store = args.store or cfg.store
+    if not store:
+        raise UserError(f"{args.config}: store: no store (give --store)")
+    store = store if "://" in store else str(Path(store).resolve())
+    deployment = pool_deployment(cfg, store, args.pool, args.source)
+    print(f"deployed {cfg.name}-process ({deployment}) on work pool {args.pool!r} for {store}")
+    print(f"automations: {', '.join(ensure_fleet_automations())}")
+    return 0
 
 
 def cmd_demo(args) -> int:
@@ -285,10 +307,13 @@ def build_parser() -> argparse.ArgumentParser:
     s.set_defaults(func=cmd_report)
 
     s = sub.add_parser("campaign", help="scheduled multi-day campaigns")
-    s.add_argument("action", choices=("serve", "status"))
+    s.add_argument("action", choices=("serve", "status", "deploy"))
     s.add_argument("config")
     s.add_argument("--captures", type=int, help="serve: stop after N captures")
     s.add_argument("--store")
+    s.add_argument("--pool", help="deploy: the process work pool (docs/fleet.md)")
+    s.add_argument("--source", help="deploy: the folder holding hivbdm on every worker "
+                                    "(default: this checkout) or a git URL")
     s.set_defaults(func=cmd_campaign)
     return p
 

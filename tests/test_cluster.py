@@ -113,3 +113,21 @@ def test_fleet_file_resolves_relative_stores_and_names_a_bad_field(tmp_path):
     fleet.write_text("stores: []\n")
     with pytest.raises(ConfigError, match="stores"):
         load_fleet(fleet)
+
+
+def test_cluster_benchmark_quick_prints_its_tables(prefect_harness, twin_stores, tmp_path,
+                                                   capsys):
+    """benchmarks/cluster.py --quick on the rendered store (threads: no worker start-up)."""
+    import importlib.util
+    from pathlib import Path
+
+    path = Path(__file__).parents[1] / "benchmarks" / "cluster.py"
+    spec = importlib.util.spec_from_file_location("bench_cluster", path)
+    bench = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(bench)
+    assert bench.main(["--quick", "--store", twin_stores[0], "--work", str(tmp_path)]) == 0
+    out = capsys.readouterr().out
+    rows = [line.split() for line in out.splitlines() if line.startswith(("in-process", "dask "))]
+    assert [r[0:2] for r in rows] == [["in-process", "0"], ["dask", "1"], ["dask", "2"]]
+    assert all(r[-1] == "yes" for r in rows)            # bit for bit as in-process
+    assert "workers for 130,000 frames in 1 hour" in out

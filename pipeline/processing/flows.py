@@ -136,7 +136,7 @@ def process_flow(store_path: str, methods: list[str], reference: int | None = No
     try:
         run = with_executor(load_task(store_path, config_path, force), executor)
         _name_run(run)
-        _detect(run)
+        detect_pending(run)
         lines = []
         plans = {m: plan_task(run, m, reference, mode, force) for m in methods}
         assembled = assemble_task(run, reference) if BATCH in {p.kind for p in plans.values()} else None
@@ -175,7 +175,7 @@ def with_executor(run: LoadedRun, executor: dict | None) -> LoadedRun:
     return replace(run, campaign=run.campaign.model_copy(update={"processing": proc}))
 
 
-def _detect(run: LoadedRun) -> None:
+def detect_pending(run: LoadedRun) -> None:
     """Detect the run's pending frames range by range (``processing.detect_range_captures``):
     in this process, or all ranges at once on Dask (``processing.executor``); either way each
     range's rows are appended in range order as soon as it and every range before it are done."""
@@ -413,7 +413,8 @@ def report_dir_for(store_path: str) -> str | None:
     return str(path.with_name(f"{path.stem}-report"))
 
 
-def process_deployment(campaign, store_path: str, *, timezone: str = "UTC"):
+def process_deployment(campaign, store_path: str, *, timezone: str = "UTC",
+                       work_pool: str | None = None, source: str | None = None):
     """The campaign's processing deployment for ``serve``.
 
     Runs on the ``hivbdm.capture.committed`` events of this campaign (Reactive, threshold 1,
@@ -423,6 +424,8 @@ def process_deployment(campaign, store_path: str, *, timezone: str = "UTC"):
     catching a missed event, and nightly with ``mode="batch"`` (``schedule.batch_resolve_at``,
     host-local). One run at a time, later ones ENQUEUEd: a run queued behind a running one
     covers the captures committed during it (CANCEL_NEW would leave them to the next event).
+    With ``work_pool``, the same deployment is registered on that pool of a standing server
+    instead (``pipeline.processing.fleet``; ``source``: where the workers find this code).
     """
     import datetime as dt
 
@@ -443,9 +446,14 @@ def process_deployment(campaign, store_path: str, *, timezone: str = "UTC"):
         name=f"{campaign.name}: capture committed", expect={CAPTURE_COMMITTED},
         match={"prefect.resource.id": campaign_resource_id(campaign.name)},
         posture="Reactive", threshold=1, within=debounce, schedule_after=debounce)
-    return process_flow.to_deployment(
-        name=f"{campaign.name}-process", parameters=params, schedules=schedules,
-        triggers=[trigger], tags=campaign_tags(campaign.name),
-        concurrency_limit=ConcurrencyLimitConfig(
+    options = {
+        "name": f"{campaign.name}-process", "parameters": params, "schedules": schedules,
+        "triggers": [trigger], "tags": campaign_tags(campaign.name),
+        "concurrency_limit": ConcurrencyLimitConfig(
             limit=1, collision_strategy=ConcurrencyLimitStrategy.ENQUEUE),
-        description=f"hivbdm processing of campaign {campaign.name!r} ({store_path})")
+        "description": f"hivbdm processing of campaign {campaign.name!r} ({store_path})"}
+    if work_pool is None:
+        return process_flow.to_deployment(**options)
+    return process_flow.from_source(source, "pipeline/processing/flows.py:process_flow").deploy(
+        work_pool_name=work_pool, build=False, push=False, print_next_steps=False, **options)
+
