@@ -11,13 +11,13 @@ import pytest
 
 from tests.conftest import ROOT, run_cli
 
-HEAVY = ("gi", "pymodbus", "serial", "gtsam", "prefect")
+HEAVY = ("gi", "pymodbus", "serial", "gtsam", "prefect", "dask", "distributed", "prefect_dask")
 BUILTINS = {"replay", "synthetic", "synthetic-tilt", "synthetic-lvdt", "gige", "cx1", "lvdt-modbus"}
 
 
 def test_import_pipeline_stays_light():
     code = ("import sys, pipeline, pipeline.config, pipeline.cli, pipeline.core._geometry, "
-            "pipeline.processing._compose, pipeline.processing._steps, plugins.registry, plugins.base, stores; "
+            "pipeline.processing._compose, pipeline.processing._steps, pipeline.processing._ranges, plugins.registry, plugins.base, stores; "
             "from plugins.registry import available_plugins; available_plugins(); "
             f"print([m for m in {HEAVY!r} if m in sys.modules])")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT,
