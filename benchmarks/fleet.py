@@ -9,7 +9,7 @@ Everything binds 127.0.0.1; the server, its SQLite database (PostgreSQL in produ
 workers live in a temporary folder and are stopped at the end. Takes a few minutes (server
 start, a heartbeat timeout of ``--zombie-after`` seconds).
 
-    python benchmarks/fleet.py [--captures 6] [--frames 2] [--zombie-after 45]
+    python benchmarks/fleet.py [--quick | --captures 6 --frames 2] [--zombie-after 45]
 """
 
 from __future__ import annotations
@@ -93,9 +93,12 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--captures", type=int, default=6)
     ap.add_argument("--frames", type=int, default=2)
+    ap.add_argument("--quick", action="store_true", help="3 captures of 1 frame")
     ap.add_argument("--zombie-after", type=float, default=45.0,
                     help="seconds without heartbeat before a run is crashed (> 30)")
     args = ap.parse_args(argv)
+    if args.quick:
+        args.captures, args.frames = 3, 1
     work = Path(tempfile.mkdtemp(prefix="hivbdm-fleet-"))
     port = free_port()
     env = {**os.environ, "PREFECT_HOME": str(work / "prefect-home"),
@@ -154,7 +157,7 @@ def main(argv: list[str] | None = None) -> int:
                          lambda: _completed_rerun("fleet-a-process", first.id), 600)
         t_done = time.monotonic()
         wait_for("fleet-b completed", lambda: _state(runs["fleet-b"].id) == "COMPLETED", 600)
-        rows = _runs_table(workers)
+        rows, scheduled = _runs_table(workers)
         store = CampaignStore.open(stores["fleet-a"])
         frames, _ = store.detected()
         n_frames = len(store.frame_index("camera"))
@@ -165,6 +168,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"{'run':<34} {'tags':<30} {'state':<10} worker")
         for r in rows:
             print(f"{r[0]:<34} {r[1]:<30} {r[2]:<10} {r[3]}")
+        print(f"(and {scheduled} future runs of the campaigns' catch-up schedules, SCHEDULED)")
         print(f"\nkill -> crashed {t_crashed - t_kill:.0f} s (heartbeat {HEARTBEAT_S} s, zombie after "
               f"{args.zombie_after:.0f} s); crashed -> re-run completed {t_done - t_crashed:.0f} s "
               f"(run {rerun})")
@@ -232,22 +236,30 @@ def _completed_rerun(deployment_name: str, crashed_id):
     return done[0].name if done else None
 
 
-def _runs_table(workers: dict[int, str]) -> list[tuple[str, str, str, str]]:
-    """(name, tags, state, worker) of every flow run; the worker from the run's state messages
-    is not recorded by Prefect, so it is read from the workers' logs (the run id they submitted)."""
+def _runs_table(workers: dict[int, str]) -> tuple[list[tuple[str, str, str, str]], int]:
+    """(name, tags, state, worker) of every flow run that left SCHEDULED, and how many are still
+    scheduled (the catch-up interval's future runs). Prefect does not record which worker ran a
+    run: it is read from the workers' logs (submitting the run's id, not aborted)."""
     from prefect.client.orchestration import get_client
 
     with get_client(sync_client=True) as client:
         runs = client.read_flow_runs()
     logs = {name: (Path(os.environ["PREFECT_HOME"]).parent / f"{name}.log").read_text(
         errors="replace") for name in workers.values()}
-    rows = []
-    for r in sorted(runs, key=lambda r: r.created):
-        worker = ",".join(n for n, text in logs.items() if str(r.id) in text) or "-"
-        rows.append((r.name, ",".join(sorted(r.tags)), r.state.type.value if r.state else "",
-                     worker))
-    return rows
 
+    def ran(text: str, run_id) -> bool:
+        return (f"submitting flow run '{run_id}'" in text
+                and f"Aborted submission of flow run '{run_id}'" not in text)
+
+    rows, scheduled = [], 0
+    for r in sorted(runs, key=lambda r: r.created):
+        state = r.state.type.value if r.state else ""
+        if state == "SCHEDULED":
+            scheduled += 1
+            continue
+        worker = ",".join(n for n, text in logs.items() if ran(text, r.id)) or "-"
+        rows.append((r.name, ",".join(sorted(r.tags)), state, worker))
+    return rows, scheduled
 
 if __name__ == "__main__":
     sys.exit(main())

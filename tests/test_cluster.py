@@ -131,3 +131,25 @@ def test_cluster_benchmark_quick_prints_its_tables(prefect_harness, twin_stores,
     assert [r[0:2] for r in rows] == [["in-process", "0"], ["dask", "1"], ["dask", "2"]]
     assert all(r[-1] == "yes" for r in rows)            # bit for bit as in-process
     assert "workers for 130,000 frames in 1 hour" in out
+
+
+def test_executor_keys_are_checked_in_the_campaign(twin_stores):
+    from pipeline.config import parse_campaign
+    from pipeline.core import UserError
+    from pipeline.processing.flows import check_executor
+    from stores import CampaignStore
+
+    raw = yaml.safe_load(CampaignStore.open(twin_stores[0]).campaign_yaml())
+    raw["processing"] = {"dask_address": "tcp://127.0.0.1:8786"}
+    with pytest.raises(ConfigError, match="dask_address: only with executor: dask"):
+        parse_campaign(yaml.safe_dump(raw), "c.yaml", validate_plugins=False)
+    raw["processing"] = {"executor": "spark"}
+    with pytest.raises(ConfigError, match=r"processing\.executor"):
+        parse_campaign(yaml.safe_dump(raw), "c.yaml", validate_plugins=False)
+    proc = parse_campaign(CampaignStore.open(twin_stores[0]).campaign_yaml(), "c.yaml",
+                          validate_plugins=False).processing
+    assert proc.executor == "local" and proc.detect_range_captures == 2
+    with pytest.raises(UserError, match=r"S: processing\.dask_workers"):
+        check_executor(proc, {"executor": "dask", "dask_workers": 0}, "S: processing")
+    with pytest.raises(UserError, match="unknown executor keys"):
+        check_executor(proc, {"workers": 2}, "S: processing")

@@ -455,5 +455,6 @@ def process_deployment(campaign, store_path: str, *, timezone: str = "UTC",
     if work_pool is None:
         return process_flow.to_deployment(**options)
     return process_flow.from_source(source, "pipeline/processing/flows.py:process_flow").deploy(
-        work_pool_name=work_pool, build=False, push=False, print_next_steps=False, **options)
+        work_pool_name=work_pool, build=False, push=False, print_next_steps=False,
+        ignore_warnings=True, **options)
 
