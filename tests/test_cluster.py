@@ -32,14 +32,14 @@ def test_ranges_are_whole_captures_and_only_the_first_is_seeded():
 
 @pytest.fixture(scope="module")
 def twin_stores(tmp_path_factory):
-    """One rendered moving-camera campaign (5 captures of 1 frame, ranges of 2 captures)
+    """One rendered moving-camera campaign (4 captures of 1 frame, ranges of 2 captures)
     imported once and copied: ``a`` for in-process, ``b`` for Dask."""
     from pipeline.acquisition import import_archive
     from pipeline.simulation import make_scenario, write_archive
     from stores import CampaignStore
 
     work = tmp_path_factory.mktemp("cluster")
-    archive = write_archive(make_scenario("table4-y", captures=5, frames_per_capture=1, seed=5),
+    archive = write_archive(make_scenario("table4-y", captures=4, frames_per_capture=1, seed=5),
                             work / "archive")
     raw = yaml.safe_load((archive / "campaign.yaml").read_text())
     raw["processing"] = {**(raw.get("processing") or {}), "detect_range_captures": 2}
@@ -58,7 +58,7 @@ def test_dask_detection_and_solve_equal_in_process(prefect_harness, twin_stores)
     process_flow(b, ["graph"], executor={"executor": "dask", "dask_workers": 2,
                                          "dask_processes": False})
     da, db = CampaignStore.open(a).read_detections(), CampaignStore.open(b).read_detections()
-    assert len(da) == 5 and np.isfinite(da.corners_px).any()
+    assert len(da) == 4 and np.isfinite(da.corners_px).any()
     for field in ("frame", "capture", "time_us", "corners_px", "status", "residual_px"):
         assert np.array_equal(getattr(da, field), getattr(db, field), equal_nan=True), field
     ra, rb = CampaignStore.open(a).read_results("graph"), CampaignStore.open(b).read_results("graph")

@@ -347,12 +347,16 @@ def run_fleet(store_paths: list[str], **options) -> tuple[list[str], int]:
             summary = run_process(path, **options)
             lines.append(f"{path}: ok: {'; '.join(summary.splitlines())}")
         except UserError as exc:
-            lines.append(f"{path}: failed: {exc}")
+            lines.append(f"{path}: failed: {_one_line(str(exc))}")
             codes.add(2)
         except Exception as exc:  # noqa: BLE001 - one store's failure is its line, not the fleet's
-            lines.append(f"{path}: failed: {type(exc).__name__}: {exc}")
+            lines.append(f"{path}: failed: {type(exc).__name__}: {_one_line(str(exc))}")
             codes.add(1)
     return lines, (1 if 1 in codes else 2 if codes else 0)
+
+
+def _one_line(text: str) -> str:
+    return " ".join(text.split())
 
 
 def check_executor(proc, executor: dict | None, where: str) -> None:
