@@ -139,6 +139,29 @@ def run_row(base: str, work: Path, label: str, workers: int, *, threads: bool,
             "killed": killed}
 
 
+def one_range_difference(base: str, work: Path, ranged: str) -> str:
+    """Detect a copy in-process as one range (tracking through every frame, as before ranges)
+    and compare with the ranged detections: status equality and the largest corner change."""
+    from pipeline import processing as P
+    from stores import CampaignStore
+
+    copy = work / "run-one-range.zarr"
+    shutil.rmtree(copy, ignore_errors=True)
+    shutil.copytree(base, copy, ignore=shutil.ignore_patterns(".complete"))
+    store = CampaignStore.open(str(copy), mode="a")
+    store.clear_detections()
+    campaign, _ = P.load_campaign_for(store)
+    one = campaign.processing.model_copy(update={"detect_range_captures": 10**9})
+    P.detect_frames(store, campaign.model_copy(update={"processing": one}),
+                    P.pending_detection(store))
+    a, b = CampaignStore.open(str(copy)).read_detections(), CampaignStore.open(ranged).read_detections()
+    diff = np.abs(a.corners_px - b.corners_px).reshape(len(a), -1)
+    changed = int(np.sum(np.nanmax(diff, axis=1) > 0))
+    return (f"ranges of {campaign.processing.detect_range_captures} captures vs one range: status "
+            f"{'equal' if np.array_equal(a.status, b.status) else 'DIFFERENT'}, largest corner "
+            f"change {np.nanmax(diff):.4f} px, {changed} of {len(a)} frames changed at all")
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="4 captures x 1 frame, threads, no kill")
@@ -193,6 +216,8 @@ def main(argv: list[str] | None = None) -> int:
     print(f"{'frames/hour per worker core':<44} {per_hour:>10.0f}")
     print(f"{'2-worker efficiency (speed-up / 2)':<44} {efficiency:>10.2f}")
     print(f"{'workers for 130,000 frames in 1 hour':<44} {need:>10d}")
+    if not args.quick:
+        print("\n" + one_range_difference(base, work, rows[0]["path"]))
     return 0 if all(r["workers"] == 0 or same_detections(rows[0]["path"], r["path"])
                     for r in rows) else 1
 
