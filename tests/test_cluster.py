@@ -153,3 +153,15 @@ def test_executor_keys_are_checked_in_the_campaign(twin_stores):
         check_executor(proc, {"executor": "dask", "dask_workers": 0}, "S: processing")
     with pytest.raises(UserError, match="unknown executor keys"):
         check_executor(proc, {"workers": 2}, "S: processing")
+
+
+def test_process_and_deploy_refuse_missing_arguments(tmp_path, capsys, monkeypatch):
+    from pipeline.cli import main
+
+    assert main(["process"]) == 2
+    assert "give --store STORE (repeatable) or --fleet FILE" in capsys.readouterr().err
+    monkeypatch.delenv("PREFECT_API_URL", raising=False)
+    assert main(["campaign", "deploy", str(tmp_path / "c.yaml"), "--pool", "p"]) == 2
+    assert "needs a standing Prefect server: set PREFECT_API_URL" in capsys.readouterr().err
+    assert main(["campaign", "deploy", str(tmp_path / "c.yaml")]) == 2
+    assert "give --pool NAME" in capsys.readouterr().err
