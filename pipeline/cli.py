@@ -107,13 +107,28 @@ def cmd_import(args) -> int:
 
 
 def cmd_process(args) -> int:
-    from pipeline.processing.flows import run_process
+    from pipeline.config import load_fleet
+    from pipeline.processing.flows import run_fleet, run_process
 
-    summary = run_process(args.store, method=args.method, reference=args.reference,
-                          force=args.force, config=args.config, name=args.name,
-                          current=True if args.current else None)
-    print(summary)
-    return 0
+    stores, executor = list(args.store or []), {}
+    if args.fleet:
+        fleet_stores, executor = load_fleet(args.fleet)
+        stores += fleet_stores
+    if not stores:
+        raise UserError("process: give --store STORE (repeatable) or --fleet FILE")
+    executor.update({k: v for k, v in (("executor", args.executor),
+                                       ("dask_address", args.dask_address),
+                                       ("dask_workers", args.dask_workers)) if v is not None})
+    options = {"method": args.method, "reference": args.reference, "force": args.force,
+               "config": args.config, "name": args.name,
+               "current": True if args.current else None, "executor": executor or None}
+    if len(stores) == 1 and not args.fleet:
+        print(run_process(stores[0], **options))
+        return 0
+    lines, code = run_fleet(stores, **options)
+    for line in lines:
+        print(redact_urls(line))
+    return code
 
 
 def cmd_export(args) -> int:
@@ -175,7 +190,29 @@ def cmd_campaign(args) -> int:
 
     if args.action == "serve":
         return campaign.serve(args.config, captures=args.captures)
+    if args.action == "deploy":
+        return cmd_deploy(args)
     return campaign.status(args.config, store=args.store)
+
+
+def cmd_deploy(args) -> int:
+    """The campaign's processing deployment on a work pool of a standing Prefect server."""
+    if not args.pool:
+        raise UserError("campaign deploy: give --pool NAME (a process work pool, docs/fleet.md)")
+    if not os.environ.get("PREFECT_API_URL"):
+        raise UserError("campaign deploy: needs a standing Prefect server: set PREFECT_API_URL "
+                        "(docs/fleet.md)")
+    from pipeline.processing.fleet import ensure_fleet_automations, pool_deployment
+
+    cfg = load_campaign(args.config, validate_plugins=False)
+    store = args.store or cfg.store
+    if not store:
+        raise UserError(f"{args.config}: store: no store (give --store)")
+    store = store if "://" in store else str(Path(store).resolve())
+    deployment = pool_deployment(cfg, store, args.pool, args.source)
+    print(f"deployed {cfg.name}-process ({deployment}) on work pool {args.pool!r} for {store}")
+    print(f"automations: {', '.join(ensure_fleet_automations())}")
+    return 0
 
 
 def cmd_demo(args) -> int:
@@ -251,7 +288,9 @@ def build_parser() -> argparse.ArgumentParser:
 
     s = sub.add_parser("process", help="detection, solve and composition", epilog=_methods_epilog(),
                        formatter_class=argparse.RawDescriptionHelpFormatter)
-    s.add_argument("--store", required=True)
+    s.add_argument("--store", action="append",
+                   help="campaign store; repeat for several (one summary line each)")
+    s.add_argument("--fleet", help="YAML file listing stores (docs/fleet.md)")
     s.add_argument("--method", default="graph", choices=(*method_names(), "all"))
     s.add_argument("--reference", type=int, help="reference capture (default: campaign's)")
     s.add_argument("--force", action="store_true", help="redo detection and solving")
@@ -261,6 +300,11 @@ def build_parser() -> argparse.ArgumentParser:
                                   "and does not become current unless --current)")
     s.add_argument("--current", action="store_true",
                    help="make a named or --config version the current result")
+    s.add_argument("--executor", choices=("local", "dask"),
+                   help="where detection runs (default: the campaign's processing.executor)")
+    s.add_argument("--dask-address", help="Dask scheduler, tcp://host:8786 (with --executor dask)")
+    s.add_argument("--dask-workers", type=int,
+                   help="workers of a temporary LocalCluster (without --dask-address)")
     s.set_defaults(func=cmd_process)
 
     s = sub.add_parser("export", help="write results as CSV or NetCDF")
@@ -285,10 +329,13 @@ def build_parser() -> argparse.ArgumentParser:
     s.set_defaults(func=cmd_report)
 
     s = sub.add_parser("campaign", help="scheduled multi-day campaigns")
-    s.add_argument("action", choices=("serve", "status"))
+    s.add_argument("action", choices=("serve", "status", "deploy"))
     s.add_argument("config")
     s.add_argument("--captures", type=int, help="serve: stop after N captures")
     s.add_argument("--store")
+    s.add_argument("--pool", help="deploy: the process work pool (docs/fleet.md)")
+    s.add_argument("--source", help="deploy: the folder holding hivbdm on every worker "
+                                    "(default: this checkout) or a git URL")
     s.set_defaults(func=cmd_campaign)
     return p
 
