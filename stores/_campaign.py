@@ -52,6 +52,14 @@ class StoreNotFoundError(StoreError, FileNotFoundError):
     """No campaign store at the path given."""
 
 
+class CorruptFrameError(ValueError):
+    """Committed frames whose chunk fails its checksum (or cannot be decoded): never pixels."""
+
+    def __init__(self, section: str, frames: list[int], reason: str):
+        super().__init__(f"raw/{section}: frame(s) {frames} unreadable: {reason}")
+        self.section, self.frames, self.reason = section, frames, reason
+
+
 class CampaignStore:
     """One campaign's raw data, detections, results and events in a Zarr v3 group."""
 
@@ -227,10 +235,11 @@ class CampaignStore:
         codec = self.codec()
         if color_filter not in COLOR_FILTERS.values():
             raise ValueError(f"{gpath}: unknown colour filter {color_filter!r}")
-        group = self._new_group(gpath, "camera", {"codec": codec, "color_filter": color_filter or ""})
+        group = self._new_group(gpath, "camera", {"codec": codec, "color_filter": color_filter or "",
+                                                  "checksum": L.FRAME_CHECKSUM})
         P.create(group, "frames", (0, height, width), frames.dtype,
                 {"units": "1", "long_name": "pixel intensity (digital number)"},
-                ["frame", "y", "x"], chunks=(1, height, width), compressors=L.CODECS[codec]())
+                ["frame", "y", "x"], chunks=(1, height, width), compressors=L.frame_codecs(codec))
         P.create(group, "time", (0,), np.int64, L.time_attrs("host time of the frame"), ["frame"])
         P.create(group, "capture", (0,), np.int64, {"units": "1", "long_name": "capture (burst) index"},
                 ["frame"])
@@ -266,7 +275,8 @@ class CampaignStore:
         return self.read_frames(section, [index])[0]
 
     def read_frames(self, section: str, indices) -> np.ndarray:
-        """Committed frames (n, H, W) at ``indices``."""
+        """Committed frames (n, H, W) at ``indices``; CorruptFrameError names the frames whose
+        chunk fails its checksum or its decompression (no pixels of a damaged chunk are returned)."""
         group = self._group(f"raw/{section}")
         if group is None:
             raise KeyError(f"no camera section raw/{section}")
@@ -274,7 +284,19 @@ class CampaignStore:
         idx = np.atleast_1d(np.asarray(indices, dtype=np.int64))
         if idx.size and (idx.min() < 0 or idx.max() >= n):
             raise IndexError(f"frame index out of range 0..{n - 1}: {idx.tolist()}")
-        return group["frames"].get_orthogonal_selection((idx, slice(None), slice(None)))
+        frames = group["frames"]
+        try:
+            return frames.get_orthogonal_selection((idx, slice(None), slice(None)))
+        except (ValueError, RuntimeError) as exc:      # checksum mismatch, zstd/blosc errors
+            bad = []
+            for i in idx.tolist():
+                try:
+                    frames[i]
+                except (ValueError, RuntimeError):
+                    bad.append(i)
+            if not bad:
+                raise
+            raise CorruptFrameError(section, bad, f"{type(exc).__name__}: {exc}") from exc
 
     # ---- time series ---------------------------------------------------------------------
 

@@ -6,7 +6,7 @@ import importlib.metadata
 from datetime import UTC, datetime
 
 import numpy as np
-from zarr.codecs import BloscCodec, ZstdCodec
+from zarr.codecs import BloscCodec, Crc32cCodec, ZstdCodec
 
 from pipeline.core import config_hash
 
@@ -27,6 +27,13 @@ CODECS = {
     "none": lambda: None,
 }
 DEFAULT_CODEC = "zstd-1"
+FRAME_CHECKSUM = "crc32c"  # frames end with a CRC32C of their stored bytes: a damaged chunk is
+                           # an error on read, never pixels (groups created before: no checksum)
+
+
+def frame_codecs(codec: str) -> list:
+    """The bytes-to-bytes codecs of a frame chunk: the compressor, then the checksum."""
+    return [*(CODECS[codec]() or []), Crc32cCodec()]
 
 # (units, long_name) of the variables of the built-in sections.
 KNOWN_VARIABLES = {

@@ -51,7 +51,7 @@ from pipeline.processing._incremental import (
     plan_kind,
     range_attrs,
 )
-from stores import CampaignStore
+from stores import CampaignStore, CorruptFrameError
 
 log = logging.getLogger("hivbdm.process")
 
@@ -170,8 +170,9 @@ def detect_frames(store, campaign: Campaign, frames: np.ndarray, batch: int = 10
         corners = np.full((len(names), kmax, 2), np.nan, dtype=np.float32)
         status = np.full(len(names), FrameStatus.UNREADABLE, dtype=np.int8)
         resid = np.full(len(names), np.nan, dtype=np.float32)
-        if index.status[i] == FrameStatus.OK:
-            found = tracker.detect(luminance(store.read_frame("camera", i), pattern))
+        image = read_checked(store, i) if index.status[i] == FrameStatus.OK else None
+        if image is not None:
+            found = tracker.detect(luminance(image, pattern))
             for j, name in enumerate(names):
                 d = found[name]
                 corners[j, : len(d.corners_px)] = d.corners_px
@@ -183,6 +184,19 @@ def detect_frames(store, campaign: Campaign, frames: np.ndarray, batch: int = 10
             flush()
     flush()
     return counts
+
+
+def read_checked(store, i: int) -> np.ndarray | None:
+    """Frame ``i``'s pixels, or None when its chunk is damaged (failed checksum or decoding):
+    the frame is then detected as UNREADABLE, logged once (its detection row is written, so a
+    later run does not read it again) and counted (event ``camera``/``corrupt_frame``)."""
+    try:
+        return store.read_frame("camera", i)
+    except CorruptFrameError as exc:
+        message = f"frame {i}: chunk unreadable ({exc.reason[:200]}); flagged UNREADABLE, skipped"
+        log.warning("%s", message)
+        store.log_event("camera", "corrupt_frame", message)
+        return None
 
 
 def assemble(store, campaign: Campaign, reference: int | None = None,
