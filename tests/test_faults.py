@@ -62,3 +62,45 @@ def test_a_corrupted_frame_chunk_is_flagged_and_skipped_never_read_as_pixels(tmp
     assert counts["UNREADABLE"] == 2
     events = store.events("camera", "corrupt_frame")
     assert len(events) == 1 and "frame 1" in events[0]["message"]
+
+
+def test_serve_records_a_run_that_crashed_before_its_flow_started(tmp_path, prefect_harness):
+    """A flow-run process that dies before the flow's code runs logs nothing to the store:
+    serve's run monitor records Prefect's CRASHED state and the run_failed rule sees it."""
+    import io
+    import threading
+    import time
+
+    from prefect.client.orchestration import get_client
+    from prefect.states import Crashed, Pending
+
+    from pipeline.campaign._serve import Console, _Serve
+    from pipeline.processing.flows import campaign_tags, process_deployment
+
+    text = SMALL.replace("name: small", f"name: crash\nstore: {tmp_path / 's.zarr'}") + (
+        "processing: {methods: [target]}\n"
+        "alerts:\n  notify: ['json://127.0.0.1:1/closed']\n"
+        "  rules:\n    - {name: runs, kind: run_failed}\n")
+    campaign = parse_campaign(text, validate_plugins=False)
+    store = CampaignStore.create(campaign.store, campaign_yaml=text)
+    deployment_id = process_deployment(campaign, campaign.store).apply()
+    since = __import__("datetime").datetime.now(__import__("datetime").UTC)
+    with get_client(sync_client=True) as client:
+        run = client.create_flow_run_from_deployment(deployment_id, tags=campaign_tags("crash"))
+        client.set_flow_run_state(run.id, Pending(), force=True)
+        client.set_flow_run_state(run.id, Crashed(
+            message="Unexpected exception encountered when trying to load flow"), force=True)
+    out = io.StringIO()
+    serve = _Serve(campaign, store, Console(out))
+    monitor = threading.Thread(target=serve.monitor, args=(deployment_id, since), daemon=True)
+    monitor.start()
+    deadline = time.monotonic() + 20
+    while time.monotonic() < deadline and not store.events("process", "crashed"):
+        time.sleep(0.2)
+    time.sleep(2.5)                                     # a second poll must not record it again
+    serve.stop.set()
+    monitor.join(timeout=10)
+    crashed = store.events("process", "crashed")
+    assert len(crashed) == 1
+    assert "captures not yet loaded" in crashed[0]["message"] and "load flow" in crashed[0]["message"]
+    assert "alert raised: runs: processing run crashed" in out.getvalue()

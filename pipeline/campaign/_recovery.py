@@ -22,6 +22,7 @@ LEFT_STATES = ("PENDING", "RUNNING", "CANCELLING")
 @dataclass(frozen=True)
 class Recovery:
     crashed: list[str]          # names of the runs marked crashed
+    crashed_ids: list[str]      # their flow run ids (the run monitor does not record them again)
     dropped_late: int           # due scheduled runs replaced by one catch-up run
     queued: str | None          # id of the catch-up run
 
@@ -31,6 +32,15 @@ def crashed_message(run_name: str, state: str, fallback_range: str) -> str:
     found = _CAPTURES.search(run_name)
     captures = found.group(0) if found else fallback_range
     return f"{captures}: run {run_name!r} left {state} by a stopped serve; marked crashed"
+
+
+def died_message(run_name: str, state_message: str | None) -> str:
+    """Store event text for a run Prefect reports CRASHED (its process died, possibly before the
+    flow's code started, so the flow never logged it): its range when its name has one."""
+    found = _CAPTURES.search(run_name)
+    captures = found.group(0) if found else "captures not yet loaded"
+    why = " ".join((state_message or "no message").split())[:300]
+    return f"{captures}: run {run_name!r} crashed: {why}"
 
 
 def recover_runs(campaign_name: str, deployment_id, store, fallback_range: str,
@@ -50,7 +60,7 @@ def recover_runs(campaign_name: str, deployment_id, store, fallback_range: str,
 
     now = now or dt.datetime.now(dt.UTC)
     tag = campaign_tags(campaign_name)[-1]
-    crashed = []
+    crashed, crashed_ids = [], []
     with get_client(sync_client=True) as client:
         left = client.read_flow_runs(flow_run_filter=FlowRunFilter(
             tags=FlowRunFilterTags(all_=[tag]),
@@ -62,6 +72,7 @@ def recover_runs(campaign_name: str, deployment_id, store, fallback_range: str,
                                       force=True)
             store.log_event("process", "crashed", crashed_message(run.name, state, fallback_range))
             crashed.append(run.name)
+            crashed_ids.append(str(run.id))
         late = client.read_flow_runs(
             flow_run_filter=FlowRunFilter(
                 state=FlowRunFilterState(type=FlowRunFilterStateType(any_=[StateType.SCHEDULED])),
@@ -71,7 +82,7 @@ def recover_runs(campaign_name: str, deployment_id, store, fallback_range: str,
             client.delete_flow_run(run.id)
         queued = client.create_flow_run_from_deployment(
             deployment_id, state=Scheduled(), tags=campaign_tags(campaign_name))
-    return Recovery(crashed, len(late), str(queued.id))
+    return Recovery(crashed, crashed_ids, len(late), str(queued.id))
 
 
 def surplus_runs(waiting) -> list:

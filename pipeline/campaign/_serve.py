@@ -149,15 +149,18 @@ class _Serve:
 
     # ---- run monitor -----------------------------------------------------------------------
 
-    def monitor(self, deployment_id, since: dt.datetime) -> None:
+    def monitor(self, deployment_id, since: dt.datetime, recorded=()) -> None:
         """One line per finished run of the deployment; each distinct run warning once; at most
-        one waiting run besides the batch re-solves (``_recovery.drop_surplus_runs``)."""
+        one waiting run besides the batch re-solves (``_recovery.drop_surplus_runs``). A run
+        Prefect reports CRASHED (its process died, maybe before the flow's code started, which
+        then logged nothing) becomes a store event ``process``/``crashed`` and the alerts are
+        evaluated (rule ``run_failed``); ``recorded``: ids the recovery recorded already."""
         from prefect.client.orchestration import get_client
         from prefect.client.schemas.filters import (
             DeploymentFilter,
             DeploymentFilterId,
             FlowRunFilter,
-            FlowRunFilterStartTime,
+            FlowRunFilterEndTime,
             FlowRunFilterState,
             FlowRunFilterStateType,
             LogFilter,
@@ -166,9 +169,9 @@ class _Serve:
         )
         from prefect.client.schemas.objects import TERMINAL_STATES
 
-        from pipeline.campaign._recovery import drop_surplus_runs
+        from pipeline.campaign._recovery import died_message, drop_surplus_runs
 
-        seen: set = set()
+        seen: set = {str(i) for i in recorded}
         while not self.stop.wait(MONITOR_POLL_S):
             try:
                 with get_client(sync_client=True) as client:
@@ -179,14 +182,18 @@ class _Serve:
                                           "runs are dropped)")
                     runs = client.read_flow_runs(
                         flow_run_filter=FlowRunFilter(
-                            start_time=FlowRunFilterStartTime(after_=since),
+                            end_time=FlowRunFilterEndTime(after_=since),
                             state=FlowRunFilterState(type=FlowRunFilterStateType(
                                 any_=list(TERMINAL_STATES)))),
                         deployment_filter=DeploymentFilter(id=DeploymentFilterId(any_=[deployment_id])))
                     for run in sorted(runs, key=lambda r: r.end_time or since):
-                        if run.id in seen:
+                        if str(run.id) in seen:
                             continue
-                        seen.add(run.id)
+                        seen.add(str(run.id))
+                        if run.state.type.value == "CRASHED":
+                            self.store.log_event("process", "crashed",
+                                                 died_message(run.name, run.state.message))
+                            self.check_alerts(time.time_ns() // 1000)
                         logs = client.read_logs(LogFilter(flow_run_id=LogFilterFlowRunId(any_=[run.id]),
                                                           level=LogFilterLevel(ge_=30)))
                         for log in logs:
@@ -239,8 +246,8 @@ def serve_forever(campaign, store, console: Console | None = None) -> int:
                                      "stop_event": s.stop, "progress": s.progress,
                                      "on_commit": s.committed, "check_format": False}),
             threading.Thread(target=s.housekeeping, name="housekeeping", daemon=True),
-            threading.Thread(target=s.monitor, args=(deployment_id, started), name="run-monitor",
-                             daemon=True),
+            threading.Thread(target=s.monitor, args=(deployment_id, started, recovery.crashed_ids),
+                             name="run-monitor", daemon=True),
         ]
         for t in threads:
             t.start()
