@@ -104,3 +104,90 @@ def test_serve_records_a_run_that_crashed_before_its_flow_started(tmp_path, pref
     assert len(crashed) == 1
     assert "captures not yet loaded" in crashed[0]["message"] and "load flow" in crashed[0]["message"]
     assert "alert raised: runs: processing run crashed" in out.getvalue()
+
+
+class _NoiseCamera:
+    """A camera plugin of the contract (plugins.base) serving seeded 200×200 noise frames."""
+
+    def __new__(cls):
+        from plugins.base import CameraPlugin, Frame, PluginConfig, SensorContext, host_time_us
+
+        class NoiseCamera(CameraPlugin):
+            name = "test-noise"
+
+            def grab_burst(self, frames, fps):
+                out = []
+                for _ in range(frames):
+                    self.served += 1
+                    image = np.random.default_rng(self.served).integers(0, 255, (200, 200),
+                                                                        dtype=np.uint8)
+                    out.append(Frame(image, host_time_us(), camera_time_us=self.served))
+                return out
+
+        camera = NoiseCamera(PluginConfig(), SensorContext(section="camera"))
+        camera.served = 0
+        return camera
+
+
+@pytest.fixture
+def small_disk(tmp_path):
+    """A 3 MB tmpfs (root only): a real ENOSPC."""
+    import os
+    import subprocess
+
+    if os.geteuid() != 0:
+        pytest.skip("mounting a small tmpfs needs root")
+    mnt = tmp_path / "mnt"
+    mnt.mkdir()
+    if subprocess.run(["mount", "-t", "tmpfs", "-o", "size=3m", "tmpfs", str(mnt)],
+                      check=False).returncode:
+        pytest.skip("cannot mount a tmpfs here")
+    yield mnt
+    subprocess.run(["umount", "-l", str(mnt)], check=False)
+
+
+def test_a_full_disk_pauses_acquisition_once_and_it_resumes_when_space_returns(small_disk,
+                                                                              capfd):
+    import threading
+    import time
+
+    from pipeline.acquisition._engine import Acquisition
+
+    store = CampaignStore.create(str(small_disk / "s.zarr"), codec="none", campaign_yaml=SMALL)
+    camera = _NoiseCamera()
+    stop = threading.Event()
+    engine = Acquisition(camera, {}, store, burst_frames=2, burst_fps=50, every_s=0.2,
+                         frame_shape=(200, 200), stop_event=stop, continuous=False)
+    engine.disk.resume_bytes = 400_000
+    run = threading.Thread(target=engine.run)
+    run.start()
+    time.sleep(1.5)
+    filler = small_disk / "filler"
+    with open(filler, "wb") as fh:                      # take every free byte
+        try:
+            while True:
+                fh.write(b"\0" * 65536)
+                fh.flush()
+        except OSError:
+            pass
+    time.sleep(2.0)
+    paused_frames = len(CampaignStore.open(store.path).frame_index())
+    time.sleep(1.0)
+    assert len(CampaignStore.open(store.path).frame_index()) == paused_frames   # stopped
+    filler.unlink()
+    time.sleep(2.0)
+    stop.set()
+    run.join(timeout=30)
+    err = capfd.readouterr().err
+    assert err.count("disk full writing") == 1 and err.count("disk space back") == 1
+    reread = CampaignStore.open(store.path)
+    index = reread.frame_index()
+    assert len(index) > paused_frames > 0                  # resumed
+    kinds = [e["kind"] for e in reread.events("acquisition")]
+    assert kinds.count("disk_full") == 1 and kinds.count("disk_resumed") == 1
+    assert not reread.events("camera", "write_failed")
+    pixels = reread.read_frames("camera", np.arange(len(index)))     # every chunk checks out
+    for i, cam_us in enumerate(index.camera_time_us):               # and is the frame served
+        expected = np.random.default_rng(int(cam_us)).integers(0, 255, (200, 200), dtype=np.uint8)
+        np.testing.assert_array_equal(pixels[i], expected)
+    assert xr.open_zarr(store.path, group="raw/camera", consolidated=False).sizes["frame"] == len(index)

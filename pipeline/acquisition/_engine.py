@@ -41,6 +41,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from pipeline.acquisition._clock import fit_camera_clock, frame_times_us
+from pipeline.acquisition._disk import MARGIN_BYTES, DiskGuard
 from pipeline.acquisition._report import AcquisitionReport, SeriesStats
 from pipeline.acquisition._series import SERIES_FLUSH_S, _SeriesThread
 from pipeline.core import FrameStatus, relay_signals
@@ -110,6 +111,10 @@ class Acquisition:
         self._events: queue.Queue = queue.Queue(maxsize=EVENT_QUEUE)
         self._event_thread: threading.Thread | None = None
         self._dtype = None
+        h, w = frame_shape or (2048, 2592)
+        self.disk = DiskGuard(getattr(store, "path", ""), burst_frames * h * w * 2 + MARGIN_BYTES,
+                              log=lambda kind, message: self._store_event("acquisition", kind,
+                                                                          message))
         for name, plugin in self.series.items():
             self._wire(name, plugin)
         if camera is not None:
@@ -144,17 +149,41 @@ class Acquisition:
         except queue.Full:
             self.report.events_dropped += 1
 
-    def _write_event(self, section: str, kind: str, message: str, time_us: int) -> None:
-        """Append to the store's event log; a failure there is printed, never raised."""
+    def _write_event(self, section: str, kind: str, message: str, time_us: int) -> bool:
+        """Append to the store's event log; a failure there is printed, never raised; False
+        when the disk is full (the caller may hold the event and retry)."""
         try:
             self.store.log_event(section, kind, message, time_us=time_us)
+            return True
         except Exception as exc:         # noqa: BLE001 - logging must not kill acquisition
+            if self.disk.hit(exc):
+                return False
             print(f"hivbdm acquire: cannot log event {section}/{kind}: {exc}", file=sys.stderr)
+            return True
 
     def _event_writer(self) -> None:
-        """Event thread: write queued events until the None sentinel."""
-        while (event := self._events.get()) is not None:
-            self._write_event(*event)
+        """Event thread: write queued events until the None sentinel; while the disk is full
+        they are held (in order, at most ``EVENT_QUEUE``) and written once it has room."""
+        held: collections.deque = collections.deque()
+        done = False
+        while not done:
+            try:
+                event = self._events.get(timeout=1.0 if held else None)
+            except queue.Empty:
+                event = ()
+            done = event is None
+            if event:
+                if len(held) >= EVENT_QUEUE:
+                    self.report.events_dropped += 1
+                else:
+                    held.append(event)
+            while held and not self.disk.full.is_set():
+                if not self._write_event(*held[0]):
+                    break
+                held.popleft()
+        for section, kind, message, _ in held:
+            print(f"hivbdm acquire: event not logged (disk full): {section}/{kind}: {message}",
+                  file=sys.stderr)
 
     def run(self) -> AcquisitionReport:
         """Acquire until ``captures`` bursts are done or a stop; commit what arrived."""
@@ -170,7 +199,7 @@ class Acquisition:
         start = time.monotonic()
         threads = [
             _SeriesThread(name, plugin, self.store, self.stop, self._store_event,
-                          self.report.series[name], self.series_flush_s)
+                          self.report.series[name], self.series_flush_s, disk=self.disk)
             for name, plugin in self.series.items()
         ]
         writer = threading.Thread(target=self._write_frames, name="frame-writer", daemon=True)
@@ -227,6 +256,12 @@ class Acquisition:
         while not self.stop.is_set() and (self.captures is None or done < self.captures):
             if not self.back_to_back and self._wait_until(due):
                 break
+            if not self.disk.space_back():          # paused on a full disk: skip this slot
+                self.disk.count("slots")
+                due = self._next_due(due)
+                if self.back_to_back and self._wait_until(time.monotonic() + 1.0):
+                    break
+                continue
             if not opened:
                 opened = self._open_camera()
             frames = self._grab() if opened else []
@@ -239,12 +274,17 @@ class Acquisition:
             done += 1
             self.report.captures = done
             self._notify()
-            due += self.every_s
-            if not self.back_to_back and due < time.monotonic():
-                if self.every_s > 0:
-                    self.log(self.camera_section, "schedule",
-                             f"burst overran its slot by {time.monotonic() - due:.1f} s")
-                due = time.monotonic()
+            due = self._next_due(due)
+
+    def _next_due(self, due: float) -> float:
+        """The next slot on the monotonic schedule; an overrun is logged and restarts it now."""
+        due += self.every_s
+        if not self.back_to_back and due < time.monotonic():
+            if self.every_s > 0:
+                self.log(self.camera_section, "schedule",
+                         f"burst overran its slot by {time.monotonic() - due:.1f} s")
+            due = time.monotonic()
+        return due
 
     def _stream_captures(self, start: float) -> None:
         """Continuous mode: one camera stream cut into captures of ``burst_frames`` frames."""
@@ -255,6 +295,16 @@ class Acquisition:
         period_s = 1.0 / self.burst_fps
         try:
             while not self.stop.is_set() and (self.captures is None or done < self.captures):
+                if not self.disk.space_back():      # paused on a full disk: no stream
+                    if frames is not None:
+                        frames.close()
+                        frames = None
+                    self._release_held()
+                    self.disk.count("slots")
+                    if self._wait_until(due):
+                        break
+                    due += self.every_s
+                    continue
                 if not opened:
                     opened = self._open_camera()
                 got = 0
@@ -500,6 +550,9 @@ class Acquisition:
                                      list(capture), list(status), camera_time_us=list(camera_us),
                                      color_filter=getattr(self.camera, "color_filter", None))
         except Exception as exc:         # noqa: BLE001 - a full disk must not hang the engine
+            if self.disk.hit(exc):
+                self.disk.count("frames", len(rows))
+                return
             self.log(self.camera_section, "write_failed",
                      f"{len(rows)} frames lost: {type(exc).__name__}: {exc}")
             return

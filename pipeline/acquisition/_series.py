@@ -29,10 +29,11 @@ class _SeriesThread(threading.Thread):
 
     def __init__(self, section: str, plugin: SeriesPlugin, store, stop: threading.Event,
                  log: Callable[[str, str, str], None], stats: SeriesStats,
-                 flush_s: float = SERIES_FLUSH_S):
+                 flush_s: float = SERIES_FLUSH_S, disk=None):
         super().__init__(name=f"series-{section}", daemon=True)
         self.section, self.plugin, self.store = section, plugin, store
         self.stop, self.log, self.stats, self.flush_s = stop, log, stats, flush_s
+        self.disk = disk                    # DiskGuard: a full disk pauses the writes
         self.ready = threading.Event()      # set once the sensor was opened (or failed to)
 
     def run(self) -> None:
@@ -89,6 +90,9 @@ class _SeriesThread(threading.Thread):
         """One committed append of everything pending."""
         if not pending:
             return
+        if self.disk is not None and not self.disk.space_back():     # paused: not acquired
+            self.disk.count("samples", sum(len(b) for b in pending))
+            return
         t = np.concatenate([b.time_us for b in pending]).astype(np.int64)
         names = sorted(set().union(*(b.values for b in pending)))
         values = {v: np.concatenate([b.values.get(v, np.full(len(b), np.nan)) for b in pending])
@@ -97,6 +101,9 @@ class _SeriesThread(threading.Thread):
             self.store.append_series(self.section, t, values,
                                      variables=dict(self.plugin.variables))
         except Exception as exc:         # noqa: BLE001 - a full disk must not stop the sensor
+            if self.disk is not None and self.disk.hit(exc):
+                self.disk.count("samples", len(t))
+                return
             self._fault("write_failed", f"{len(t)} samples lost: {type(exc).__name__}: {exc}")
             return
         self.stats.samples += len(t)

@@ -111,7 +111,7 @@ class _Serve:
                             "first_time_us": done.first_time_us, "store": str(self.campaign.store)})
         gap = self.gaps.capture(done.first_time_us)
         if gap:
-            self.store.log_event("acquisition", "gap", gap)
+            self.log_event("acquisition", "gap", gap)
             self.console.line(f"gap: {gap}")
         series = ", ".join(f"{n} {s['samples']}" for n, s in self.snapshot.get("series", {}).items())
         self.console.line(f"capture {done.capture}: {done.frames} frames committed"
@@ -130,9 +130,18 @@ class _Serve:
             series = self.snapshot.get("series", {})
             for message in self.gaps.series({n: s["samples"] for n, s in series.items()},
                                             {n: s["rate_hz"] for n, s in series.items()}, now_us):
-                self.store.log_event("acquisition", "gap", message)
+                self.log_event("acquisition", "gap", message)
                 self.console.line(f"gap: {message}")
             self.check_alerts(now_us)
+
+    def log_event(self, section: str, kind: str, message: str) -> None:
+        """A store event from serve's own threads; a failed write (a full disk) is printed once
+        per kind of failure, never raised (the acquisition's own events are held and retried)."""
+        try:
+            self.store.log_event(section, kind, message)
+        except Exception as exc:  # noqa: BLE001 - housekeeping must go on
+            self.console.warn(f"event {section}/{kind} not logged: {type(exc).__name__}: "
+                              f"{exc.strerror if isinstance(exc, OSError) else exc}")
 
     def check_alerts(self, now_us: int) -> None:
         """The time-based alert rules (no capture, target lost) between processing runs; the
