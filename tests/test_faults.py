@@ -110,7 +110,7 @@ class _NoiseCamera:
     """A camera plugin of the contract (plugins.base) serving seeded 200×200 noise frames."""
 
     def __new__(cls):
-        from plugins.base import CameraPlugin, Frame, PluginConfig, SensorContext, host_time_us
+        from plugins.base import CameraPlugin, Frame, PluginConfig, SensorContext
 
         class NoiseCamera(CameraPlugin):
             name = "test-noise"
@@ -121,7 +121,7 @@ class _NoiseCamera:
                     self.served += 1
                     image = np.random.default_rng(self.served).integers(0, 255, (200, 200),
                                                                         dtype=np.uint8)
-                    out.append(Frame(image, host_time_us(), camera_time_us=self.served))
+                    out.append(Frame(image, self.context.clock_us(), camera_time_us=self.served))
                 return out
 
         camera = NoiseCamera(PluginConfig(), SensorContext(section="camera"))
@@ -191,3 +191,42 @@ def test_a_full_disk_pauses_acquisition_once_and_it_resumes_when_space_returns(s
         expected = np.random.default_rng(int(cam_us)).integers(0, 255, (200, 200), dtype=np.uint8)
         np.testing.assert_array_equal(pixels[i], expected)
     assert xr.open_zarr(store.path, group="raw/camera", consolidated=False).sizes["frame"] == len(index)
+
+
+def test_a_host_clock_step_is_logged_once_and_never_moves_the_schedule(tmp_path):
+    """The wall clock steps +2 s then −2 s (an emulated host clock: stepping the real one needs
+    root and disturbs the machine): two events, bursts stay on the monotonic schedule."""
+    import threading
+    import time
+
+    from pipeline.acquisition._engine import Acquisition
+
+    step = {"us": 0}
+
+    def wall_us() -> int:
+        return time.time_ns() // 1000 + step["us"]
+
+    store = CampaignStore.create(str(tmp_path / "s.zarr"), codec="none", campaign_yaml=SMALL)
+    stop = threading.Event()
+    engine = Acquisition(_NoiseCamera(), {}, store, burst_frames=2, burst_fps=50, every_s=0.25,
+                         frame_shape=(200, 200), stop_event=stop, continuous=False,
+                         clock_us=wall_us)
+    run = threading.Thread(target=engine.run)
+    run.start()
+    time.sleep(1.2)
+    step["us"] = 2_000_000
+    time.sleep(1.0)
+    step["us"] = 0
+    time.sleep(1.0)
+    stop.set()
+    run.join(timeout=30)
+    steps = store.events("acquisition", "clock_step")
+    assert [e["message"].split(" at ")[0] for e in steps] == [
+        "host clock stepped by +2.000 s", "host clock stepped by -2.000 s"]
+    index = store.frame_index()
+    first = index.time_us[np.r_[True, np.diff(index.capture) > 0]]
+    starts_s = np.diff(first) / 1e6
+    jumped = np.abs(starts_s - 0.25) > 1.0
+    assert jumped.sum() == 2                  # the two steps show in the stamps, once each ...
+    assert np.all(np.abs(starts_s[~jumped] - 0.25) < 0.2)      # ... the schedule never moved
+    assert not store.events("camera", "clock_reset")      # not taken for a camera reboot

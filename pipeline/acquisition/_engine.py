@@ -44,6 +44,7 @@ from pipeline.acquisition._clock import fit_camera_clock, frame_times_us
 from pipeline.acquisition._disk import MARGIN_BYTES, DiskGuard
 from pipeline.acquisition._report import AcquisitionReport, SeriesStats
 from pipeline.acquisition._series import SERIES_FLUSH_S, _SeriesThread
+from pipeline.acquisition._wallclock import WallClock
 from pipeline.core import FrameStatus, relay_signals
 from plugins.base import CameraPlugin, Frame, SensorContext, SensorFault, SeriesPlugin, host_time_us
 
@@ -96,7 +97,8 @@ class Acquisition:
         self.frame_shape = frame_shape
         self.stop = stop_event or threading.Event()
         self.progress = progress
-        self.clock_us = clock_us
+        self.clock_us = WallClock(clock_us, on_step=self._host_clock_stepped)
+        self._host_step_us = 0                  # host clock steps not yet applied to the fit
         self.series_flush_s = series_flush_s
         self.on_commit = on_commit
         self._queued = 0                        # frames put on the queue (burst thread)
@@ -138,9 +140,30 @@ class Acquisition:
             stats.faults[kind] = stats.faults.get(kind, 0) + 1
         self._store_event(section, kind, message)
 
-    def _store_event(self, section: str, kind: str, message: str) -> None:
+    def _host_clock_stepped(self, step_us: int, wall_us: int) -> None:
+        """WallClock: the host clock stepped (any thread). Stamps follow the host clock; the
+        camera-clock fit's host side is shifted by the step (not taken for a camera reboot)."""
+        import datetime as dt
+
+        at = dt.datetime.fromtimestamp(wall_us / 1e6, dt.UTC).isoformat(timespec="seconds")
+        self._host_step_us += step_us
+        self._store_event("acquisition", "clock_step",
+                          f"host clock stepped by {step_us / 1e6:+.3f} s at {at}; "
+                          "stamps follow it, the schedule (monotonic) does not", time_us=wall_us)
+
+    def _apply_host_step(self) -> None:
+        """Burst thread: move the camera-clock pairs by the host steps seen since the last burst."""
+        step, self._host_step_us = self._host_step_us, 0
+        if step and self._pairs:
+            pairs = [(c, h + step) for c, h in self._pairs]
+            self._pairs.clear()
+            self._pairs.extend(pairs)
+            self._refit()
+
+    def _store_event(self, section: str, kind: str, message: str,
+                     time_us: int | None = None) -> None:
         """Queue an event for the event thread (a sensor thread never waits on the disk)."""
-        event = (section, kind, message[:500], self.clock_us())
+        event = (section, kind, message[:500], self.clock_us() if time_us is None else time_us)
         if self._event_thread is None:
             self._write_event(*event)
             return
@@ -364,6 +387,8 @@ class Acquisition:
 
     def _take(self, capture: int, frame: Frame, *, refit: bool) -> None:
         """Continuous mode: update the clock with one frame, stamp it, queue it (drop when full)."""
+        if self._host_step_us:
+            self._apply_host_step()
         clock = self.report.clock
         if frame.camera_time_us >= 0 and frame.image is not None \
                 and frame.status == FrameStatus.OK:
@@ -468,6 +493,7 @@ class Acquisition:
 
     def _enqueue(self, capture: int, frames: list[Frame]) -> None:
         """Refit the clock with this burst, stamp its frames, queue them (drop when full)."""
+        self._apply_host_step()
         if len(frames) < self.burst_frames:
             self.log(self.camera_section, "short_burst",
                      f"capture {capture}: {len(frames)} of {self.burst_frames} frames")
