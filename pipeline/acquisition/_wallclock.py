@@ -3,7 +3,8 @@
 The engine schedules on ``time.monotonic`` (a stepped host clock never moves a burst); every
 stamp is the host's wall time, and the difference wall − monotonic is followed call by call: a
 change beyond ``STEP_US`` between two reads is a step of the host clock (NTP, an operator's
-``date -s``), reported once to ``on_step(step_us, wall_us)`` (the engine logs it as the event
+``date -s``), reported once to ``on_step(step_us, wall_us)`` (called under the clock's lock: it
+must not block; the engine queues the event
 ``acquisition``/``clock_step`` and shifts its camera-clock fit by it). Slewing (a few ppm) is
 followed silently.
 """
@@ -31,21 +32,20 @@ class WallClock:
                  on_step: Callable[[int, int], None] | None = None, step_us: int = STEP_US):
         self.source, self.on_step, self.step_us = source, on_step, step_us
         self.steps = 0
-        self._lock = threading.Lock()
+        self._lock = threading.RLock()
         self._offset_us = int(source()) - _monotonic_us()
 
     def __call__(self) -> int:
         before = _monotonic_us()
         wall = int(self.source())
         after = _monotonic_us()
-        step = None
-        with self._lock:
+        with self._lock:        # on_step inside: no thread stamps past a step not yet reported
             offset = wall - (before + after) // 2
             if after - before <= READ_SLACK_US:
                 if abs(offset - self._offset_us) > self.step_us:
                     step = offset - self._offset_us
                     self.steps += 1
+                    if self.on_step is not None:
+                        self.on_step(step, wall)
                 self._offset_us = offset
-        if step is not None and self.on_step is not None:
-            self.on_step(step, wall)
         return wall

@@ -123,3 +123,57 @@ def drop_surplus_runs(client, deployment_id, now: dt.datetime | None = None) -> 
     for run in doomed:
         client.delete_flow_run(run.id)
     return len(doomed)
+
+
+def _process_gone(infrastructure_pid: str | None) -> bool:
+    """Whether a run's process (Prefect's ``hostname:pid`` or ``pid``) is gone from this host."""
+    import os
+    import socket
+
+    if not infrastructure_pid:
+        return False                                 # not started yet: the runner still has it
+    host, _, pid = str(infrastructure_pid).rpartition(":")
+    if host and host != socket.gethostname():
+        return False                                 # another machine's: not ours to judge
+    try:
+        os.kill(int(pid), 0)
+    except (ProcessLookupError, ValueError):
+        return True
+    except PermissionError:
+        return False
+    return False
+
+
+def catch_up_after_outage(campaign_name: str, deployment_id, store) -> list[str]:
+    """After the Prefect API came back: runs of the deployment still PENDING/RUNNING whose
+    process died during the outage are set CRASHED (store event ``process``/``crashed``: their
+    concurrency slot is freed) and one run is queued (the capture events sent meanwhile were
+    lost; it detects every frame not yet detected). The ids of the crashed runs."""
+    from prefect.client.orchestration import get_client
+    from prefect.client.schemas.filters import (
+        DeploymentFilter,
+        DeploymentFilterId,
+        FlowRunFilter,
+        FlowRunFilterState,
+        FlowRunFilterStateType,
+    )
+    from prefect.client.schemas.objects import StateType
+    from prefect.states import Crashed, Scheduled
+
+    crashed = []
+    with get_client(sync_client=True) as client:
+        left = client.read_flow_runs(
+            flow_run_filter=FlowRunFilter(state=FlowRunFilterState(type=FlowRunFilterStateType(
+                any_=[StateType.PENDING, StateType.RUNNING]))),
+            deployment_filter=DeploymentFilter(id=DeploymentFilterId(any_=[deployment_id])))
+        for run in left:
+            if not _process_gone(run.infrastructure_pid):
+                continue
+            client.set_flow_run_state(run.id, Crashed(
+                message="its process died while the Prefect API was down"), force=True)
+            store.log_event("process", "crashed", died_message(
+                run.name, "its process died while the Prefect API was down"))
+            crashed.append(str(run.id))
+        client.create_flow_run_from_deployment(deployment_id, state=Scheduled(),
+                                               tags=campaign_tags(campaign_name))
+    return crashed

@@ -13,6 +13,7 @@ import contextlib
 import datetime as dt
 import fcntl
 import os
+import signal
 import sys
 import threading
 import time
@@ -26,6 +27,8 @@ from pipeline.core import UserError
 
 RUNNER_POLL_S = 1.0          # how often the runner looks for runs due (Prefect's default: 10 s)
 MONITOR_POLL_S = 2.0         # how often serve looks for finished runs to print
+SERVER_POLL_S = 2.0          # how often serve asks its Prefect server for /health
+SERVER_HUNG_S = 30.0         # serve's own server alive but not answering this long: restarted
 
 
 def host_timezone() -> str:
@@ -95,6 +98,9 @@ class _Serve:
         self.snapshot: dict = {}
         self.stop = threading.Event()
         self.dropped = 0             # redundant waiting runs deleted (run monitor)
+        self.server_down = threading.Event()    # the Prefect API does not answer
+        self.outages = 0
+        self.recorded: set[str] = set()         # flow run ids whose crash is in the store already
 
     # ---- acquisition side (writer thread) --------------------------------------------------
 
@@ -156,6 +162,59 @@ class _Serve:
         except Exception as exc:  # noqa: BLE001 - alerting must not stop acquisition
             self.console.warn(f"alerts not evaluated: {type(exc).__name__}: {exc}")
 
+    # ---- Prefect server watch --------------------------------------------------------------
+
+    def watch_server(self, server, deployment_id) -> None:
+        """Acquisition never waits on Prefect; when the API stops answering: one line and an
+        event (``process``/``server_lost``); serve's own server is started again on its port
+        when its process is gone (or hung for ``SERVER_HUNG_S``: ``server_restarted``); once it
+        answers (``server_restored``), runs left RUNNING by a dead process are crashed and one
+        catch-up run takes every capture committed meanwhile (their events were lost)."""
+        from pipeline.campaign._server import healthy, owns_server, restart_server, server_alive
+
+        own = owns_server(server)
+        down_since = None
+        while not self.stop.wait(SERVER_POLL_S):
+            if healthy(server.url, timeout_s=5.0):
+                if down_since is not None:
+                    self.restored(deployment_id, time.monotonic() - down_since)
+                    down_since = None
+                self.server_down.clear()       # also when only the runner had given up
+                continue
+            if down_since is None:
+                down_since = time.monotonic()
+                self.server_down.set()
+                self.outages += 1
+                message = f"Prefect API {server.url} does not answer; acquisition goes on"
+                self.console.line(f"warning: {message}")
+                self.log_event("process", "server_lost", message)
+            hung = time.monotonic() - down_since > SERVER_HUNG_S
+            if own and (hung or not server_alive()):
+                try:
+                    restart_server(server.url)
+                except Exception as exc:  # noqa: BLE001 - try again next poll
+                    self.console.warn(f"Prefect server not restarted: {type(exc).__name__}: {exc}")
+                    continue
+                message = f"Prefect server restarted on {server.url}"
+                self.console.line(message)
+                self.log_event("process", "server_restarted", message)
+
+    def restored(self, deployment_id, outage_s: float) -> None:
+        """The API answers again: crash the runs whose process died meanwhile, queue a catch-up."""
+        from pipeline.campaign._recovery import catch_up_after_outage
+
+        try:
+            crashed = catch_up_after_outage(self.campaign.name, deployment_id, self.store)
+            self.recorded.update(crashed)
+        except Exception as exc:  # noqa: BLE001 - the interval schedule catches up anyway
+            self.console.warn(f"no catch-up run queued: {type(exc).__name__}: {exc}")
+            crashed = []
+        message = (f"Prefect API back after {outage_s:.0f} s; {len(crashed)} runs left by dead "
+                   "processes marked crashed, one catch-up run queued")
+        self.console.line(message)
+        self.log_event("process", "server_restored", message)
+        self.server_down.clear()
+
     # ---- run monitor -----------------------------------------------------------------------
 
     def monitor(self, deployment_id, since: dt.datetime, recorded=()) -> None:
@@ -180,7 +239,8 @@ class _Serve:
 
         from pipeline.campaign._recovery import died_message, drop_surplus_runs
 
-        seen: set = {str(i) for i in recorded}
+        self.recorded.update(str(i) for i in recorded)
+        seen = self.recorded
         while not self.stop.wait(MONITOR_POLL_S):
             try:
                 with get_client(sync_client=True) as client:
@@ -219,7 +279,6 @@ def serve_forever(campaign, store, console: Console | None = None) -> int:
     os.environ.setdefault("PREFECT_LOGGING_HANDLERS_CONSOLE_LEVEL", "CRITICAL")   # serve prints
     os.environ.setdefault("PREFECT_SERVER_ANALYTICS_ENABLED", "false")
     with campaign_lock(campaign.name), standing_prefect_server() as server:
-        from prefect import serve as prefect_serve
         from prefect.settings import PREFECT_API_URL, temporary_settings
 
         from pipeline.campaign._recovery import recover_runs
@@ -257,14 +316,51 @@ def serve_forever(campaign, store, console: Console | None = None) -> int:
             threading.Thread(target=s.housekeeping, name="housekeeping", daemon=True),
             threading.Thread(target=s.monitor, args=(deployment_id, started, recovery.crashed_ids),
                              name="run-monitor", daemon=True),
+            threading.Thread(target=s.watch_server, args=(server, deployment_id),
+                             name="server-watch", daemon=True),
         ]
         for t in threads:
             t.start()
         try:
-            prefect_serve(deployment, limit=1, query_seconds=RUNNER_POLL_S, prefetch_seconds=0,
-                          print_starting_message=False)
+            run_runner(s, deployment)
         finally:
             s.stop.set()
             threads[0].join(timeout=30)
             stack.close()
     return 0
+
+
+def run_runner(s: _Serve, deployment) -> None:
+    """Prefect's runner (``prefect.serve``'s, one run at a time) until SIGTERM or Ctrl-C. The
+    runner gives up after a few minutes of an unanswering API (or returns on its own during
+    an outage): it is then started again once serve's server watch sees the API answer."""
+    import asyncio
+
+    from prefect.runner import Runner
+
+    class _Runner(Runner):
+        def handle_sigterm(self, *args, **kwargs):
+            s.stop.set()
+            super().handle_sigterm(*args, **kwargs)
+
+    while not s.stop.is_set():
+        runner = _Runner(limit=1, query_seconds=RUNNER_POLL_S, prefetch_seconds=0)
+        try:
+            runner.add_deployment(deployment)
+            asyncio.run(runner.start())
+        except KeyboardInterrupt:
+            s.stop.set()
+        except Exception as exc:  # noqa: BLE001 - an API gone while (re)starting: wait for it
+            s.console.warn(f"Prefect runner stopped: {type(exc).__name__}: {exc}")
+        if s.stop.is_set():
+            return
+        s.console.line("Prefect runner stopped (API unreachable): started again once it answers")
+        s.server_down.set()             # the watch clears it once /health answers
+        previous = {sig: signal.signal(sig, lambda *_: s.stop.set())
+                    for sig in (signal.SIGTERM, signal.SIGINT)}
+        try:
+            while s.server_down.is_set() and not s.stop.wait(SERVER_POLL_S):
+                pass
+        finally:
+            for sig, handler in previous.items():
+                signal.signal(sig, handler)

@@ -131,8 +131,8 @@ def read_server_file(home: Path) -> dict | None:
         return None
 
 
-def _start(home: Path, timeout_s: float) -> tuple[subprocess.Popen, str]:
-    port = _free_port()
+def _start(home: Path, timeout_s: float, port: int | None = None) -> tuple[subprocess.Popen, str]:
+    port = port or _free_port()
     env = {**os.environ, "PREFECT_HOME": str(home), "PREFECT_SERVER_ANALYTICS_ENABLED": "false"}
     env.pop("PREFECT_API_URL", None)
     proc = subprocess.Popen(prefect_server_command(port), env=env, stdout=subprocess.DEVNULL,
@@ -177,10 +177,40 @@ def standing_prefect_server(timeout_s: float = 90.0):
     finally:
         os.environ.pop("PREFECT_API_URL", None)
         with _locked(home / LOCK_FILE):
-            if (read_server_file(home) or {}).get("owner_pid") == os.getpid():
-                stop_server(handle.pid)
+            info = read_server_file(home) or {}
+            if info.get("owner_pid") == os.getpid():
+                stop_server(info.get("pid") or handle.pid)     # restart_server may have moved it
                 with contextlib.suppress(OSError):
                     (home / SERVER_FILE).unlink()
         if proc is not None:
             with contextlib.suppress(Exception):
                 proc.wait(timeout=1)
+
+
+def owns_server(handle: ServerHandle) -> bool:
+    """Whether this process owns the server it uses (it started or adopted it): it may restart it."""
+    if handle.pid is None:
+        return False
+    return (read_server_file(prefect_home()) or {}).get("owner_pid") == os.getpid()
+
+
+def server_alive() -> bool:
+    """Whether the server recorded in ``server.json`` is a live ``prefect server start``."""
+    info = read_server_file(prefect_home()) or {}
+    return bool(info.get("pid")) and is_prefect_server(int(info["pid"]))
+
+
+def restart_server(url: str, timeout_s: float = 90.0) -> ServerHandle:
+    """Start serve's own server again on the same port and database (the runner and the flow
+    runs keep their URL), stopping what is left of the old one first. Call it from a thread that
+    lives as long as serve (the kernel stops the server when the forking thread exits)."""
+    home = prefect_home()
+    port = int(url.rsplit(":", 1)[1].split("/", 1)[0])
+    with _locked(home / LOCK_FILE):
+        info = read_server_file(home) or {}
+        if info.get("pid") and is_prefect_server(int(info["pid"])):
+            stop_server(int(info["pid"]))
+        proc, url = _start(home, timeout_s, port=port)
+        (home / SERVER_FILE).write_text(json.dumps({"pid": proc.pid, "url": url,
+                                                    "owner_pid": os.getpid(), "adopted": False}))
+    return ServerHandle(url, proc.pid)
