@@ -240,16 +240,18 @@ def kill_prefect_server(home: Path) -> int:
 
 
 def flip_newest_chunk(store: Path, after_frame: int) -> int | None:
-    """Flip one bit of the newest committed frame chunk past ``after_frame``; its index."""
-    n = len(CampaignStore.open(str(store), mode="r").frame_index())
-    if n <= after_frame:
-        return None
-    i = n - 1
-    chunk = store / "raw" / "camera" / "frames" / "c" / str(i) / "0" / "0"
-    data = bytearray(chunk.read_bytes())
-    data[len(data) // 2] ^= 0x10
-    chunk.write_bytes(bytes(data))
-    return i
+    """Flip one bit of the newest committed OK frame's chunk past ``after_frame``; its index
+    (flagged frames are all zeros: zarr writes no chunk for them)."""
+    index = CampaignStore.open(str(store), mode="r").frame_index()
+    for i in range(len(index) - 1, after_frame - 1, -1):
+        chunk = store / "raw" / "camera" / "frames" / "c" / str(i) / "0" / "0"
+        if index.status[i] != 0 or not chunk.exists():
+            continue
+        data = bytearray(chunk.read_bytes())
+        data[len(data) // 2] ^= 0x10
+        chunk.write_bytes(bytes(data))
+        return i
+    return None
 
 
 def fill_disk(mount: Path) -> Path:

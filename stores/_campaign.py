@@ -379,6 +379,12 @@ class CampaignStore:
         return Series(section, time_us=t[keep], variables={k: v[keep - lo] for k, v in cols.items()},
                       units={k: str(a.get("units", "")) for k, a in attrs.items()})
 
+    def committed_rows(self, section: str) -> int:
+        """How many rows ``raw/<section>`` has committed (0 when it does not exist): a cheap
+        read of its commit record, for watching a sensor without reading its data."""
+        group = self._group(f"raw/{section}")
+        return 0 if group is None else P.committed_rows(group)
+
     def series_variables(self, section: str) -> dict[str, tuple[str, str]]:
         """(units, long_name) of each variable of ``raw/<section>``."""
         group = self._group(f"raw/{section}")

@@ -230,3 +230,37 @@ def test_a_host_clock_step_is_logged_once_and_never_moves_the_schedule(tmp_path)
     assert jumped.sum() == 2                  # the two steps show in the stamps, once each ...
     assert np.all(np.abs(starts_s[~jumped] - 0.25) < 0.2)      # ... the schedule never moved
     assert not store.events("camera", "clock_reset")      # not taken for a camera reboot
+
+
+@pytest.mark.camera
+def test_faults_benchmark_quick_counts_every_fault_and_processes_every_capture_once():
+    """benchmarks/faults.py --quick (no fault-free reference): minutes, not seconds (serve, its
+    Prefect server, three emulators and a 10 s unplug cannot be made shorter honestly)."""
+    import subprocess
+    import sys
+
+    root = Path(__file__).resolve().parents[1]
+    done = subprocess.run([sys.executable, str(root / "benchmarks" / "faults.py"), "--quick",
+                           "--no-reference"], capture_output=True, text=True, timeout=1200,
+                          cwd=root, check=False)
+    assert done.returncode == 0, done.stdout[-3000:] + done.stderr[-3000:]
+    rows = {}
+    for line in done.stdout.splitlines():
+        parts = line.rsplit(None, 2)
+        if len(parts) == 3 and parts[0].strip() in FAULTS:
+            rows[parts[0].strip()] = parts[1:]
+    assert set(rows) == set(FAULTS), done.stdout
+    for name, (detected, counted) in rows.items():
+        if name == "disk full" and "skipped" in done.stdout:
+            continue
+        assert detected == counted, (name, detected, counted)         # status shows the store
+        assert all(int(x) >= 1 for x in detected.split(" / ")), (name, detected)
+    for label in ("frames detected twice", "frames never detected", "captures in the result twice",
+                  "captures missing from the result"):
+        assert any(line.startswith(label) and line.split()[-2] == "0"
+                   for line in done.stdout.splitlines()), label
+
+
+FAULTS = {"CX-1 bad checksum (0.5%)", "CX-1 noise bytes (0.5%)", "Modbus timeouts (1%)",
+          "camera unplugged", "GVSP packet loss (0.1%)", "Prefect server killed",
+          "host clock step ±2 s", "disk full", "corrupted frame chunk"}

@@ -134,11 +134,23 @@ class _Serve:
         while not self.stop.wait(every_s):
             now_us = time.time_ns() // 1000
             series = self.snapshot.get("series", {})
-            for message in self.gaps.series({n: s["samples"] for n, s in series.items()},
+            for message in self.gaps.series(self.series_rows(series),
                                             {n: s["rate_hz"] for n, s in series.items()}, now_us):
                 self.log_event("acquisition", "gap", message)
                 self.console.line(f"gap: {message}")
             self.check_alerts(now_us)
+
+    def series_rows(self, series: dict) -> dict[str, int]:
+        """Rows each series sensor has committed, read from the store (the engine's progress
+        snapshot is refreshed per burst only: a camera hanging in a reconnect would make
+        every sensor look silent)."""
+        out = {}
+        for name, stats in series.items():
+            try:
+                out[name] = self.store.committed_rows(name)
+            except Exception:  # noqa: BLE001 - a store busy or full: the engine's count
+                out[name] = stats["samples"]
+        return out
 
     def log_event(self, section: str, kind: str, message: str) -> None:
         """A store event from serve's own threads; a failed write (a full disk) is printed once
