@@ -29,6 +29,7 @@ RUNNER_POLL_S = 1.0          # how often the runner looks for runs due (Prefect'
 MONITOR_POLL_S = 2.0         # how often serve looks for finished runs to print
 SERVER_POLL_S = 2.0          # how often serve asks its Prefect server for /health
 SERVER_HUNG_S = 30.0         # serve's own server alive but not answering this long: restarted
+STOP_GRACE_S = 30.0          # after SIGTERM, the runner's own shutdown may take this long
 
 
 def host_timezone() -> str:
@@ -96,7 +97,9 @@ class _Serve:
             last_us = int(index.time_us[index.capture == index.capture.max()].min())
         self.gaps = GapWatch(campaign.schedule.every_s, last_us)
         self.snapshot: dict = {}
-        self.stop = threading.Event()
+        self.stop = threading.Event()            # serve stops (its threads end)
+        self.acquisition_stop = threading.Event()   # the engine's own: it sets it when it ends
+        self.acquisition: threading.Thread | None = None
         self.dropped = 0             # redundant waiting runs deleted (run monitor)
         self.server_down = threading.Event()    # the Prefect API does not answer
         self.outages = 0
@@ -323,7 +326,7 @@ def serve_forever(campaign, store, console: Console | None = None) -> int:
         threads = [
             threading.Thread(target=run_acquisition, name="acquisition", daemon=True,
                              kwargs={"campaign": campaign, "store": store, "captures": None,
-                                     "stop_event": s.stop, "progress": s.progress,
+                                     "stop_event": s.acquisition_stop, "progress": s.progress,
                                      "on_commit": s.committed, "check_format": False}),
             threading.Thread(target=s.housekeeping, name="housekeeping", daemon=True),
             threading.Thread(target=s.monitor, args=(deployment_id, started, recovery.crashed_ids),
@@ -331,12 +334,14 @@ def serve_forever(campaign, store, console: Console | None = None) -> int:
             threading.Thread(target=s.watch_server, args=(server, deployment_id),
                              name="server-watch", daemon=True),
         ]
+        s.acquisition = threads[0]
         for t in threads:
             t.start()
         try:
             run_runner(s, deployment)
         finally:
             s.stop.set()
+            s.acquisition_stop.set()
             threads[0].join(timeout=30)
             stack.close()
     return 0
@@ -353,6 +358,8 @@ def run_runner(s: _Serve, deployment) -> None:
     class _Runner(Runner):
         def handle_sigterm(self, *args, **kwargs):
             s.stop.set()
+            threading.Thread(target=_exit_if_stuck, args=(s,), name="stop-grace",
+                             daemon=True).start()
             super().handle_sigterm(*args, **kwargs)
 
     while not s.stop.is_set():
@@ -376,3 +383,16 @@ def run_runner(s: _Serve, deployment) -> None:
         finally:
             for sig, handler in previous.items():
                 signal.signal(sig, handler)
+
+
+def _exit_if_stuck(s: _Serve) -> None:
+    """SIGTERM: the runner's shutdown talks to the Prefect API and retries for minutes when it
+    is gone. Past ``STOP_GRACE_S`` acquisition is stopped cleanly (what arrived is committed)
+    and serve exits; its server dies with it, runs left are recovered at the next start."""
+    time.sleep(STOP_GRACE_S)
+    s.console.line(f"Prefect runner did not stop within {STOP_GRACE_S:g} s (API unreachable?): "
+                   "stopping acquisition and exiting")
+    s.acquisition_stop.set()
+    if s.acquisition is not None:
+        s.acquisition.join(timeout=60)
+    os._exit(0)

@@ -10,15 +10,18 @@ pid, port and owner; under ``server.lock`` a new serve adopts that server when i
 
 from __future__ import annotations
 
+import concurrent.futures
 import contextlib
 import ctypes
 import fcntl
 import json
 import os
+import queue
 import signal
 import socket
 import subprocess
 import sys
+import threading
 import time
 import urllib.request
 from dataclasses import dataclass
@@ -200,10 +203,41 @@ def server_alive() -> bool:
     return bool(info.get("pid")) and is_prefect_server(int(info["pid"]))
 
 
+class _Forker:
+    """One daemon thread that lives as long as the process and starts the servers asked of it:
+    ``PR_SET_PDEATHSIG`` fires when the thread that forked exits, not the process."""
+
+    def __init__(self):
+        self._calls: queue.Queue = queue.Queue()
+        threading.Thread(target=self._loop, name="prefect-server-forker", daemon=True).start()
+
+    def _loop(self) -> None:
+        while True:
+            fn, future = self._calls.get()
+            try:
+                future.set_result(fn())
+            except BaseException as exc:  # noqa: BLE001 - handed to the caller
+                future.set_exception(exc)
+
+    def call(self, fn):
+        future: concurrent.futures.Future = concurrent.futures.Future()
+        self._calls.put((fn, future))
+        return future.result()
+
+
+_forker: list[_Forker] = []
+
+
 def restart_server(url: str, timeout_s: float = 90.0) -> ServerHandle:
     """Start serve's own server again on the same port and database (the runner and the flow
-    runs keep their URL), stopping what is left of the old one first. Call it from a thread that
-    lives as long as serve (the kernel stops the server when the forking thread exits)."""
+    runs keep their URL), stopping what is left of the old one first. The new server is forked
+    by a thread that lives as long as serve (the kernel stops it when that thread exits)."""
+    if not _forker:
+        _forker.append(_Forker())
+    return _forker[0].call(lambda: _restart(url, timeout_s))
+
+
+def _restart(url: str, timeout_s: float) -> ServerHandle:
     home = prefect_home()
     port = int(url.rsplit(":", 1)[1].split("/", 1)[0])
     with _locked(home / LOCK_FILE):
