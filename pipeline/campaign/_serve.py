@@ -100,6 +100,8 @@ class _Serve:
         self.stop = threading.Event()            # serve stops (its threads end)
         self.acquisition_stop = threading.Event()   # the engine's own: it sets it when it ends
         self.acquisition: threading.Thread | None = None
+        self._held: list[tuple] = []             # serve's events not yet written (full disk)
+        self._events_lock = threading.Lock()
         self.dropped = 0             # redundant waiting runs deleted (run monitor)
         self.server_down = threading.Event()    # the Prefect API does not answer
         self.outages = 0
@@ -142,6 +144,7 @@ class _Serve:
                 self.log_event("acquisition", "gap", message)
                 self.console.line(f"gap: {message}")
             self.check_alerts(now_us)
+            self.flush_events()
 
     def series_rows(self, series: dict) -> dict[str, int]:
         """Rows each series sensor has committed, read from the store (the engine's progress
@@ -156,13 +159,27 @@ class _Serve:
         return out
 
     def log_event(self, section: str, kind: str, message: str) -> None:
-        """A store event from serve's own threads; a failed write (a full disk) is printed once
-        per kind of failure, never raised (the acquisition's own events are held and retried)."""
-        try:
-            self.store.log_event(section, kind, message)
-        except Exception as exc:  # noqa: BLE001 - housekeeping must go on
-            self.console.warn(f"event {section}/{kind} not logged: {type(exc).__name__}: "
-                              f"{exc.strerror if isinstance(exc, OSError) else exc}")
+        """A store event from serve's own threads; one that cannot be written (a full disk) is
+        held with its time and written with the next one or at the next housekeeping tick,
+        never raised; the failure is printed once per kind of error."""
+        with self._events_lock:
+            self._held.append((section, kind, message, time.time_ns() // 1000))
+        self.flush_events()
+
+    def flush_events(self) -> None:
+        """Write the held events, oldest first, until one fails."""
+        with self._events_lock:
+            while self._held:
+                section, kind, message, time_us = self._held[0]
+                try:
+                    self.store.log_event(section, kind, message, time_us=time_us)
+                except Exception as exc:  # noqa: BLE001 - housekeeping must go on
+                    if len(self._held) > 10_000:
+                        self._held.pop(0)
+                    self.console.warn(f"store events held (not yet written): {type(exc).__name__}"
+                                      f": {exc.strerror if isinstance(exc, OSError) else exc}")
+                    return
+                self._held.pop(0)
 
     def check_alerts(self, now_us: int) -> None:
         """The time-based alert rules (no capture, target lost) between processing runs; the
@@ -275,8 +292,8 @@ class _Serve:
                             continue
                         seen.add(str(run.id))
                         if run.state.type.value == "CRASHED":
-                            self.store.log_event("process", "crashed",
-                                                 died_message(run.name, run.state.message))
+                            self.log_event("process", "crashed",
+                                           died_message(run.name, run.state.message))
                             self.check_alerts(time.time_ns() // 1000)
                         logs = client.read_logs(LogFilter(flow_run_id=LogFilterFlowRunId(any_=[run.id]),
                                                           level=LogFilterLevel(ge_=30)))
