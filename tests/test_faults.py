@@ -161,7 +161,7 @@ def test_a_full_disk_pauses_acquisition_once_and_it_resumes_when_space_returns(s
     engine.disk.resume_bytes = 400_000
     run = threading.Thread(target=engine.run)
     run.start()
-    time.sleep(1.5)
+    time.sleep(1.0)
     filler = small_disk / "filler"
     with open(filler, "wb") as fh:                      # take every free byte
         try:
@@ -170,12 +170,12 @@ def test_a_full_disk_pauses_acquisition_once_and_it_resumes_when_space_returns(s
                 fh.flush()
         except OSError:
             pass
-    time.sleep(2.0)
+    time.sleep(1.0)
     paused_frames = len(CampaignStore.open(store.path).frame_index())
     time.sleep(1.0)
     assert len(CampaignStore.open(store.path).frame_index()) == paused_frames   # stopped
     filler.unlink()
-    time.sleep(2.0)
+    time.sleep(1.5)
     stop.set()
     run.join(timeout=30)
     err = capfd.readouterr().err
