@@ -3,8 +3,9 @@
 The engine and its series threads hand every failed store write to ``DiskGuard.hit``: an
 ``ENOSPC`` (errno 28, anywhere in the exception's chain) pauses acquisition — one line on
 stderr and one event (``acquisition``/``disk_full``, written once there is room for it) — and
-the engine then polls the free space of the store's filesystem; once ``resume_bytes`` are free
-it resumes (one line, event ``acquisition``/``disk_resumed`` with what was not acquired).
+the engine then looks at the free space of the store's filesystem; once ``resume_bytes`` are
+free it resumes (one line, event ``acquisition``/``disk_resumed`` with what was not acquired).
+The engine asks ``space_back`` at each slot of its schedule, the series threads at each flush.
 Nothing committed is touched: a store write is committed by its record only after every chunk
 is written, and zarr's LocalStore writes each key to a temporary file first.
 """
@@ -19,7 +20,6 @@ import time
 from collections.abc import Callable
 from pathlib import Path
 
-PROBE_S = 1.0                   # how often a paused acquisition looks at the free space
 MARGIN_BYTES = 4_000_000        # free space needed beyond one burst's raw bytes to resume
 
 
@@ -98,10 +98,3 @@ class DiskGuard:
         self.say(message)
         self.log("disk_resumed", message)
         return True
-
-    def wait(self, stop: threading.Event) -> bool:
-        """Block while paused, polling the free space; True if stopped meanwhile."""
-        while not self.space_back():
-            if stop.wait(PROBE_S):
-                return True
-        return stop.is_set()
