@@ -39,13 +39,17 @@ class WallClock:
         before = _monotonic_us()
         wall = int(self.source())
         after = _monotonic_us()
-        with self._lock:        # on_step inside: no thread stamps past a step not yet reported
-            offset = wall - (before + after) // 2
-            if after - before <= READ_SLACK_US:
-                if abs(offset - self._offset_us) > self.step_us:
-                    step = offset - self._offset_us
-                    self.steps += 1
-                    if self.on_step is not None:
-                        self.on_step(step, wall)
+        if after - before > READ_SLACK_US:         # a stalled read: not judged
+            return wall
+        offset = wall - (before + after) // 2
+        if abs(offset - self._offset_us) <= self.step_us:
+            self._offset_us = offset               # slewing: followed, no lock on this path
+            return wall
+        with self._lock:        # a step: reported once, before any thread stamps past it
+            if abs(offset - self._offset_us) > self.step_us:
+                step = offset - self._offset_us
                 self._offset_us = offset
+                self.steps += 1
+                if self.on_step is not None:
+                    self.on_step(step, wall)
         return wall
