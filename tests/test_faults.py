@@ -245,10 +245,9 @@ def test_faults_benchmark_quick_counts_every_fault_and_processes_every_capture_o
                           cwd=root, check=False)
     assert done.returncode == 0, done.stdout[-3000:] + done.stderr[-3000:]
     rows = {}
-    for line in done.stdout.splitlines():
-        parts = line.rsplit(None, 2)
-        if len(parts) == 3 and parts[0].strip() in FAULTS:
-            rows[parts[0].strip()] = parts[1:]
+    for line in done.stdout.splitlines():        # columns: 26, 22, 17, 17 wide
+        if line[:26].strip() in FAULTS:
+            rows[line[:26].strip()] = [line[50:67].strip(), line[68:85].strip()]
     assert set(rows) == set(FAULTS), done.stdout
     for name, (detected, counted) in rows.items():
         if name == "disk full" and "skipped" in done.stdout:
