@@ -14,7 +14,7 @@ from pathlib import Path
 ORDER = ["render", "store", "detect", "bayer", "detector_systematics", "burst_sigma", "accuracy",
          "graph_variants", "pipeline_accuracy", "sensitivity",
          "incremental", "ingest", "series_ingest", "memory", "soak", "serve", "longterm_serve",
-         "cluster", "fleet"]
+         "faults", "cluster", "fleet"]
 
 
 def main(argv: list[str]) -> int:

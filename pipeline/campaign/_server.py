@@ -10,15 +10,18 @@ pid, port and owner; under ``server.lock`` a new serve adopts that server when i
 
 from __future__ import annotations
 
+import concurrent.futures
 import contextlib
 import ctypes
 import fcntl
 import json
 import os
+import queue
 import signal
 import socket
 import subprocess
 import sys
+import threading
 import time
 import urllib.request
 from dataclasses import dataclass
@@ -131,8 +134,8 @@ def read_server_file(home: Path) -> dict | None:
         return None
 
 
-def _start(home: Path, timeout_s: float) -> tuple[subprocess.Popen, str]:
-    port = _free_port()
+def _start(home: Path, timeout_s: float, port: int | None = None) -> tuple[subprocess.Popen, str]:
+    port = port or _free_port()
     env = {**os.environ, "PREFECT_HOME": str(home), "PREFECT_SERVER_ANALYTICS_ENABLED": "false"}
     env.pop("PREFECT_API_URL", None)
     proc = subprocess.Popen(prefect_server_command(port), env=env, stdout=subprocess.DEVNULL,
@@ -179,10 +182,71 @@ def standing_prefect_server(timeout_s: float = 240.0):
     finally:
         os.environ.pop("PREFECT_API_URL", None)
         with _locked(home / LOCK_FILE):
-            if (read_server_file(home) or {}).get("owner_pid") == os.getpid():
-                stop_server(handle.pid)
+            info = read_server_file(home) or {}
+            if info.get("owner_pid") == os.getpid():
+                stop_server(info.get("pid") or handle.pid)     # restart_server may have moved it
                 with contextlib.suppress(OSError):
                     (home / SERVER_FILE).unlink()
         if proc is not None:
             with contextlib.suppress(Exception):
                 proc.wait(timeout=1)
+
+
+def owns_server(handle: ServerHandle) -> bool:
+    """Whether this process owns the server it uses (it started or adopted it): it may restart it."""
+    if handle.pid is None:
+        return False
+    return (read_server_file(prefect_home()) or {}).get("owner_pid") == os.getpid()
+
+
+def server_alive() -> bool:
+    """Whether the server recorded in ``server.json`` is a live ``prefect server start``."""
+    info = read_server_file(prefect_home()) or {}
+    return bool(info.get("pid")) and is_prefect_server(int(info["pid"]))
+
+
+class _Forker:
+    """One daemon thread that lives as long as the process and starts the servers asked of it:
+    ``PR_SET_PDEATHSIG`` fires when the thread that forked exits, not the process."""
+
+    def __init__(self):
+        self._calls: queue.Queue = queue.Queue()
+        threading.Thread(target=self._loop, name="prefect-server-forker", daemon=True).start()
+
+    def _loop(self) -> None:
+        while True:
+            fn, future = self._calls.get()
+            try:
+                future.set_result(fn())
+            except BaseException as exc:  # noqa: BLE001 - handed to the caller
+                future.set_exception(exc)
+
+    def call(self, fn):
+        future: concurrent.futures.Future = concurrent.futures.Future()
+        self._calls.put((fn, future))
+        return future.result()
+
+
+_forker: list[_Forker] = []
+
+
+def restart_server(url: str, timeout_s: float = 90.0) -> ServerHandle:
+    """Start serve's own server again on the same port and database (the runner and the flow
+    runs keep their URL), stopping what is left of the old one first. The new server is forked
+    by a thread that lives as long as serve (the kernel stops it when that thread exits)."""
+    if not _forker:
+        _forker.append(_Forker())
+    return _forker[0].call(lambda: _restart(url, timeout_s))
+
+
+def _restart(url: str, timeout_s: float) -> ServerHandle:
+    home = prefect_home()
+    port = int(url.rsplit(":", 1)[1].split("/", 1)[0])
+    with _locked(home / LOCK_FILE):
+        info = read_server_file(home) or {}
+        if info.get("pid") and is_prefect_server(int(info["pid"])):
+            stop_server(int(info["pid"]))
+        proc, url = _start(home, timeout_s, port=port)
+        (home / SERVER_FILE).write_text(json.dumps({"pid": proc.pid, "url": url,
+                                                    "owner_pid": os.getpid(), "adopted": False}))
+    return ServerHandle(url, proc.pid)

@@ -11,6 +11,7 @@ Dask workers. A range returns its rows; the flow appends them to the store in ra
 
 from __future__ import annotations
 
+import logging
 from dataclasses import dataclass
 
 import numpy as np
@@ -18,6 +19,9 @@ import numpy as np
 from pipeline.config import Campaign
 from pipeline.core import FrameStatus
 from pipeline.detection import DETECTOR_VERSION, TargetSpec, Tracker, luminance
+from stores import CorruptFrameError
+
+log = logging.getLogger("hivbdm.process")
 
 SEED_CAPTURES = 20   # the first range starts from the last detection of a target in these captures
 
@@ -50,6 +54,7 @@ class RangeDetections:
     corners_px: np.ndarray
     status: np.ndarray
     residual_px: np.ndarray
+    corrupt: tuple[str, ...] = ()      # frames whose chunk failed its checksum (UNREADABLE)
 
     def counts(self) -> dict[str, int]:
         """Detections per ``FrameStatus`` name (one per frame and target)."""
@@ -120,23 +125,33 @@ def detect_range(store, campaign: Campaign, rng: DetectRange,
     corners = np.full((n, len(names), kmax, 2), np.nan, dtype=np.float32)
     status = np.full((n, len(names)), FrameStatus.UNREADABLE, dtype=np.int8)
     resid = np.full((n, len(names)), np.nan, dtype=np.float32)
+    corrupt: list[str] = []
     for row, i in enumerate(rng.frames):
         i = int(i)
         if index.status[i] != FrameStatus.OK:
             continue
-        found = tracker.detect(luminance(store.read_frame("camera", i), color_filter))
+        try:
+            image = store.read_frame("camera", i)
+        except CorruptFrameError as exc:          # never read as pixels: UNREADABLE, logged
+            corrupt.append(f"frame {i}: chunk unreadable ({exc.reason[:200]}); flagged "
+                           f"UNREADABLE, skipped")
+            continue
+        found = tracker.detect(luminance(image, color_filter))
         for j, name in enumerate(names):
             d = found[name]
             corners[row, j, : len(d.corners_px)] = d.corners_px
             status[row, j], resid[row, j] = int(d.status), d.residual_px
     return RangeDetections(rng.index, names, np.asarray(rng.frames, dtype=np.int64),
-                           corners, status, resid)
+                           corners, status, resid, tuple(corrupt))
 
 
 def append_range(store, det: RangeDetections) -> None:
     """Append one range's rows to the store's detections (the flow calls it in range order)."""
     if not len(det.frame):
         return
+    for message in det.corrupt:                   # the writer logs what the range found
+        log.warning("%s", message)
+        store.log_event("camera", "corrupt_frame", message)
     index = store.frame_index("camera")
     store.append_detections(det.frame, index.time_us[det.frame], index.capture[det.frame],
                             list(det.targets), det.corners_px, det.status, det.residual_px,
