@@ -57,7 +57,7 @@ def prepare_store(work: Path, captures: int, frames: int, range_captures: int) -
         shutil.rmtree(archive, ignore_errors=True)
         t0 = time.perf_counter()
         write_archive(make_scenario("longterm-6d", captures=captures, frames_per_capture=frames,
-                                    seed=3), archive)
+                                    seed=3), archive, oracle=True)     # detection speed only
         print(f"rendered {captures * frames} frames in {time.perf_counter() - t0:.0f} s",
               flush=True)
     raw = yaml.safe_load((archive / "campaign.yaml").read_text())

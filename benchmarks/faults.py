@@ -214,7 +214,7 @@ class Rig:
 def campaign_yaml(rig: Rig, store: Path, every_s: float) -> str:
     from pipeline.simulation import make_scenario
 
-    c = make_scenario(SCENARIO).campaign_dict()
+    c = make_scenario(SCENARIO).campaign_dict(oracle=True)    # a live campaign needs intrinsics
     c["name"] = "faults"
     c["store"] = str(store)
     c["camera"].update({"plugin": "gige", "device": "127.0.0.1", "pixel_format": "Mono8",

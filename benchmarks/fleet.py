@@ -57,7 +57,7 @@ def make_stores(work: Path, captures: int, frames: int) -> dict[str, str]:
 
     archive = work / "archive"
     write_archive(make_scenario("table4-y", captures=captures, frames_per_capture=frames,
-                                seed=7), archive)
+                                seed=7), archive, oracle=True)         # runs and retries only
     raw = yaml.safe_load((archive / "campaign.yaml").read_text())
     out = {}
     for name in ("fleet-a", "fleet-b"):

@@ -39,8 +39,10 @@ def twin_stores(tmp_path_factory):
     from stores import CampaignStore
 
     work = tmp_path_factory.mktemp("cluster")
+    # oracle: the store is created from campaign.yaml without the import's calibration; the
+    # test compares executors on the same frames, not accuracy
     archive = write_archive(make_scenario("table4-y", captures=4, frames_per_capture=1, seed=5),
-                            work / "archive")
+                            work / "archive", oracle=True)
     raw = yaml.safe_load((archive / "campaign.yaml").read_text())
     raw["processing"] = {**(raw.get("processing") or {}), "detect_range_captures": 2}
     store = CampaignStore.create(str(work / "a.zarr"), campaign_yaml=yaml.safe_dump(raw))
