@@ -22,11 +22,12 @@ atexit.register(shutil.rmtree, os.environ["HIVBDM_HOME"], True)
 
 
 def pytest_collection_modifyitems(items):
-    """Tests marked ``camera`` share UDP port 3956 on loopback: under pytest-xdist
-    (``make test`` runs two workers, ``--dist loadgroup``) they all run on one worker."""
+    """Under pytest-xdist (``make test`` runs two workers, ``--dist loadgroup``) a test file
+    runs on one worker (its module fixtures are built once), and every test marked ``camera``
+    (UDP port 3956 on loopback, whatever its file) on one and the same worker."""
     for item in items:
-        if item.get_closest_marker("camera"):
-            item.add_marker(pytest.mark.xdist_group("camera"))
+        group = "camera" if item.get_closest_marker("camera") else item.module.__name__
+        item.add_marker(pytest.mark.xdist_group(group))
 
 
 def run_cli(*args: str, env: dict | None = None, timeout: float = 600) -> subprocess.CompletedProcess:
