@@ -99,7 +99,9 @@ class TiltSection(_Section):
     mounting: list[list[float]] = Field(
         default_factory=lambda: [[1.0, 0.0, 0.0], [0.0, 0.0, -1.0], [0.0, 1.0, 0.0]]
     )
-    sigma_deg: float = Field(0.005, gt=0)
+    # one-sigma of a burst-mean reading; None (default): from the sensor's own series (Allan
+    # deviation at the burst length and its drift, docs/estimation.md "Noise model from the data")
+    sigma_deg: float | None = Field(None, gt=0)
 
     @field_validator("mounting")
     @classmethod
@@ -208,7 +210,9 @@ class ProcessingModel(_Strict):
     corner_sigma_px: float | None = Field(None, gt=0)
     pier_rotation: bool = False
     camera_drift_sigma_mm: float | None = Field(None, gt=0)   # graph: camera between-factor
-    slow_shimmer_ratio: float = Field(SLOW_SHIMMER_RATIO, ge=0, le=5)   # burst-common / per-frame
+    # burst-common / per-frame corner error; None (default): start at SLOW_SHIMMER_RATIO and let
+    # the graph's variance components scale each board's corner sigmas (docs/estimation.md)
+    slow_shimmer_ratio: float | None = Field(None, ge=0, le=5)
     window_captures: int | None = Field(1000, ge=10)          # graph: captures per solved window
     keep_versions: int = Field(20, ge=0)   # unnamed result versions kept per method (named, current: always)
     incremental: bool = True              # solve only new captures when the current result allows

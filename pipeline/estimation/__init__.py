@@ -23,10 +23,12 @@ from pipeline.estimation._closed_forms import (
 )
 from pipeline.estimation._options import (
     CORNER_SIGMA_PX,
+    FOCAL_ATTR,
     FOCAL_SIGMA_PX,
     INTRINSICS_ATTR,
     K1_SIGMA,
     K2_SIGMA,
+    NOISE_ATTR,
     P_SIGMA,
     PIER_ROTATION_SIGMA_DEG,
     PRINCIPAL_POINT_SIGMA_PX,
@@ -45,17 +47,25 @@ from pipeline.estimation._registry import (
     solve_function,
     unregister_method,
 )
+from pipeline.estimation._vce import (
+    GroupFactor,
+    estimate_variance_components,
+    variance_factors,
+)
 
 __all__ = [
     "CORNER_SIGMA_PX",
+    "FOCAL_ATTR",
     "FOCAL_SIGMA_PX",
     "INTRINSICS_ATTR",
     "K1_SIGMA",
     "K2_SIGMA",
+    "NOISE_ATTR",
     "PIER_ROTATION_SIGMA_DEG",
     "PRINCIPAL_POINT_SIGMA_PX",
     "P_SIGMA",
     "BoardPoses",
+    "GroupFactor",
     "Method",
     "MissingDependencyError",
     "SolveOptions",
@@ -65,6 +75,7 @@ __all__ = [
     "calibrate_corners",
     "calibrate_images",
     "empty_result",
+    "estimate_variance_components",
     "get_method",
     "intrinsics_from_list",
     "intrinsics_list",
@@ -80,4 +91,5 @@ __all__ = [
     "tilt_up_vectors",
     "unregister_method",
     "usable_corners",
+    "variance_factors",
 ]

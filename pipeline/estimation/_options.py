@@ -36,9 +36,17 @@ class SolveOptions:
     marginals: bool = True                   # graph: compute sigmas
     window_captures: int | None = None       # graph: solve windows of this many captures
     min_corners: int = MIN_CORNERS
+    # graph: variance components from the residuals (pipeline/estimation/_vce.py): scale each
+    # board's corner sigmas / the tilt sigma by their estimated factor, iterated (docs/estimation.md)
+    estimate_corner_sigma: bool = False
+    estimate_tilt_sigma: bool = False
+    # graph: variance factors held (an incremental window keeps the last batch's): {group: factor}
+    noise_factors: dict[str, float] | None = None
 
 
 INTRINSICS_ATTR = "solved_intrinsics"   # a result attribute: the intrinsics a solve ended with
+FOCAL_ATTR = "focal_sigma_px"           # a result attribute: the focal sigma the graph's sigmas carry
+NOISE_ATTR = "noise_estimate"           # a result attribute: the variance components a solve estimated
 
 
 def intrinsics_list(intr: Intrinsics) -> list[float]:

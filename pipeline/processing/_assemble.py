@@ -15,10 +15,12 @@ import numpy as np
 from pipeline.config import SLOW_SHIMMER_RATIO, Campaign
 from pipeline.core import Board, CaptureData, Detections, FrameStatus, Quality, Series, UserError
 from pipeline.detection import average_burst
+from pipeline.processing._noise import TiltNoise, tilt_noise_from_series
 
 PRIOR_DOF = 24           # weight (dof) of the campaign median in each capture's board-scale sigma
 TILT_SIGMA_LOOSE = 5.0   # tilt.sigma_deg over this many times the readings' burst scatter (or
                          # under half of it): say so
+TILT_SIGMA_FALLBACK_DEG = 0.005   # tilt.sigma_deg unset and no series dense enough to measure it
 TILT_VARIABLES = ("tilt_x_deg", "tilt_y_deg", "temperature_c")
 
 
@@ -32,6 +34,7 @@ class AssembledCaptures:
     capture: np.ndarray
     synced: Mapping[str, np.ndarray]
     notes: tuple[str, ...] = ()
+    tilt_noise: TiltNoise | None = None     # the sensor's own noise (its Allan deviation)
 
 
 @dataclass(frozen=True, eq=False)
@@ -214,29 +217,55 @@ def assemble_captures(det: Detections, campaign: Campaign, *, tilt: Series | Non
     synced: dict[str, np.ndarray] = {"frames_used": bursts.frames_used,
                                      "frames_rejected": bursts.frames_rejected}
     notes: list[str] = []
-    tilt_deg = None
+    tilt_deg, tilt_noise, tilt_sigma = None, None, TILT_SIGMA_FALLBACK_DEG
     if tilt is not None:
         synced.update(window_means(tilt.time_us, {k: tilt.variables[k] for k in TILT_VARIABLES
                                                   if k in tilt}, t0, t1))
         tilt_deg = np.stack([synced["tilt_x_deg"], synced["tilt_y_deg"]], axis=1)
         if campaign.tilt is not None:
-            scatter = burst_scatter_sigma_deg(tilt.time_us, _tilt_deg(tilt), t0, t1)
-            note = tilt_sigma_note(campaign.tilt.sigma_deg, scatter)
-            if note:
-                notes.append(note)
+            readings = _tilt_deg(tilt)
+            tilt_noise = tilt_noise_from_series(
+                tilt.time_us, readings, samples_per_window(tilt.time_us, t0, t1),
+                (float(bursts.time_us.max() - bursts.time_us.min()) * 1e-6) if len(t0) else 0.0)
+            if campaign.tilt.sigma_deg is not None:
+                tilt_sigma = campaign.tilt.sigma_deg
+                scatter = burst_scatter_sigma_deg(tilt.time_us, readings, t0, t1)
+                note = tilt_sigma_note(campaign.tilt.sigma_deg, scatter)
+                if note:
+                    notes.append(note)
+            elif tilt_noise is not None:
+                tilt_sigma = tilt_noise.sigma_deg
+            else:
+                notes.append(f"tilt.sigma_deg not set and the tilt series has too few dense "
+                             f"segments for its Allan deviation: using {TILT_SIGMA_FALLBACK_DEG:g} deg")
     if lvdt is not None:
         synced["lvdt_mm"] = window_means(lvdt.time_us, {"d": lvdt.variables["displacement_mm"]},
                                          t0, t1)["d"]
 
     tilt_kw = {}
     if campaign.tilt is not None:
-        tilt_kw = {"tilt_deg": tilt_deg, "tilt_sigma_deg": campaign.tilt.sigma_deg,
+        tilt_kw = {"tilt_deg": tilt_deg, "tilt_sigma_deg": tilt_sigma,
                    "R_cs": campaign.tilt.R_cs, "temperature_c": synced.get("temperature_c")}
     data = CaptureData(
         time_us=bursts.time_us, corners_px=bursts.corners_px, boards=boards,
         roles={n: roles[n] for n in names}, intrinsics=cam.intrinsics.to_intrinsics(),
         reference=int(ref_pos[0]),
-        corner_sigma_px=corner_sigmas_px(bursts, campaign.processing.slow_shimmer_ratio),
+        corner_sigma_px=corner_sigmas_px(bursts, slow_shimmer_ratio(campaign)),
         intrinsics_sigma=cam.intrinsics_sigma, quality=bursts.quality, **tilt_kw,
     )
-    return AssembledCaptures(data=data, capture=bursts.capture, synced=synced, notes=tuple(notes))
+    return AssembledCaptures(data=data, capture=bursts.capture, synced=synced, notes=tuple(notes),
+                             tilt_noise=tilt_noise)
+
+
+def slow_shimmer_ratio(campaign: Campaign) -> float:
+    """ρ of the corner sigmas: the campaign's, else the default start value (the graph's
+    variance components then scale the sigmas)."""
+    rho = campaign.processing.slow_shimmer_ratio
+    return SLOW_SHIMMER_RATIO if rho is None else rho
+
+
+def samples_per_window(t_us: np.ndarray, t0: np.ndarray, t1: np.ndarray) -> float:
+    """Median number of readings inside the capture windows [t0, t1] (what a burst mean averages)."""
+    n = np.searchsorted(t_us, t1, side="right") - np.searchsorted(t_us, t0, side="left")
+    n = n[n > 0]
+    return float(np.median(n)) if len(n) else 1.0

@@ -9,6 +9,7 @@ campaign.
 from __future__ import annotations
 
 import functools
+import json
 import logging
 import subprocess
 import uuid
@@ -32,7 +33,9 @@ from pipeline.core import (
 )
 from pipeline.detection import DETECTOR_VERSION, TargetSpec, Tracker, luminance
 from pipeline.estimation import (
+    FOCAL_ATTR,
     INTRINSICS_ATTR,
+    NOISE_ATTR,
     MissingDependencyError,
     SolveOptions,
     get_method,
@@ -40,7 +43,7 @@ from pipeline.estimation import (
     solve,
     solve_function,
 )
-from pipeline.processing._assemble import AssembledCaptures, assemble_captures
+from pipeline.processing._assemble import AssembledCaptures, assemble_captures, slow_shimmer_ratio
 from pipeline.processing._compose import compose_results, provenance_attrs
 from pipeline.processing._incremental import (
     BATCH,
@@ -255,10 +258,12 @@ def plan_run(run: LoadedRun, method: str, reference: int | None, mode: str = "au
 
 def solve_options(campaign: Campaign) -> SolveOptions:
     """The solvers' options from the campaign's ``processing`` section."""
-    return replace(SolveOptions(), corner_sigma_px=campaign.processing.corner_sigma_px,
-                   pier_rotation=campaign.processing.pier_rotation,
-                   drift_sigma_mm=campaign.processing.camera_drift_sigma_mm,
-                   window_captures=campaign.processing.window_captures)
+    p = campaign.processing
+    return replace(SolveOptions(), corner_sigma_px=p.corner_sigma_px,
+                   pier_rotation=p.pier_rotation,
+                   drift_sigma_mm=p.camera_drift_sigma_mm,
+                   window_captures=p.window_captures,
+                   estimate_corner_sigma=p.slow_shimmer_ratio is None and p.corner_sigma_px is None)
 
 
 def solve_method(method: str, assembled: AssembledCaptures, campaign: Campaign,
@@ -271,6 +276,13 @@ def solve_method(method: str, assembled: AssembledCaptures, campaign: Campaign,
     if held and INTRINSICS_ATTR in held:
         data = replace(data, intrinsics=intrinsics_from_list(held[INTRINSICS_ATTR]))
         options = replace(options, refine_intrinsics=False)
+    if held and NOISE_ATTR in held and method == "graph":
+        # the window keeps the last batch's variance components (a few captures cannot
+        # estimate them): its corner factors, and its tilt sigma as it ended
+        est = json.loads(held[NOISE_ATTR])
+        factors = {k: v for k, v in est["factors"].items() if k != "tilt"}
+        data = replace(data, tilt_sigma_deg=float(est.get("tilt_sigma_deg", data.tilt_sigma_deg)))
+        options = replace(options, noise_factors=factors)
     result = solve(method, data, options)
     if method == "graph":
         result.notes[:0] = assembled.notes
@@ -303,22 +315,38 @@ def code_revision() -> str:
     return __version__
 
 
-def noise_model(assembled: AssembledCaptures, campaign: Campaign, options: SolveOptions) -> dict:
+def noise_model(assembled: AssembledCaptures, campaign: Campaign, options: SolveOptions,
+                result: MethodResult | None = None) -> dict:
     """The noise model a solve used, as plain values: the corner sigmas from the data (median
-    per target, px) or the campaign's override, tilt sigma, shimmer ratio, robust loss."""
+    per target, px) or the campaign's override, tilt sigma, shimmer ratio, robust loss; where
+    they came from (``*_source``: ``config`` or ``data``); the tilt sensor's own noise (Allan
+    deviation, ``tilt_noise``) and the graph's variance components (``estimated``: factors per
+    group, the sigmas they gave, residual energy and redundancy per group)."""
     data = assembled.data
     medians = {n: float(np.nanmedian(s)) if np.isfinite(s).any() else None
                for n, s in data.corner_sigma_px.items()}
-    return {
+    tilt_set = campaign.tilt is not None and campaign.tilt.sigma_deg is not None
+    rho_set = campaign.processing.slow_shimmer_ratio is not None
+    out = {
         "corner_sigma_px_median": medians,
         "corner_sigma_px_override": options.corner_sigma_px,
-        "slow_shimmer_ratio": campaign.processing.slow_shimmer_ratio,
+        "slow_shimmer_ratio": slow_shimmer_ratio(campaign),
+        "corner_sigma_source": ("config" if options.corner_sigma_px or rho_set else "data"),
         "tilt_sigma_deg": data.tilt_sigma_deg if data.tilt_deg is not None else None,
+        "tilt_sigma_source": "config" if tilt_set else "data",
+        "tilt_noise": assembled.tilt_noise.as_dict() if assembled.tilt_noise else None,
         "intrinsics_sigma": data.intrinsics_sigma,
+        "focal_sigma_px": (result.attrs.get(FOCAL_ATTR) if result is not None else None),
         "huber_k": options.huber_k,
         "drift_sigma_mm": options.drift_sigma_mm,
         "yaw_sigma_deg": options.yaw_sigma_deg,
     }
+    if result is not None and NOISE_ATTR in result.attrs:
+        out["estimated"] = json.loads(result.attrs[NOISE_ATTR])
+        out["corner_sigma_px_median"] = out["estimated"]["corner_sigma_px_median"]
+        if data.tilt_deg is not None:
+            out["tilt_sigma_deg"] = out["estimated"]["tilt_sigma_deg"]
+    return out
 
 
 def store_result(store, method: str, result: MethodResult, assembled: AssembledCaptures,
@@ -336,7 +364,7 @@ def store_result(store, method: str, result: MethodResult, assembled: AssembledC
     ds = with_run_attrs(ds, plan, len(assembled.capture))
     prov = provenance_attrs(
         method=method, campaign_yaml=yaml_text, config_hash=config_hash(yaml_text),
-        options=options, noise_model=noise_model(assembled, campaign, options),
+        options=options, noise_model=noise_model(assembled, campaign, options, result),
         capture=ds["capture"].values, code_revision=code_revision(),
         run_id=run_id or uuid.uuid4().hex, kind="named" if name else ds.attrs["kind"], name=name,
         reference_capture=int(assembled.capture[assembled.data.reference]))

@@ -30,6 +30,9 @@ into windows of this solve (the registry's entry point) and ``_crb`` builds on i
 
 from __future__ import annotations
 
+import json
+from dataclasses import replace
+
 import numpy as np
 
 from pipeline.core import (
@@ -41,13 +44,16 @@ from pipeline.core import (
     rotation_vector,
 )
 from pipeline.estimation import (
+    FOCAL_ATTR,
     INTRINSICS_ATTR,
+    NOISE_ATTR,
     SolveOptions,
     empty_result,
     intrinsics_list,
     level_basis,
 )
 from pipeline.estimation.graph._factors import (
+    ASPECT_SIGMA_PX,
     NoiseModels,
     add_capture_factors,
     build_graph,
@@ -81,6 +87,15 @@ from pipeline.estimation.graph._prepare import (
     prepare,
 )
 from pipeline.estimation.graph._start import coarse_start, initial_values, level_rotation_in_board
+from pipeline.estimation.graph._vce import (
+    MIN_TILT_REDUNDANCY,
+    TILT_GROUP,
+    graph_variance_factors,
+    scaled,
+)
+
+VCE_TOL = 0.05        # variance components: stop when every step's factor is within 5% of 1
+VCE_MAX_ITER = 6
 
 __all__ = [
     "MM",
@@ -129,12 +144,21 @@ def solve_graph(data: CaptureData, options: SolveOptions | None = None) -> Metho
                          "target: all NaN")
         res.quality[:] = np.maximum(res.quality, int(Quality.SOLVER_FAILED))
         return res
+    estimate = ((options.estimate_corner_sigma or options.estimate_tilt_sigma)
+                and options.noise_factors is None)
+    if options.noise_factors is not None:
+        prep = _with_factors(prep, dict(options.noise_factors))
+        res.attrs[NOISE_ATTR] = json.dumps(_record(prep, options.noise_factors, 0, {}, held=True),
+                                           sort_keys=True)
     try:
         robust = options.huber_k is not None
         values = initial_values(prep, prep.init)
         start = coarse_start(prep, values)
         values = values if start is None else start
-        if start is None or not robust:     # plain least squares first: Huber starts near the optimum
+        if estimate:
+            prep, values, estimated = variance_components(prep, values)
+            res.attrs[NOISE_ATTR] = json.dumps(estimated, sort_keys=True)
+        elif start is None or not robust:     # plain least squares first: Huber starts near the optimum
             values = optimize(build_graph(prep, values, robust=False), values)
         graph = build_graph(prep, values, robust=robust)
         if robust:
@@ -148,11 +172,91 @@ def solve_graph(data: CaptureData, options: SolveOptions | None = None) -> Metho
     disp, cov = read_displacements(prep, values)
     if options.marginals:
         disp, cov = marginals_with_retry(prep, values, graph, res.notes) or (disp, cov)
+        if options.refine_intrinsics:
+            cov, res.attrs[FOCAL_ATTR] = with_focal_share(prep, values, disp, cov)
     intr = (intrinsics(values.atCal3DS2(cal_key()), data.intrinsics.dist[4])
             if values.exists(cal_key()) else data.intrinsics)
     res.attrs[INTRINSICS_ATTR] = intrinsics_list(intr)
     return fill_result(res, prep, values, disp, cov)
 
+
+def _with_factors(prep: Prepared, factors: dict[str, float]) -> Prepared:
+    tilt0 = prep.options.tilt_sigma_deg or prep.data.tilt_sigma_deg
+    out, tilt = scaled(prep, factors, tilt0)
+    return replace(out, options=replace(prep.options, tilt_sigma_deg=tilt))
+
+
+def variance_components(prep: Prepared, values):
+    """Iterated variance components (docs/estimation.md, "Noise model from the data"): plain
+    least squares with the current sigmas, each group's factor from its residuals and
+    redundancy, sigmas scaled, until every step is within 5% of 1 (at most 6 solves). The tilt
+    factor is used only with enough redundancy and never below 1 (the sensor's own scatter is
+    a floor). Returns (prep with the final sigmas, the least-squares values, a record)."""
+    opts = prep.options
+    groups = ([*prep.boards] if opts.estimate_corner_sigma else []) + \
+        ([TILT_GROUP] if opts.estimate_tilt_sigma and prep.use_tilt else [])
+    total = {g: 1.0 for g in groups}
+    current, last, it = prep, {}, 0
+    for it in range(1, VCE_MAX_ITER + 1):
+        graph = build_graph(current, values, robust=False)
+        values = optimize(graph, values)
+        last = graph_variance_factors(graph, values, current)
+        steps = {}
+        for g in groups:
+            f = last.get(g, {}).get("factor", float("nan"))
+            if g == TILT_GROUP and last.get(g, {}).get("r", 0.0) < MIN_TILT_REDUNDANCY:
+                f = float("nan")
+            if np.isfinite(f) and f > 0:
+                steps[g] = f
+                total[g] *= f
+        if TILT_GROUP in total:
+            total[TILT_GROUP] = max(total[TILT_GROUP], 1.0)
+        current = _with_factors(prep, total)
+        if all(abs(f - 1.0) < VCE_TOL for f in steps.values()):
+            break
+    return current, values, _record(current, total, it, last)
+
+
+def _record(prep: Prepared, factors: dict, iterations: int, groups: dict, held: bool = False) -> dict:
+    """What the variance components gave, as plain values (the ``noise_estimate`` attribute)."""
+    return {
+        "factors": {g: float(f) for g, f in factors.items()}, "iterations": iterations,
+        "held": held,
+        "groups": {g: {k: float(v) for k, v in d.items()} for g, d in groups.items()},
+        "corner_sigma_px_median": {n: float(np.nanmedian(s)) for n, s in prep.sigma_px.items()},
+        "tilt_sigma_deg": float(prep.options.tilt_sigma_deg or prep.data.tilt_sigma_deg),
+    }
+
+
+def focal_sigma_px(data: CaptureData) -> float:
+    """One-sigma of the mean focal length the graph holds at its calibration: the calibration's
+    (mean of fx's and fy's sigmas), else the default prior's."""
+    given = data.intrinsics_sigma or {}
+    s = [float(given[k]) for k in ("fx", "fy") if given.get(k) is not None]
+    return float(np.mean(s)) if s else ASPECT_SIGMA_PX
+
+
+def with_focal_share(prep: Prepared, values, disp: dict, cov: dict) -> tuple[dict, float]:
+    """The displacement covariances plus the focal length's share, and the focal sigma used.
+
+    The graph holds the mean focal at its calibration (1 px prior: the monitoring frames carry
+    no information on it, and a loose prior made the system singular), so its marginals omit
+    it. A relative focal error ε scales every depth in the camera by 1 + ε with the image
+    fixed: ``δd = ε a (aᵀ d)``, ``a`` the reference camera's optical axis in the board's frame."""
+    data, ref = prep.data, prep.data.reference
+    sigma_f = focal_sigma_px(data)
+    eps = sigma_f / (0.5 * (data.intrinsics.fx + data.intrinsics.fy))
+    if not values.exists(cam_key(ref)):
+        return cov, sigma_f
+    W_ref = values.atPose3(cam_key(ref))
+    out = dict(cov)
+    for j, m in enumerate(data.moving):
+        if m not in cov or not values.exists(mov_key(j, ref)):
+            continue
+        a = _R_cm(W_ref, values, j, ref).T @ np.array([0.0, 0.0, 1.0])
+        v = eps * (np.asarray(disp[m]) @ a)[:, None] * a[None, :]
+        out[m] = cov[m] + np.einsum("ci,cj->cij", v, v)
+    return out, sigma_f
 
 
 def fill_result(res: MethodResult, prep: Prepared, values, disp, cov) -> MethodResult:

@@ -1,0 +1,193 @@
+"""Accuracy and honesty of the sigmas on blind archives, as a user has them (issue 10, item 3).
+
+Each campaign is simulated and written as an archive with no intrinsics (a calibration/
+folder of board views instead: `hivbdm import` calibrates), and its campaign.yaml stripped of
+every noise setting (`tilt.sigma_deg`, `processing.*`, `camera.intrinsics_sigma`). It is
+imported into a fresh store and processed three times from the same detections:
+
+- `after`: the stored campaign as import wrote it (nothing set): the noise model comes from
+  the data (the tilt sensor's Allan deviation, the graph's variance components);
+- `before`: the same plus today's defaults written out (`tilt.sigma_deg: 0.005`,
+  `processing.slow_shimmer_ratio: 0.5`), i.e. what a user had before;
+- `oracle` (labelled so, not a product figure): the true intrinsics (sigmas at their floors)
+  and the simulator's own noise settings (the tilt sigma its sensor model implies, the
+  profile's shimmer ratio).
+
+Per preset and method, over every solved non-reference capture of K campaigns: RMSE, mean σ,
+RMSE/σ and 95% coverage per axis (x / y / z, mm). A campaign's captures share its reference
+capture's error, so K campaigns are ~K samples of that part.
+
+    python benchmarks/blind_accuracy.py --quick          # 1 table4-x campaign
+    python benchmarks/blind_accuracy.py -k 30            # the full run (4 presets × 30)
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import os
+import shutil
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+import yaml
+
+os.environ.setdefault("PREFECT_SERVER_ANALYTICS_ENABLED", "false")
+os.environ.setdefault("PREFECT_LOGGING_LEVEL", "WARNING")
+
+from pipeline.acquisition import import_archive
+from pipeline.processing import read_truth
+from pipeline.processing.flows import run_process
+from pipeline.simulation import make_scenario, write_archive
+from stores import CampaignStore
+
+PRESETS = ("table4-x", "table4-y", "table4-z", "longterm")
+LONGTERM = ("longterm-6d", 15, 2)       # preset name, captures, frames per capture
+FRAMES = 3
+CALIBRATION_VIEWS = 9
+METHODS = ("target", "tilt", "graph")
+VARIANTS = ("before", "after", "oracle")
+TODAY_DEFAULTS = {"tilt_sigma_deg": 0.005, "slow_shimmer_ratio": 0.5}
+
+
+def blind_campaign(archive: Path) -> None:
+    """Strip the archive's campaign.yaml to what a user has: no noise settings at all."""
+    path = archive / "campaign.yaml"
+    raw = yaml.safe_load(path.read_text())
+    raw.get("camera", {}).pop("intrinsics_sigma", None)
+    raw.get("tilt", {}).pop("sigma_deg", None)
+    raw.pop("processing", None)
+    path.write_text(yaml.safe_dump(raw, sort_keys=False))
+
+
+def variant_yaml(stored: str, variant: str, scn) -> str:
+    """The campaign text a variant is processed with (the store's as import wrote it, edited)."""
+    raw = yaml.safe_load(stored)
+    if variant == "before":
+        raw["tilt"]["sigma_deg"] = TODAY_DEFAULTS["tilt_sigma_deg"]
+        raw.setdefault("processing", {})["slow_shimmer_ratio"] = TODAY_DEFAULTS["slow_shimmer_ratio"]
+    elif variant == "oracle":
+        from pipeline.simulation._scenarios import FPS, TILT_BURST_HZ, burst_tilt_sigma_deg
+
+        t = scn.intrinsics_true
+        raw["camera"]["intrinsics"] = {"fx": t.fx, "fy": t.fy, "cx": t.cx, "cy": t.cy,
+                                       "dist": [float(d) for d in t.dist]}
+        raw["camera"]["intrinsics_sigma"] = {k: 0.0 for k in ("fx", "fy", "cx", "cy", "k1", "k2",
+                                                              "p1", "p2")}
+        raw["tilt"]["sigma_deg"] = burst_tilt_sigma_deg(
+            scn.noise, TILT_BURST_HZ * scn.frames_per_capture / FPS)
+        raw.setdefault("processing", {})["slow_shimmer_ratio"] = scn.noise.slow_shimmer_ratio
+    return yaml.safe_dump(raw, sort_keys=False)
+
+
+def errors(store, archive: Path, method: str, version: str | None):
+    """(errors (N,3), sigmas (N,3)) of the non-reference captures of one result, mm."""
+    ds = store.read_results(method, version)
+    truth = read_truth(archive / "truth.csv")
+    ref = int(ds.attrs["reference_capture"])
+    caps = ds["capture"].values
+    keep = caps != ref
+    est = np.stack([ds[f"d{a}_mm"].values for a in "xyz"], axis=1)[keep]
+    tru = np.stack([truth[int(c)] for c in caps[keep]])
+    sig = (np.stack([ds[f"s{a}_mm"].values for a in "xyz"], axis=1)[keep]
+           if "sx_mm" in ds else np.full_like(est, np.nan))
+    return est - tru, sig
+
+
+def run_campaign(preset: str, seed: int, noise: str, work: Path) -> dict:
+    """{(variant, method): (errors, sigmas)} of one blind campaign."""
+    name, captures, frames = (LONGTERM if preset == "longterm" else (preset, None, FRAMES))
+    archive, store_path = work / f"{name}-{seed}", work / f"{name}-{seed}.zarr"
+    scn = make_scenario(name, captures=captures, frames_per_capture=frames, seed=seed, noise=noise)
+    write_archive(scn, archive, with_intrinsics=False, calibration_views=CALIBRATION_VIEWS)
+    blind_campaign(archive)
+    store = CampaignStore.create(str(store_path))
+    import_archive(archive, store)
+    stored = store.campaign_yaml()
+    out = {}
+    run_process(str(store_path), method="all", force=True)
+    store = CampaignStore.open(str(store_path), mode="r")
+    for m in METHODS:
+        out[("after", m)] = errors(store, archive, m, None)
+    for variant in ("before", "oracle"):
+        cfg = work / f"{variant}.yaml"
+        cfg.write_text(variant_yaml(stored, variant, scn))
+        run_process(str(store_path), method="graph", config=str(cfg), name=variant)
+        store = CampaignStore.open(str(store_path), mode="r")
+        out[(variant, "graph")] = errors(store, archive, "graph", variant)
+    if "tilt" in METHODS:       # the closed forms do not use the noise settings
+        for variant in ("before", "oracle"):
+            for m in ("target", "tilt"):
+                out[(variant, m)] = out[("after", m)]
+    shutil.rmtree(archive, ignore_errors=True)
+    shutil.rmtree(store_path, ignore_errors=True)
+    return out
+
+
+def pooled(runs: list[dict], key) -> dict:
+    """RMSE, mean σ, RMSE/σ, 95% coverage per axis over the runs' captures."""
+    err = np.concatenate([r[key][0] for r in runs])
+    sig = np.concatenate([r[key][1] for r in runs])
+    ok = np.isfinite(err).all(axis=1)
+    row = {"n": int(ok.sum()), "total": len(err), "rmse": np.sqrt(np.mean(err[ok] ** 2, axis=0))}
+    has = ok & np.isfinite(sig).all(axis=1) & (sig > 0).all(axis=1)
+    if has.any():
+        e, s = err[has], sig[has]
+        row["mean_sigma"] = s.mean(axis=0)
+        row["ratio"] = np.sqrt(np.mean(e**2, axis=0)) / s.mean(axis=0)
+        row["coverage"] = np.mean(np.abs(e) <= 1.96 * s, axis=0)
+    return row
+
+
+def fmt(v, p=3) -> str:
+    return " / ".join(f"{x:.{p}f}" for x in v)
+
+
+def print_table(title: str, runs: list[dict]) -> None:
+    print(f"\n{title}")
+    print("| variant | method | solved | RMSE x / y / z mm | mean σ | RMSE/σ | 95% coverage % |")
+    print("| --- | --- | ---: | --- | --- | --- | --- |")
+    for variant in VARIANTS:
+        for m in METHODS:
+            if variant != "after" and m != "graph":
+                continue
+            r = pooled(runs, (variant, m))
+            label = "oracle (truth given)" if variant == "oracle" else variant
+            sig = (f"{fmt(r['mean_sigma'])} | {fmt(r['ratio'], 2)} | {fmt(100 * r['coverage'], 1)}"
+                   if "mean_sigma" in r else "– | – | –")
+            print(f"| {label} | {m} | {r['n']}/{r['total']} | {fmt(r['rmse'])} | {sig} |")
+    g, o = pooled(runs, ("after", "graph")), pooled(runs, ("oracle", "graph"))
+    print(f"graph (after) RMSE / oracle graph RMSE: {fmt(g['rmse'] / o['rmse'], 2)}")
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--quick", action="store_true", help="1 table4-x campaign")
+    ap.add_argument("-k", "--campaigns", type=int, default=30, help="campaigns per preset")
+    ap.add_argument("--presets", default=",".join(PRESETS))
+    ap.add_argument("--noise", default="default", help="simulator noise profile")
+    args = ap.parse_args(argv)
+    logging.disable(logging.WARNING)
+    k = 1 if args.quick else args.campaigns
+    presets = ["table4-x"] if args.quick else args.presets.split(",")
+    work = Path(tempfile.mkdtemp(prefix="blind_accuracy-"))
+    try:
+        everything = []
+        for preset in presets:
+            t0 = time.monotonic()
+            runs = [run_campaign(preset, s + 1, args.noise, work) for s in range(k)]
+            everything += runs
+            print_table(f"{preset}, noise {args.noise}, {k} blind campaigns "
+                        f"({time.monotonic() - t0:.0f} s)", runs)
+        if len(presets) > 1:
+            print_table(f"pooled over {', '.join(presets)}", everything)
+    finally:
+        shutil.rmtree(work, ignore_errors=True)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
