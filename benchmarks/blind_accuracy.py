@@ -17,7 +17,7 @@ Per preset and method, over every solved non-reference capture of K campaigns: R
 RMSE/σ and 95% coverage per axis (x / y / z, mm). A campaign's captures share its reference
 capture's error, so K campaigns are ~K samples of that part.
 
-    python benchmarks/blind_accuracy.py --quick          # 1 table4-x campaign
+    python benchmarks/blind_accuracy.py --quick          # 1 short table4-x campaign (a test runs it)
     python benchmarks/blind_accuracy.py -k 30            # the full run (4 presets × 30)
 """
 
@@ -97,9 +97,14 @@ def errors(store, archive: Path, method: str, version: str | None):
     return est - tru, sig
 
 
-def run_campaign(preset: str, seed: int, noise: str, work: Path) -> dict:
+QUICK = ("table4-x", 5, 2)       # --quick: captures, frames per capture
+
+
+def run_campaign(preset: str, seed: int, noise: str, work: Path, quick: bool = False) -> dict:
     """{(variant, method): (errors, sigmas)} of one blind campaign."""
     name, captures, frames = (LONGTERM if preset == "longterm" else (preset, None, FRAMES))
+    if quick:
+        name, captures, frames = QUICK
     archive, store_path = work / f"{name}-{seed}", work / f"{name}-{seed}.zarr"
     scn = make_scenario(name, captures=captures, frames_per_capture=frames, seed=seed, noise=noise)
     write_archive(scn, archive, with_intrinsics=False, calibration_views=CALIBRATION_VIEWS)
@@ -165,7 +170,7 @@ def print_table(title: str, runs: list[dict]) -> None:
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--quick", action="store_true", help="1 table4-x campaign")
+    ap.add_argument("--quick", action="store_true", help="1 short table4-x campaign")
     ap.add_argument("-k", "--campaigns", type=int, default=30, help="campaigns per preset")
     ap.add_argument("--presets", default=",".join(PRESETS))
     ap.add_argument("--noise", default="default", help="simulator noise profile")
@@ -178,7 +183,7 @@ def main(argv: list[str] | None = None) -> int:
         everything = []
         for preset in presets:
             t0 = time.monotonic()
-            runs = [run_campaign(preset, s + 1, args.noise, work) for s in range(k)]
+            runs = [run_campaign(preset, s + 1, args.noise, work, args.quick) for s in range(k)]
             everything += runs
             print_table(f"{preset}, noise {args.noise}, {k} blind campaigns "
                         f"({time.monotonic() - t0:.0f} s)", runs)

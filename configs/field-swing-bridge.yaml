@@ -27,7 +27,7 @@ tilt:
   rate_hz: 10
   units: deg
   mounting: [[1, 0, 0], [0, 0, -1], [0, 1, 0]]
-  sigma_deg: 0.005                       # burst-mean error vs attitude change; `process` notes a mismatch (docs/sensors.md)
+  # sigma_deg: 0.001                     # optional: burst-mean error vs attitude change; unset: from the readings' Allan deviation (docs/sensors.md)
 lvdt:                                    # optional reference (string pot via a Modbus AI module)
   plugin: lvdt-modbus
   transport: rtu

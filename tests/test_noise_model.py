@@ -90,6 +90,11 @@ def test_graph_variance_components_scale_wrong_corner_sigmas_to_the_data():
     assert est["groups"]["moving"]["r"] > 12 and est["iterations"] >= 2
     plain = solve("graph", wrong)
     assert NOISE_ATTR not in plain.attrs
+    from pipeline.detection import affine_basis
+    from pipeline.estimation.graph._vce import linear_modes
+
+    xy = data.corners_px["moving"][0]
+    np.testing.assert_allclose(linear_modes(xy), affine_basis(xy)[:, 2:], atol=1e-12)
     assert (res.sigma_mm["moving"][1:] > 1.8 * plain.sigma_mm["moving"][1:]).all()
 
 
@@ -124,6 +129,10 @@ def test_noise_model_records_what_was_estimated(small_noise_store):
     assert set(nm["estimated"]["factors"]) == {"moving", "stationary"}
     assert nm["corner_sigma_px_median"] == nm["estimated"]["corner_sigma_px_median"]
     assert nm["focal_sigma_px"] > 0
+    from pipeline.processing._report import noise_model_line
+
+    line = noise_model_line(attrs["noise_model"])
+    assert "(data, Allan deviation)" in line and "variance factors moving" in line
     # a set value is honoured and nothing is estimated
     raw["tilt"]["sigma_deg"] = 0.002
     raw["processing"] = {"slow_shimmer_ratio": 0.5}

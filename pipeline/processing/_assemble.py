@@ -20,6 +20,7 @@ from pipeline.processing._noise import TiltNoise, tilt_noise_from_series
 PRIOR_DOF = 24           # weight (dof) of the campaign median in each capture's board-scale sigma
 TILT_SIGMA_LOOSE = 5.0   # tilt.sigma_deg over this many times the readings' burst scatter (or
                          # under half of it): say so
+ALLAN_PAD_US = 1_000_000          # tilt Allan deviation: readings this long (or 2 bursts) either side
 TILT_SIGMA_FALLBACK_DEG = 0.005   # tilt.sigma_deg unset and no series dense enough to measure it
 TILT_VARIABLES = ("tilt_x_deg", "tilt_y_deg", "temperature_c")
 
@@ -224,9 +225,11 @@ def assemble_captures(det: Detections, campaign: Campaign, *, tilt: Series | Non
         tilt_deg = np.stack([synced["tilt_x_deg"], synced["tilt_y_deg"]], axis=1)
         if campaign.tilt is not None:
             readings = _tilt_deg(tilt)
+            pad = np.maximum(ALLAN_PAD_US, 2 * (t1 - t0))       # the readings around each burst
             tilt_noise = tilt_noise_from_series(
                 tilt.time_us, readings, samples_per_window(tilt.time_us, t0, t1),
-                (float(bursts.time_us.max() - bursts.time_us.min()) * 1e-6) if len(t0) else 0.0)
+                (float(bursts.time_us.max() - bursts.time_us.min()) * 1e-6) if len(t0) else 0.0,
+                windows_us=np.stack([t0 - pad, t1 + pad], axis=1))
             if campaign.tilt.sigma_deg is not None:
                 tilt_sigma = campaign.tilt.sigma_deg
                 scatter = burst_scatter_sigma_deg(tilt.time_us, readings, t0, t1)

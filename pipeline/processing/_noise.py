@@ -76,11 +76,13 @@ class TiltNoise:
 
 
 def tilt_noise_from_series(t_us: np.ndarray, tilt_deg: np.ndarray, burst_samples: float,
-                           span_s: float) -> TiltNoise | None:
+                           span_s: float, windows_us: np.ndarray | None = None) -> TiltNoise | None:
     """The burst-mean tilt sigma from the sensor's own readings (both axes pooled).
 
     ``burst_samples`` readings per burst mean (the median count per capture window),
-    ``span_s`` the campaign's length. The Allan variance over averaging times of 1 sample to a
+    ``span_s`` the campaign's length; ``windows_us`` (W, 2) [t0, t1] spans to use, one
+    segment each (the readings around each burst, where the camera is still; a continuous
+    stream has no gaps to split it), else the series' own dense runs. The Allan variance over averaging times of 1 sample to a
     third of the shortest segment is fitted by white noise plus a bias random walk,
     σ_A²(m) = a/m + c·m (least squares weighted by 1/σ_A², both terms ≥ 0). The white part
     at the burst length, √(a/m), is the burst mean's error. A rise at the longest averaging
@@ -94,7 +96,13 @@ def tilt_noise_from_series(t_us: np.ndarray, tilt_deg: np.ndarray, burst_samples
     ok = np.isfinite(x).all(axis=1)
     t_us, x = t_us[ok], x[ok]
     m = max(1, round(burst_samples))
-    parts = [p for p in segments(t_us) if len(p) >= 2 * m]
+    if windows_us is None:
+        runs = segments(t_us)
+    else:
+        lo = np.searchsorted(t_us, np.asarray(windows_us)[:, 0], side="left")
+        hi = np.searchsorted(t_us, np.asarray(windows_us)[:, 1], side="right")
+        runs = [np.arange(a, b) for a, b in zip(lo, hi)]
+    parts = [p for p in runs if len(p) >= 2 * m]
     if len(parts) < MIN_SEGMENTS:
         return None
     period_s = float(np.median(np.concatenate([np.diff(t_us[p]) for p in parts]))) * 1e-6

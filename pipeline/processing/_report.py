@@ -217,6 +217,37 @@ def _alerts_html(alerts: list[AlertStatus], thresholds: list[Threshold]) -> str:
     return "\n".join(parts)
 
 
+def noise_model_line(text: str | None) -> str:
+    """'; noise model: ...' for a method's list entry (HTML-escaped), '' without one: the
+    corner sigma per board and the tilt sigma, each marked (data) or (config), and the
+    variance factors the graph estimated."""
+    import json
+
+    try:
+        nm = json.loads(text) if text else None
+    except ValueError:
+        return ""
+    if not isinstance(nm, dict):
+        return ""
+    bits = []
+    corners = nm.get("corner_sigma_px_median") or {}
+    if corners:
+        bits.append("corner σ " + ", ".join(f"{n} {v:.3f} px" for n, v in corners.items()
+                                           if v is not None)
+                    + f" ({nm.get('corner_sigma_source', 'config')})")
+    if nm.get("tilt_sigma_deg") is not None:
+        bits.append(f"tilt σ {nm['tilt_sigma_deg']:.2g}° ({nm.get('tilt_sigma_source', 'config')}"
+                    + (", Allan deviation" if nm.get("tilt_sigma_source") == "data"
+                       and nm.get("tilt_noise") else "") + ")")
+    est = nm.get("estimated")
+    if est and not est.get("held"):
+        bits.append("variance factors " + ", ".join(f"{g} {f:.2f}" for g, f in est["factors"].items())
+                    + f" after {est['iterations']} solves")
+    if nm.get("focal_sigma_px") is not None:
+        bits.append(f"focal σ {nm['focal_sigma_px']:.2g} px carried")
+    return ("; noise model: " + html.escape("; ".join(bits))) if bits else ""
+
+
 def _latest_html(results: dict) -> str:
     rows = []
     for method, ds in results.items():
@@ -311,7 +342,8 @@ def _html(store, results, rows, images, alerts, thresholds, version) -> str:
         ver = ds.attrs.get("version") or ds.attrs.get("version_name")
         parts.append(f"<li><b>{html.escape(m)}</b>: {int((q <= Quality.DEGRADED).sum())}/{len(q)} "
                      f"captures solved; created {html.escape(str(ds.attrs.get('created', '')))}"
-                     + (f"; version {html.escape(str(ver))}" if ver else "") + "</li>")
+                     + (f"; version {html.escape(str(ver))}" if ver else "")
+                     + noise_model_line(ds.attrs.get("noise_model")) + "</li>")
     parts.append("</ul>")
     counts = store.event_counts()
     if counts:

@@ -53,13 +53,26 @@ def row_blocks(graph, prep: Prepared) -> tuple[np.ndarray, dict, list[str]]:
     return (np.concatenate(labels) if labels else np.zeros(0, int)), blocks, names
 
 
+def linear_modes(xy_px: np.ndarray) -> np.ndarray:
+    """Orthonormal basis (2K, 4) of the linear (translation-free affine) displacement fields
+    of K image points, x and y interleaved: the modes the burst sigma is measured in
+    (``pipeline.detection.affine_basis`` without its translations; estimation does not import
+    detection)."""
+    p = xy_px - xy_px.mean(axis=0)
+    p = p / max(float(np.sqrt(np.mean(p**2))), 1e-9)
+    B = np.zeros((2 * len(p), 6))
+    B[0::2, 0] = 1.0
+    B[1::2, 1] = 1.0
+    B[0::2, 2], B[0::2, 3] = p[:, 0], p[:, 1]
+    B[1::2, 4], B[1::2, 5] = p[:, 0], p[:, 1]
+    return np.linalg.qr(B)[0][:, 2:]
+
+
 def mode_rows(A, b: np.ndarray, groups: np.ndarray, blocks: dict, xy, n_boards: int):
     """The whitened system with each board-capture block rotated: its first 4 rows the
     linear modes of the corners ``xy(board, capture)`` (K, 2) (group = board), the others
     the rest (group = board + n_boards)."""
     import scipy.sparse as sp
-
-    from pipeline.detection import affine_basis
 
     A = sp.csr_matrix(A)
     parts_A, parts_b, parts_g, done = [], [], [], np.zeros(len(b), bool)
@@ -71,7 +84,7 @@ def mode_rows(A, b: np.ndarray, groups: np.ndarray, blocks: dict, xy, n_boards: 
             parts_b.append(b[rows])
             parts_g.append(np.full(len(rows), board + n_boards))
             continue
-        Q = affine_basis(xy(board, capture))[:, 2:]    # rows: corners in order, x and y interleaved
+        Q = linear_modes(xy(board, capture))    # rows: corners in order, x and y interleaved
         full = np.linalg.qr(Q, mode="complete")[0]
         full[:, :4] = Q
         T = sp.csr_matrix(full.T)
