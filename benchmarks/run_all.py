@@ -11,7 +11,7 @@ import sys
 import time
 from pathlib import Path
 
-ORDER = ["render", "store", "detect", "bayer", "burst_sigma", "accuracy", "graph_variants", "pipeline_accuracy",
+ORDER = ["render", "store", "detect", "bayer", "burst_sigma", "accuracy", "graph_variants", "pipeline_accuracy", "blind_accuracy",
          "incremental", "ingest", "series_ingest", "memory", "soak", "serve", "longterm_serve"]
 
 

@@ -13,12 +13,15 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+import scipy.linalg as sla
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
 VCE_MAX_ROWS = 1500        # rows per group whose leverage is computed exactly; a random sample
                            # of this many estimates the trace of larger groups (unbiased)
-VCE_CHUNK = 200            # right-hand sides per sparse solve
+VCE_CHUNK = 200            # right-hand sides per solve
+DENSE_MAX_UNKNOWNS = 4000  # up to this many unknowns the scaled normal matrix is inverted densely
+SPARSE_MAX_ROWS = 300      # beyond: rows sampled per group for the (sparse LU) leverage
 VCE_TOL = 0.05             # iterate until every factor is within 5% of 1
 VCE_MAX_ITER = 6
 
@@ -53,7 +56,18 @@ def variance_factors(A, b: np.ndarray, groups: np.ndarray, *, seed: int = 0,
     A, N, d = A[:, keep], N[keep][:, keep], d[keep]
     s = 1.0 / np.sqrt(d)
     S = sp.diags(s)
-    lu = spla.splu((S @ N @ S).tocsc())
+    Ns = (S @ N @ S).tocsc()
+    if Ns.shape[0] <= DENSE_MAX_UNKNOWNS:       # dense Cholesky: far faster than SuperLU's solves
+        try:
+            factor = sla.cho_factor(Ns.toarray(), check_finite=False)
+
+            def solve(rhs):
+                return sla.cho_solve(factor, rhs, check_finite=False)
+        except np.linalg.LinAlgError:            # not positive definite in floating point
+            solve = spla.splu(Ns, permc_spec="MMD_AT_PLUS_A").solve
+    else:
+        solve = spla.splu(Ns, permc_spec="MMD_AT_PLUS_A").solve
+        max_rows = min(max_rows, SPARSE_MAX_ROWS)
     As = (A @ S).tocsr()
     rng = np.random.default_rng(seed)
     out = {}
@@ -63,7 +77,7 @@ def variance_factors(A, b: np.ndarray, groups: np.ndarray, *, seed: int = 0,
         lev = 0.0
         for k in range(0, len(sample), VCE_CHUNK):
             Ak = As[sample[k:k + VCE_CHUNK]]
-            X = lu.solve(Ak.T.toarray())
+            X = solve(Ak.T.toarray())
             lev += float(np.sum(Ak.toarray().T * X))
         lev *= len(rows) / len(sample)
         out[int(g)] = GroupFactor(n=len(rows), vpv=float(np.sum(b[rows] ** 2)), r=len(rows) - lev)

@@ -96,6 +96,7 @@ from pipeline.estimation.graph._vce import (
 
 VCE_TOL = 0.05        # variance components: stop when every step's factor is within 5% of 1
 VCE_MAX_ITER = 6
+VCE_MAX_CAPTURES = 32  # larger campaigns: the variance components of this many spread captures
 
 __all__ = [
     "MM",
@@ -146,10 +147,25 @@ def solve_graph(data: CaptureData, options: SolveOptions | None = None) -> Metho
         return res
     estimate = ((options.estimate_corner_sigma or options.estimate_tilt_sigma)
                 and options.noise_factors is None)
+    subset = None
+    if estimate and data.n_captures > VCE_MAX_CAPTURES:
+        # the variance components of a spread of captures (their cost grows with the graph),
+        # then the whole campaign with those factors
+        rows = np.union1d(np.round(np.linspace(0, data.n_captures - 1, VCE_MAX_CAPTURES)).astype(int),
+                          [data.reference])
+        sub = solve_graph(data.select(rows), replace(options, marginals=False))
+        if NOISE_ATTR in sub.attrs:
+            subset = {**json.loads(sub.attrs[NOISE_ATTR]), "captures": len(rows)}
+            options = replace(options, noise_factors=subset["factors"])
+            prep = replace(prep, options=options)
+            estimate = False
     if options.noise_factors is not None:
         prep = _with_factors(prep, dict(options.noise_factors))
-        res.attrs[NOISE_ATTR] = json.dumps(_record(prep, options.noise_factors, 0, {}, held=True),
-                                           sort_keys=True)
+        record = _record(prep, options.noise_factors, 0, {}, held=subset is None)
+        if subset is not None:
+            record.update(iterations=subset["iterations"], groups=subset["groups"],
+                          captures=subset["captures"])
+        res.attrs[NOISE_ATTR] = json.dumps(record, sort_keys=True)
     try:
         robust = options.huber_k is not None
         values = initial_values(prep, prep.init)
