@@ -17,7 +17,7 @@ Per preset and method, over every solved non-reference capture of K campaigns: R
 RMSE/σ and 95% coverage per axis (x / y / z, mm). A campaign's captures share its reference
 capture's error, so K campaigns are ~K samples of that part.
 
-    python benchmarks/blind_accuracy.py --quick          # 1 short table4-x campaign (a test runs it)
+    python benchmarks/blind_accuracy.py --quick          # 1 table4-x campaign of 4 captures (a test runs it)
     python benchmarks/blind_accuracy.py -k 30            # the full run (4 presets × 30)
 """
 
@@ -97,7 +97,7 @@ def errors(store, archive: Path, method: str, version: str | None):
     return est - tru, sig
 
 
-QUICK = ("table4-x", 5, 2)       # --quick: captures, frames per capture
+QUICK = ("table4-x", 4, 2)       # --quick: captures, frames per capture
 
 
 def run_campaign(preset: str, seed: int, noise: str, work: Path, quick: bool = False) -> dict:

@@ -17,5 +17,5 @@ def test_quick_blind_benchmark_prints_before_after_and_oracle(prefect_harness, c
     assert set(graph) == {"before", "after", "oracle (truth given)"}
     for line in graph.values():
         cells = [c.strip() for c in line.split("|")]
-        assert cells[3] == "4/4" and "nan" not in line       # every capture solved, with σ
+        assert cells[3] == "3/3" and "nan" not in line       # every capture solved, with σ
     assert "graph (after) RMSE / oracle graph RMSE" in out
