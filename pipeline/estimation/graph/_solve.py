@@ -271,6 +271,7 @@ def with_focal_share(prep: Prepared, values, disp: dict, cov: dict) -> tuple[dic
             continue
         a = _R_cm(W_ref, values, j, ref).T @ np.array([0.0, 0.0, 1.0])
         v = eps * (np.asarray(disp[m]) @ a)[:, None] * a[None, :]
+        v[ref] = 0.0                        # the reference's displacement is 0 by definition
         out[m] = cov[m] + np.einsum("ci,cj->cij", v, v)
     return out, sigma_f
 
