@@ -27,10 +27,12 @@ from pipeline.estimation._closed_forms import (
 )
 from pipeline.estimation._options import (
     CORNER_SIGMA_PX,
+    FOCAL_ATTR,
     FOCAL_SIGMA_PX,
     INTRINSICS_ATTR,
     K1_SIGMA,
     K2_SIGMA,
+    NOISE_ATTR,
     P_SIGMA,
     PIER_ROTATION_SIGMA_DEG,
     PRINCIPAL_POINT_SIGMA_PX,
@@ -49,19 +51,27 @@ from pipeline.estimation._registry import (
     solve_function,
     unregister_method,
 )
+from pipeline.estimation._vce import (
+    GroupFactor,
+    estimate_variance_components,
+    variance_factors,
+)
 
 __all__ = [
     "CALIBRATION_INFLATION",
     "CORNER_SIGMA_PX",
+    "FOCAL_ATTR",
     "FOCAL_SIGMA_PX",
     "INTRINSICS_ATTR",
     "K1_SIGMA",
     "K2_SIGMA",
+    "NOISE_ATTR",
     "PIER_ROTATION_SIGMA_DEG",
     "PRINCIPAL_POINT_SIGMA_PX",
     "P_SIGMA",
     "BoardPoses",
     "Calibration",
+    "GroupFactor",
     "Method",
     "MissingDependencyError",
     "SolveOptions",
@@ -72,6 +82,7 @@ __all__ = [
     "calibrate_images",
     "calibration_problems",
     "empty_result",
+    "estimate_variance_components",
     "get_method",
     "inflated_sigma",
     "intrinsics_from_list",
@@ -88,4 +99,5 @@ __all__ = [
     "tilt_up_vectors",
     "unregister_method",
     "usable_corners",
+    "variance_factors",
 ]
