@@ -38,6 +38,7 @@ from pipeline.core import (
 )
 from stores import _layout as L
 from stores import _protocol as P
+from stores import _s3 as S3
 from stores import _versions as V
 from stores._locks import GroupLocks
 
@@ -61,6 +62,31 @@ class CampaignStore:
         self._store = store
         local = str(store.root) if isinstance(store, LocalStore) else None
         self._locks = GroupLocks(os.path.realpath(local) if local else self.path, local)
+        self._lease = None                    # an S3 store open for writing: its writer lease
+
+    @staticmethod
+    def _remote_fs(path: str):
+        """For an ``s3://`` store, a filesystem whose bucket answered with these credentials
+        (else one line naming the URL and what failed); None for other stores."""
+        if not S3.is_s3(path):
+            return None
+        try:
+            failure = S3.probe(path)
+        except ImportError as exc:
+            raise StoreError(f"{redact(path)}: {exc}") from None
+        if failure:
+            raise StoreError(f"{redact(path)}: {failure}")
+        return S3.filesystem()
+
+    @staticmethod
+    def _take_lease(fs, path: str) -> S3.WriterLease | None:
+        """This process's writer lease on an S3 store (another writer holds it: a refusal)."""
+        if fs is None:
+            return None
+        try:
+            return S3.acquire(fs, path)
+        except S3.LeaseRefused as exc:
+            raise StoreError(f"{redact(path)}: refused to write: {exc}") from None
 
     # ---- opening -------------------------------------------------------------------------
 
@@ -72,6 +98,7 @@ class CampaignStore:
         campaign_yaml = redact(campaign_yaml)         # secrets never reach the attrs
         if codec not in L.CODECS:
             raise ValueError(f"unknown codec {codec!r}; known: {', '.join(L.CODECS)}")
+        fs = cls._remote_fs(path)
         store = P.make_store(path, read_only=False)
         if P.open_group(store) is not None:
             if not exist_ok:
@@ -82,11 +109,17 @@ class CampaignStore:
             return self
         if isinstance(store, LocalStore) and os.path.isdir(path) and os.listdir(path):
             raise StoreError(f"{path}: exists and is not a campaign store (refusing to write into it)")
+        if fs is not None and S3.prefix_has_objects(fs, path):
+            raise StoreError(f"{redact(path)}: holds objects and is not a campaign store "
+                             f"(refusing to write into it)")
+        lease = cls._take_lease(fs, path)
         meta = {"format": L.FORMAT, "format_version": L.FORMAT_VERSION, "codec": codec,
                 "campaign_yaml": campaign_yaml, **L.provenance(campaign_yaml)}
         root = zarr.open_group(store=store, mode="w-", zarr_format=3, attributes={"hivbdm": meta})
         root.create_group("raw", attributes=L.provenance(campaign_yaml))
-        return cls(path, store, "a")
+        self = cls(path, store, "a")
+        self._lease = lease
+        return self
 
     @classmethod
     def open(cls, path, mode: str = "r") -> CampaignStore:
@@ -94,14 +127,16 @@ class CampaignStore:
         path = os.fspath(path)
         if mode not in ("r", "a"):
             raise ValueError(f"mode must be 'r' or 'a', got {mode!r}")
+        fs = cls._remote_fs(path)
         store = P.make_store(path, read_only=(mode == "r"))
         root = P.open_group(store)
         if root is None:
-            raise StoreNotFoundError(f"{path}: no campaign store there")
+            raise StoreNotFoundError(f"{redact(path)}: no campaign store there")
         if root.attrs.get("hivbdm", {}).get("format") != L.FORMAT:
-            raise StoreError(f"{path}: a Zarr group but not a hivbdm campaign store")
+            raise StoreError(f"{redact(path)}: a Zarr group but not a hivbdm campaign store")
         self = cls(path, store, mode)
         if mode == "a":
+            self._lease = cls._take_lease(fs, path)
             self.recover()
         return self
 
@@ -126,6 +161,9 @@ class CampaignStore:
     def _writable(self) -> None:
         if self.mode != "a":
             raise PermissionError(f"campaign store {self.path} is open read-only")
+        lost = self._lease.check() if self._lease is not None else None
+        if lost:
+            raise StoreError(f"{redact(self.path)}: stopped writing: {lost}")
 
     def _group(self, gpath: str, write: bool = False):
         """An appendable group whose layout is complete (it has ``committed``), else None.
@@ -712,10 +750,9 @@ class CampaignStore:
                     st = os.lstat(os.path.join(d, f))
                     seen[(st.st_dev, st.st_ino)] = st.st_size
             return sum(seen.values())
-        from fsspec.core import url_to_fs
+        from zarr.core.sync import sync as zarr_sync
 
-        fs, root = url_to_fs(self.path)
-        return int(fs.du(root))
+        return int(zarr_sync(self._store.fs._du(self._store.path)))
 
     def __repr__(self) -> str:
         return f"CampaignStore({redact(self.path)!r}, mode={self.mode!r})"

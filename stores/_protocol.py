@@ -26,13 +26,18 @@ from zarr.core.sync import sync as zarr_sync
 from zarr.storage import FsspecStore, LocalStore, StorePath
 
 from stores import _layout as L
+from stores import _s3 as S3
 
 APPENDABLE_ROW_DIMS = {"camera": "frame", "series": "time", "detections": "frame", "events": "event"}
 
 
 def make_store(path: str, read_only: bool):
-    """A LocalStore for a plain path or ``file://`` URL, an FsspecStore for other URLs."""
+    """A LocalStore for a plain path or ``file://`` URL, an FsspecStore for other URLs
+    (``s3://`` with the endpoint and region of the environment, stores/_s3.py)."""
     path = path.removeprefix("file://")
+    if S3.is_s3(path):
+        return FsspecStore.from_url(path, storage_options=S3.storage_options(),
+                                    read_only=read_only)
     if "://" in path:
         return FsspecStore.from_url(path, read_only=read_only)
     return LocalStore(path, read_only=read_only)

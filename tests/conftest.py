@@ -82,3 +82,48 @@ def fresh_plugins():
     refresh_plugins()
     yield
     refresh_plugins()
+
+
+S3_BUCKET = "hivbdm-test"
+
+
+@pytest.fixture(scope="session")
+def s3_server():
+    """One local S3 server (moto, in this process) on 127.0.0.1 and a free port for the whole
+    session, with the bucket ``hivbdm-test``; yields the environment that points at it."""
+    pytest.importorskip("s3fs")
+    moto_server = pytest.importorskip("moto.server")
+    import socket
+
+    sock = socket.socket()
+    sock.bind(("127.0.0.1", 0))
+    port = sock.getsockname()[1]
+    sock.close()
+    server = moto_server.ThreadedMotoServer(ip_address="127.0.0.1", port=port, verbose=False)
+    server.start()
+    env = {"AWS_ENDPOINT_URL": f"http://127.0.0.1:{port}", "AWS_ACCESS_KEY_ID": "testing",
+           "AWS_SECRET_ACCESS_KEY": "testing", "AWS_REGION": "us-east-1"}
+    import boto3
+
+    boto3.client("s3", endpoint_url=env["AWS_ENDPOINT_URL"], aws_access_key_id="testing",
+                 aws_secret_access_key="testing", region_name="us-east-1").create_bucket(
+        Bucket=S3_BUCKET)
+    try:
+        yield env
+    finally:
+        server.stop()
+
+
+@pytest.fixture
+def s3_url(s3_server, monkeypatch, request):
+    """A fresh ``s3://hivbdm-test/<test>/<n>`` prefix with the server's environment set."""
+    import re
+    import uuid
+
+    for key, value in s3_server.items():
+        monkeypatch.setenv(key, value)
+    name = re.sub(r"[^A-Za-z0-9_-]+", "-", request.node.name)[:40]
+    yield f"s3://{S3_BUCKET}/{name}-{uuid.uuid4().hex[:8]}/campaign"
+    from stores import _s3
+
+    _s3.release_all()                 # this process's leases, as at its exit
