@@ -128,10 +128,10 @@ def snapshot(store: Path) -> tuple[dict[str, dict], dict[str, int], int]:
             with warnings.catch_warnings():
                 warnings.simplefilter("ignore")
                 ds = xr.open_zarr(store, group=g)
-            got = _rows(g, ds)
             attrs = json.loads((store / g / "zarr.json").read_text()).get("attributes", {})
             if "committed" not in attrs and not ds.data_vars:
                 continue                                # a group being created: empty, as it should
+            got = _rows(g, ds)                          # (an empty group has no row variables)
             if "committed" not in attrs:                # results/<method> while it is written
                 failed.setdefault("uncommitted", {})[g] = sum(map(len, got.values()))
                 print(f"  FINDING: plain xarray.open_zarr(group={g!r}) opens an uncommitted group "

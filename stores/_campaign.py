@@ -140,6 +140,14 @@ class CampaignStore:
             self.recover()
         return self
 
+    def close(self) -> None:
+        """Stop writing: on S3, release this process's writer lease (done at exit anyway), so
+        another process may write at once; a local store holds nothing between writes."""
+        if self._lease is not None:
+            S3.release(self.path)
+            self._lease = None
+        self.mode = "r"
+
     def recover(self) -> dict[str, int]:
         """Truncate idle appendable groups to their committed rows; return rows dropped per group."""
         self._writable()

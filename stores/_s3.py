@@ -245,6 +245,8 @@ class WriterLease:
 
     def check(self) -> str | None:
         """None while the lease is ours and fresh, else why not (writes must stop)."""
+        if self.lost is None and self.etag is None:
+            return "the store was closed for writing in this process"
         if self.lost is None and time.monotonic() - self.renewed_s > self.ttl_s:
             self.lost = f"the writer lease could not be renewed for {self.ttl_s:.0f} s"
         return self.lost
@@ -273,6 +275,14 @@ def acquire(fs, url: str) -> WriterLease:
         lease.take()
         _REGISTRY[url] = lease
         return lease
+
+
+def release(url: str) -> None:
+    """Release this process's lease on ``url`` (``CampaignStore.close``)."""
+    with _GUARD:
+        lease = _REGISTRY.pop(url, None)
+    if lease is not None:
+        lease.release()
 
 
 def release_all() -> None:

@@ -183,3 +183,58 @@ def test_lease_record_is_taken_once_renewed_and_released(s3_url):
     first.release()
     rival.take()                                       # released: free again
     rival.release()
+
+
+def test_commands_work_on_an_s3_store_and_no_secret_reaches_it(s3_url, monkeypatch, capsys,
+                                                               tmp_path, prefect_harness):
+    """import → process → results → export → report → campaign status on ``s3://``, the AWS
+    keys secrets of the environment: none of them in any object of the store, the report or
+    anything printed."""
+    from pipeline.cli import main
+    from tests.test_security import SECRETS
+
+    for key in ("AWS_ACCESS_KEY_ID", "AWS_SECRET_ACCESS_KEY"):
+        monkeypatch.setenv(key, SECRETS[key])      # moto takes any keys
+    archive, report, csv = tmp_path / "archive", tmp_path / "report", tmp_path / "out.csv"
+    from pipeline.simulation import make_scenario, write_archive
+
+    write_archive(make_scenario("table2-x", captures=2, frames_per_capture=1, seed=2), archive)
+    steps = [["import", str(archive), "--store", s3_url],
+             ["process", "--store", s3_url, "--method", "stationary"],
+             ["results", "--store", s3_url],
+             ["export", "--store", s3_url, "--method", "stationary", "--csv", str(csv)],
+             ["report", "--store", s3_url, "--out", str(report)],
+             ["campaign", "status", str(archive / "campaign.yaml"), "--store", s3_url]]
+    printed = []
+    for argv in steps:
+        assert main(argv) == 0, (argv, capsys.readouterr())
+        printed.append("".join(capsys.readouterr()))
+    assert "v0001" in printed[2] and len(csv.read_text().splitlines()) == 3
+    assert "frames" in printed[5] and "disk: store" in printed[5]
+    import s3fs
+
+    fs = s3fs.S3FileSystem(use_listings_cache=False)
+    root = s3_url.removeprefix("s3://")
+    keys = fs.find(root.rsplit("/", 1)[0])
+    assert any(k.endswith("results/stationary/zarr.json") for k in keys)
+    blobs = [fs.cat_file(k) for k in keys] + [p.read_bytes() for p in report.rglob("*")
+                                              if p.is_file()]
+    blobs += [text.encode() for text in printed]
+    assert [s for s in SECRETS.values() for b in blobs if s.encode() in b] == []
+
+
+def test_s3_benchmark_quick_runs_and_finds_nothing_lost():
+    """benchmarks/s3_store.py --quick: both stores in table 1, one kill -9 on S3, all zero."""
+    done = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "s3_store.py"), "--quick"],
+                          capture_output=True, text=True, check=False, timeout=600, cwd=ROOT)
+    assert done.returncode == 0, done.stdout + done.stderr
+    lines = done.stdout.splitlines()
+    rates = [line for line in lines if line.startswith(("| local disk", "| moto S3"))]
+    assert len(rates) == 2 and all(float(line.split("|")[2]) > 0 for line in rates), rates
+    assert "S3 soak: 1 kills; OK" in done.stdout, done.stdout
+    header = next(line for line in lines if line.startswith("| group"))
+    cols = [c.strip() for c in header.strip("|").split("|")]
+    for line in lines:
+        if line.startswith("| raw/") or line.startswith("| events"):
+            row = dict(zip(cols, (c.strip() for c in line.strip("|").split("|")), strict=True))
+            assert all(row[k] == "0" for k in ("lost", "changed", "duplicates", "unreadable")), row

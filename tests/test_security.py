@@ -174,6 +174,17 @@ def test_secrets_never_reach_the_store_logs_or_report(tmp_path):
     assert hits == []
 
 
+def test_no_code_reads_the_aws_keys_itself():
+    """S3 keys are left to botocore's credential chain: no module reads them from the
+    environment (so none can log, store or pass them on); the endpoint and region it may."""
+    reads = re.compile(r"(environ|getenv)\W*[^\n]*AWS_(SECRET_ACCESS_KEY|ACCESS_KEY_ID|SESSION_TOKEN)"
+                       r"|(aws_secret_access_key|aws_access_key_id|aws_session_token)\s*=")
+    offenders = [f"{p.relative_to(ROOT)}:{n}" for folder in ("pipeline", "plugins", "stores")
+                 for p in (ROOT / folder).rglob("*.py")
+                 for n, line in enumerate(p.read_text().splitlines(), 1) if reads.search(line)]
+    assert offenders == []
+
+
 def test_a_bad_secret_value_is_explained_without_echoing_it(tmp_path):
     campaign = tmp_path / "c.yaml"
     campaign.write_text(MINIMAL + "air:\n  plugin: thermometer\n  api_token: [NOT-A-STRING]\n"
