@@ -12,7 +12,7 @@ import time
 from pathlib import Path
 
 ORDER = ["render", "store", "detect", "bayer", "burst_sigma", "accuracy", "graph_variants", "pipeline_accuracy",
-         "incremental", "ingest", "series_ingest", "memory", "soak", "serve", "longterm_serve"]
+         "incremental", "ingest", "series_ingest", "memory", "soak", "s3_store", "serve", "longterm_serve"]
 
 
 def main(argv: list[str]) -> int:

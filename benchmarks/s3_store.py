@@ -238,9 +238,8 @@ def s3_commit_state(url: str) -> dict[str, tuple[int, float]]:
 
 def s3_snapshot(url: str):
     """soak.snapshot through plain ``xarray.open_zarr("s3://…", group=g)``."""
-    import xarray as xr
-
     import soak
+    import xarray as xr
 
     rows, failed = {}, {}
     f, root = fs(), url.removeprefix("s3://")

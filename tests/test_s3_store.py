@@ -235,6 +235,6 @@ def test_s3_benchmark_quick_runs_and_finds_nothing_lost():
     header = next(line for line in lines if line.startswith("| group"))
     cols = [c.strip() for c in header.strip("|").split("|")]
     for line in lines:
-        if line.startswith("| raw/") or line.startswith("| events"):
+        if line.startswith(("| raw/", "| events")):
             row = dict(zip(cols, (c.strip() for c in line.strip("|").split("|")), strict=True))
             assert all(row[k] == "0" for k in ("lost", "changed", "duplicates", "unreadable")), row
