@@ -2,7 +2,7 @@
 # pier #2; the stationary target is on reference pier #1 (bedrock), the monitored target on
 # the pivot pier. Both targets must be in the same field of view. Edit every value marked EDIT.
 name: swing-bridge-pivot-pier            # EDIT
-store: /srv/hivbdm/swing-bridge.zarr     # EDIT: local path or fsspec URL (s3://... needs s3fs)
+store: /srv/hivbdm/swing-bridge.zarr     # EDIT: local path or s3://bucket/prefix/name (pip install 'hivbdm[s3]'; AWS_* environment)
 camera:
   plugin: gige
   device: 192.168.10.20                  # EDIT: camera IP or Aravis device id
