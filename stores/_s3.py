@@ -267,9 +267,10 @@ class WriterLease:
 
 def acquire(fs, url: str) -> WriterLease:
     """This process's lease on ``url``, taken on the first call (LeaseRefused if held)."""
+    url = url.rstrip("/")
     with _GUARD:
         lease = _REGISTRY.get(url)
-        if lease is not None and lease.etag is not None and lease.check() is None:
+        if lease is not None and lease.check() is None:
             return lease
         lease = WriterLease(fs, url)
         lease.take()
@@ -280,7 +281,7 @@ def acquire(fs, url: str) -> WriterLease:
 def release(url: str) -> None:
     """Release this process's lease on ``url`` (``CampaignStore.close``)."""
     with _GUARD:
-        lease = _REGISTRY.pop(url, None)
+        lease = _REGISTRY.pop(url.rstrip("/"), None)
     if lease is not None:
         lease.release()
 

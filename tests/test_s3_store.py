@@ -48,9 +48,14 @@ def _results(values, units="mm"):
 
 
 def test_store_on_s3_commits_versions_and_reads_like_on_disk(s3_url):
-    from stores import CampaignStore
+    import s3fs
 
-    store = CampaignStore.create(s3_url, campaign_yaml="name: s3\n")
+    from stores import CampaignStore, StoreError
+
+    s3fs.S3FileSystem().pipe_file(f"{s3_url.removeprefix('s3://')}-other/notes.txt", b"x")
+    with pytest.raises(StoreError, match="holds objects and is not a campaign store"):
+        CampaignStore.create(s3_url + "-other")
+    store = CampaignStore.create(s3_url + "/", campaign_yaml="name: s3\n")   # same store
     frames = np.arange(4 * 32 * 48, dtype=np.uint8).reshape(4, 32, 48)
     assert list(store.append_frames("camera", frames, np.arange(4) * 1000, 0, 0)) == [0, 1, 2, 3]
     store.append_frames("camera", frames[:2] + 1, [5000, 6000], 1, 0)
