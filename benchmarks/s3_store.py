@@ -29,6 +29,7 @@ import json
 import os
 import random
 import shutil
+import signal
 import socket
 import statistics
 import subprocess
@@ -164,7 +165,9 @@ def _opts(url: str) -> dict:
 def soak_env() -> dict:
     return {**os.environ, "PYTHONPATH": os.pathsep.join(
         p for p in (str(ROOT), os.environ.get("PYTHONPATH")) if p),
-        "PREFECT_SERVER_ANALYTICS_ENABLED": "false", "PREFECT_LOGGING_LEVEL": "WARNING"}
+        "PREFECT_SERVER_ANALYTICS_ENABLED": "false", "PREFECT_LOGGING_LEVEL": "WARNING",
+        # a loaded machine starts Prefect's temporary server in more than its default 20 s
+        "PREFECT_SERVER_EPHEMERAL_STARTUP_TIMEOUT_SECONDS": "180"}
 
 
 def rates_table(work: Path, n_frames: int, archive: Path, with_process: bool) -> list[dict]:
@@ -327,6 +330,7 @@ def main(argv: list[str]) -> int:
     n_frames = args.frames or (4 if args.quick else 40)
     rng = random.Random(args.seed)
     t0 = time.monotonic()
+    signal.signal(signal.SIGTERM, lambda *_: sys.exit(143))   # the finally stops the moto server
     moto, _ = start_moto()
     bad = 0
     try:
