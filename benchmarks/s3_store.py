@@ -18,8 +18,8 @@ and every row seen committed must still be there, unchanged, never twice; proces
 rerun until it finishes and compared with a clean run (results within 1e-9). The restarted
 writer takes over the killed one's lease at once (a dead process of this host).
 
-``--quick``: 4 frames, a 2-capture archive, no ``process`` timing, 1 kill during acquisition
-(tests/test_s3_store.py runs it).
+``--quick``: table 1 only, 4 frames, a 2-frame archive, no ``process`` timing
+(tests/test_s3_store.py runs it; its kill -9 on S3 is tested there on its own).
 """
 
 from __future__ import annotations
@@ -192,7 +192,7 @@ def rates_table(work: Path, n_frames: int, archive: Path, with_process: bool) ->
     for r in rows:
         proc = "-" if r["process"] is None else f"{r['process']:.1f}"
         read = "-" if r["read"] is None else f"{r['read']:.2f}"
-        print(f"| {r['store']} | {r['acquire']:.1f} | {r['plain']:.1f} | {r['commit']:.0f} | "
+        print(f"| {r['store']} | {r['acquire']:.1f} | {r['plain']:.1f} | {r['commit']:.1f} | "
               f"{r['import']:.1f} | {proc} | {read} |", flush=True)
     if len(rows) == 2:
         print(f"S3 / disk: acquisition {rows[1]['acquire'] / rows[0]['acquire']:.2f}, "
@@ -318,14 +318,14 @@ def processing_kills(work: Path, kills: int, rng: random.Random, archive: Path):
 
 def main(argv: list[str]) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--quick", action="store_true", help="small sizes, 1 acquisition kill (the test)")
+    p.add_argument("--quick", action="store_true", help="table 1 at small sizes (the test)")
     p.add_argument("--kills", type=int, help="kills per phase (default 20, quick 1)")
     p.add_argument("--frames", type=int, help="5 MP frames per acquisition rate run (default 40)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--phases", help="rates,acquisition,processing (quick: rates,acquisition)")
     args = p.parse_args(argv)
     kills = args.kills or (1 if args.quick else 20)
-    phases = (args.phases or ("rates,acquisition" if args.quick else
+    phases = (args.phases or ("rates" if args.quick else
                               "rates,acquisition,processing")).split(",")
     n_frames = args.frames or (4 if args.quick else 40)
     rng = random.Random(args.seed)
