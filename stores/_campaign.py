@@ -87,6 +87,9 @@ class CampaignStore:
             return S3.acquire(fs, path)
         except S3.LeaseRefused as exc:
             raise StoreError(f"{redact(path)}: refused to write: {exc}") from None
+        except Exception as exc:  # noqa: BLE001 - e.g. no permission to write the lease object
+            raise StoreError(f"{redact(path)}: cannot take the writer lease: "
+                             f"{S3.describe_failure(exc)}") from None
 
     # ---- opening -------------------------------------------------------------------------
 
