@@ -25,6 +25,7 @@ writer takes over the killed one's lease at once (a dead process of this host).
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import os
 import random
@@ -270,6 +271,9 @@ def use_s3_reader(soak) -> None:
     soak.commit_state = s3_commit_state
     soak.snapshot = s3_snapshot
     soak.ENV = soak_env()
+    if not hasattr(soak, "_run_and_kill_local"):   # a run's first commit may take minutes here
+        soak._run_and_kill_local = soak.run_and_kill
+        soak.run_and_kill = functools.partial(soak._run_and_kill_local, timeout_s=900)
 
 
 def acquisition_kills(work: Path, kills: int, rng: random.Random):
@@ -284,8 +288,7 @@ def acquisition_kills(work: Path, kills: int, rng: random.Random):
     while tally.kills < kills:
         early = rng.random() < 0.25
         killed, _, _ = soak.run_and_kill(["acquire", str(config), "--store", url], url, tally,
-                                         rng.uniform(0.0, 2.5), wait_resume=not early,
-                                         timeout_s=180)
+                                         rng.uniform(0.0, 2.5), wait_resume=not early)
         if not killed:
             continue
         rows, failed, _ = s3_snapshot(url)
