@@ -107,7 +107,7 @@ def run_campaign(preset: str, seed: int, noise: str, work: Path, quick: bool = F
         name, captures, frames = QUICK
     archive, store_path = work / f"{name}-{seed}", work / f"{name}-{seed}.zarr"
     scn = make_scenario(name, captures=captures, frames_per_capture=frames, seed=seed, noise=noise)
-    write_archive(scn, archive, with_intrinsics=False, calibration_views=CALIBRATION_VIEWS)
+    write_archive(scn, archive, calibration_views=CALIBRATION_VIEWS)      # blind by default
     blind_campaign(archive)
     store = CampaignStore.create(str(store_path))
     import_archive(archive, store)

@@ -27,7 +27,9 @@ USER_ERRORS = {
 }
 # Errors that never reach the user as such: a sensor fault is logged, counted and retried;
 # a CX-1 line error is one bad sentence.
-INTERNAL_ERRORS = {"SensorFault", "LineError", "NotifyError"}   # NotifyError: logged and counted, never raised to the user
+INTERNAL_ERRORS = {"SensorFault", "LineError", "NotifyError",   # NotifyError: logged and counted, never raised to the user
+                   "CorruptFrameError",   # caught by detection: the frame is flagged UNREADABLE
+                   "LeaseRefused"}        # stores/_s3: raised to the user as a StoreError
 
 
 @pytest.mark.parametrize("cls", list(USER_ERRORS), ids=lambda c: c.__name__)

@@ -151,8 +151,9 @@ def small_noise_store(tmp_path_factory):
     from stores import CampaignStore
 
     work = tmp_path_factory.mktemp("noise")
+    # oracle: no calibration at import (12 renders); the test strips the noise settings itself
     archive = write_archive(make_scenario("table2-y", captures=4, frames_per_capture=2, seed=5),
-                            work / "archive")
+                            work / "archive", oracle=True)
     store = CampaignStore.create(str(work / "s.zarr"),
                                  campaign_yaml=(archive / "campaign.yaml").read_text())
     import_archive(archive, store)

@@ -77,8 +77,9 @@ def test_one_chunk_per_frame_zstd1_and_16bit(tmp_path):
     store.append_frames("camera", frames, T0_US + np.arange(2), 0, 0)
     arr = zarr.open_group(store.path, mode="r")["raw/camera/frames"]
     assert arr.chunks == (1, 48, 64) and arr.dtype == np.uint16
-    (codec,) = arr.compressors
+    codec, checksum = arr.compressors              # zstd-1, then the chunk's CRC32C
     assert type(codec).__name__ == "ZstdCodec" and codec.level == 1
+    assert type(checksum).__name__ == "Crc32cCodec"
     np.testing.assert_array_equal(store.read_frame("camera", 1), frames[1])
 
 
@@ -459,7 +460,7 @@ def test_colour_frames_record_their_bayer_pattern(tmp_path):
 # ---- plain readers (issue 12): consolidated metadata of each group is its commit record ----
 
 PLAIN_WRITER = textwrap.dedent("""
-    import sys, numpy as np
+    import sys, time, numpy as np
     from stores import CampaignStore
     T0 = 1_780_300_800_000_000
     store = CampaignStore.create(sys.argv[1])
@@ -481,6 +482,7 @@ PLAIN_WRITER = textwrap.dedent("""
                                 np.full((3, 2, 4, 2), 1.5), np.zeros((3, 2)), np.zeros((3, 2)))
         det += 3
         print(tilt, cam, det, flush=True)
+        time.sleep(0.2)       # ~15 commits/s: the store (each poll reads every row) stays small
 """)
 T0_PLAIN = 1_780_300_800_000_000
 PLAIN_GROUPS = {"raw/tilt": ("time", 7), "raw/camera": ("frame", 2), "detections": ("frame", 3)}
@@ -562,7 +564,7 @@ def test_plain_reader_polling_while_a_writer_appends_never_fails(tmp_path):
     try:
         while proc.stdout.readline().split()[1] == "0":   # until raw/camera has frames
             pass
-        deadline = time.monotonic() + 20
+        deadline = time.monotonic() + 90        # 150 polls: 10-40 s as the machine is loaded
         while polls < 150 and time.monotonic() < deadline:
             for group in ("raw/tilt", "raw/camera"):
                 polls += 1
