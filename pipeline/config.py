@@ -602,15 +602,20 @@ def _validate_plugin_sections(campaign: Campaign, file: str, root) -> None:
                               f"{_explain(err)} (plugin {section.plugin})", line_of(root, loc)) from None
 
 
-def load_campaign(path: str | Path, validate_plugins: bool = True) -> Campaign:
-    """Read and validate a campaign YAML file."""
-    path = Path(path)
+def _read_text(path: Path) -> str:
+    """A config file's text; ConfigError naming the file when it cannot be read as UTF-8."""
     try:
-        text = path.read_text(encoding="utf-8")
+        return path.read_text(encoding="utf-8")
     except OSError as exc:
         raise ConfigError(str(path), "", f"cannot read: {exc.strerror or exc}") from None
     except UnicodeDecodeError as exc:
         raise ConfigError(str(path), "", f"not UTF-8 text (byte {exc.start})") from None
+
+
+def load_campaign(path: str | Path, validate_plugins: bool = True) -> Campaign:
+    """Read and validate a campaign YAML file."""
+    path = Path(path)
+    text = _read_text(path)
     return parse_campaign(text, str(path), path.parent, validate_plugins)
 
 
@@ -636,12 +641,7 @@ def load_fleet(path: str | Path) -> tuple[list[str], dict]:
     """The stores of a fleet file (a local path relative to the file's folder is resolved
     against it) and its executor keys ({} when none); ConfigError naming file, line, field."""
     path = Path(path)
-    try:
-        text = path.read_text(encoding="utf-8")
-    except OSError as exc:
-        raise ConfigError(str(path), "", f"cannot read: {exc.strerror or exc}") from None
-    except UnicodeDecodeError as exc:
-        raise ConfigError(str(path), "", f"not UTF-8 text (byte {exc.start})") from None
+    text = _read_text(path)
     root, raw = _load_yaml(text, str(path))
     if not isinstance(raw, dict):
         raise ConfigError(str(path), "", "expected a mapping with a 'stores' list")
