@@ -76,7 +76,8 @@ demo: setup
 # a broken layer fails in seconds, before the suite.
 test: setup
 	$(VENV)/bin/lint-imports --no-cache
-	$(VENV)/bin/pytest -q -n $(TEST_WORKERS) --dist loadgroup
+	$(VENV)/bin/pytest -q -n $(TEST_WORKERS) --dist loadgroup -m 'not realtime'
+	$(VENV)/bin/pytest -q -n 0 -m realtime
 
 bench: setup
 	$(PY) benchmarks/run_all.py $(BENCH_ARGS)

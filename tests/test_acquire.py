@@ -159,6 +159,7 @@ def series_plugins(cx1, lvdt) -> dict:
     }
 
 
+@pytest.mark.realtime
 def test_bursts_series_faults_and_time_alignment_into_the_store(tmp_path, devices):
     cx1, lvdt = devices
     store = CampaignStore.create(tmp_path / "c.zarr")
@@ -510,6 +511,7 @@ def test_continuous_mode_is_chosen_for_back_to_back_or_short_gaps_only():
     assert engine.back_to_back and not engine.continuous   # a rehearsal keeps one start a capture
 
 
+@pytest.mark.realtime
 def test_continuous_back_to_back_cuts_one_stream_and_never_drops_a_long_burst(tmp_path):
     store = CampaignStore.create(tmp_path / "cont.zarr")
     camera = StreamingCamera()

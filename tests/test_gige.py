@@ -459,6 +459,7 @@ def test_a_second_emulator_on_the_same_address_refuses_to_start(emulator):
 
 
 @pytest.mark.camera
+@pytest.mark.realtime
 def test_engine_continuous_mode_cuts_one_stream_into_captures(emulator, tmp_path):
 
     emu = emulator()
