@@ -100,13 +100,16 @@ def errors(store, archive: Path, method: str, version: str | None):
 QUICK = ("table4-x", 4, 2)       # --quick: captures, frames per capture
 
 
-def run_campaign(preset: str, seed: int, noise: str, work: Path, quick: bool = False) -> dict:
-    """{(variant, method): (errors, sigmas)} of one blind campaign."""
+def run_campaign(preset: str, seed: int, noise: str, work: Path, quick: bool = False,
+                 site_errors: str = "all") -> dict:
+    """{(variant, method): (errors, sigmas)} of one blind campaign (``site_errors``: the
+    simulator's site error sources on, as `hivbdm simulate --errors`)."""
     name, captures, frames = (LONGTERM if preset == "longterm" else (preset, None, FRAMES))
     if quick:
         name, captures, frames = QUICK
     archive, store_path = work / f"{name}-{seed}", work / f"{name}-{seed}.zarr"
-    scn = make_scenario(name, captures=captures, frames_per_capture=frames, seed=seed, noise=noise)
+    scn = make_scenario(name, captures=captures, frames_per_capture=frames, seed=seed, noise=noise,
+                        errors=site_errors)
     write_archive(scn, archive, calibration_views=CALIBRATION_VIEWS)      # blind by default
     blind_campaign(archive)
     store = CampaignStore.create(str(store_path))
@@ -174,6 +177,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("-k", "--campaigns", type=int, default=30, help="campaigns per preset")
     ap.add_argument("--presets", default=",".join(PRESETS))
     ap.add_argument("--noise", default="default", help="simulator noise profile")
+    ap.add_argument("--errors", default="all",
+                    help="site error sources on: all (default), none or a comma list")
+    ap.add_argument("--first-seed", type=int, default=1)
     args = ap.parse_args(argv)
     logging.disable(logging.WARNING)
     k = 1 if args.quick else args.campaigns
@@ -183,9 +189,11 @@ def main(argv: list[str] | None = None) -> int:
         everything = []
         for preset in presets:
             t0 = time.monotonic()
-            runs = [run_campaign(preset, s + 1, args.noise, work, args.quick) for s in range(k)]
+            runs = [run_campaign(preset, args.first_seed + s, args.noise, work, args.quick,
+                                 args.errors) for s in range(k)]
             everything += runs
-            print_table(f"{preset}, noise {args.noise}, {k} blind campaigns "
+            print_table(f"{preset}, noise {args.noise}, site errors {args.errors}, {k} blind "
+                        f"campaigns (seeds {args.first_seed}-{args.first_seed + k - 1}) "
                         f"({time.monotonic() - t0:.0f} s)", runs)
         if len(presets) > 1:
             print_table(f"pooled over {', '.join(presets)}", everything)

@@ -109,9 +109,8 @@ def blind_archive(tmp_path_factory) -> Path:
     no intrinsics or settings from the truth), 3 captures of 1 frame: shared by the tests of the
     archive format, calibration at import and weak calibrations (its 12 views cost ≈ 10 s)."""
     out = tmp_path_factory.mktemp("blind") / "archive"
-    # --errors none: a bowed calibration sheet (board-flatness, 0.5 mm) biases the calibration
-    # (fx 2% off at 8 sigma, docs/estimation.md "Calibration at import"); these tests check the
-    # archive format and the calibration path on the flat-board world
+    # --errors none: these tests check the archive format and the calibration path on a flat
+    # sheet; a bowed one (board-flatness) has its own test in tests/test_calibrate.py
     done = run_cli("simulate", "table4-x", "--captures", "3", "--frames", "1", "--seed",
                    str(BLIND_SEED), "--errors", "none", "--out", str(out))
     assert done.returncode == 0, done.stderr

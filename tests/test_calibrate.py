@@ -27,7 +27,7 @@ def test_the_opencv_left_photographs_are_all_there():
 
 
 def test_calibrates_the_opencv_left_images_like_the_reference():
-    cal = calibrate_images(DATA, 9, 6)
+    cal = calibrate_images(DATA, 9, 6, release=False)        # the reference's flat board
     assert len(cal.used) == 13 and not cal.rejected
     intr = cal.intrinsics
     # Same detector and model as the reference, so the figures should agree to rounding;
@@ -38,7 +38,20 @@ def test_calibrates_the_opencv_left_images_like_the_reference():
     assert cal.rms_px <= REF["rms"] + 0.01
     np.testing.assert_allclose(intr.dist[:2], REF["dist"][:2], atol=0.02)
     # the standard deviations are real and small next to the values (13 views)
-    assert 0 < cal.sigma["fx"] < 5 and 0 < cal.sigma["cx"] < 5
+    assert 0 < cal.sigma["fx"] < 5 and 0 < cal.sigma["cx"] < 5 and not cal.board_released
+
+
+def test_a_real_printed_board_is_released_and_moves_the_focal_length_within_its_sigmas():
+    # The same 13 photographs with the board's shape free: the F-test keeps it (RMS 0.409 ->
+    # 0.340 px, corners up to 0.03 squares out of plane: a printed sheet is not flat), and fx
+    # moves by 2.7 px, within 3 sigma of the flat fit's and 1% of f: not a different camera.
+    flat = calibrate_images(DATA, 9, 6, release=False)
+    cal = calibrate_images(DATA, 9, 6)
+    assert cal.board_released and 0.005 < cal.board_bow_mm < 0.1     # squares of 1 mm here
+    assert cal.rms_px < flat.rms_px - 0.03
+    df = abs(cal.intrinsics.fx - flat.intrinsics.fx)
+    assert 0.5 < df < 3 * max(flat.sigma["fx"], cal.sigma["fx"]) and df < 0.01 * flat.intrinsics.fx
+    assert cal.sigma["fx"] > 0 and cal.sigma["cx"] >= flat.sigma["cx"]
 
 
 def test_recovers_known_intrinsics_from_synthetic_views():
@@ -85,3 +98,39 @@ def test_import_calibrates_an_archive_without_intrinsics(blind_archive, tmp_path
     assert campaign.camera.intrinsics is not None and campaign.camera.intrinsics_sigma["fx"] == sigma["fx"]
     again = import_archive(archive, store)                 # idempotent: the stored YAML is kept
     assert again.calibration == "" and again.frames_added == 0
+
+
+def test_a_bowed_calibration_sheet_is_released_and_no_longer_biases_the_focal_length(tmp_path):
+    """The simulator's board-flatness source alone (seed 7: a bowed sheet) once biased the flat
+    fit's fx by 213 px (10630 ± 25 against 10416.7, 8 sigma). Released, the calibration finds
+    the truth within its sigmas; a flat sheet of the same seed stays a flat fit."""
+    import cv2
+    import yaml
+
+    from pipeline.acquisition._archive import calibrate_at_import, calibration_board
+    from pipeline.estimation import calibration_problems
+    from tests.conftest import run_cli
+
+    true = make_scenario("table4-x", captures=1, frames_per_capture=1, seed=7).intrinsics_true
+    fits = {}
+    for errors in ("board-flatness", "none"):
+        out = tmp_path / errors
+        done = run_cli("simulate", "table4-x", "--captures", "1", "--frames", "1", "--seed", "7",
+                       "--errors", errors, "--out", str(out))
+        assert done.returncode == 0, done.stderr
+        fits[errors] = calibrate_at_import(out, (out / "campaign.yaml").read_text())
+    bowed, flat = fits["board-flatness"], fits["none"]
+    assert bowed.calibration.board_released and not flat.calibration.board_released
+    assert "board not flat" in bowed.message and "board not flat" not in flat.message
+    assert not calibration_problems(bowed.calibration)
+    camera = yaml.safe_load(bowed.campaign_yaml)["camera"]
+    for key in ("fx", "fy", "cx", "cy"):
+        sigma = camera["intrinsics_sigma"][key]
+        assert abs(camera["intrinsics"][key] - getattr(true, key)) < 4 * sigma + 0.5, key
+    assert abs(camera["intrinsics"]["fx"] - true.fx) < 30       # the flat fit was 213 px off
+    # forcing the flat fit on the bowed sheet shows the bias the release removes
+    folder = tmp_path / "board-flatness"
+    board = calibration_board(yaml.safe_load((folder / "campaign.yaml").read_text()))
+    forced = calibrate_images(folder / "calibration", *board, flags=cv2.CALIB_FIX_K3,
+                              release=False)
+    assert abs(forced.intrinsics.fx - true.fx) > 100

@@ -439,7 +439,10 @@ def calibrate_at_import(root: Path, campaign_yaml: str) -> CalibrationAtImport |
     text = yaml.safe_dump(campaign, sort_keys=False, default_flow_style=None)
     msg = (f"calibrated from {len(cal.used)} images in {folder} ({len(cal.rejected)} rejected, RMS "
            f"{cal.rms_px:.3f} px, {cal.coverage:.0%} of the frame, views "
-           f"{cal.tilt_spread_deg:.0f} deg apart): fx {i.fx:.1f}±{sigma['fx']:.1f}, "
+           f"{cal.tilt_spread_deg:.0f} deg apart"
+           + (f", board not flat: its shape estimated, {cal.board_bow_mm:.2f} mm out of plane"
+              if cal.board_released else "")
+           + f"): fx {i.fx:.1f}±{sigma['fx']:.1f}, "
            f"fy {i.fy:.1f}±{sigma['fy']:.1f}, "
            f"cx {i.cx:.1f}±{sigma['cx']:.1f}, cy {i.cy:.1f}±{sigma['cy']:.1f} px; stored in the "
            "store's campaign YAML")

@@ -4,6 +4,11 @@
 which also returns the one-sigma of every intrinsic: these become the Cal3DS2 prior of the
 graph (``CaptureData.intrinsics_sigma``), so the monitoring frames at 9.75 m, which barely see
 focal length and principal point, refine them only within what the calibration allows.
+
+A printed sheet is never quite flat: a 0.5 mm bow biased fx by 2% (8 sigma) in a flat fit. So
+the board's shape is also released (``cv2.calibrateCameraROExtended``, Strobl & Hirzinger 2011)
+and kept when an F-test says the shape explains the residuals (``BOARD_RELEASE_P``); on a flat
+board the flat fit stays, with its smaller principal-point sigma.
 """
 
 from __future__ import annotations
@@ -14,6 +19,7 @@ from pathlib import Path
 
 import cv2
 import numpy as np
+from scipy import stats
 
 from pipeline.core import Intrinsics, board_points_mm
 
@@ -33,6 +39,10 @@ _WEAK = {"fx": 0.01, "fy": 0.01, "cx": 10.0, "cy": 10.0, "k1": 0.05, "k2": 0.5, 
          "p2": 1e-3}
 WEAK_SIGMA_FLOOR = {"views": _WEAK, "rms": _WEAK, "coverage": _WEAK,
                     "tilt": {**_WEAK, "fx": 0.5, "fy": 0.5, "cx": 50.0, "cy": 50.0}}
+# The board's shape is released when the flat fit's residuals are this unlikely (F-test of the
+# 3N - 7 released coordinates of N corners): a flat board stays flat but for 1 calibration in 1000.
+BOARD_RELEASE_P = 1e-3
+MIN_RELEASE_VIEWS = 4          # fewer views cannot tell the board's shape from its poses
 SUBPIX_CRITERIA = (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_MAX_ITER, 30, 1e-3)
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".tif", ".tiff", ".bmp")
 
@@ -49,6 +59,8 @@ class Calibration:
     rejected: tuple[str, ...]
     coverage: float = float("nan")          # share of the frame the boards' corners span
     tilt_spread_deg: float = float("nan")   # median angle between two views' board normals
+    board_released: bool = False            # the board's shape was estimated (not flat)
+    board_bow_mm: float = 0.0               # largest out-of-plane corner of the estimated shape
 
 
 def coverage_fraction(corners_px: list[np.ndarray], image_size: tuple[int, int]) -> float:
@@ -125,35 +137,82 @@ def calibrate_corners(
     image_size: tuple[int, int], flags: int = 0,
 ) -> tuple[Intrinsics, dict[str, float], float]:
     """Zhang calibration from per-image corners: intrinsics, their sigmas and RMS (px)."""
-    intr, sigma, rms, _ = _calibrate(corners_px, cols, rows, square_mm, image_size, flags)
-    return intr, sigma, rms
+    fit = _calibrate(corners_px, cols, rows, square_mm, image_size, flags)
+    return fit.intrinsics, fit.sigma, fit.rms_px
 
 
-def _calibrate(corners_px, cols, rows, square_mm, image_size, flags):
-    """cv2.calibrateCameraExtended: (intrinsics, sigmas, RMS px, rotation vectors of the views)."""
+@dataclass(frozen=True)
+class _Fit:
+    intrinsics: Intrinsics
+    sigma: dict[str, float]
+    rms_px: float
+    rvecs: list
+    board_released: bool = False
+    board_bow_mm: float = 0.0
+
+
+def _calibrate(corners_px, cols, rows, square_mm, image_size, flags,
+               release: bool | None = None) -> _Fit:
+    """The flat-board fit, or the released-board fit when ``release_board`` prefers it
+    (``release``: True or False to force one)."""
     obj = board_points_mm(cols, rows, square_mm).astype(np.float32)
     objs = [obj] * len(corners_px)
     imgs = [c.reshape(-1, 1, 2).astype(np.float32) for c in corners_px]
-    rms, K, dist, rvecs, _, std_in, _, _ = cv2.calibrateCameraExtended(
-        objs, imgs, image_size, None, None, flags=flags)
-    d = dist.ravel()[:5]
-    std = std_in.ravel()
+    flat = _fit(cv2.calibrateCameraExtended(objs, imgs, image_size, None, None, flags=flags))
+    if release is False or len(corners_px) < MIN_RELEASE_VIEWS or len(obj) < 4:
+        return flat
+    try:
+        out = cv2.calibrateCameraROExtended(objs, imgs, image_size, cols - 1, None, None,
+                                            flags=flags)
+    except cv2.error:
+        return flat
+    released = _fit(out[:5] + out[6:7])
+    if release is None and not release_board(flat.rms_px, released.rms_px, len(obj),
+                                             len(corners_px), flags):
+        return flat
+    new_obj = np.asarray(out[5], float).reshape(-1, 3)
+    return _Fit(released.intrinsics, released.sigma, released.rms_px, released.rvecs, True,
+                float(np.max(np.abs(new_obj[:, 2]))))
+
+
+def _fit(out) -> _Fit:
+    """(rms, K, dist, rvecs, tvecs, std_intrinsics) of an OpenCV calibration as a _Fit."""
+    rms, K, dist, rvecs, _, std_in = out[:6]
     names = ("fx", "fy", "cx", "cy", "k1", "k2", "p1", "p2", "k3")
-    sigma = {n: float(s) for n, s in zip(names, std[: len(names)])}
+    sigma = {n: float(s) for n, s in zip(names, std_in.ravel()[: len(names)])}
     intr = Intrinsics(float(K[0, 0]), float(K[1, 1]), float(K[0, 2]), float(K[1, 2]),
-                      tuple(float(x) for x in d))
-    return intr, sigma, float(rms), list(rvecs)
+                      tuple(float(x) for x in dist.ravel()[:5]))
+    return _Fit(intr, sigma, float(rms), list(rvecs))
+
+
+def release_board(rms_flat_px: float, rms_released_px: float, corners: int, views: int,
+                  flags: int = 0) -> bool:
+    """F-test: does releasing the board's 3N - 7 coordinates explain the flat fit's residuals
+    better than noise would (p < BOARD_RELEASE_P)? OpenCV's RMS is per corner (2-D error), so
+    a fit's squared residual sum is RMS^2 * corners * views over 2 * corners * views numbers."""
+    n_obs = 2 * corners * views
+    intrinsics = 9 - sum(bool(flags & f) for f in (cv2.CALIB_FIX_K3, cv2.CALIB_FIX_K2,
+                                                   cv2.CALIB_FIX_K1))
+    extra = 3 * corners - 7
+    dof = n_obs - intrinsics - 6 * views - extra
+    if dof <= 0 or not rms_released_px < rms_flat_px:
+        return False
+    rss_flat, rss_rel = (r ** 2 * corners * views for r in (rms_flat_px, rms_released_px))
+    f_stat = ((rss_flat - rss_rel) / extra) / max(rss_rel / dof, 1e-300)
+    return bool(stats.f.sf(f_stat, extra, dof) < BOARD_RELEASE_P)
 
 
 def calibrate_images(folder: str | Path, cols: int, rows: int, square_mm: float = 1.0,
                      flags: int = 0,
-                     prepare: Callable[[np.ndarray], np.ndarray] | None = None) -> Calibration:
+                     prepare: Callable[[np.ndarray], np.ndarray] | None = None,
+                     release: bool | None = None) -> Calibration:
     """Calibrate from every image in ``folder``; images without the board are listed as rejected.
 
     ``flags`` go to OpenCV (``cv2.CALIB_FIX_K3`` for a narrow lens: there k3 only trades off
     against k2, e.g. k3 = 367 with k2 = -4.8 on the simulator's 14° field of view). ``prepare``
     turns each image into the one corners are found on (a colour camera's mosaic into its
-    luminance, same size)."""
+    luminance, same size). ``release``: None lets ``release_board`` decide whether the board's
+    shape is estimated, True or False forces it."""
     paths = sorted(p for p in Path(folder).iterdir() if p.suffix.lower() in IMAGE_SUFFIXES)
     corners, used, rejected, size = [], [], [], None
     for path in paths:
@@ -174,12 +233,14 @@ def calibrate_images(folder: str | Path, cols: int, rows: int, square_mm: float 
         raise ValueError(f"board {cols}x{rows} found in {len(corners)} of {len(paths)} images "
                          "(need at least 3, better 8 or more)")
     try:
-        intr, sigma, rms, rvecs = _calibrate(corners, cols, rows, square_mm, size, flags)
+        fit = _calibrate(corners, cols, rows, square_mm, size, flags, release)
     except cv2.error as exc:
         raise ValueError(f"OpenCV could not calibrate from {len(corners)} images "
                          f"({str(exc).strip().splitlines()[-1]})") from None
-    values = [intr.fx, intr.fy, intr.cx, intr.cy, *intr.dist, *sigma.values()]
+    intr = fit.intrinsics
+    values = [intr.fx, intr.fy, intr.cx, intr.cy, *intr.dist, *fit.sigma.values()]
     if not np.all(np.isfinite(values)) or intr.fx <= 0 or intr.fy <= 0:
         raise ValueError(f"calibration from {len(corners)} images gave no finite intrinsics")
-    return Calibration(intr, sigma, rms, size, tuple(used), tuple(rejected),
-                       coverage_fraction(corners, size), tilt_spread_deg(rvecs))
+    return Calibration(intr, fit.sigma, fit.rms_px, size, tuple(used), tuple(rejected),
+                       coverage_fraction(corners, size), tilt_spread_deg(fit.rvecs),
+                       fit.board_released, fit.board_bow_mm)
