@@ -106,6 +106,58 @@ def test_serve_records_a_run_that_crashed_before_its_flow_started(tmp_path, pref
     assert "alert raised: runs: processing run crashed" in out.getvalue()
 
 
+def test_serve_records_a_failed_run_that_could_not_record_itself_once(tmp_path, prefect_harness):
+    """A run that fails on a full disk cannot write its ``process``/``failed`` event: Prefect says
+    FAILED, the store said nothing. Serve's run monitor writes it (once); a failed run that did
+    record itself is not recorded twice."""
+    import io
+    import threading
+    import time
+
+    from prefect.client.orchestration import get_client
+    from prefect.states import Failed, Pending, Running
+
+    from pipeline.campaign._serve import Console, _Serve
+    from pipeline.processing.flows import campaign_tags, process_deployment
+
+    text = SMALL.replace("name: small", f"name: failing\nstore: {tmp_path / 's.zarr'}") + (
+        "processing: {methods: [target]}\n")
+    campaign = parse_campaign(text, validate_plugins=False)
+    store = CampaignStore.create(campaign.store, campaign_yaml=text)
+    deployment_id = process_deployment(campaign, campaign.store).apply()
+    since = __import__("datetime").datetime.now(__import__("datetime").UTC)
+    with get_client(sync_client=True) as client:
+        for recorded in (False, True):
+            run = client.create_flow_run_from_deployment(deployment_id,
+                                                         tags=campaign_tags("failing"))
+            client.set_flow_run_state(run.id, Pending(), force=True)
+            client.set_flow_run_state(run.id, Running(), force=True)
+            time.sleep(1.5)
+            if recorded:       # the flow's own event, from another process's handle
+                CampaignStore.open(campaign.store, mode="a").log_event(
+                    "process", "failed", "OSError: it recorded itself")
+            time.sleep(1.5)
+            client.set_flow_run_state(run.id, Failed(
+                message="Flow run encountered an exception: OSError: [Errno 28] No space left "
+                        "on device"), force=True)
+            time.sleep(2.5)
+    out = io.StringIO()
+    serve = _Serve(campaign, store, Console(out))
+    monitor = threading.Thread(target=serve.monitor, args=(deployment_id, since), daemon=True)
+    monitor.start()
+    deadline = time.monotonic() + 20
+    while time.monotonic() < deadline and len(store.events("process", "failed")) < 2:
+        time.sleep(0.2)
+    time.sleep(2.5)                                     # a second poll must not record it again
+    serve.stop.set()
+    monitor.join(timeout=10)
+    failed = [e["message"] for e in store.events("process", "failed")]
+    assert len(failed) == 2, failed
+    assert failed.count("OSError: it recorded itself") == 1
+    ours = [m for m in failed if "could not record it" in m]
+    assert len(ours) == 1 and "No space left on device" in ours[0]
+
+
 class _NoiseCamera:
     """A camera plugin of the contract (plugins.base) serving seeded 200×200 noise frames."""
 

@@ -295,6 +295,10 @@ class _Serve:
                             self.log_event("process", "crashed",
                                            died_message(run.name, run.state.message))
                             self.check_alerts(time.time_ns() // 1000)
+                        elif run.state.type.value == "FAILED" and not self._failure_recorded(run):
+                            self.log_event("process", "failed", unrecorded_failure_message(
+                                run.name, run.state.message))
+                            self.check_alerts(time.time_ns() // 1000)
                         logs = client.read_logs(LogFilter(flow_run_id=LogFilterFlowRunId(any_=[run.id]),
                                                           level=LogFilterLevel(ge_=30)))
                         for log in logs:
@@ -303,6 +307,24 @@ class _Serve:
                                           f"{run.total_run_time.total_seconds():.1f} s")
             except Exception as exc:  # noqa: BLE001 - the monitor only prints
                 self.console.warn(f"cannot read runs from Prefect: {type(exc).__name__}: {exc}")
+
+
+    def _failure_recorded(self, run) -> bool:
+        """Did the failed run write its own ``process``/``failed`` event? (One processing run at a
+        time, so an event between its start and end is its own.) A run that failed on a full
+        disk could not."""
+        start, end = run.start_time or run.expected_start_time, run.end_time
+        if start is None or end is None:
+            return False
+        lo, hi = (int(t.timestamp() * 1e6) for t in (start, end))
+        return any(lo - 1_000_000 <= int(e["time_us"]) <= hi + 1_000_000
+                   for e in self.store.events("process", "failed"))
+
+
+def unrecorded_failure_message(run_name: str, state_message: str | None) -> str:
+    """The event serve writes for a run that failed without recording it (a full disk)."""
+    why = (state_message or "no message").strip().splitlines()[0][:300]
+    return f"run {run_name!r} failed and could not record it in the store: {why}"
 
 
 def serve_forever(campaign, store, console: Console | None = None) -> int:
