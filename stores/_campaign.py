@@ -579,8 +579,10 @@ class CampaignStore:
             version = V.version_id(self._last_seq(method) + 1)
             ds.attrs["version"] = version
             vpath = V.version_path(method, version)
-            ds.to_zarr(self._store, group=vpath, mode="w-", zarr_format=3, consolidated=False)
-            P.commit(P.open_group(self._store, vpath, "r+"), {"committed": n})
+            held = V.HeldRecord(self._store, f"{vpath}/zarr.json")   # no group until committed
+            ds.to_zarr(held, group=vpath, mode="w-", zarr_format=3, consolidated=False)
+            P.commit(P.open_group(held, vpath, "r+"), {"committed": n})
+            held.release()
             if current:
                 V.make_current(self._store, method, version, self.reader_grace_s)
         return version

@@ -33,7 +33,7 @@ from zarr.core.group import ConsolidatedMetadata
 from zarr.core.metadata.io import save_metadata
 from zarr.core.metadata.v3 import ArrayV3Metadata
 from zarr.core.sync import sync as zarr_sync
-from zarr.storage import LocalStore, StorePath
+from zarr.storage import LocalStore, StorePath, WrapperStore
 
 from pipeline.core import host_time_us
 from stores import _protocol as P
@@ -77,6 +77,59 @@ def list_versions(store, method: str | None = None) -> list[tuple[str, str]]:
     found = [split_name(child) for child in zarr_sync(run())]
     return sorted(((m, v) for m, v in found if v is not None and method in (None, m)),
                   key=lambda mv: (mv[0], int(mv[1][1:])))
+
+
+class HeldRecord(WrapperStore):
+    """``store`` with one key, a version group's ``zarr.json``, held in memory until
+    :meth:`release` writes it once.
+
+    A version is written through this wrapper: its arrays and chunks go to the store, the group's
+    own metadata and then its commit record stay here. Until the release a plain reader finds no
+    group at that path (``xarray.open_zarr`` and ``zarr.open_group`` say it does not exist), never
+    a half-written one, also after ``kill -9`` of the writer on a store that cannot rename (S3);
+    the folder a killed writer leaves has no ``zarr.json`` and is dropped by the next write.
+    """
+
+    def __init__(self, store, key: str = "", _held: dict | None = None) -> None:
+        super().__init__(store)
+        self.key = key
+        self._held = {} if _held is None else _held      # shared with read-only copies
+
+    def _with_store(self, store):
+        return type(self)(store, self.key, self._held)
+
+    async def get(self, key, prototype, byte_range=None):
+        if key == self.key and "value" in self._held:
+            return prototype.buffer.from_bytes(self._held["value"].to_bytes())
+        return await self._store.get(key, prototype, byte_range)
+
+    async def exists(self, key: str) -> bool:
+        return (key == self.key and "value" in self._held) or await self._store.exists(key)
+
+    async def set(self, key: str, value) -> None:
+        if key == self.key:
+            self._held["value"] = value
+        else:
+            await self._store.set(key, value)
+
+    async def set_if_not_exists(self, key: str, value) -> None:
+        if key != self.key:
+            await self._store.set_if_not_exists(key, value)
+        elif "value" not in self._held and not await self._store.exists(key):
+            self._held["value"] = value
+
+    async def _set_many(self, values) -> None:
+        for key, value in values:
+            await self.set(key, value)
+
+    async def delete(self, key: str) -> None:
+        if key == self.key:
+            self._held.pop("value", None)
+        await self._store.delete(key)
+
+    def release(self) -> None:
+        """Write the held ``zarr.json`` (the commit record) to the store: one write."""
+        zarr_sync(self._store.set(self.key, self._held["value"]))
 
 
 def read_attrs(store, gpath: str) -> dict | None:

@@ -217,7 +217,12 @@ def test_sigkill_of_a_writer_leaves_the_current_readable(store, tmp_path):
             proc.kill()
             proc.wait()
             proc.stdout.close()
-        mid_write += any(not _committed(p) for p in Path(store.path, "results").glob("graph.v*"))
+        unfinished = [p for p in Path(store.path, "results").glob("graph.v*") if not _committed(p)]
+        mid_write += bool(unfinished)
+        for p in unfinished:             # no group at all until its commit record, also on S3
+            assert not (p / "zarr.json").exists(), f"{p.name}: a group without its commit record"
+            with pytest.raises((FileNotFoundError, KeyError), match=p.name):   # "no such group"
+                plain_read(store.path, f"results/{p.name}")
         ds = plain_read(store.path, "results/graph")
         (marker,) = markers(ds)
         assert ds.sizes["capture"] == 20_000 + 997 * (int(marker) % 7)
