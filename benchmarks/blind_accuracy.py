@@ -101,10 +101,10 @@ QUICK = ("table4-x", 4, 2)       # --quick: captures, frames per capture
 
 
 def run_campaign(preset: str, seed: int, noise: str, work: Path, quick: bool = False,
-                 site_errors: str = "all") -> dict:
+                 site_errors: str = "all", frames_per_capture: int = FRAMES) -> dict:
     """{(variant, method): (errors, sigmas)} of one blind campaign (``site_errors``: the
     simulator's site error sources on, as `hivbdm simulate --errors`)."""
-    name, captures, frames = (LONGTERM if preset == "longterm" else (preset, None, FRAMES))
+    name, captures, frames = (LONGTERM if preset == "longterm" else (preset, None, frames_per_capture))
     if quick:
         name, captures, frames = QUICK
     archive, store_path = work / f"{name}-{seed}", work / f"{name}-{seed}.zarr"
@@ -180,6 +180,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--errors", default="all",
                     help="site error sources on: all (default), none or a comma list")
     ap.add_argument("--first-seed", type=int, default=1)
+    ap.add_argument("--frames", type=int, default=FRAMES,
+                    help=f"frames per capture of the table presets (default {FRAMES})")
     args = ap.parse_args(argv)
     logging.disable(logging.WARNING)
     k = 1 if args.quick else args.campaigns
@@ -190,9 +192,9 @@ def main(argv: list[str] | None = None) -> int:
         for preset in presets:
             t0 = time.monotonic()
             runs = [run_campaign(preset, args.first_seed + s, args.noise, work, args.quick,
-                                 args.errors) for s in range(k)]
+                                 args.errors, args.frames) for s in range(k)]
             everything += runs
-            print_table(f"{preset}, noise {args.noise}, site errors {args.errors}, {k} blind "
+            print_table(f"{preset}, noise {args.noise}, site errors {args.errors}, {args.frames} frames, {k} blind "
                         f"campaigns (seeds {args.first_seed}-{args.first_seed + k - 1}) "
                         f"({time.monotonic() - t0:.0f} s)", runs)
         if len(presets) > 1:
