@@ -282,18 +282,20 @@ def plot_errors(table, paper: dict | None, out: Path) -> Path:
     width = 0.8 / (len(methods) + (1 if paper else 0))
     x = np.arange(3)
     for i, m in enumerate(methods):
-        ax.bar(x + i * width, table[m]["rmse"], width, color=method_color(m), label=m)
+        ax.bar(x + i * width, table[m]["rmse"], width, color=method_color(m),
+               label=f"{m} (simulated)" if paper else m)
         for j, v in enumerate(table[m]["rmse"]):
             if np.isfinite(v):
                 ax.text(x[j] + i * width, v, f"{v:.2f}", ha="center", va="bottom", fontsize=7)
     if paper:
         vals = [paper.get(f"rmse_{a}", np.nan) for a in AXES]
         ax.bar(x + len(methods) * width, vals, width, color="white", edgecolor="black", hatch="//",
-               label="paper HIVBDM (Table 4)")
+               label="paper HIVBDM (Table 4, the paper's laboratory)")
     ax.set_xticks(x + width * (len(methods) - (0 if paper else 1)) / 2, ["x (right)", "y (down)", "z (away)"])
     ax.set_ylabel("RMSE against truth (mm)")
     ax.set_yscale("log")
-    ax.set_title("Error per axis and method")
+    ax.set_title("Error per axis and method against the truth"
+                 + ("; hatched: the paper's laboratory figure" if paper else ""))
     ax.legend(fontsize=8)
     ax.grid(alpha=0.3, axis="y")
     return _save(fig, out / "errors.png")
