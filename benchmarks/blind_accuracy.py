@@ -150,6 +150,30 @@ def pooled(runs: list[dict], key) -> dict:
     return row
 
 
+def campaign_rmse(run: dict, key) -> np.ndarray:
+    """RMSE per axis of one campaign's solved captures, mm."""
+    err = run[key][0]
+    err = err[np.isfinite(err).all(axis=1)]
+    return np.sqrt(np.mean(err**2, axis=0)) if len(err) else np.full(3, np.nan)
+
+
+def paired_ratio(runs: list[dict], a, b) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Pooled RMSE ratio a/b per axis with a 95% interval over campaigns (bootstrap of whole
+    campaigns: a campaign's captures share its reference capture's error); the captures both
+    methods solved."""
+    rng = np.random.default_rng(0)
+    both = [np.isfinite(r[a][0]).all(axis=1) & np.isfinite(r[b][0]).all(axis=1) for r in runs]
+    ms = [[r[k][0][ok] for k in (a, b)] for r, ok in zip(runs, both)]
+    sums = np.array([[(e**2).sum(axis=0) for e in pair] for pair in ms])      # (K, 2, 3)
+    counts = np.array([[len(e) for e in pair] for pair in ms])[..., None]    # (K, 2, 1)
+
+    def ratio(idx):
+        s, n = sums[idx].sum(axis=0), counts[idx].sum(axis=0)
+        return np.sqrt((s[0] / n[0]) / (s[1] / n[1]))
+    boot = np.array([ratio(rng.integers(0, len(runs), len(runs))) for _ in range(2000)])
+    return ratio(np.arange(len(runs))), np.percentile(boot, 2.5, axis=0), np.percentile(boot, 97.5, axis=0)
+
+
 def fmt(v, p=3) -> str:
     return " / ".join(f"{x:.{p}f}" for x in v)
 
@@ -169,6 +193,11 @@ def print_table(title: str, runs: list[dict]) -> None:
             print(f"| {label} | {m} | {r['n']}/{r['total']} | {fmt(r['rmse'])} | {sig} |")
     g, o = pooled(runs, ("after", "graph")), pooled(runs, ("oracle", "graph"))
     print(f"graph (after) RMSE / oracle graph RMSE: {fmt(g['rmse'] / o['rmse'], 2)}")
+    if len(runs) > 1:
+        for a, b in (("graph", "tilt"), ("tilt", "target")):
+            r, lo, hi = paired_ratio(runs, ("after", a), ("after", b))
+            span = " / ".join(f"{x:.2f} [{l:.2f}, {h:.2f}]" for x, l, h in zip(r, lo, hi))
+            print(f"{a} RMSE / {b} RMSE, x / y / z [95% over campaigns]: {span}")
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -191,8 +220,13 @@ def main(argv: list[str] | None = None) -> int:
         everything = []
         for preset in presets:
             t0 = time.monotonic()
-            runs = [run_campaign(preset, args.first_seed + s, args.noise, work, args.quick,
-                                 args.errors, args.frames) for s in range(k)]
+            runs = []
+            for s in range(k):
+                runs.append(run_campaign(preset, args.first_seed + s, args.noise, work, args.quick,
+                                         args.errors, args.frames))
+                line = "; ".join(f"{m} {fmt(campaign_rmse(runs[-1], ('after', m)))}"
+                                 for m in METHODS)
+                print(f"{preset} seed {args.first_seed + s}: RMSE x / y / z mm: {line}", flush=True)
             everything += runs
             print_table(f"{preset}, noise {args.noise}, site errors {args.errors}, {args.frames} frames, {k} blind "
                         f"campaigns (seeds {args.first_seed}-{args.first_seed + k - 1}) "

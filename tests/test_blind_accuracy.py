@@ -19,3 +19,18 @@ def test_quick_blind_benchmark_prints_before_after_and_oracle(prefect_harness, c
         cells = [c.strip() for c in line.split("|")]
         assert cells[3] == "3/3" and "nan" not in line       # every capture solved, with σ
     assert "graph (after) RMSE / oracle graph RMSE" in out
+
+
+def test_paired_ratio_pools_squares_and_bootstraps_whole_campaigns():
+    import numpy as np
+
+    rng = np.random.default_rng(3)
+    runs = []
+    for k in range(6):
+        tilt = rng.normal(0, 1.0, (7, 3))
+        runs.append({("after", "tilt"): (tilt, None),
+                     ("after", "graph"): (0.5 * tilt * np.array([1, 2, 1]), None)})
+    runs[0][("after", "graph")][0][0] = np.nan              # an unsolved capture is left out
+    ratio, lo, hi = B.paired_ratio(runs, ("after", "graph"), ("after", "tilt"))
+    assert ratio[1] > 0.99 and ratio[2] < 0.51             # y doubled, x and z halved
+    assert np.all(lo <= ratio) and np.all(ratio <= hi) and hi[1] - lo[1] < 0.2
