@@ -23,7 +23,7 @@ from pydantic import (
 )
 
 from pipeline.core import Board, Intrinsics, PixelBox, UserError, color_filter_of, is_secret_key
-from pipeline.estimation import get_method
+from pipeline.estimation import YAW_SIGMA_DEG, get_method
 from plugins.registry import PluginError, get_plugin
 
 
@@ -219,6 +219,9 @@ class ProcessingModel(_Strict):
     methods: list[str] = ["graph"]                            # names in the method registry
     corner_sigma_px: float | None = Field(None, gt=0)
     pier_rotation: bool = False
+    # graph: the camera's yaw about gravity vs the reference capture (the tilt sensor cannot see
+    # it); null releases it to the boards alone (docs/estimation.md "The yaw prior")
+    yaw_sigma_deg: float | None = Field(YAW_SIGMA_DEG, gt=0)
     camera_drift_sigma_mm: float | None = Field(None, gt=0)   # graph: camera between-factor
     # burst-common / per-frame corner error; None (default): start at SLOW_SHIMMER_RATIO and let
     # the graph's variance components scale each board's corner sigmas (docs/estimation.md)

@@ -137,6 +137,29 @@ def test_without_tilt_and_with_pier_rotation():
     assert (released > 1.05 * fixed).any()
 
 
+def test_released_yaw_prior_widens_the_depth_sigma_and_the_config_key_reaches_the_solver():
+    import yaml
+
+    from pipeline.config import parse_campaign
+    from pipeline.core import UserError
+    from pipeline.processing._steps import solve_options
+
+    truth = table4_truth(0)
+    data = capture_data(truth, corner_sigma_px=0.02, tilt_sigma_deg=0.002, seed=1)
+    prior = solve("graph", data).sigma_mm["moving"][1:]
+    free = solve("graph", data, SolveOptions(yaw_sigma_deg=None)).sigma_mm["moving"][1:]
+    # the yaw about gravity is then fixed by the boards alone: depth (z) loses most
+    assert (free[:, 2] > 1.2 * prior[:, 2]).all() and (free >= 0.99 * prior).all()
+    raw = yaml.safe_load(open("configs/lab-9.75m.yaml"))
+    for value, expected in ((None, None), (0.05, 0.05)):
+        raw.setdefault("processing", {})["yaw_sigma_deg"] = value
+        campaign = parse_campaign(yaml.safe_dump(raw), "c.yaml", validate_plugins=False)
+        assert solve_options(campaign).yaw_sigma_deg == expected
+    raw["processing"]["yaw_sigma_deg"] = -1
+    with pytest.raises(UserError, match="yaw_sigma_deg"):
+        parse_campaign(yaml.safe_dump(raw), "c.yaml", validate_plugins=False)
+
+
 def test_bad_input_is_flagged_and_the_rest_solves():
     truth = table4_truth(0)
     data = capture_data(truth, corner_sigma_px=0.03, tilt_sigma_deg=0.002, seed=2)

@@ -233,7 +233,7 @@ def solve_options(campaign: Campaign) -> SolveOptions:
     """The solvers' options from the campaign's ``processing`` section."""
     p = campaign.processing
     return replace(SolveOptions(), corner_sigma_px=p.corner_sigma_px,
-                   pier_rotation=p.pier_rotation,
+                   pier_rotation=p.pier_rotation, yaw_sigma_deg=p.yaw_sigma_deg,
                    drift_sigma_mm=p.camera_drift_sigma_mm,
                    window_captures=p.window_captures,
                    estimate_corner_sigma=p.slow_shimmer_ratio is None and p.corner_sigma_px is None)
