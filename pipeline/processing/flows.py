@@ -11,6 +11,7 @@ otherwise SQLite 'database is locked' errors appear).
 from __future__ import annotations
 
 import os
+import subprocess
 import threading
 import time
 from dataclasses import replace
@@ -53,6 +54,33 @@ from pipeline.processing import (
     write_report,
 )
 from stores import CampaignStore
+
+
+class _GuardedSubprocess:
+    """``subprocess`` for Prefect's server module: its temporary server is started through
+    ``_server_guard`` (it exits when this process is SIGKILLed) instead of ``-m uvicorn``."""
+
+    def __getattr__(self, name: str):
+        return getattr(subprocess, name)
+
+    @staticmethod
+    def Popen(args, *a, **kw):  # noqa: N802 - subprocess's name
+        args = list(args)
+        if args[1:3] == ["-m", "uvicorn"]:
+            args[1:3] = ["-m", "pipeline.processing._server_guard", str(os.getpid())]
+        return subprocess.Popen(args, *a, **kw)
+
+
+def _guard_temporary_server() -> None:
+    """Route Prefect's temporary-server start (``SubprocessASGIServer._run_uvicorn_command``,
+    Prefect 3.x) through the guard; a Prefect without that shape is left as it is."""
+    from prefect.server.api import server
+
+    if hasattr(server, "SubprocessASGIServer") and getattr(server, "subprocess", None) is subprocess:
+        server.subprocess = _GuardedSubprocess()
+
+
+_guard_temporary_server()
 
 
 @task(name="load", cache_policy=NO_CACHE)
