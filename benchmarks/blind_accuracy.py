@@ -228,7 +228,8 @@ def main(argv: list[str] | None = None) -> int:
                                  for m in METHODS)
                 print(f"{preset} seed {args.first_seed + s}: RMSE x / y / z mm: {line}", flush=True)
             everything += runs
-            print_table(f"{preset}, noise {args.noise}, site errors {args.errors}, {args.frames} frames, {k} blind "
+            frames = 2 if args.quick else LONGTERM[2] if preset == "longterm" else args.frames
+            print_table(f"{preset}, noise {args.noise}, site errors {args.errors}, {frames} frames, {k} blind "
                         f"campaigns (seeds {args.first_seed}-{args.first_seed + k - 1}) "
                         f"({time.monotonic() - t0:.0f} s)", runs)
         if len(presets) > 1:
