@@ -276,6 +276,12 @@ def use_s3_reader(soak) -> None:
         soak.run_and_kill = functools.partial(soak._run_and_kill_local, timeout_s=900)
 
 
+# kill 0–12 s after a restart's first commit: the tilt and LVDT commit within a second, the
+# camera's first 5 MP burst on S3 several seconds later (0–2.5 s, soak.py's local range, never
+# reached a camera commit on S3)
+ACQ_KILL_AFTER_S = 12.0
+
+
 def acquisition_kills(work: Path, kills: int, rng: random.Random):
     import soak
 
@@ -288,7 +294,7 @@ def acquisition_kills(work: Path, kills: int, rng: random.Random):
     while tally.kills < kills:
         early = rng.random() < 0.25
         killed, _, _ = soak.run_and_kill(["acquire", str(config), "--store", url], url, tally,
-                                         rng.uniform(0.0, 2.5), wait_resume=not early)
+                                         rng.uniform(0.0, ACQ_KILL_AFTER_S), wait_resume=not early)
         if not killed:
             continue
         rows, failed, _ = s3_snapshot(url)
