@@ -236,6 +236,7 @@ def main(argv: list[str] | None = None) -> int:
             print_table(f"pooled over {', '.join(presets)}", everything)
     finally:
         shutil.rmtree(work, ignore_errors=True)
+        logging.disable(logging.NOTSET)     # a test's later logs are not ours to silence
     return 0
 
 

@@ -119,6 +119,7 @@ def main(argv: list[str] | None = None) -> None:
             print_rows(config, pooled(runs), time.monotonic() - t0)
     finally:
         shutil.rmtree(work, ignore_errors=True)
+        logging.disable(logging.NOTSET)     # a test's later logs are not ours to silence
 
 
 def private_prefect() -> None:

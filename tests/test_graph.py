@@ -150,7 +150,9 @@ def test_released_yaw_prior_widens_the_depth_sigma_and_the_config_key_reaches_th
     free = solve("graph", data, SolveOptions(yaw_sigma_deg=None)).sigma_mm["moving"][1:]
     # the yaw about gravity is then fixed by the boards alone: depth (z) loses most
     assert (free[:, 2] > 1.2 * prior[:, 2]).all() and (free >= 0.99 * prior).all()
-    raw = yaml.safe_load(open("configs/lab-9.75m.yaml"))
+    from tests.conftest import ROOT
+
+    raw = yaml.safe_load((ROOT / "configs" / "lab-9.75m.yaml").read_text())
     for value, expected in ((None, None), (0.05, 0.05)):
         raw.setdefault("processing", {})["yaw_sigma_deg"] = value
         campaign = parse_campaign(yaml.safe_dump(raw), "c.yaml", validate_plugins=False)

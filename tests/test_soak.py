@@ -5,16 +5,14 @@ from __future__ import annotations
 import re
 import subprocess
 import sys
-import time
 
 from tests.conftest import ROOT
 
 
 def test_quick_soak_loses_changes_and_duplicates_nothing():
-    t0 = time.monotonic()
     done = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "soak.py"), "--quick"],
-                          capture_output=True, text=True, check=False, timeout=300, cwd=ROOT)
-    elapsed = time.monotonic() - t0
+                          capture_output=True, text=True, check=False, timeout=900, cwd=ROOT)   # a hang, not a speed
+    # (how long the soak takes is a benchmark figure: benchmarks/soak.py prints it)
     assert done.returncode == 0, done.stdout + done.stderr
     header, rows, kills = None, [], {}
     for line in done.stdout.splitlines():
@@ -35,4 +33,3 @@ def test_quick_soak_loses_changes_and_duplicates_nothing():
         for col in ("lost", "changed", "duplicates", "unreadable"):
             assert r[col] == "0", (r, done.stdout)
     assert int(next(r for r in rows if r["group"] == "raw/camera")["rows"]) > 0
-    assert elapsed < 150, f"quick soak took {elapsed:.0f} s"

@@ -17,7 +17,6 @@ when the forking *thread* exits, and Prefect may start its server from any threa
 from __future__ import annotations
 
 import os
-import runpy
 import signal
 import sys
 import threading
@@ -41,8 +40,9 @@ def main() -> None:
     if os.getppid() != parent_pid:          # the parent died before we got here
         sys.exit(ORPHANED_EXIT)
     threading.Thread(target=_watch, args=(parent_pid,), name="parent-watch", daemon=True).start()
-    sys.argv = ["uvicorn", *sys.argv[2:]]
-    runpy.run_module("uvicorn", run_name="__main__", alter_sys=True)
+    from uvicorn.main import main as uvicorn_main  # what `python -m uvicorn` runs
+
+    uvicorn_main(args=sys.argv[2:], prog_name="uvicorn")
 
 
 if __name__ == "__main__":

@@ -64,7 +64,7 @@ class _GuardedSubprocess:
         return getattr(subprocess, name)
 
     @staticmethod
-    def Popen(args, *a, **kw):  # noqa: N802 - subprocess's name
+    def Popen(args, *a, **kw):
         args = list(args)
         if args[1:3] == ["-m", "uvicorn"]:
             args[1:3] = ["-m", "pipeline.processing._server_guard", str(os.getpid())]
