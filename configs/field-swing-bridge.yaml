@@ -50,6 +50,8 @@ schedule:
   debounce: 2s               # serve: capture events this close are one run
   batch_resolve_at: "02:00"  # serve: nightly full re-solve, host-local; null disables
 processing: {methods: [graph, tilt, target]}
+# the graph holds the camera's yaw about gravity to the reference capture's within 0.01 deg
+# (processing.yaw_sigma_deg); on a mount that turns more, loosen it or set null (docs/estimation.md)
 alerts:                                  # docs/alerts.md; secrets only as ${VAR}, env: or block:
   method: graph                          # the result watched (its current version)
   repeat: 6h                             # re-notify an active alert this often (null: never)
