@@ -77,6 +77,9 @@ demo: setup
 test: setup
 	$(VENV)/bin/lint-imports --no-cache
 	$(VENV)/bin/pytest -q -n $(TEST_WORKERS) --dist loadgroup -m 'not realtime'
+	@# the realtime tests time-stamp live serial and camera streams: let the parallel phase's
+	@# servers and workers wind down first (1-min load average below 1.5, at most 60 s)
+	@for i in $$(seq 60); do awk '{exit !($$1 < 1.5)}' /proc/loadavg 2>/dev/null && break; sleep 1; done
 	$(VENV)/bin/pytest -q -n 0 -m realtime
 
 bench: setup
