@@ -220,7 +220,7 @@ class ProcessingModel(_Strict):
     corner_sigma_px: float | None = Field(None, gt=0)
     pier_rotation: bool = False
     # graph: the camera's yaw about gravity vs the reference capture (the tilt sensor cannot see
-    # it); null releases it to the boards alone (docs/estimation.md "The yaw prior")
+    # it); null releases it to the boards alone (docs/estimation.md "The graph")
     yaw_sigma_deg: float | None = Field(YAW_SIGMA_DEG, gt=0)
     camera_drift_sigma_mm: float | None = Field(None, gt=0)   # graph: camera between-factor
     # burst-common / per-frame corner error; None (default): start at SLOW_SHIMMER_RATIO and let

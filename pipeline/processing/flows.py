@@ -73,7 +73,10 @@ class _GuardedSubprocess:
 
 def _guard_temporary_server() -> None:
     """Route Prefect's temporary-server start (``SubprocessASGIServer._run_uvicorn_command``,
-    Prefect 3.x) through the guard; a Prefect without that shape is left as it is."""
+    Prefect 3.x) through the guard; a Prefect without that shape is left as it is. With
+    ``PREFECT_API_URL`` set there is no temporary server, and its (heavy) module is not imported."""
+    if os.environ.get("PREFECT_API_URL"):
+        return
     from prefect.server.api import server
 
     if hasattr(server, "SubprocessASGIServer") and getattr(server, "subprocess", None) is subprocess:
