@@ -19,6 +19,9 @@ capture's error, so K campaigns are ~K samples of that part.
 
     python benchmarks/blind_accuracy.py --quick          # 1 table4-x campaign of 4 captures (a test runs it)
     python benchmarks/blind_accuracy.py -k 30            # the full run (4 presets × 30)
+    python benchmarks/blind_accuracy.py -k 15 --presets longterm --save runs/   # a share of it,
+    python benchmarks/blind_accuracy.py -k 15 --first-seed 16 --presets longterm --save runs/
+    python benchmarks/blind_accuracy.py --merge runs/    # ... then the tables over every saved run
 """
 
 from __future__ import annotations
@@ -174,6 +177,44 @@ def paired_ratio(runs: list[dict], a, b) -> tuple[np.ndarray, np.ndarray, np.nda
     return ratio(np.arange(len(runs))), np.percentile(boot, 2.5, axis=0), np.percentile(boot, 97.5, axis=0)
 
 
+def save_run(folder: Path, preset: str, seed: int, run: dict) -> None:
+    """One campaign's errors and sigmas as ``folder/preset-seed.npz`` (keys variant/method/err|sig)."""
+    folder.mkdir(parents=True, exist_ok=True)
+    arrays = {f"{v}/{m}/{k}": a for (v, m), pair in run.items() for k, a in zip(("err", "sig"), pair)}
+    np.savez(folder / f"{preset}-{seed}.npz", **arrays)
+
+
+def load_runs(folder: Path) -> dict[str, list[tuple[int, dict]]]:
+    """Every saved campaign under ``folder``, by preset, sorted by seed."""
+    by_preset: dict[str, list[tuple[int, dict]]] = {}
+    for path in folder.glob("*.npz"):
+        preset, seed = path.stem.rsplit("-", 1)
+        with np.load(path) as z:
+            run = {}
+            for key in z.files:
+                v, m, k = key.split("/")
+                run.setdefault((v, m), [None, None])[0 if k == "err" else 1] = z[key]
+        by_preset.setdefault(preset, []).append((int(seed), {k: tuple(p) for k, p in run.items()}))
+    return {p: sorted(r, key=lambda x: x[0]) for p, r in sorted(by_preset.items())}
+
+
+def merge(folder: Path) -> int:
+    """The tables over the campaigns saved by earlier ``--save`` runs, per preset and pooled."""
+    by_preset = load_runs(folder)
+    if not by_preset:
+        print(f"{folder}: no saved campaigns (*.npz)", file=sys.stderr)
+        return 2
+    everything = []
+    for preset, seeded in by_preset.items():
+        seeds = [s for s, _ in seeded]
+        runs = [r for _, r in seeded]
+        everything += runs
+        print_table(f"{preset}: {len(runs)} saved blind campaigns (seeds {min(seeds)}-{max(seeds)})", runs)
+    if len(by_preset) > 1:
+        print_table(f"pooled over {', '.join(by_preset)}", everything)
+    return 0
+
+
 def fmt(v, p=3) -> str:
     return " / ".join(f"{x:.{p}f}" for x in v)
 
@@ -211,7 +252,11 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--first-seed", type=int, default=1)
     ap.add_argument("--frames", type=int, default=FRAMES,
                     help=f"frames per capture of the table presets (default {FRAMES})")
+    ap.add_argument("--save", type=Path, help="folder: each campaign's errors as preset-seed.npz")
+    ap.add_argument("--merge", type=Path, help="print the tables over a --save folder, simulate nothing")
     args = ap.parse_args(argv)
+    if args.merge:
+        return merge(args.merge)
     logging.disable(logging.WARNING)
     k = 1 if args.quick else args.campaigns
     presets = ["table4-x"] if args.quick else args.presets.split(",")
@@ -224,6 +269,8 @@ def main(argv: list[str] | None = None) -> int:
             for s in range(k):
                 runs.append(run_campaign(preset, args.first_seed + s, args.noise, work, args.quick,
                                          args.errors, args.frames))
+                if args.save:
+                    save_run(args.save, preset, args.first_seed + s, runs[-1])
                 line = "; ".join(f"{m} {fmt(campaign_rmse(runs[-1], ('after', m)))}"
                                  for m in METHODS)
                 print(f"{preset} seed {args.first_seed + s}: RMSE x / y / z mm: {line}", flush=True)

@@ -29,6 +29,7 @@ frames processed once / twice / never.
 
     python benchmarks/faults.py            # 240 captures, a burst every 3 s (12 min + reference)
     python benchmarks/faults.py --quick    # 30 captures, shorter unplug and disk fault
+    python benchmarks/faults.py --captures 1200 --reference-captures 300   # the hour (+ 15 min)
 """
 
 from __future__ import annotations
@@ -469,6 +470,8 @@ def main(argv=None) -> int:
     ap.add_argument("--unplug", type=float)
     ap.add_argument("--disk-full", type=float)
     ap.add_argument("--no-reference", action="store_true", help="skip the fault-free run")
+    ap.add_argument("--reference-captures", type=int,
+                    help="bursts of the fault-free run (default: --captures); it gives a rate only")
     ap.add_argument("--keep", type=Path, help="work folder to keep (default: a temporary one)")
     ap.add_argument("--_serve", nargs=3, help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
@@ -482,10 +485,12 @@ def main(argv=None) -> int:
     t_start = time.time()
     with_faults = run(work / "faults", faults=True, captures=captures, every_s=args.every,
                       unplug_s=unplug_s, disk_full_s=disk_s)
-    ref = None if args.no_reference else run(work / "reference", faults=False, captures=captures,
+    ref_captures = args.reference_captures or captures
+    ref = None if args.no_reference else run(work / "reference", faults=False, captures=ref_captures,
                                              every_s=args.every, unplug_s=0, disk_full_s=0)
     print(f"\nall faults at once under campaign serve: {captures} captures, a burst of 2 frames "
-          f"every {args.every:g} s, method target; {time.time() - t_start:.0f} s wall")
+          f"every {args.every:g} s, method target (fault-free run: {ref_captures} captures); "
+          f"{time.time() - t_start:.0f} s wall")
     print(f"{'fault':<26} {'injected':>22} {'detected (store)':>17} {'counted (status)':>17}")
     for name, inj, det, cnt in fault_rows(with_faults):
         print(f"{name:<26} {inj:>22} {det:>17} {cnt:>17}")

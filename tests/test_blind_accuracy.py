@@ -9,8 +9,8 @@ pytest.importorskip("gtsam")
 from benchmarks import blind_accuracy as B
 
 
-def test_quick_blind_benchmark_prints_before_after_and_oracle(prefect_harness, capsys):
-    B.main(["--quick"])
+def test_quick_blind_benchmark_prints_before_after_and_oracle(prefect_harness, capsys, tmp_path):
+    B.main(["--quick", "--save", str(tmp_path)])
     out = capsys.readouterr().out
     rows = [line for line in out.splitlines() if line.startswith("| ")]
     graph = {line.split("|")[1].strip(): line for line in rows if line.split("|")[2].strip() == "graph"}
@@ -19,6 +19,13 @@ def test_quick_blind_benchmark_prints_before_after_and_oracle(prefect_harness, c
         cells = [c.strip() for c in line.split("|")]
         assert cells[3] == "3/3" and "nan" not in line       # every capture solved, with σ
     assert "graph (after) RMSE / oracle graph RMSE" in out
+    # the saved campaign gives back the same table without simulating anything
+    assert [p.name for p in tmp_path.glob("*.npz")] == ["table4-x-1.npz"]
+    assert B.main(["--merge", str(tmp_path)]) == 0
+    merged = capsys.readouterr().out
+    table = [line for line in out.splitlines() if line.startswith("| ")]
+    assert [line for line in merged.splitlines() if line.startswith("| ")] == table
+    assert B.main(["--merge", str(tmp_path / "none")]) == 2
 
 
 def test_paired_ratio_pools_squares_and_bootstraps_whole_campaigns():
