@@ -129,10 +129,14 @@ def test_noise_model_records_what_was_estimated(small_noise_store):
     assert set(nm["estimated"]["factors"]) == {"moving", "stationary"}
     assert nm["corner_sigma_px_median"] == nm["estimated"]["corner_sigma_px_median"]
     assert nm["focal_sigma_px"] > 0
+    gain = nm["tilt_gain"]              # fitted on the campaign's captures, its sigma stored
+    assert gain["captures"] >= 3 and len(gain["gain"]) == 2 and not gain["applied"]
     from pipeline.processing._report import noise_model_line
 
     line = noise_model_line(attrs["noise_model"])
     assert "(data, Allan deviation)" in line and "variance factors moving" in line
+    assert "tilt sensor scale error x / y" in line and "(not applied: nominal mounting)" in line
+    assert "Infinity" not in attrs["noise_model"]          # an undetermined sigma is null
     # a set value is honoured and nothing is estimated
     raw["tilt"]["sigma_deg"] = 0.002
     raw["processing"] = {"slow_shimmer_ratio": 0.5}

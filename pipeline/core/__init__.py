@@ -20,6 +20,7 @@ from pipeline.core._geometry import (
     rotation_matrix,
     rotation_vector,
     tilt_from_R_wc,
+    tilt_from_up_camera,
     up_camera_from_tilt,
 )
 from pipeline.core._measurements import (
@@ -92,5 +93,6 @@ __all__ = [
     "rotation_matrix",
     "rotation_vector",
     "tilt_from_R_wc",
+    "tilt_from_up_camera",
     "up_camera_from_tilt",
 ]

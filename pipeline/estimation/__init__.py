@@ -52,6 +52,14 @@ from pipeline.estimation._registry import (
     solve_function,
     unregister_method,
 )
+from pipeline.estimation._tilt_gain import (
+    TILT_GAIN_ATTR,
+    TiltGain,
+    corrected_tilt_deg,
+    estimate_tilt_gain,
+    fit_tilt_gain,
+    vision_tilt_deg,
+)
 from pipeline.estimation._vce import (
     GroupFactor,
     estimate_variance_components,
@@ -70,6 +78,7 @@ __all__ = [
     "PIER_ROTATION_SIGMA_DEG",
     "PRINCIPAL_POINT_SIGMA_PX",
     "P_SIGMA",
+    "TILT_GAIN_ATTR",
     "YAW_SIGMA_DEG",
     "BoardPoses",
     "Calibration",
@@ -77,14 +86,18 @@ __all__ = [
     "Method",
     "MissingDependencyError",
     "SolveOptions",
+    "TiltGain",
     "UnknownMethodError",
     "board_pose_candidates",
     "board_poses",
     "calibrate_corners",
     "calibrate_images",
     "calibration_problems",
+    "corrected_tilt_deg",
     "empty_result",
+    "estimate_tilt_gain",
     "estimate_variance_components",
+    "fit_tilt_gain",
     "get_method",
     "inflated_sigma",
     "intrinsics_from_list",
@@ -102,4 +115,5 @@ __all__ = [
     "unregister_method",
     "usable_corners",
     "variance_factors",
+    "vision_tilt_deg",
 ]

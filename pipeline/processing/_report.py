@@ -245,6 +245,15 @@ def noise_model_line(text: str | None) -> str:
                     + f" after {est['iterations']} solves")
     if nm.get("focal_sigma_px") is not None:
         bits.append(f"focal σ {nm['focal_sigma_px']:.2g} px carried")
+    gain = nm.get("tilt_gain")
+    if gain and gain.get("captures"):
+        g = np.asarray(gain["gain"])
+        s = np.array([[np.inf if v is None else v for v in row] for row in gain["gain_sigma"]])
+        scale = " / ".join(f"{g[k, k] - 1:+.4f} ± {s[k, k]:.4f}" if np.isfinite(s[k, k])
+                           else "undetermined" for k in range(2))
+        bits.append(f"tilt sensor scale error x / y {scale} over a "
+                    f"{max(gain['span_deg']):.2f}° tilt range "
+                    + ("(applied)" if gain["applied"] else "(not applied: nominal mounting)"))
     return ("; noise model: " + html.escape("; ".join(bits))) if bits else ""
 
 

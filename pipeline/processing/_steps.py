@@ -37,8 +37,13 @@ from pipeline.estimation import (
     FOCAL_ATTR,
     INTRINSICS_ATTR,
     NOISE_ATTR,
+    TILT_GAIN_ATTR,
     MissingDependencyError,
     SolveOptions,
+    TiltGain,
+    board_poses,
+    corrected_tilt_deg,
+    estimate_tilt_gain,
     get_method,
     intrinsics_from_list,
     solve,
@@ -256,12 +261,29 @@ def solve_method(method: str, assembled: AssembledCaptures, campaign: Campaign,
         factors = {k: v for k, v in est["factors"].items() if k != "tilt"}
         data = replace(data, tilt_sigma_deg=float(est.get("tilt_sigma_deg", data.tilt_sigma_deg)))
         options = replace(options, noise_factors=factors)
+    gain = None
+    if method == "graph" and data.tilt_deg is not None:
+        gain = campaign_tilt_gain(data, held)
+        data = replace(data, tilt_deg=corrected_tilt_deg(data.tilt_deg, gain))
     result = solve(method, data, options)
+    if gain is not None:
+        result.attrs[TILT_GAIN_ATTR] = json.dumps(gain.as_dict())
+        result.notes.append(f"tilt sensor gain{' (held)' if held and TILT_GAIN_ATTR in held else ''}: "
+                            f"{gain.reason}")
     if method == "graph":
         result.notes[:0] = assembled.notes
     else:
         result.notes[:0] = [n for n in assembled.notes if n.startswith(WEAK_NOTE_PREFIX)]
     return result
+
+
+def campaign_tilt_gain(data, held: Mapping | None = None) -> TiltGain:
+    """The tilt sensor's gain (scale, cross-axis, mounting about gravity) fitted on the
+    campaign's own captures (pipeline/estimation/_tilt_gain.py); an incremental window keeps the
+    current result's, as it keeps its intrinsics."""
+    if held and TILT_GAIN_ATTR in held:
+        return TiltGain.from_dict(json.loads(held[TILT_GAIN_ATTR]))
+    return estimate_tilt_gain(data, {n: board_poses(data, n) for n in data.stationary})
 
 
 def version_policy(config_path: str | None, name: str | None,
@@ -316,6 +338,8 @@ def noise_model(assembled: AssembledCaptures, campaign: Campaign, options: Solve
         "drift_sigma_mm": options.drift_sigma_mm,
         "yaw_sigma_deg": options.yaw_sigma_deg,
     }
+    if result is not None and TILT_GAIN_ATTR in result.attrs:
+        out["tilt_gain"] = json.loads(result.attrs[TILT_GAIN_ATTR])
     if result is not None and NOISE_ATTR in result.attrs:
         out["estimated"] = json.loads(result.attrs[NOISE_ATTR])
         out["corner_sigma_px_median"] = out["estimated"]["corner_sigma_px_median"]
