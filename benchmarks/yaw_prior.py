@@ -80,6 +80,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--quick", action="store_true")
     ap.add_argument("--preset", default="table4-x")
     ap.add_argument("--seeds", type=int, default=3)
+    ap.add_argument("--first-seed", type=int, default=1)
     ap.add_argument("--captures", type=int, default=8)
     ap.add_argument("--frames", type=int, default=2)
     ap.add_argument("--amplitudes", default=",".join(f"{a:g}" for a in AMPLITUDES_RAD),
@@ -91,14 +92,15 @@ def main(argv: list[str] | None = None) -> int:
     logging.disable(logging.WARNING)
     work = Path(tempfile.mkdtemp(prefix="yaw_prior-"))
     try:
-        print(f"{args.preset}, every site error on, {seeds} blind campaigns of {captures} captures "
+        print(f"{args.preset}, every site error on, {seeds} blind campaigns (seeds {args.first_seed}-"
+              f"{args.first_seed + seeds - 1}) of {captures} captures "
               f"x {args.frames} frames per yaw creep amplitude A")
         print("| A (yaw at the last capture) | method | solved | RMSE x / y / z mm | RMSE/σ | "
               "95% coverage % |")
         print("| --- | --- | ---: | --- | --- | --- |")
         for a in amplitudes:
             runs = [run_campaign(args.preset, s, a, captures, args.frames, work)
-                    for s in range(1, seeds + 1)]
+                    for s in range(args.first_seed, args.first_seed + seeds)]
             span_h = (captures - 1) * 120 / 3600
             label = f"{a * 1e3:g} mrad ({np.degrees(a * np.log1p(span_h)):.3f}°)"
             for key in runs[0]:
