@@ -64,10 +64,14 @@ def example_plugin_site(tmp_path_factory) -> Path:
     user would, into a folder on sys.path and PYTHONPATH (so CLI subprocesses see it too).
     """
     site = tmp_path_factory.mktemp("site-packages")
+    # each xdist worker builds its own copy: setuptools builds in the source tree (build/),
+    # and two workers building one tree at once fail ("Directory not empty: build/bdist...")
+    source = tmp_path_factory.mktemp("example-plugin-src") / "example_plugin"
+    shutil.copytree(ROOT / "tests" / "example_plugin", source,
+                    ignore=shutil.ignore_patterns("build", "*.egg-info", "__pycache__"))
     out = subprocess.run([sys.executable, "-m", "pip", "install", "-q", "--no-deps",
-                          "--no-build-isolation", "--target", str(site),
-                          str(ROOT / "tests" / "example_plugin")], capture_output=True, text=True,
-                         check=False)
+                          "--no-build-isolation", "--target", str(site), str(source)],
+                         capture_output=True, text=True, check=False)
     assert out.returncode == 0, out.stderr
     sys.path.insert(0, str(site))
     os.environ["PYTHONPATH"] = os.pathsep.join(p for p in (str(site), str(ROOT),
