@@ -99,7 +99,7 @@ def fit_tilt_gain(vision_deg: np.ndarray, reading_deg: np.ndarray) -> TiltGain:
     the decision to apply G (module docstring)."""
     vision_deg, reading_deg = np.asarray(vision_deg, float), np.asarray(reading_deg, float)
     ok = np.isfinite(vision_deg).all(axis=1) & np.isfinite(reading_deg).all(axis=1)
-    ok &= ~tilt_outliers(np.where(np.isfinite(reading_deg), reading_deg, np.nan))
+    ok &= ~tilt_outliers(reading_deg)
     n = int(ok.sum())
     span = (np.ptp(vision_deg[ok], axis=0) if n else np.zeros(2))
     nominal = {"gain": np.eye(2), "gain_sigma": np.full((2, 2), np.inf), "offset_deg": np.zeros(2),

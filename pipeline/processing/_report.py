@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 
 from pipeline.core import Quality, UserError, redact
-from pipeline.estimation import method_names
+from pipeline.estimation import TiltGain, method_names
 from pipeline.processing._report_data import (
     AlertStatus,
     Threshold,
@@ -245,15 +245,14 @@ def noise_model_line(text: str | None) -> str:
                     + f" after {est['iterations']} solves")
     if nm.get("focal_sigma_px") is not None:
         bits.append(f"focal σ {nm['focal_sigma_px']:.2g} px carried")
-    gain = nm.get("tilt_gain")
-    if gain and gain.get("captures"):
-        g = np.asarray(gain["gain"])
-        s = np.array([[np.inf if v is None else v for v in row] for row in gain["gain_sigma"]])
+    if nm.get("tilt_gain") and nm["tilt_gain"].get("captures"):
+        gain = TiltGain.from_dict(nm["tilt_gain"])
+        g, s = gain.gain, gain.gain_sigma
         scale = " / ".join(f"{g[k, k] - 1:+.4f} ± {s[k, k]:.4f}" if np.isfinite(s[k, k])
                            else "undetermined" for k in range(2))
         bits.append(f"tilt sensor scale error x / y {scale} over a "
-                    f"{max(gain['span_deg']):.2f}° tilt range "
-                    + ("(applied)" if gain["applied"] else "(not applied: nominal mounting)"))
+                    f"{gain.span_deg.max():.2f}° tilt range "
+                    + ("(applied)" if gain.applied else "(not applied: nominal mounting)"))
     return ("; noise model: " + html.escape("; ".join(bits))) if bits else ""
 
 
