@@ -129,6 +129,10 @@ def test_noise_model_records_what_was_estimated(small_noise_store):
     assert set(nm["estimated"]["factors"]) == {"moving", "stationary"}
     assert nm["corner_sigma_px_median"] == nm["estimated"]["corner_sigma_px_median"]
     assert nm["focal_sigma_px"] > 0
+    # the campaign has a calibration (camera.intrinsics_sigma): K is held at it, not refined
+    assert nm["intrinsics"] == "held at the calibration"
+    held = blind.camera.intrinsics
+    assert list(attrs["solved_intrinsics"])[:4] == pytest.approx([held.fx, held.fy, held.cx, held.cy])
     gain = nm["tilt_gain"]              # fitted on the campaign's captures, its sigma stored
     assert gain["captures"] >= 3 and len(gain["gain"]) == 2 and not gain["applied"]
     from pipeline.processing._report import noise_model_line
@@ -139,13 +143,15 @@ def test_noise_model_records_what_was_estimated(small_noise_store):
     assert "Infinity" not in attrs["noise_model"]          # an undetermined sigma is null
     # a set value is honoured and nothing is estimated
     raw["tilt"]["sigma_deg"] = 0.002
-    raw["processing"] = {"slow_shimmer_ratio": 0.5}
+    raw["processing"] = {"slow_shimmer_ratio": 0.5, "refine_intrinsics": True}
     fixed = parse_campaign(yaml.safe_dump(raw), "fixed.yaml", validate_plugins=False)
     a2 = process.assemble(store, fixed)
     assert a2.data.tilt_sigma_deg == 0.002
-    nm2 = process.noise_model(a2, fixed, process.solve_options(fixed),
-                              process.solve_method("graph", a2, fixed))
+    r2 = process.solve_method("graph", a2, fixed)
+    nm2 = process.noise_model(a2, fixed, process.solve_options(fixed), r2)
     assert nm2["tilt_sigma_source"] == "config" and "estimated" not in nm2
+    assert nm2["intrinsics"] == "refined"
+    assert r2.attrs["solved_intrinsics"][:4] != pytest.approx([held.fx, held.fy, held.cx, held.cy])
 
 
 @pytest.fixture(scope="module")

@@ -33,6 +33,9 @@ class SolveOptions:
     yaw_sigma_deg: float | None = YAW_SIGMA_DEG  # graph, with tilt: yaw prior vs reference
     drift_sigma_mm: float | None = None      # graph: between-factor on consecutive camera poses
     refine_intrinsics: bool = True           # graph: Cal3DS2 variable on its prior
+    # graph holding K: add the calibration's covariance to the sigmas (off: K is a refined
+    # estimate held by an incremental window, whose small posterior share is left out)
+    carry_calibration: bool = True
     marginals: bool = True                   # graph: compute sigmas
     window_captures: int | None = None       # graph: solve windows of this many captures
     min_corners: int = MIN_CORNERS

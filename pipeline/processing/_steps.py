@@ -237,7 +237,9 @@ def plan_run(run: LoadedRun, method: str, reference: int | None, mode: str = "au
 def solve_options(campaign: Campaign) -> SolveOptions:
     """The solvers' options from the campaign's ``processing`` section."""
     p = campaign.processing
-    return replace(SolveOptions(), corner_sigma_px=p.corner_sigma_px,
+    refine = (campaign.camera.intrinsics_sigma is None if p.refine_intrinsics is None
+              else p.refine_intrinsics)
+    return replace(SolveOptions(), corner_sigma_px=p.corner_sigma_px, refine_intrinsics=refine,
                    pier_rotation=p.pier_rotation, yaw_sigma_deg=p.yaw_sigma_deg,
                    drift_sigma_mm=p.camera_drift_sigma_mm,
                    window_captures=p.window_captures,
@@ -252,8 +254,11 @@ def solve_method(method: str, assembled: AssembledCaptures, campaign: Campaign,
     estimate, held fixed instead of refined)."""
     data, options = assembled.data, solve_options(campaign)
     if held and INTRINSICS_ATTR in held:
+        # a refined estimate is held without its (small) posterior share; a calibration held
+        # by the batch keeps its covariance in the window's sigmas as in the batch's
         data = replace(data, intrinsics=intrinsics_from_list(held[INTRINSICS_ATTR]))
-        options = replace(options, refine_intrinsics=False)
+        options = replace(options, refine_intrinsics=False,
+                          carry_calibration=not options.refine_intrinsics)
     if held and NOISE_ATTR in held and method == "graph":
         # the window keeps the last batch's variance components (a few captures cannot
         # estimate them): its corner factors, and its tilt sigma as it ended
@@ -337,6 +342,7 @@ def noise_model(assembled: AssembledCaptures, campaign: Campaign, options: Solve
         "huber_k": options.huber_k,
         "drift_sigma_mm": options.drift_sigma_mm,
         "yaw_sigma_deg": options.yaw_sigma_deg,
+        "intrinsics": "refined" if options.refine_intrinsics else "held at the calibration",
     }
     if result is not None and TILT_GAIN_ATTR in result.attrs:
         out["tilt_gain"] = json.loads(result.attrs[TILT_GAIN_ATTR])

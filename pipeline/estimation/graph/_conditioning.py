@@ -22,7 +22,7 @@ import gtsam
 import numpy as np
 
 from pipeline.estimation.graph._factors import build_graph
-from pipeline.estimation.graph._keys import cal_key, intrinsics
+from pipeline.estimation.graph._keys import cal3ds2, cal_key, intrinsics
 from pipeline.estimation.graph._prepare import Prepared
 
 
@@ -151,3 +151,32 @@ class CalibrationSchurMarginals:
         X = self._X[_indices(keys, self._offset, self.dims)]
         full = self._inner.jointMarginalCovariance(keys).fullMatrix() + X @ self._S_inv @ X.T
         return _Joint(keys, 0.5 * (full + full.T), self.dims)
+
+
+class CalibrationSensitivity:
+    """How the solution of a graph that holds K moves with K: ``X = H_LL⁻¹ H_LK``, so an
+    intrinsics error δK moves the variables by ``−X δK`` and a calibration covariance Σ_K
+    adds ``X Σ_K Xᵀ`` to their covariance (a "consider" covariance: K is not estimated from
+    the monitoring frames, but its uncertainty is carried).
+
+    ``prep`` holds K (``refine_intrinsics`` off) at ``prep.data.intrinsics``; the information
+    comes from the same graph with K a variable at that value (its prior only touches H_KK,
+    which is not used)."""
+
+    def __init__(self, prep: Prepared, values, robust: bool):
+        free = replace(prep, options=replace(prep.options, refine_intrinsics=True))
+        with_k = gtsam.Values(values)
+        with_k.insert(cal_key(), cal3ds2(prep.data.intrinsics))
+        info, offset, self.dims = whitened_information(build_graph(free, with_k, robust), with_k)
+        k_idx = _indices([cal_key()], offset, self.dims)
+        rest = np.setdiff1d(np.arange(info.shape[0]), k_idx)
+        lu, d = _scaled_lu(info[rest][:, rest].tocsc())
+        self._X = d[:, None] * lu.solve(d[:, None] * info[rest][:, k_idx].toarray())
+        if not np.all(np.isfinite(self._X)):
+            raise RuntimeError("calibration sensitivity is singular")
+        k0, kd = offset[cal_key()], self.dims[cal_key()]
+        self._offset = {k: o - kd * (o > k0) for k, o in offset.items() if k != cal_key()}
+
+    def rows(self, keys: list[int]) -> np.ndarray:
+        """X's rows of ``keys`` (their tangent spaces stacked, GTSAM's order): Σdims × 9."""
+        return self._X[_indices(list(keys), self._offset, self.dims)]

@@ -52,12 +52,14 @@ from pipeline.estimation import (
     intrinsics_list,
     level_basis,
 )
+from pipeline.estimation.graph._conditioning import CalibrationSensitivity
 from pipeline.estimation.graph._factors import (
     ASPECT_SIGMA_PX,
     NoiseModels,
     add_capture_factors,
     build_graph,
     cal_prior_information,
+    calibration_covariance,
     noise_models,
     optimize,
 )
@@ -190,6 +192,8 @@ def solve_graph(data: CaptureData, options: SolveOptions | None = None) -> Metho
         disp, cov = marginals_with_retry(prep, values, graph, res.notes) or (disp, cov)
         if options.refine_intrinsics:
             cov, res.attrs[FOCAL_ATTR] = with_focal_share(prep, values, disp, cov)
+        elif options.carry_calibration:
+            cov, res.attrs[FOCAL_ATTR] = with_calibration_share(prep, values, cov, robust, res.notes)
     intr = (intrinsics(values.atCal3DS2(cal_key()), data.intrinsics.dist[4])
             if values.exists(cal_key()) else data.intrinsics)
     res.attrs[INTRINSICS_ATTR] = intrinsics_list(intr)
@@ -273,6 +277,37 @@ def with_focal_share(prep: Prepared, values, disp: dict, cov: dict) -> tuple[dic
         v = eps * (np.asarray(disp[m]) @ a)[:, None] * a[None, :]
         v[ref] = 0.0                        # the reference's displacement is 0 by definition
         out[m] = cov[m] + np.einsum("ci,cj->cij", v, v)
+    return out, sigma_f
+
+
+def with_calibration_share(prep: Prepared, values, cov: dict, robust: bool,
+                           notes: list[str]) -> tuple[dict, float]:
+    """The displacement covariances of a graph that holds K at its calibration, plus the
+    calibration's share (``CalibrationSensitivity``): ``J X Σ_K Xᵀ Jᵀ`` per capture, ``J`` the
+    displacement's Jacobian, Σ_K the calibration's covariance with its own focal sigma (so the
+    focal share of :func:`with_focal_share` is in it). Returns it and the focal sigma used."""
+    data, ref = prep.data, prep.data.reference
+    sigma_f = focal_sigma_px(data)
+    try:
+        sens = CalibrationSensitivity(prep, values, robust)
+    except RuntimeError as exc:
+        notes.append(f"graph: calibration sensitivity failed ({exc}): sigmas omit the "
+                     "calibration's uncertainty")
+        return cov, sigma_f
+    S_K = calibration_covariance(data, prep.options)
+    out = dict(cov)
+    for j, m in enumerate(data.moving):
+        if m not in cov or not values.exists(mov_key(j, ref)):
+            continue
+        N_ref = values.atPose3(mov_key(j, ref))
+        share = np.zeros_like(cov[m])
+        for i in range(data.n_captures):
+            if i == ref or not values.exists(mov_key(j, i)):
+                continue
+            _, J = displacement_jacobian(N_ref, values.atPose3(mov_key(j, i)))
+            D = J @ sens.rows([mov_key(j, ref), mov_key(j, i)]) / MM
+            share[i] = D @ S_K @ D.T
+        out[m] = cov[m] + share
     return out, sigma_f
 
 
