@@ -223,10 +223,11 @@ class ProcessingModel(_Strict):
     # it); null releases it to the boards alone (docs/estimation.md "The graph")
     yaw_sigma_deg: float | None = Field(YAW_SIGMA_DEG, gt=0)
     camera_drift_sigma_mm: float | None = Field(None, gt=0)   # graph: camera between-factor
-    # graph: refine the intrinsics on the monitoring frames (true) or hold them at the
-    # calibration and carry its covariance (false); null: hold them when the campaign has a
-    # calibration (camera.intrinsics_sigma, which import writes), else refine
-    refine_intrinsics: bool | None = None
+    # graph: refine the intrinsics on the monitoring frames (true), hold them at the
+    # calibration and carry its covariance (false), or refine only the aspect fx − fy
+    # ("aspect"); null: held with a calibration (camera.intrinsics_sigma, which import
+    # writes), refined without one (docs/estimation.md)
+    refine_intrinsics: bool | Literal["aspect"] | None = None
     # burst-common / per-frame corner error; None (default): start at SLOW_SHIMMER_RATIO and let
     # the graph's variance components scale each board's corner sigmas (docs/estimation.md)
     slow_shimmer_ratio: float | None = Field(None, ge=0, le=5)

@@ -353,33 +353,39 @@ def test_tiny_pixel_sigmas_keep_exact_marginals():
 
 
 def test_held_calibration_share_is_how_an_intrinsics_error_moves_the_result():
-    """A graph that holds K carries the calibration's covariance through X = H_LL⁻¹ H_LK: the
-    displacements of the same corners solved with K off by δK move by −J X δK (principal point
-    20 px, focal 0.05%, k1 0.01: sign, units and frame), and a looser calibration widens the
-    sigmas."""
+    """A graph that holds K (or all of K but the aspect) carries the calibration's covariance
+    through X = M⁻¹ N: the displacements of the same corners solved with the held intrinsics
+    off by δh move by −J X δh (principal point 20 px, focal 0.05%, k1 0.01: sign, units and
+    frame), and a looser calibration widens the sigmas."""
     truth = random_campaign(10, 5, span_mm=20.0)
     data = capture_data(truth, corner_sigma_px=0.0, tilt_sigma_deg=0.0)
-    opts = SolveOptions(refine_intrinsics=False, huber_k=None)
-    prep = prepare(data, opts)
-    values = G.optimize(build_graph(prep, initial_values(prep, truth.poses), robust=False),
-                        initial_values(prep, truth.poses))
-    sens = GC.CalibrationSensitivity(prep, values, robust=False)
-    base = solve("graph", data, opts).displacement_mm["moving"]
     i = data.intrinsics
-    N_ref = values.atPose3(G.mov_key(0, 0))
-    cases = ((np.r_[0, 0, 0, 20.0, 0, 0, 0, 0, 0], Intrinsics(i.fx, i.fy, i.cx + 20.0, i.cy, i.dist)),
-             (np.r_[i.fx * 5e-4, i.fy * 5e-4, np.zeros(7)],
+    # calibration coordinates held: mean focal, fx − fy, u0, v0, k1, k2, p1, p2
+    cases = ((np.r_[0, 0, 20.0, 0, 0, 0, 0, 0], Intrinsics(i.fx, i.fy, i.cx + 20.0, i.cy, i.dist)),
+             (np.r_[i.fx * 5e-4, 0, 0, 0, 0, 0, 0, 0],
               Intrinsics(i.fx * 1.0005, i.fy * 1.0005, i.cx, i.cy, i.dist)),
-             (np.r_[0, 0, 0, 0, 0, 0.01, 0, 0, 0],
+             (np.r_[0, 0, 0, 0, 0.01, 0, 0, 0],
               Intrinsics(i.fx, i.fy, i.cx, i.cy, (i.dist[0] + 0.01, *i.dist[1:]))))
-    for dk, off in cases:
-        moved = solve("graph", replace(data, intrinsics=off), opts).displacement_mm["moving"] - base
-        predicted = np.zeros_like(moved)
-        for c in range(1, data.n_captures):
-            _, J = displacement_jacobian(N_ref, values.atPose3(G.mov_key(0, c)))
-            predicted[c] = -(J @ sens.rows([G.mov_key(0, 0), G.mov_key(0, c)]) @ dk) / G.MM
-        assert np.abs(moved).max() > 5e-3                     # the error does move the result
-        np.testing.assert_allclose(moved, predicted, atol=0.05 * np.abs(moved).max())
+    for opts in (SolveOptions(refine_intrinsics=False, huber_k=None),
+                 SolveOptions(refine_only_aspect=True, huber_k=None)):
+        prep = prepare(data, opts)
+        start = initial_values(prep, truth.poses)
+        values = G.optimize(build_graph(prep, start, robust=False), start)
+        sens = GC.CalibrationSensitivity(prep, values, robust=False)
+        rows = sens.rows([G.mov_key(0, 0)]).shape[1]
+        base = solve("graph", data, opts).displacement_mm["moving"]
+        N_ref = values.atPose3(G.mov_key(0, 0))
+        for dk, off in cases:
+            if rows == 7:                   # the aspect is solved, not held
+                dk = np.delete(dk, 1)
+            moved = solve("graph", replace(data, intrinsics=off), opts).displacement_mm["moving"] - base
+            predicted = np.zeros_like(moved)
+            for c in range(1, data.n_captures):
+                _, J = displacement_jacobian(N_ref, values.atPose3(G.mov_key(0, c)))
+                predicted[c] = -(J @ sens.rows([G.mov_key(0, 0), G.mov_key(0, c)]) @ dk) / G.MM
+            assert np.abs(moved).max() > 5e-3                     # the error does move the result
+            np.testing.assert_allclose(moved, predicted, atol=0.05 * np.abs(moved).max())
+    opts = SolveOptions(refine_intrinsics=False, huber_k=None)
     noisy = capture_data(truth, corner_sigma_px=0.05, tilt_sigma_deg=0.003, seed=1)
     tight = solve("graph", replace(noisy, intrinsics_sigma={"fx": 0.1, "fy": 0.1, "cx": 0.1, "cy": 0.1}), opts)
     loose = solve("graph", replace(noisy, intrinsics_sigma={"fx": 20.0, "fy": 20.0, "cx": 5.0, "cy": 5.0}), opts)

@@ -152,6 +152,12 @@ def test_noise_model_records_what_was_estimated(small_noise_store):
     assert nm2["tilt_sigma_source"] == "config" and "estimated" not in nm2
     assert nm2["intrinsics"] == "refined"
     assert r2.attrs["solved_intrinsics"][:4] != pytest.approx([held.fx, held.fy, held.cx, held.cy])
+    raw["processing"]["refine_intrinsics"] = "aspect"        # only fx − fy moves (within floors)
+    aspect = parse_campaign(yaml.safe_dump(raw), "aspect.yaml", validate_plugins=False)
+    assert process.intrinsics_policy(process.solve_options(aspect)) == \
+        "aspect refined, the rest held at the calibration"
+    fx, fy, cx, cy = process.solve_method("graph", a2, aspect).attrs["solved_intrinsics"][:4]
+    assert abs(fx + fy - held.fx - held.fy) < 6 and abs(cx - held.cx) < 0.5 and abs(cy - held.cy) < 0.5
 
 
 @pytest.fixture(scope="module")

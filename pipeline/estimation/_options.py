@@ -33,6 +33,9 @@ class SolveOptions:
     yaw_sigma_deg: float | None = YAW_SIGMA_DEG  # graph, with tilt: yaw prior vs reference
     drift_sigma_mm: float | None = None      # graph: between-factor on consecutive camera poses
     refine_intrinsics: bool = True           # graph: Cal3DS2 variable on its prior
+    # graph refining K: only the aspect ratio fx − fy; the rest held at the calibration (its
+    # prior at the floors) and its covariance carried into the sigmas (docs/estimation.md)
+    refine_only_aspect: bool = False
     # graph holding K: add the calibration's covariance to the sigmas (off: K is a refined
     # estimate held by an incremental window, whose small posterior share is left out)
     carry_calibration: bool = True

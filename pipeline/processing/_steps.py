@@ -237,9 +237,11 @@ def plan_run(run: LoadedRun, method: str, reference: int | None, mode: str = "au
 def solve_options(campaign: Campaign) -> SolveOptions:
     """The solvers' options from the campaign's ``processing`` section."""
     p = campaign.processing
-    refine = (campaign.camera.intrinsics_sigma is None if p.refine_intrinsics is None
-              else p.refine_intrinsics)
-    return replace(SolveOptions(), corner_sigma_px=p.corner_sigma_px, refine_intrinsics=refine,
+    refine = p.refine_intrinsics
+    if refine is None:              # held at a calibration, refined without one
+        refine = campaign.camera.intrinsics_sigma is None
+    return replace(SolveOptions(), corner_sigma_px=p.corner_sigma_px,
+                   refine_intrinsics=refine is not False, refine_only_aspect=refine == "aspect",
                    pier_rotation=p.pier_rotation, yaw_sigma_deg=p.yaw_sigma_deg,
                    drift_sigma_mm=p.camera_drift_sigma_mm,
                    window_captures=p.window_captures,
@@ -258,7 +260,7 @@ def solve_method(method: str, assembled: AssembledCaptures, campaign: Campaign,
         # by the batch keeps its covariance in the window's sigmas as in the batch's
         data = replace(data, intrinsics=intrinsics_from_list(held[INTRINSICS_ATTR]))
         options = replace(options, refine_intrinsics=False,
-                          carry_calibration=not options.refine_intrinsics)
+                          carry_calibration=not options.refine_intrinsics or options.refine_only_aspect)
     if held and NOISE_ATTR in held and method == "graph":
         # the window keeps the last batch's variance components (a few captures cannot
         # estimate them): its corner factors, and its tilt sigma as it ended
@@ -317,6 +319,13 @@ def code_revision() -> str:
     return __version__
 
 
+def intrinsics_policy(options: SolveOptions) -> str:
+    """What the graph did with the intrinsics, in words (the ``noise_model``'s ``intrinsics``)."""
+    if not options.refine_intrinsics:
+        return "held at the calibration"
+    return "aspect refined, the rest held at the calibration" if options.refine_only_aspect else "refined"
+
+
 def noise_model(assembled: AssembledCaptures, campaign: Campaign, options: SolveOptions,
                 result: MethodResult | None = None) -> dict:
     """The noise model a solve used, as plain values: the corner sigmas from the data (median
@@ -342,7 +351,7 @@ def noise_model(assembled: AssembledCaptures, campaign: Campaign, options: Solve
         "huber_k": options.huber_k,
         "drift_sigma_mm": options.drift_sigma_mm,
         "yaw_sigma_deg": options.yaw_sigma_deg,
-        "intrinsics": "refined" if options.refine_intrinsics else "held at the calibration",
+        "intrinsics": intrinsics_policy(options),
     }
     if result is not None and TILT_GAIN_ATTR in result.attrs:
         out["tilt_gain"] = json.loads(result.attrs[TILT_GAIN_ATTR])

@@ -21,7 +21,13 @@ from dataclasses import replace
 import gtsam
 import numpy as np
 
-from pipeline.estimation.graph._factors import build_graph
+from pipeline.estimation.graph._factors import (
+    ASPECT,
+    CAL_COORDINATES,
+    build_graph,
+    cal_prior_information,
+    calibration_sigmas,
+)
 from pipeline.estimation.graph._keys import cal3ds2, cal_key, intrinsics
 from pipeline.estimation.graph._prepare import Prepared
 
@@ -154,29 +160,49 @@ class CalibrationSchurMarginals:
 
 
 class CalibrationSensitivity:
-    """How the solution of a graph that holds K moves with K: ``X = H_LL⁻¹ H_LK``, so an
-    intrinsics error δK moves the variables by ``−X δK`` and a calibration covariance Σ_K
-    adds ``X Σ_K Xᵀ`` to their covariance (a "consider" covariance: K is not estimated from
-    the monitoring frames, but its uncertainty is carried).
+    """How the solution of a graph that holds (part of) K moves with the held part: with
+    ``X = M⁻¹ N`` an error δh of the held intrinsics moves the variables by ``−X δh``, so the
+    calibration's covariance Σ_h adds ``X Σ_h Xᵀ`` to theirs (a "consider" covariance: those
+    intrinsics are not estimated from the monitoring frames, but their uncertainty is carried).
 
-    ``prep`` holds K (``refine_intrinsics`` off) at ``prep.data.intrinsics``; the information
-    comes from the same graph with K a variable at that value (its prior only touches H_KK,
-    which is not used)."""
+    Coordinates are the calibration's (``CAL_COORDINATES``: mean focal, fx − fy, skew, u0, v0,
+    k1, k2, p1, p2), in which its covariance is diagonal. Held: all of them when the graph
+    holds K, all but the aspect fx − fy with ``refine_only_aspect`` (that one is then solved
+    with the rest, on its calibration prior). M and N come from the same graph with K a
+    variable, its prior taken out: ``M`` the information of the solved variables (plus the
+    aspect's prior), ``N`` their coupling with the held coordinates."""
 
     def __init__(self, prep: Prepared, values, robust: bool):
-        free = replace(prep, options=replace(prep.options, refine_intrinsics=True))
+        import scipy.sparse as sp
+
+        opts = replace(prep.options, refine_intrinsics=True)
         with_k = gtsam.Values(values)
-        with_k.insert(cal_key(), cal3ds2(prep.data.intrinsics))
-        info, offset, self.dims = whitened_information(build_graph(free, with_k, robust), with_k)
+        if not with_k.exists(cal_key()):
+            with_k.insert(cal_key(), cal3ds2(prep.data.intrinsics))
+        info, offset, self.dims = whitened_information(build_graph(replace(prep, options=opts), with_k,
+                                                                   robust), with_k)
         k_idx = _indices([cal_key()], offset, self.dims)
         rest = np.setdiff1d(np.arange(info.shape[0]), k_idx)
-        lu, d = _scaled_lu(info[rest][:, rest].tocsc())
-        self._X = d[:, None] * lu.solve(d[:, None] * info[rest][:, k_idx].toarray())
+        back = np.linalg.inv(CAL_COORDINATES)             # calibration coordinates -> tangent
+        H_LK = info[rest][:, k_idx].toarray() @ back
+        H_KK = back.T @ (info[k_idx][:, k_idx].toarray() - cal_prior_information(prep.data, opts)) @ back
+        sigma = calibration_sigmas(prep.data, prep.options)
+        free = [ASPECT] if prep.options.refine_intrinsics and prep.options.refine_only_aspect else []
+        held = [c for c in range(9) if c not in free and c != 2]          # the skew is exact
+        M = info[rest][:, rest]
+        N = H_LK[:, held]
+        if free:
+            M = sp.bmat([[M, H_LK[:, free]],
+                         [H_LK[:, free].T, H_KK[np.ix_(free, free)] + np.diag(1.0 / sigma[free] ** 2)]])
+            N = np.vstack([N, H_KK[np.ix_(free, held)]])
+        lu, d = _scaled_lu(sp.csc_matrix(M))
+        self._X = (d[:, None] * lu.solve(d[:, None] * N))[:len(rest)]
         if not np.all(np.isfinite(self._X)):
             raise RuntimeError("calibration sensitivity is singular")
+        self.sigma_held = sigma[held]
         k0, kd = offset[cal_key()], self.dims[cal_key()]
         self._offset = {k: o - kd * (o > k0) for k, o in offset.items() if k != cal_key()}
 
     def rows(self, keys: list[int]) -> np.ndarray:
-        """X's rows of ``keys`` (their tangent spaces stacked, GTSAM's order): Σdims × 9."""
+        """X's rows of ``keys`` (their tangent spaces stacked, GTSAM's order): Σdims × held."""
         return self._X[_indices(list(keys), self._offset, self.dims)]

@@ -55,43 +55,36 @@ def cal_prior_information(data: CaptureData, options: SolveOptions) -> np.ndarra
     condition ~1e15, Cholesky failed, LM crawled), so the mean focal is held at its calibrated
     value (1 px). The aspect ratio fx − fy is another matter: a 0.4% aspect error makes square
     squares look foreshortened, i.e. tilts the boards by degrees; the boards' squareness
-    measures it, so it keeps the calibration's sigma.
+    measures it, so it keeps the calibration's sigma. With ``refine_only_aspect`` the principal
+    point and distortion are held (their prior at the floors, ``CAL_SIGMA_FLOOR``).
     """
-    s = calibration_sigmas(data, options)
-    sig = np.array([1.0, 1.0, SKEW_SIGMA, s["cx"], s["cy"], s["k1"], s["k2"], s["p1"], s["p2"]])
-    info = np.diag(1.0 / sig**2)
-    sigma_diff = max(np.hypot(s["fx"], s["fy"]), FOCAL_SIGMA_PX)
-    info[:2, :2] = _FOCAL_PAIR.T @ np.diag([1.0 / FOCAL_SIGMA_PX**2, 1.0 / sigma_diff**2]) @ _FOCAL_PAIR
-    return info
+    sig = calibration_sigmas(data, options)
+    if options.refine_only_aspect:
+        sig[3:] = [CAL_SIGMA_FLOOR[k] for k in ("cx", "cy", "k1", "k2", "p1", "p2")]
+    sig[0] = FOCAL_SIGMA_PX
+    return CAL_COORDINATES.T @ np.diag(1.0 / sig**2) @ CAL_COORDINATES
 
 
-_FOCAL_PAIR = np.array([[0.5, 0.5], [1.0, -1.0]])     # (fx, fy) -> (mean focal, fx − fy)
+# Cal3DS2's tangent (fx, fy, s, u0, v0, k1, k2, p1, p2) -> calibration coordinates (mean focal,
+# fx − fy, s, u0, v0, k1, k2, p1, p2), in which the calibration's covariance is diagonal
+CAL_COORDINATES = np.eye(9)
+CAL_COORDINATES[:2, :2] = [[0.5, 0.5], [1.0, -1.0]]
+ASPECT = 1                      # the index of fx − fy in those coordinates
 
 
-def calibration_sigmas(data: CaptureData, options: SolveOptions) -> dict[str, float]:
-    """One-sigma of each intrinsic (px, or unitless for k, p): the campaign's calibration,
-    else the defaults, floored (``CAL_SIGMA_FLOOR``)."""
+def calibration_sigmas(data: CaptureData, options: SolveOptions) -> np.ndarray:
+    """One-sigma of the intrinsics in calibration coordinates (``CAL_COORDINATES``: mean focal
+    and fx − fy in px, skew exact, u0, v0 px, k1, k2, p1, p2): the campaign's calibration, else
+    the defaults, floored (``CAL_SIGMA_FLOOR``); fx and fy are taken as independent, so the
+    mean focal has the mean of their sigmas and the aspect their root sum of squares (at least
+    ``FOCAL_SIGMA_PX``)."""
     given = {**(data.intrinsics_sigma or {}), **(options.intrinsics_sigma or {})}
     default = {"fx": ASPECT_SIGMA_PX, "fy": ASPECT_SIGMA_PX,
                "cx": PRINCIPAL_POINT_SIGMA_PX, "cy": PRINCIPAL_POINT_SIGMA_PX,
                "k1": K1_SIGMA, "k2": K2_SIGMA, "p1": P_SIGMA, "p2": P_SIGMA}
-    return {k: max(float(given.get(k, d)), CAL_SIGMA_FLOOR[k]) for k, d in default.items()}
-
-
-def calibration_covariance(data: CaptureData, options: SolveOptions) -> np.ndarray:
-    """9×9 covariance of the intrinsics as the calibration gives them (fx, fy, s, u0, v0, k1,
-    k2, p1, p2: Cal3DS2's tangent order), what a graph holding K carries into its sigmas.
-
-    Unlike the prior, the mean focal keeps the calibration's own sigma (the mean of fx's and
-    fy's): nothing in the monitoring frames reduces it. The aspect fx − fy and the rest as in
-    :func:`cal_prior_information`; the skew is exact."""
-    s = calibration_sigmas(data, options)
-    cov = np.diag(np.array([0.0, 0.0, 0.0, s["cx"], s["cy"], s["k1"], s["k2"], s["p1"], s["p2"]]) ** 2)
-    sigma_mean = 0.5 * (s["fx"] + s["fy"])
-    sigma_diff = max(np.hypot(s["fx"], s["fy"]), FOCAL_SIGMA_PX)
-    back = np.linalg.inv(_FOCAL_PAIR)
-    cov[:2, :2] = back @ np.diag([sigma_mean**2, sigma_diff**2]) @ back.T
-    return cov
+    s = {k: max(float(given.get(k, d)), CAL_SIGMA_FLOOR[k]) for k, d in default.items()}
+    return np.array([0.5 * (s["fx"] + s["fy"]), max(np.hypot(s["fx"], s["fy"]), FOCAL_SIGMA_PX),
+                     SKEW_SIGMA, s["cx"], s["cy"], s["k1"], s["k2"], s["p1"], s["p2"]])
 
 
 @dataclass

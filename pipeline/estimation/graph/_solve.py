@@ -59,7 +59,6 @@ from pipeline.estimation.graph._factors import (
     add_capture_factors,
     build_graph,
     cal_prior_information,
-    calibration_covariance,
     noise_models,
     optimize,
 )
@@ -190,9 +189,9 @@ def solve_graph(data: CaptureData, options: SolveOptions | None = None) -> Metho
     disp, cov = read_displacements(prep, values)
     if options.marginals:
         disp, cov = marginals_with_retry(prep, values, graph, res.notes) or (disp, cov)
-        if options.refine_intrinsics:
+        if options.refine_intrinsics and not options.refine_only_aspect:
             cov, res.attrs[FOCAL_ATTR] = with_focal_share(prep, values, disp, cov)
-        elif options.carry_calibration:
+        elif options.refine_intrinsics or options.carry_calibration:
             cov, res.attrs[FOCAL_ATTR] = with_calibration_share(prep, values, cov, robust, res.notes)
     intr = (intrinsics(values.atCal3DS2(cal_key()), data.intrinsics.dist[4])
             if values.exists(cal_key()) else data.intrinsics)
@@ -282,10 +281,11 @@ def with_focal_share(prep: Prepared, values, disp: dict, cov: dict) -> tuple[dic
 
 def with_calibration_share(prep: Prepared, values, cov: dict, robust: bool,
                            notes: list[str]) -> tuple[dict, float]:
-    """The displacement covariances of a graph that holds K at its calibration, plus the
-    calibration's share (``CalibrationSensitivity``): ``J X Σ_K Xᵀ Jᵀ`` per capture, ``J`` the
-    displacement's Jacobian, Σ_K the calibration's covariance with its own focal sigma (so the
-    focal share of :func:`with_focal_share` is in it). Returns it and the focal sigma used."""
+    """The displacement covariances of a graph that holds K (or all of it but the aspect) at
+    its calibration, plus the held part's share (``CalibrationSensitivity``): ``J X Σ_h Xᵀ Jᵀ``
+    per capture, ``J`` the displacement's Jacobian, Σ_h the calibration's covariance with the
+    mean focal's own sigma (so the focal share of :func:`with_focal_share` is in it). Returns
+    it and the focal sigma used."""
     data, ref = prep.data, prep.data.reference
     sigma_f = focal_sigma_px(data)
     try:
@@ -294,7 +294,7 @@ def with_calibration_share(prep: Prepared, values, cov: dict, robust: bool,
         notes.append(f"graph: calibration sensitivity failed ({exc}): sigmas omit the "
                      "calibration's uncertainty")
         return cov, sigma_f
-    S_K = calibration_covariance(data, prep.options)
+    S_h = np.diag(sens.sigma_held**2)
     out = dict(cov)
     for j, m in enumerate(data.moving):
         if m not in cov or not values.exists(mov_key(j, ref)):
@@ -306,7 +306,7 @@ def with_calibration_share(prep: Prepared, values, cov: dict, robust: bool,
                 continue
             _, J = displacement_jacobian(N_ref, values.atPose3(mov_key(j, i)))
             D = J @ sens.rows([mov_key(j, ref), mov_key(j, i)]) / MM
-            share[i] = D @ S_K @ D.T
+            share[i] = D @ S_h @ D.T
         out[m] = cov[m] + share
     return out, sigma_f
 
