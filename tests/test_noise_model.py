@@ -139,6 +139,7 @@ def test_noise_model_records_what_was_estimated(small_noise_store):
 
     line = noise_model_line(attrs["noise_model"])
     assert "(data, Allan deviation)" in line and "variance factors moving" in line
+    assert "intrinsics held at the calibration" in line
     assert "tilt sensor scale error x / y" in line and "(not applied: nominal mounting)" in line
     assert "Infinity" not in attrs["noise_model"]          # an undetermined sigma is null
     # a set value is honoured and nothing is estimated

@@ -243,6 +243,8 @@ def noise_model_line(text: str | None) -> str:
     if est and not est.get("held"):
         bits.append("variance factors " + ", ".join(f"{g} {f:.2f}" for g, f in est["factors"].items())
                     + f" after {est['iterations']} solves")
+    if nm.get("intrinsics"):
+        bits.append(f"intrinsics {nm['intrinsics']}")
     if nm.get("focal_sigma_px") is not None:
         bits.append(f"focal σ {nm['focal_sigma_px']:.2g} px carried")
     if nm.get("tilt_gain") and nm["tilt_gain"].get("captures"):
