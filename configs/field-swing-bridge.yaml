@@ -52,6 +52,8 @@ schedule:
 processing: {methods: [graph, tilt, target]}
 # the graph holds the camera's yaw about gravity to the reference capture's within 0.01 deg
 # (processing.yaw_sigma_deg); on a mount that turns more, loosen it or set null (docs/estimation.md)
+# with camera.intrinsics_sigma set the graph holds the intrinsics at that calibration and carries
+# its sigmas into the error bars (processing.refine_intrinsics: null; docs/estimation.md)
 alerts:                                  # docs/alerts.md; secrets only as ${VAR}, env: or block:
   method: graph                          # the result watched (its current version)
   repeat: 6h                             # re-notify an active alert this often (null: never)

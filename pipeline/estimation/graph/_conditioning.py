@@ -116,6 +116,12 @@ class EquilibratedMarginals:
         return _Joint(keys, 0.5 * (full + full.T), self.dims)
 
 
+def _offsets_without_calibration(offset: dict[int, int], dims: dict[int, int]) -> dict[int, int]:
+    """Column offsets of every variable but K once K's columns are taken out."""
+    k0, kd = offset[cal_key()], dims[cal_key()]
+    return {k: o - kd * (o > k0) for k, o in offset.items() if k != cal_key()}
+
+
 def _with_fixed_calibration(prep: Prepared, values) -> Prepared:
     """``prep`` with K held at its estimate in ``values`` (OpenCV's k3, folded into the
     corners at preparation, is kept), as ``IncrementalGraph`` does."""
@@ -149,8 +155,7 @@ class CalibrationSchurMarginals:
             raise RuntimeError(f"calibration Schur complement: {exc}") from None
         if not (np.all(np.isfinite(self._X)) and np.all(np.isfinite(self._S_inv))):
             raise RuntimeError("calibration Schur complement is singular")
-        k0, kd = offset[cal_key()], self.dims[cal_key()]
-        self._offset = {k: o - kd * (o > k0) for k, o in offset.items() if k != cal_key()}
+        self._offset = _offsets_without_calibration(offset, self.dims)
 
     def jointMarginalCovariance(self, keys: list[int]) -> _Joint:  # gtsam's name
         keys = list(keys)
@@ -200,8 +205,7 @@ class CalibrationSensitivity:
         if not np.all(np.isfinite(self._X)):
             raise RuntimeError("calibration sensitivity is singular")
         self.sigma_held = sigma[held]
-        k0, kd = offset[cal_key()], self.dims[cal_key()]
-        self._offset = {k: o - kd * (o > k0) for k, o in offset.items() if k != cal_key()}
+        self._offset = _offsets_without_calibration(offset, self.dims)
 
     def rows(self, keys: list[int]) -> np.ndarray:
         """X's rows of ``keys`` (their tangent spaces stacked, GTSAM's order): Σdims × held."""
