@@ -114,8 +114,17 @@ def test_durations():
 
 
 def test_validate_command_exit_codes(tmp_path):
-    good = run_cli("validate", str(ROOT / "configs" / "lab-9.75m.yaml"))
+    # The shipped config with its camera at an address nobody answers (TEST-NET-1, RFC 5737):
+    # another test's emulated camera may be on 127.0.0.1 with a smaller sensor, and validate
+    # rightly refuses a section larger than the camera it reaches.
+    shipped = (ROOT / "configs" / "lab-9.75m.yaml").read_text()
+    assert "device: 127.0.0.1" in shipped
+    good_file = tmp_path / "lab.yaml"
+    good_file.write_text(shipped.replace("device: 127.0.0.1", "device: 192.0.2.1")
+                         .replace("store: data/", f"store: {tmp_path}/"))
+    good = run_cli("validate", str(good_file))
     assert good.returncode == 0, good.stderr
+    assert "could not check what the gige camera delivers" in good.stderr
     bad = tmp_path / "bad.yaml"
     bad.write_text(MINIMAL.replace("square_mm: 31.75, roi: [700", "square_mm: -1, roi: [700"))
     out = run_cli("validate", str(bad))

@@ -217,17 +217,6 @@ def test_report_of_several_monitored_targets(processed_store, tmp_path):
     assert (tmp_path / "r" / "displacement.png").stat().st_size > 20_000
 
 
-def test_report_version_needs_a_store_with_versions(processed_store, tmp_path):
-    store = CampaignStore.open(processed_store)
-    if "version" in __import__("inspect").signature(store.read_results).parameters:
-        pytest.skip("this store has result versions")
-    out = run_cli("report", "--store", processed_store, "--out", str(tmp_path / "r"),
-                  "--version", "v1")
-    assert out.returncode == 2 and len(out.stderr.strip().splitlines()) == 1, out.stderr
-    assert "--version" in out.stderr and "Traceback" not in out.stderr
-    assert not (tmp_path / "r").exists()
-
-
 def test_report_of_a_named_version(processed_store, tmp_path):
     """With result versions (the versions part): --version reads that version, not the
     current one; an unknown version is the one-line error."""
