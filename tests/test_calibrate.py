@@ -3,6 +3,7 @@ tests/data/opencv-left/README.md (the photographs and their licence live beside 
 
 from pathlib import Path
 
+import cv2
 import numpy as np
 import pytest
 
@@ -69,6 +70,39 @@ def test_recovers_known_intrinsics_from_synthetic_views():
         assert abs(getattr(intr, key) - getattr(true, key)) < 5 * sigma[key] + 0.5, key
 
 
+def test_a_quadric_sheet_is_recovered_with_honest_sigmas():
+    """Views of a sheet bowed 0.4 mm in x and twisted 0.2 mm (no sheet the flat model knows):
+    the quadric fit finds the intrinsics within its sigmas and the sheet's heights, over 20
+    noise draws its principal-point sigma is the scatter (within 35%), and the flat fit is
+    biased by many of its own sigmas."""
+    from pipeline.estimation._calibrate import _calibrate
+
+    true = Intrinsics(2400.0, 2400.0, 640.0, 470.0, (-0.1, 0.05, 0.0005, -0.0005, 0.0))
+    flat_pts = board_points_mm(9, 6, 25.0) - [100.0, 62.5, 0.0]
+    u, v = (flat_pts[:, :2] / np.max(np.linalg.norm(flat_pts[:, :2], axis=1))).T
+    pts = flat_pts + np.c_[0 * u, 0 * u, 0.4 * u**2 + 0.2 * u * v]
+    rng = np.random.default_rng(3)
+    poses = [(rot_x(np.radians(rng.uniform(-30, 30))) @ rot_y(np.radians(rng.uniform(-30, 30))),
+              np.array([rng.uniform(-60, 60), rng.uniform(-40, 40), rng.uniform(900, 1200)]))
+             for _ in range(10)]
+    clean = [project_points(pts, R, t, true) for R, t in poses]
+    def noisy(k):
+        return [c + np.random.default_rng([k, j]).normal(0, 0.05, c.shape)
+                for j, c in enumerate(clean)]
+
+    first = _calibrate(noisy(0), 9, 6, 25.0, (1280, 960), cv2.CALIB_FIX_K3)
+    assert first.board_model == "quadric"       # and the free corners add nothing believable
+    fits = [first, *(_calibrate(noisy(k), 9, 6, 25.0, (1280, 960), cv2.CALIB_FIX_K3,
+                                release="quadric") for k in range(1, 20))]
+    for key in ("fx", "fy", "cx", "cy"):
+        assert abs(getattr(first.intrinsics, key) - getattr(true, key)) < 4 * first.sigma[key], key
+    assert 0.25 < first.board_bow_mm < 0.6      # peak to valley over the corners, up to a plane
+    cx = np.array([f.intrinsics.cx for f in fits])
+    assert np.median([f.sigma["cx"] for f in fits]) == pytest.approx(cx.std(), rel=0.35)
+    flat = _calibrate(noisy(0), 9, 6, 25.0, (1280, 960), cv2.CALIB_FIX_K3, release=False)
+    assert abs(flat.intrinsics.fx - true.fx) > 4 * flat.sigma["fx"]
+
+
 def test_import_calibrates_an_archive_without_intrinsics(blind_archive, tmp_path):
     """`hivbdm import` of an archive with calibration/ images and no camera.intrinsics (what
     `hivbdm simulate` writes by default) stores the calibration (values and sigmas) in the
@@ -102,8 +136,8 @@ def test_import_calibrates_an_archive_without_intrinsics(blind_archive, tmp_path
 
 def test_a_bowed_calibration_sheet_is_released_and_no_longer_biases_the_focal_length(tmp_path):
     """The simulator's board-flatness source alone (seed 7: a bowed sheet) once biased the flat
-    fit's fx by 213 px (10630 ± 25 against 10416.7, 8 sigma). Released, the calibration finds
-    the truth within its sigmas; a flat sheet of the same seed stays a flat fit."""
+    fit's fx by 213 px (10630 ± 25 against 10416.7, 8 sigma). Released as a quadric sheet, the
+    calibration finds the truth within its sigmas; a flat sheet of the same seed stays flat."""
     import cv2
     import yaml
 
@@ -134,3 +168,34 @@ def test_a_bowed_calibration_sheet_is_released_and_no_longer_biases_the_focal_le
     forced = calibrate_images(folder / "calibration", *board, flags=cv2.CALIB_FIX_K3,
                               release=False)
     assert abs(forced.intrinsics.fx - true.fx) > 100
+    # The simulator's bow is a smooth sheet: the quadric explains it, and the free corners add
+    # nothing the F-test believes. Freeing every corner anyway trades the principal point
+    # against the sheet's shape: its sigma grows several-fold on this narrow lens.
+    assert bowed.calibration.board_model == "quadric"
+    points = calibrate_images(folder / "calibration", *board, flags=cv2.CALIB_FIX_K3,
+                              release="points")
+    assert points.board_model == "points"
+    assert points.sigma["cx"] > 2 * camera["intrinsics_sigma"]["cx"]
+    assert camera["intrinsics_sigma"]["cx"] < 15 and camera["intrinsics_sigma"]["cy"] < 15
+
+
+def test_calibration_models_benchmark_quick_runs():
+    """benchmarks/calibration_models.py --quick: one seed, every board model in its table; the
+    free corners' principal-point sigma is several times the quadric's (their trade-off)."""
+    import subprocess
+    import sys
+
+    root = Path(__file__).resolve().parents[1]
+    out = subprocess.run([sys.executable, str(root / "benchmarks" / "calibration_models.py"),
+                          "--quick"], check=False, capture_output=True, text=True, timeout=600,
+                         cwd=root)
+    assert out.returncode == 0, out.stderr
+    rows = {}
+    for line in out.stdout.splitlines():
+        cells = [c.strip() for c in line.strip().strip("|").split("|")]
+        if len(cells) == 9 and cells[0] in ("flat", "quadric", "every corner free", "chosen"):
+            rows[cells[0]] = cells
+    assert set(rows) == {"flat", "quadric", "every corner free", "chosen"}
+    assert rows["quadric"][1] == "1/1" and rows["chosen"][2:] == rows["quadric"][2:]
+    assert float(rows["every corner free"][3]) > 2 * float(rows["quadric"][3])     # sigma cx
+    assert "aspect error, quadric" in out.stdout

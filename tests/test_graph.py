@@ -391,3 +391,22 @@ def test_held_calibration_share_is_how_an_intrinsics_error_moves_the_result():
     loose = solve("graph", replace(noisy, intrinsics_sigma={"fx": 20.0, "fy": 20.0, "cx": 5.0, "cy": 5.0}), opts)
     np.testing.assert_allclose(loose.displacement_mm["moving"], tight.displacement_mm["moving"], atol=1e-9)
     assert (loose.sigma_mm["moving"][1:] > tight.sigma_mm["moving"][1:]).all()
+
+
+def test_the_calibrations_own_aspect_sigma_is_what_the_graph_carries():
+    """intrinsics_sigma.aspect (the calibration's sigma of fx - fy, from its covariance) is the
+    aspect sigma; without it fx and fy count as independent (their root sum of squares), and the
+    mean focal has the mean of their sigmas either way."""
+    from types import SimpleNamespace
+
+    from pipeline.estimation import SolveOptions
+    from pipeline.estimation.graph._factors import ASPECT, calibration_sigmas
+
+    given = {"fx": 6.0, "fy": 8.0, "cx": 7.0, "cy": 6.0, "k1": 0.01, "k2": 1.0, "p1": 2e-4,
+             "p2": 2e-4}
+    plain = calibration_sigmas(SimpleNamespace(intrinsics_sigma=given), SolveOptions())
+    own = calibration_sigmas(SimpleNamespace(intrinsics_sigma={**given, "aspect": 1.5}),
+                             SolveOptions())
+    assert plain[ASPECT] == pytest.approx(10.0) and own[ASPECT] == pytest.approx(1.5)
+    assert plain[0] == own[0] == pytest.approx(7.0)
+    np.testing.assert_array_equal(np.delete(plain, ASPECT), np.delete(own, ASPECT))

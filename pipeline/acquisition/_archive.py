@@ -408,6 +408,9 @@ class CalibrationAtImport:
     calibration: Calibration | None = None     # the calibration itself, its own sigmas
 
 
+BOARD_SHAPES = {"quadric": "a quadric sheet", "points": "every corner free"}
+
+
 def calibrate_at_import(root: Path, campaign_yaml: str) -> CalibrationAtImport | None:
     """When campaign.yaml has no camera.intrinsics but a calibration folder exists (camera.calibration,
     default calibration/), calibrate (pipeline/estimation/_calibrate.py, k3 fixed at 0: monitoring
@@ -440,8 +443,8 @@ def calibrate_at_import(root: Path, campaign_yaml: str) -> CalibrationAtImport |
     msg = (f"calibrated from {len(cal.used)} images in {folder} ({len(cal.rejected)} rejected, RMS "
            f"{cal.rms_px:.3f} px, {cal.coverage:.0%} of the frame, views "
            f"{cal.tilt_spread_deg:.0f} deg apart"
-           + (f", board not flat: its shape estimated, {cal.board_bow_mm:.2f} mm out of plane"
-              if cal.board_released else "")
+           + (f", board not flat: its shape estimated ({BOARD_SHAPES[cal.board_model]}), "
+              f"{cal.board_bow_mm:.2f} mm out of plane" if cal.board_released else "")
            + f"): fx {i.fx:.1f}±{sigma['fx']:.1f}, "
            f"fy {i.fy:.1f}±{sigma['fy']:.1f}, "
            f"cx {i.cx:.1f}±{sigma['cx']:.1f}, cy {i.cy:.1f}±{sigma['cy']:.1f} px; stored in the "

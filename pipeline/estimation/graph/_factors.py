@@ -75,15 +75,18 @@ ASPECT = 1                      # the index of fx − fy in those coordinates
 def calibration_sigmas(data: CaptureData, options: SolveOptions) -> np.ndarray:
     """One-sigma of the intrinsics in calibration coordinates (``CAL_COORDINATES``: mean focal
     and fx − fy in px, skew exact, u0, v0 px, k1, k2, p1, p2): the campaign's calibration, else
-    the defaults, floored (``CAL_SIGMA_FLOOR``); fx and fy are taken as independent, so the
-    mean focal has the mean of their sigmas and the aspect their root sum of squares (at least
-    ``FOCAL_SIGMA_PX``)."""
+    the defaults, floored (``CAL_SIGMA_FLOOR``). The mean focal has the mean of fx's and fy's
+    sigmas (they move together); the aspect has the calibration's own sigma of fx − fy
+    (``intrinsics_sigma.aspect``, from its covariance) when it gives one, else fx and fy are
+    taken as independent: their root sum of squares. At least ``FOCAL_SIGMA_PX``."""
     given = {**(data.intrinsics_sigma or {}), **(options.intrinsics_sigma or {})}
     default = {"fx": ASPECT_SIGMA_PX, "fy": ASPECT_SIGMA_PX,
                "cx": PRINCIPAL_POINT_SIGMA_PX, "cy": PRINCIPAL_POINT_SIGMA_PX,
                "k1": K1_SIGMA, "k2": K2_SIGMA, "p1": P_SIGMA, "p2": P_SIGMA}
     s = {k: max(float(given.get(k, d)), CAL_SIGMA_FLOOR[k]) for k, d in default.items()}
-    return np.array([0.5 * (s["fx"] + s["fy"]), max(np.hypot(s["fx"], s["fy"]), FOCAL_SIGMA_PX),
+    aspect = given.get("aspect")
+    aspect = np.hypot(s["fx"], s["fy"]) if aspect is None else float(aspect)
+    return np.array([0.5 * (s["fx"] + s["fy"]), max(aspect, FOCAL_SIGMA_PX),
                      SKEW_SIGMA, s["cx"], s["cy"], s["k1"], s["k2"], s["p1"], s["p2"]])
 
 
