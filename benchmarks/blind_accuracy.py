@@ -212,7 +212,27 @@ def merge(folder: Path) -> int:
         print_table(f"{preset}: {len(runs)} saved blind campaigns (seeds {min(seeds)}-{max(seeds)})", runs)
     if len(by_preset) > 1:
         print_table(f"pooled over {', '.join(by_preset)}", everything)
+    print_headline({p: [r for _, r in seeded] for p, seeded in by_preset.items()})
     return 0
+
+
+PAPER_HEADLINE_MM = (1.44, 2.90)        # the paper's HIVBDM, its laboratory: in-plane, out-of-plane
+
+
+def print_headline(by_preset: dict[str, list[dict]]) -> None:
+    """The paper's headline definition, when table4-x, -y and -z were run: the mean of the three
+    axes' pooled RMSE, averaged over the x- and y-move cases (in-plane) and on the z-move case
+    (out-of-plane), simulated, beside the paper's laboratory figures."""
+    if not {"table4-x", "table4-y", "table4-z"} <= set(by_preset):
+        return
+    print("\nthe paper's headline definition, simulated, against the paper's laboratory (HIVBDM "
+          f"{PAPER_HEADLINE_MM[0]:.2f} / {PAPER_HEADLINE_MM[1]:.2f} mm):")
+    for m in METHODS:
+        mean = {p: pooled(by_preset[p], ("after", m))["rmse"].mean()
+                for p in ("table4-x", "table4-y", "table4-z")}
+        inplane, out = (mean["table4-x"] + mean["table4-y"]) / 2, mean["table4-z"]
+        print(f"  {m}: in-plane {inplane:.3f} mm, out-of-plane {out:.3f} mm; the paper's HIVBDM / "
+              f"this: {PAPER_HEADLINE_MM[0] / inplane:.2f}x / {PAPER_HEADLINE_MM[1] / out:.2f}x")
 
 
 def fmt(v, p=3) -> str:
@@ -262,7 +282,7 @@ def main(argv: list[str] | None = None) -> int:
     presets = ["table4-x"] if args.quick else args.presets.split(",")
     work = Path(tempfile.mkdtemp(prefix="blind_accuracy-"))
     try:
-        everything = []
+        everything, by_preset = [], {}
         for preset in presets:
             t0 = time.monotonic()
             runs = []
@@ -275,12 +295,14 @@ def main(argv: list[str] | None = None) -> int:
                                  for m in METHODS)
                 print(f"{preset} seed {args.first_seed + s}: RMSE x / y / z mm: {line}", flush=True)
             everything += runs
+            by_preset[preset] = runs
             frames = 2 if args.quick else LONGTERM[2] if preset == "longterm" else args.frames
             print_table(f"{preset}, noise {args.noise}, site errors {args.errors}, {frames} frames, {k} blind "
                         f"campaigns (seeds {args.first_seed}-{args.first_seed + k - 1}) "
                         f"({time.monotonic() - t0:.0f} s)", runs)
         if len(presets) > 1:
             print_table(f"pooled over {', '.join(presets)}", everything)
+        print_headline(by_preset)
     finally:
         shutil.rmtree(work, ignore_errors=True)
         logging.disable(logging.NOTSET)     # a test's later logs are not ours to silence
