@@ -1,10 +1,10 @@
 """The calibration's board model against the truth: flat, quadric sheet, every corner free.
 
-What import does with a blind archive's `calibration/` folder, on the simulator's photographs
-of the calibration board (9 views at 1-1.6 m as in benchmarks/blind_accuracy.py, ``--views``;
-the moving target's sheet with its printing anisotropy and bow, every site error on): ``calibrate_images`` with k3 fixed, once per board
-model (``release=False``, ``"quadric"``, ``"points"``) and once as import chooses (``None``: the
-F-tests). A truth-labelled check: the errors are against ``make_scenario(...).intrinsics_true``,
+What import does with a blind archive's `calibration/` folder (``write_archive``: 9 views at
+1-1.6 m as in benchmarks/blind_accuracy.py, ``--views``; the moving target's sheet with its
+printing anisotropy and bow, every site error on): ``calibrate_images`` with k3 fixed, once per
+board model (``release=False``, ``"quadric"``, ``"points"``) and once as import chooses
+(``None``: the F-tests). A truth-labelled check: the errors are against ``make_scenario(...).intrinsics_true``,
 which no user has.
 
 Printed per model, over the seeds: how often the F-tests chose it, the median |error| and median
@@ -28,26 +28,19 @@ import cv2
 import numpy as np
 
 from pipeline.estimation import calibrate_images
-from pipeline.simulation import make_scenario
+from pipeline.simulation import make_scenario, write_archive
 
 VIEWS = 9                    # as benchmarks/blind_accuracy.py's archives
 MODELS = {"flat": False, "quadric": "quadric", "every corner free": "points", "chosen": None}
 TERMS = ("fx", "fy", "cx", "cy")
 
 
-def calibration_folder(scn, folder: Path, views: int) -> None:
-    """The archive writer's calibration photographs of ``scn``, as PNG files."""
-    folder.mkdir(parents=True)
-    for v in range(views):
-        cv2.imwrite(str(folder / f"view_{v:03d}.png"), scn.render_calibration(v))
-
-
 def one_seed(preset: str, seed: int, work: Path, views: int) -> dict:
     """{model: (errors fx fy cx cy, sigmas, aspect error, board model)} and the anisotropy."""
     scn = make_scenario(preset, captures=1, frames_per_capture=1, seed=seed, noise="default",
                         errors="all")
-    folder = work / f"{preset}-{seed}"
-    calibration_folder(scn, folder, views)
+    archive = write_archive(scn, work / f"{preset}-{seed}", calibration_views=views)
+    folder = archive / "calibration"                  # what import calibrates from
     board = scn.calibration_board_or_default
     true = scn.intrinsics_true
     out = {}
@@ -60,7 +53,7 @@ def one_seed(preset: str, seed: int, work: Path, views: int) -> dict:
         out[name] = (err, sig, i.fx / i.fy - true.fx / true.fy, cal.board_model)
     sx, sy = scn.sheet_errors("moving", 20.0)["scale_xy"] if board is scn.boards.get(
         "moving") else (1.0, 1.0)
-    shutil.rmtree(folder, ignore_errors=True)
+    shutil.rmtree(archive, ignore_errors=True)
     return {"fits": out, "anisotropy": sx - sy}
 
 

@@ -11,8 +11,8 @@ import sys
 import time
 from pathlib import Path
 
-ORDER = ["render", "store", "detect", "bayer", "detector_systematics", "calibration_models", "burst_sigma", "accuracy",
-         "graph_variants", "pipeline_accuracy", "blind_accuracy", "sensitivity", "yaw_prior",
+ORDER = ["render", "store", "detect", "bayer", "detector_systematics", "calibration_models",
+         "burst_sigma", "accuracy", "graph_variants", "pipeline_accuracy", "blind_accuracy", "sensitivity", "yaw_prior",
          "incremental", "ingest", "series_ingest", "memory", "soak", "serve", "longterm_serve",
          "faults", "s3_store", "cluster", "fleet"]
 

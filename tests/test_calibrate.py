@@ -86,6 +86,7 @@ def test_a_quadric_sheet_is_recovered_with_honest_sigmas():
               np.array([rng.uniform(-60, 60), rng.uniform(-40, 40), rng.uniform(900, 1200)]))
              for _ in range(10)]
     clean = [project_points(pts, R, t, true) for R, t in poses]
+
     def noisy(k):
         return [c + np.random.default_rng([k, j]).normal(0, 0.05, c.shape)
                 for j, c in enumerate(clean)]
@@ -138,7 +139,6 @@ def test_a_bowed_calibration_sheet_is_released_and_no_longer_biases_the_focal_le
     """The simulator's board-flatness source alone (seed 7: a bowed sheet) once biased the flat
     fit's fx by 213 px (10630 ± 25 against 10416.7, 8 sigma). Released as a quadric sheet, the
     calibration finds the truth within its sigmas; a flat sheet of the same seed stays flat."""
-    import cv2
     import yaml
 
     from pipeline.acquisition._archive import calibrate_at_import, calibration_board
