@@ -18,7 +18,7 @@ row's time; import/processing: kill time minus the group's last commit record) a
 to resume (restart to the first new committed row), median and max.
 
     python benchmarks/soak.py            # 20+ kills per phase
-    python benchmarks/soak.py --quick    # 3 kills per phase (tests/test_soak.py)
+    python benchmarks/soak.py --quick    # 3 kills per phase, 4 captures x 2 frames (the test)
 """
 
 from __future__ import annotations
@@ -274,9 +274,10 @@ class Tally:
 # --- one run: start, watch for commits, kill ---------------------------------------------------
 
 def run_and_kill(args: list[str], store: Path, tally: Tally, kill_after_s: float | None,
-                 wait_resume: bool, timeout_s: float = 120) -> tuple[bool, dict, float]:
-    """Start ``hivbdm ARGS``; kill it ``kill_after_s`` after the first new commit (wait_resume)
-    or after the start. Return (killed, commit state at the kill, kill time)."""
+                 wait_resume: bool | str, timeout_s: float = 120) -> tuple[bool, dict, float]:
+    """Start ``hivbdm ARGS``; kill it ``kill_after_s`` after the first new commit (wait_resume;
+    a group name: that group's first new commit) or after the start. Return (killed, commit
+    state at the kill, kill time)."""
     before = commit_state(store)
     started = time.time()
     proc = hivbdm(*args)
@@ -291,7 +292,7 @@ def run_and_kill(args: list[str], store: Path, tally: Tally, kill_after_s: float
             if g not in resumed and rows > before.get(g, (0, 0))[0]:
                 resumed.add(g)
                 tally.group(g)["resume_s"].append(now - t0)
-                if first_resume is None:
+                if first_resume is None and wait_resume in (True, g):
                     first_resume = now
         if proc.poll() is not None:
             err = proc.stderr.read()
@@ -334,9 +335,12 @@ def acquisition(work: Path, kills: int, rng: random.Random) -> Tally:
     while tally.kills < kills:
         early = rng.random() < 0.25                     # some kills while starting/recovering
         delay = rng.uniform(0.0, 2.5)
+        wait: bool | str = not early
+        if tally.kills == kills - 1 and not ref.get("raw/camera"):
+            wait = "raw/camera"                         # a loaded machine: at least one burst in
         started_us = int(time.time() * 1e6)
         killed, _, kill_wall = run_and_kill(["acquire", str(config), "--store", str(store)], store,
-                                            tally, delay, wait_resume=not early)
+                                            tally, delay, wait_resume=wait)
         if not killed:
             continue
         rows, failed, _ = snapshot(store)
@@ -386,12 +390,16 @@ def rerun_phase(tally: Tally, args_of, fresh, kills: int, rng: random.Random, cl
     return tally
 
 
-def clean_runs(work: Path) -> dict[str, float]:
+ARCHIVE = {"captures": 6, "frames": 3}            # --quick: QUICK_ARCHIVE
+QUICK_ARCHIVE = {"captures": 4, "frames": 2}
+
+
+def clean_runs(work: Path, size: dict[str, int]) -> dict[str, float]:
     """The archive, a clean import and a clean processing of it (durations in s)."""
     archive = work / "archive"
     # --oracle: a crash soak, not a calibration test; the same archive as before issue 10
-    run_hivbdm("simulate", "table4-x", "--captures", "6", "--frames", "3", "--oracle",
-               "--out", str(archive))
+    run_hivbdm("simulate", "table4-x", "--captures", str(size["captures"]), "--frames",
+               str(size["frames"]), "--oracle", "--out", str(archive))
     t0 = time.monotonic()
     run_hivbdm("import", str(archive), "--store", str(work / "import-clean.zarr"))
     t1 = time.monotonic()
@@ -401,11 +409,13 @@ def clean_runs(work: Path) -> dict[str, float]:
     return {"import": t1 - t0, "process": time.monotonic() - t2}
 
 
-def import_phase(work: Path, kills: int, rng: random.Random, t_clean: float) -> Tally:
+def import_phase(work: Path, kills: int, rng: random.Random, t_clean: float,
+                 size: dict[str, int]) -> Tally:
     archive = work / "archive"
     clean_store = work / "import-clean.zarr"
     clean, _, _ = snapshot(clean_store)
-    tally = Tally(f"import (hivbdm import: 6 captures x 3 frames, tilt, LVDT; clean run {t_clean:.1f} s)")
+    tally = Tally(f"import (hivbdm import: {size['captures']} captures x {size['frames']} frames, "
+                  f"tilt, LVDT; clean run {t_clean:.1f} s)")
     compare = [g for g in clean if g.startswith("raw/")]
     return rerun_phase(tally, lambda s: ["import", str(archive), "--store", str(s)],
                        lambda n: work / f"import-{n}.zarr", kills, rng, clean, compare,
@@ -431,7 +441,7 @@ def process_phase(work: Path, kills: int, rng: random.Random, t_clean: float,
 
 def main(argv: list[str]) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--quick", action="store_true", help="3 kills per phase (the test)")
+    p.add_argument("--quick", action="store_true", help="3 kills per phase, a 4 x 2 archive (the test)")
     p.add_argument("--kills", type=int, help="kills per phase (default 20, quick 3)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--phases", default="acquisition,import,processing")
@@ -446,13 +456,14 @@ def main(argv: list[str]) -> int:
         from concurrent.futures import ThreadPoolExecutor
 
         with ThreadPoolExecutor(1) as pool:
-            clean = pool.submit(clean_runs, work)      # meanwhile, the acquisition soak
+            size = QUICK_ARCHIVE if args.quick else ARCHIVE
+            clean = pool.submit(clean_runs, work, size)   # meanwhile, the acquisition soak
             if "acquisition" in phases:
                 tallies.append(acquisition(work, kills, rng))
                 tallies[-1].print()
             t_clean = clean.result()
         if "import" in phases:
-            imp = import_phase(work, kills, rng, t_clean["import"])
+            imp = import_phase(work, kills, rng, t_clean["import"], size)
             tallies.append(imp)
             imp.print()
         if "processing" in phases:

@@ -30,9 +30,40 @@ def pytest_collection_modifyitems(items):
         item.add_marker(pytest.mark.xdist_group(group))
 
 
-def run_cli(*args: str, env: dict | None = None, timeout: float = 600) -> subprocess.CompletedProcess:
-    """Run `hivbdm ARGS` in a fresh interpreter, as a user would."""
+_PREFECT_API: list[str] = []
+
+
+def prefect_api_url() -> str:
+    """A standing Prefect server of this test process's own (started on first use, stopped at
+    exit; the kernel stops it if the process dies first): `hivbdm process` runs and benchmark
+    subprocesses use it instead of each starting Prefect's temporary server, which costs
+    6 s idle and 20-35 s on this loaded 2-core box (NOTES.md). Tests of the temporary server
+    (tests/test_server_guard.py, the first run of tests/test_end_to_end.py) and of serve's own
+    server do not use it."""
+    if not _PREFECT_API:
+        from pipeline.campaign._server import _start, stop_server
+
+        home = Path(tempfile.mkdtemp(prefix="hivbdm-test-prefect-"))
+        proc, url = _start(home, timeout_s=240)
+        atexit.register(shutil.rmtree, home, True)
+        atexit.register(stop_server, proc.pid)
+        _PREFECT_API.append(url)
+    return _PREFECT_API[0]
+
+
+def with_prefect_api(env: dict | None = None) -> dict:
+    """``os.environ`` (and ``env``) with PREFECT_API_URL set to this process's server."""
+    return {**os.environ, **(env or {}), "PREFECT_API_URL": prefect_api_url()}
+
+
+def run_cli(*args: str, env: dict | None = None, timeout: float = 600,
+            temporary_prefect: bool = False) -> subprocess.CompletedProcess:
+    """Run `hivbdm ARGS` in a fresh interpreter, as a user would. `process` runs its flow on
+    :func:`prefect_api_url`'s server unless ``temporary_prefect`` (Prefect's temporary server,
+    what a user without PREFECT_API_URL gets) or ``env`` names a server."""
     full_env = {**os.environ, **(env or {})}
+    if args[:1] == ("process",) and not temporary_prefect and "PREFECT_API_URL" not in full_env:
+        full_env = with_prefect_api(full_env)
     return subprocess.run([sys.executable, "-m", "pipeline.cli", *args], capture_output=True,
                           text=True, env=full_env, check=False, timeout=timeout, cwd=ROOT)
 

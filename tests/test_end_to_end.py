@@ -30,7 +30,9 @@ def processed(tmp_path_factory):
     head = _head_archive(archive, work / "head", captures=6)
     out = run_cli("import", str(head), "--store", str(store))
     assert out.returncode == 0, out.stderr
-    out = run_cli("process", "--store", str(store), "--method", "all")
+    # Prefect's temporary server, as a user without PREFECT_API_URL has it (the other tests'
+    # process runs share one standing server: tests/conftest.py)
+    out = run_cli("process", "--store", str(store), "--method", "all", temporary_prefect=True)
     assert out.returncode == 0, out.stderr
     first = {m: xr.open_zarr(store, group=f"results/{m}", consolidated=False).load()
              for m in ("stationary", "target", "tilt", "graph")}

@@ -6,12 +6,14 @@ import re
 import subprocess
 import sys
 
-from tests.conftest import ROOT
+from tests.conftest import ROOT, with_prefect_api
 
 
 def test_quick_soak_loses_changes_and_duplicates_nothing():
+    # its `hivbdm process` runs on one standing Prefect server, not a temporary one each
     done = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "soak.py"), "--quick"],
-                          capture_output=True, text=True, check=False, timeout=900, cwd=ROOT)   # a hang, not a speed
+                          capture_output=True, text=True, check=False, timeout=900, cwd=ROOT,
+                          env=with_prefect_api())                  # timeout: a hang, not a speed
     # (how long the soak takes is a benchmark figure: benchmarks/soak.py prints it)
     assert done.returncode == 0, done.stdout + done.stderr
     header, rows, kills = None, [], {}
