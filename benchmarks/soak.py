@@ -292,7 +292,7 @@ def run_and_kill(args: list[str], store: Path, tally: Tally, kill_after_s: float
             if g not in resumed and rows > before.get(g, (0, 0))[0]:
                 resumed.add(g)
                 tally.group(g)["resume_s"].append(now - t0)
-                if first_resume is None and wait_resume in (True, g):
+                if first_resume is None and (wait_resume is True or wait_resume == g):
                     first_resume = now
         if proc.poll() is not None:
             err = proc.stderr.read()
